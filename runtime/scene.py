@@ -1,0 +1,619 @@
+"""The scene contract of ``shared/FORMAT.md``: typed frames and scenes, one reader, one writer.
+
+A scene directory has the layout that ScanNet's exporter (SensReader) produces::
+
+    <scene>/color/<id>.jpg|png   pose/<id>.txt   intrinsic/intrinsic_color.txt
+            depth/<id>.png       intrinsic/intrinsic_depth.txt   boxes2d/<id>.json
+            annotation.json      scene_points.ply                meshes/<object_id>.ply
+
+Everything here is torch-free. Validation of each kind of input (pose, intrinsics, 2D boxes,
+depth, annotation) lives in one helper per kind, shared by the reader, the SDK and the service;
+each raises :class:`SceneError` naming the file (or frame) and the problem. A frame whose pose
+holds NaN or inf is skipped with a :class:`SceneWarning`, as ScanNet requires.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import warnings
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+CLASSES: tuple[str, ...] = (
+    "chair",
+    "table",
+    "monitor",
+    "sofa",
+    "bed",
+    "trashbin",
+    "bathtub",
+    "bookshelf",
+    "cabinet",
+)
+"""The nine Scan2CAD categories of the paper's Table 2; index = class id."""
+
+CLASS_TO_ID: dict[str, int] = {name: i for i, name in enumerate(CLASSES)}
+
+COLOR_EXTENSIONS = (".jpg", ".jpeg", ".png")
+RIGID_TOLERANCE = 1e-3
+BOX_TOLERANCE_PX = 0.5
+_ID_PATTERN = re.compile(r"^\d+$")
+
+
+class SceneError(ValueError):
+    """Input that breaks the scene contract. The message names the file or frame and the problem."""
+
+
+class SceneWarning(UserWarning):
+    """A frame skipped as the contract says (for example a pose with NaN or inf)."""
+
+
+@dataclass(frozen=True)
+class Box2D:
+    """One 2D detection of a frame.
+
+    bbox: (x0, y0, x1, y1) pixels of the colour image, x0 < x1, y0 < y1, inside the image.
+    """
+
+    label: str
+    bbox: tuple[float, float, float, float]
+    score: float = 1.0
+
+    @property
+    def class_id(self) -> int:
+        return CLASS_TO_ID[self.label]
+
+
+@dataclass(frozen=True)
+class Object3D:
+    """One ground-truth object: an oriented box in the world frame (z up, metres).
+
+    center: geometric centre of the box; size: full extents (dx, dy, dz) along the box axes;
+    yaw: rotation about world +z in radians, counter-clockwise seen from above.
+    """
+
+    id: int
+    label: str
+    center: tuple[float, float, float]
+    size: tuple[float, float, float]
+    yaw: float
+
+    @property
+    def class_id(self) -> int:
+        return CLASS_TO_ID[self.label]
+
+    @property
+    def box(self) -> np.ndarray:
+        """(7,) float64 ``[x, y, z, dx, dy, dz, yaw]``."""
+        return np.array([*self.center, *self.size, self.yaw], dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class SkippedFrame:
+    """A frame the reader left out, and why."""
+
+    frame_id: int
+    reason: str
+
+
+@dataclass(frozen=True, eq=False)
+class Frame:
+    """One posed RGB frame.
+
+    K: (3, 3) float64 intrinsics in pixels of the colour image.
+    pose: (4, 4) float64 camera-to-world ``T_wc`` (OpenCV camera: x right, y down, z forward).
+    image_size: (width, height) of the colour image in pixels.
+    image: (H, W, 3) uint8 RGB held in memory, or None when it is read from ``color_path``.
+    depth: (h, w) float32 metres (0 = no measurement) in memory, or None (see ``depth_path``).
+    depth_K: (3, 3) float64 intrinsics of the depth frame when it differs from the colour one.
+    boxes2d: the frame's 2D detections; None when the frame has none given (not even an
+        empty list), an empty tuple when it was given no boxes.
+    """
+
+    frame_id: int
+    K: np.ndarray
+    pose: np.ndarray
+    image_size: tuple[int, int]
+    image: np.ndarray | None = None
+    color_path: Path | None = None
+    depth: np.ndarray | None = None
+    depth_path: Path | None = None
+    depth_K: np.ndarray | None = None
+    boxes2d: tuple[Box2D, ...] | None = None
+
+    def color(self) -> np.ndarray:
+        """The colour image: (H, W, 3) uint8 RGB."""
+        if self.image is not None:
+            return self.image
+        if self.color_path is None:
+            raise SceneError(f"frame {self.frame_id} has neither an image nor a colour file")
+        return read_color(self.color_path)
+
+    def depth_m(self) -> np.ndarray | None:
+        """The depth frame: (h, w) float32 metres, 0 = no measurement; None when absent."""
+        if self.depth is not None:
+            return self.depth
+        if self.depth_path is None:
+            return None
+        return read_depth(self.depth_path)
+
+    def depth_intrinsics(self, depth_shape: tuple[int, int]) -> np.ndarray:
+        """(3, 3) intrinsics of a depth frame of ``depth_shape`` = (h, w)."""
+        if self.depth_K is not None:
+            return self.depth_K
+        w, h = self.image_size
+        return scale_intrinsics(self.K, depth_shape[1] / w, depth_shape[0] / h)
+
+    @property
+    def has_boxes(self) -> bool:
+        return bool(self.boxes2d)
+
+
+@dataclass(frozen=True, eq=False)
+class Scene:
+    """A posed-image scene: its valid frames sorted by id, and what ground truth it has.
+
+    objects: ground-truth boxes from ``annotation.json``, or None when the file is absent.
+    skipped: frames left out (NaN/inf poses), with the reason.
+    """
+
+    scene_id: str
+    frames: tuple[Frame, ...]
+    objects: tuple[Object3D, ...] | None = None
+    root: Path | None = None
+    skipped: tuple[SkippedFrame, ...] = ()
+    mesh_paths: Mapping[int, Path] = field(default_factory=dict)
+
+    def scene_points(self) -> np.ndarray | None:
+        """(N, 3) float32 ground-truth surface points (world frame, metres), or None."""
+        if self.root is None:
+            return None
+        path = self.root / "scene_points.ply"
+        if not path.exists():
+            return None
+        return read_points(path)
+
+    def gt_boxes(self) -> tuple[np.ndarray, np.ndarray]:
+        """Ground truth as arrays: boxes (M, 7) float64 and class ids (M,) int64."""
+        objects = self.objects or ()
+        boxes = np.array([o.box for o in objects], dtype=np.float64).reshape(-1, 7)
+        labels = np.array([o.class_id for o in objects], dtype=np.int64)
+        return boxes, labels
+
+
+# --------------------------------------------------------------------------------------------
+# Validation: one helper per kind of input, shared by reader, SDK and service.
+
+
+def scale_intrinsics(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
+    """K of the same camera after resizing the image by (sx, sy); pixel-centre convention kept."""
+    out = np.array(K, dtype=np.float64, copy=True)
+    out[0, :] *= sx
+    out[1, :] *= sy
+    return out
+
+
+def validate_intrinsics(matrix: Any, where: str) -> np.ndarray:
+    """Check a 3x3 or 4x4 intrinsics matrix; return K (3, 3) float64.
+
+    Raises SceneError when the shape is wrong, values are not finite, or K is singular.
+    """
+    K = np.asarray(matrix, dtype=np.float64)
+    if K.shape not in ((3, 3), (4, 4)):
+        raise SceneError(f"{where}: intrinsics must be 3x3 or 4x4, got shape {K.shape}")
+    K = K[:3, :3]
+    if not np.all(np.isfinite(K)):
+        raise SceneError(f"{where}: intrinsics hold NaN or inf")
+    fx, fy = K[0, 0], K[1, 1]
+    if fx <= 0 or fy <= 0:
+        raise SceneError(f"{where}: focal lengths must be positive, got fx={fx:g}, fy={fy:g}")
+    lower = (abs(K[1, 0]), abs(K[2, 0]), abs(K[2, 1]), abs(K[2, 2] - 1))
+    if max(lower) > 1e-6:
+        raise SceneError(
+            f"{where}: intrinsics must be [[fx,s,cx],[0,fy,cy],[0,0,1]], got {K.tolist()}"
+        )
+    return K
+
+
+def validate_pose(matrix: Any, where: str) -> np.ndarray | None:
+    """Check a camera-to-world pose; return it (4, 4) float64, or None when it is not finite.
+
+    A pose with NaN or inf marks the frame invalid (the caller skips it); a finite pose that
+    is not rigid (|R^T R - I| >= 1e-3 or det R <= 0, or a bottom row other than 0 0 0 1)
+    raises SceneError.
+    """
+    T = np.asarray(matrix, dtype=np.float64)
+    if T.shape != (4, 4):
+        raise SceneError(f"{where}: pose must be 4x4, got shape {T.shape}")
+    if not np.all(np.isfinite(T)):
+        return None
+    R = T[:3, :3]
+    err = float(np.abs(R.T @ R - np.eye(3)).max())
+    det = float(np.linalg.det(R))
+    if err >= RIGID_TOLERANCE or det <= 0:
+        raise SceneError(
+            f"{where}: pose is not rigid: |R^T R - I| = {err:.2e}, det R = {det:.3f}"
+        )
+    if np.abs(T[3] - np.array([0.0, 0.0, 0.0, 1.0])).max() > 1e-6:
+        raise SceneError(f"{where}: pose bottom row must be 0 0 0 1, got {T[3].tolist()}")
+    return T
+
+
+def validate_boxes2d(items: Any, image_size: tuple[int, int], where: str) -> tuple[Box2D, ...]:
+    """Check a list of 2D detections (the boxes2d JSON contract) against an image size.
+
+    items: sequence of ``{"label": str, "bbox": [x0, y0, x1, y1], "score": float?}`` or Box2D.
+    Boxes within BOX_TOLERANCE_PX outside the image are clipped; beyond that they are refused.
+    """
+    if not isinstance(items, (list, tuple)):
+        raise SceneError(f"{where}: expected a list of boxes, got {type(items).__name__}")
+    width, height = image_size
+    out: list[Box2D] = []
+    for i, item in enumerate(items):
+        at = f"{where}[{i}]"
+        if isinstance(item, Box2D):
+            label, bbox, score = item.label, item.bbox, item.score
+        elif isinstance(item, Mapping):
+            if "label" not in item or "bbox" not in item:
+                raise SceneError(f"{at}: a box needs 'label' and 'bbox'")
+            label, bbox, score = item["label"], item["bbox"], item.get("score", 1.0)
+        else:
+            raise SceneError(f"{at}: expected an object with label and bbox")
+        if label not in CLASS_TO_ID:
+            raise SceneError(f"{at}: label {label!r} is not one of {', '.join(CLASSES)}")
+        try:
+            x0, y0, x1, y1 = (float(v) for v in bbox)
+            score = float(score)
+        except (TypeError, ValueError):
+            raise SceneError(f"{at}: bbox must be 4 numbers and score a number") from None
+        if not all(math.isfinite(v) for v in (x0, y0, x1, y1, score)):
+            raise SceneError(f"{at}: bbox or score is not finite")
+        if not (x0 < x1 and y0 < y1):
+            raise SceneError(f"{at}: bbox needs x0 < x1 and y0 < y1, got {[x0, y0, x1, y1]}")
+        tol = BOX_TOLERANCE_PX
+        if x0 < -tol or y0 < -tol or x1 > width + tol or y1 > height + tol:
+            raise SceneError(
+                f"{at}: bbox {[x0, y0, x1, y1]} lies outside the {width}x{height} image"
+            )
+        if not 0.0 <= score <= 1.0:
+            raise SceneError(f"{at}: score must lie in [0, 1], got {score}")
+        clipped = (max(x0, 0.0), max(y0, 0.0), min(x1, float(width)), min(y1, float(height)))
+        out.append(Box2D(label=label, bbox=clipped, score=score))
+    return tuple(out)
+
+
+def validate_depth(depth: Any, where: str) -> np.ndarray:
+    """Check an in-memory depth frame; return (h, w) float32 metres (0 = no measurement)."""
+    d = np.asarray(depth)
+    if d.ndim != 2:
+        raise SceneError(f"{where}: depth must be a 2D array, got shape {d.shape}")
+    if d.dtype == np.uint16:
+        return d.astype(np.float32) / 1000.0
+    if d.dtype not in (np.float32, np.float64):
+        raise SceneError(
+            f"{where}: depth must be uint16 millimetres or float metres, got {d.dtype}"
+        )
+    d = d.astype(np.float32)
+    d[~np.isfinite(d)] = 0.0
+    if (d < 0).any():
+        raise SceneError(f"{where}: depth holds negative values")
+    return d
+
+
+def validate_image(image: Any, where: str) -> np.ndarray:
+    """Check an in-memory colour image; return (H, W, 3) uint8 RGB."""
+    img = np.asarray(image)
+    if img.ndim == 2:
+        img = np.repeat(img[:, :, None], 3, axis=2)
+    if img.ndim != 3 or img.shape[2] not in (3, 4):
+        raise SceneError(f"{where}: image must be (H, W, 3) RGB, got shape {img.shape}")
+    if img.dtype != np.uint8:
+        raise SceneError(f"{where}: image must be uint8, got {img.dtype}")
+    if img.shape[0] < 8 or img.shape[1] < 8:
+        raise SceneError(f"{where}: image of {img.shape[1]}x{img.shape[0]} pixels is too small")
+    return np.ascontiguousarray(img[:, :, :3])
+
+
+def validate_annotation(data: Any, where: str) -> tuple[str | None, tuple[Object3D, ...]]:
+    """Check the annotation.json contract; return (scene_id, objects)."""
+    if not isinstance(data, Mapping):
+        raise SceneError(f"{where}: expected a JSON object")
+    classes = data.get("classes")
+    if classes is not None and tuple(classes) != CLASSES:
+        raise SceneError(f"{where}: 'classes' must be {list(CLASSES)}, got {classes}")
+    objects = data.get("objects", [])
+    if not isinstance(objects, list):
+        raise SceneError(f"{where}: 'objects' must be a list")
+    out: list[Object3D] = []
+    seen: set[int] = set()
+    for i, obj in enumerate(objects):
+        at = f"{where}: objects[{i}]"
+        if not isinstance(obj, Mapping):
+            raise SceneError(f"{at}: expected an object")
+        for key in ("id", "label", "center", "size", "yaw"):
+            if key not in obj:
+                raise SceneError(f"{at}: missing '{key}'")
+        if obj["label"] not in CLASS_TO_ID:
+            raise SceneError(f"{at}: label {obj['label']!r} is not one of {', '.join(CLASSES)}")
+        try:
+            oid = int(obj["id"])
+            center = tuple(float(v) for v in obj["center"])
+            size = tuple(float(v) for v in obj["size"])
+            yaw = float(obj["yaw"])
+        except (TypeError, ValueError):
+            raise SceneError(f"{at}: id, center, size and yaw must be numbers") from None
+        if len(center) != 3 or len(size) != 3:
+            raise SceneError(f"{at}: center and size need 3 numbers each")
+        if not all(math.isfinite(v) for v in (*center, *size, yaw)):
+            raise SceneError(f"{at}: center, size or yaw is not finite")
+        if min(size) <= 0:
+            raise SceneError(f"{at}: size must be positive, got {list(size)}")
+        if oid in seen:
+            raise SceneError(f"{at}: duplicate object id {oid}")
+        seen.add(oid)
+        out.append(Object3D(oid, obj["label"], center, size, yaw))  # type: ignore[arg-type]
+    scene_id = data.get("scene_id")
+    return (str(scene_id) if scene_id is not None else None), tuple(out)
+
+
+# --------------------------------------------------------------------------------------------
+# Reading.
+
+
+def read_matrix(path: Path) -> np.ndarray:
+    """A whitespace-separated matrix text file as float64; SceneError when unreadable."""
+    try:
+        rows = [line.split() for line in path.read_text().splitlines() if line.strip()]
+        return np.array([[float(v) for v in row] for row in rows], dtype=np.float64)
+    except (OSError, UnicodeDecodeError) as exc:
+        raise SceneError(f"{path}: cannot read ({exc})") from None
+    except ValueError:
+        raise SceneError(f"{path}: not a whitespace-separated matrix of numbers") from None
+
+
+def read_color(path: Path) -> np.ndarray:
+    """A colour frame as (H, W, 3) uint8 RGB."""
+    import cv2
+
+    data = np.fromfile(path, dtype=np.uint8) if path.exists() else None
+    if data is None or data.size == 0:
+        raise SceneError(f"{path}: missing or empty image file")
+    img = cv2.imdecode(data, cv2.IMREAD_COLOR)
+    if img is None:
+        raise SceneError(f"{path}: cannot decode image (corrupt or not JPEG/PNG)")
+    return np.ascontiguousarray(img[:, :, ::-1])
+
+
+def read_depth(path: Path) -> np.ndarray:
+    """A depth frame (uint16 PNG, millimetres) as (h, w) float32 metres, 0 = no measurement."""
+    import cv2
+
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise SceneError(f"{path}: cannot decode depth image")
+    if img.dtype != np.uint16 or img.ndim != 2:
+        chans = 1 if img.ndim == 2 else img.shape[2]
+        raise SceneError(
+            f"{path}: depth must be a 16-bit single-channel PNG in millimetres, "
+            f"got {img.dtype} with {chans} channel(s)"
+        )
+    return img.astype(np.float32) / 1000.0
+
+
+def read_points(path: Path) -> np.ndarray:
+    """Vertices of a PLY point cloud or mesh as (N, 3) float32."""
+    import trimesh
+
+    try:
+        geom = trimesh.load(path, process=False)
+    except Exception as exc:  # trimesh raises many kinds
+        raise SceneError(f"{path}: cannot read PLY ({exc})") from None
+    verts = np.asarray(getattr(geom, "vertices", np.zeros((0, 3))), dtype=np.float32)
+    return verts.reshape(-1, 3)
+
+
+def image_size_of(path: Path) -> tuple[int, int]:
+    """(width, height) of a JPEG/PNG from its header, without decoding the pixels."""
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as im:
+            return int(im.size[0]), int(im.size[1])
+    except (OSError, UnidentifiedImageError):
+        raise SceneError(f"{path}: cannot read image header (corrupt or not JPEG/PNG)") from None
+
+
+def _frame_files(folder: Path, extensions: Sequence[str]) -> dict[int, Path]:
+    files: dict[int, Path] = {}
+    if not folder.is_dir():
+        return files
+    for p in folder.iterdir():
+        if p.suffix.lower() in extensions and _ID_PATTERN.match(p.stem):
+            fid = int(p.stem)
+            if fid in files:
+                raise SceneError(
+                    f"{folder}: frame {fid} has two files ({files[fid].name}, {p.name})"
+                )
+            files[fid] = p
+    return files
+
+
+def _read_json(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError) as exc:
+        raise SceneError(f"{path}: cannot read ({exc})") from None
+    except json.JSONDecodeError as exc:
+        raise SceneError(f"{path}: invalid JSON ({exc.msg} at line {exc.lineno})") from None
+
+
+def read_scene(root: str | Path) -> Scene:
+    """Read a scene directory (the contract of FORMAT.md).
+
+    Images and depth are not decoded here (frames read them on demand); poses, intrinsics,
+    2D boxes and the annotation are read and validated. Raises SceneError naming the file
+    for anything outside the contract; frames with NaN/inf poses are skipped with a warning.
+    """
+    root = Path(root)
+    if not root.is_dir():
+        raise SceneError(f"{root}: not a directory")
+    colors = _frame_files(root / "color", COLOR_EXTENSIONS)
+    if not colors:
+        raise SceneError(f"{root / 'color'}: no colour frames (<id>.jpg or <id>.png)")
+    poses = _frame_files(root / "pose", (".txt",))
+    depths = _frame_files(root / "depth", (".png",))
+    k_path = root / "intrinsic" / "intrinsic_color.txt"
+    if not k_path.exists():
+        raise SceneError(f"{k_path}: missing (the colour intrinsics)")
+    K = validate_intrinsics(read_matrix(k_path), str(k_path))
+    kd_path = root / "intrinsic" / "intrinsic_depth.txt"
+    depth_K = validate_intrinsics(read_matrix(kd_path), str(kd_path)) if kd_path.exists() else None
+
+    frames: list[Frame] = []
+    skipped: list[SkippedFrame] = []
+    for fid in sorted(colors):
+        if fid not in poses:
+            raise SceneError(f"{colors[fid]}: no pose file pose/{fid}.txt for this image")
+        pose_path = poses[fid]
+        pose = validate_pose(read_matrix(pose_path), str(pose_path))
+        if pose is None:
+            reason = f"{pose_path}: pose holds NaN or inf; frame {fid} skipped"
+            warnings.warn(reason, SceneWarning, stacklevel=2)
+            skipped.append(SkippedFrame(fid, reason))
+            continue
+        size = image_size_of(colors[fid])
+        boxes: tuple[Box2D, ...] | None = None
+        box_path = root / "boxes2d" / f"{fid}.json"
+        if box_path.exists():
+            boxes = validate_boxes2d(_read_json(box_path), size, str(box_path))
+        frames.append(
+            Frame(
+                frame_id=fid,
+                K=K,
+                pose=pose,
+                image_size=size,
+                color_path=colors[fid],
+                depth_path=depths.get(fid),
+                depth_K=depth_K,
+                boxes2d=boxes,
+            )
+        )
+    if not frames:
+        raise SceneError(f"{root}: no valid frame (all {len(skipped)} poses are NaN/inf)")
+
+    objects: tuple[Object3D, ...] | None = None
+    scene_id = root.name
+    ann_path = root / "annotation.json"
+    if ann_path.exists():
+        ann_id, objects = validate_annotation(_read_json(ann_path), str(ann_path))
+        scene_id = ann_id or scene_id
+    mesh_dir = root / "meshes"
+    mesh_paths = _frame_files(mesh_dir, (".ply",))
+    return Scene(
+        scene_id=scene_id,
+        frames=tuple(frames),
+        objects=objects,
+        root=root,
+        skipped=tuple(skipped),
+        mesh_paths=mesh_paths,
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Writing.
+
+
+def _format_matrix(m: np.ndarray) -> str:
+    return "\n".join(" ".join(f"{v:.9g}" for v in row) for row in m) + "\n"
+
+
+def _write_image(path: Path, rgb: np.ndarray) -> None:
+    import cv2
+
+    params = [cv2.IMWRITE_JPEG_QUALITY, 95] if path.suffix == ".jpg" else []
+    ok, buf = cv2.imencode(path.suffix, np.ascontiguousarray(rgb[:, :, ::-1]), params)
+    if not ok:
+        raise SceneError(f"{path}: cannot encode image")
+    path.write_bytes(buf.tobytes())
+
+
+def write_scene(
+    root: str | Path,
+    scene_id: str,
+    frames: Sequence[Frame],
+    objects: Sequence[Object3D] | None = None,
+    scene_points: np.ndarray | None = None,
+    meshes: Mapping[int, Any] | None = None,
+    color_format: str = "jpg",
+) -> Path:
+    """Write a scene directory that :func:`read_scene` reads back.
+
+    frames: with ``image`` (H, W, 3) uint8 RGB in memory (or a ``color_path`` to copy), the
+        same K for every frame (the contract has one intrinsics file), optional ``depth``
+        (h, w) float32 metres written as uint16 millimetres, optional ``boxes2d``.
+    scene_points: (N, 3) float32 world-frame surface samples; meshes: object id -> trimesh.
+    """
+    import trimesh
+
+    if color_format not in ("jpg", "png"):
+        raise ValueError(f"color_format must be 'jpg' or 'png', got {color_format!r}")
+    if not frames:
+        raise ValueError("write_scene needs at least one frame")
+    root = Path(root)
+    for sub in ("color", "pose", "intrinsic"):
+        (root / sub).mkdir(parents=True, exist_ok=True)
+    K = np.asarray(frames[0].K, dtype=np.float64)
+    for f in frames:
+        if not np.allclose(f.K, K):
+            raise ValueError(f"frame {f.frame_id}: every frame must share one K in a scene dir")
+    K4 = np.eye(4)
+    K4[:3, :3] = K
+    (root / "intrinsic" / "intrinsic_color.txt").write_text(_format_matrix(K4))
+    depth_K = frames[0].depth_K
+    if depth_K is not None:
+        D4 = np.eye(4)
+        D4[:3, :3] = depth_K
+        (root / "intrinsic" / "intrinsic_depth.txt").write_text(_format_matrix(D4))
+
+    import cv2
+
+    for f in frames:
+        color = root / "color" / f"{f.frame_id}.{color_format}"
+        _write_image(color, f.color())
+        (root / "pose" / f"{f.frame_id}.txt").write_text(_format_matrix(np.asarray(f.pose)))
+        depth = f.depth_m()
+        if depth is not None:
+            (root / "depth").mkdir(exist_ok=True)
+            mm = np.clip(np.round(np.nan_to_num(depth) * 1000.0), 0, 65535).astype(np.uint16)
+            cv2.imwrite(str(root / "depth" / f"{f.frame_id}.png"), mm)
+        if f.boxes2d is not None:
+            (root / "boxes2d").mkdir(exist_ok=True)
+            items = [{"label": b.label, "bbox": [round(v, 2) for v in b.bbox], "score": b.score}
+                     for b in f.boxes2d]
+            (root / "boxes2d" / f"{f.frame_id}.json").write_text(json.dumps(items))
+
+    if objects is not None:
+        ann = {
+            "scene_id": scene_id,
+            "classes": list(CLASSES),
+            "objects": [
+                {"id": o.id, "label": o.label, "center": [round(float(v), 6) for v in o.center],
+                 "size": [round(float(v), 6) for v in o.size], "yaw": round(float(o.yaw), 6)}
+                for o in objects
+            ],
+        }
+        (root / "annotation.json").write_text(json.dumps(ann, indent=1))
+    if scene_points is not None:
+        pts = np.asarray(scene_points, dtype=np.float32).reshape(-1, 3)
+        trimesh.PointCloud(pts).export(root / "scene_points.ply")
+    if meshes:
+        (root / "meshes").mkdir(exist_ok=True)
+        for oid, mesh in meshes.items():
+            mesh.export(root / "meshes" / f"{oid}.ply")
+    return root
