@@ -1,0 +1,130 @@
+"""Tests of runtime.nms.rotated_nms_3d: greedy, class-aware NMS by exact 3D IoU."""
+
+import numpy as np
+import pytest
+
+from runtime.boxes import box_iou_3d
+from runtime.nms import rotated_nms_3d
+
+
+def boxes_at(xs, yaw=0.0):
+    """Unit cubes centred at (x, 0, 0)."""
+    return np.array([[x, 0.0, 0.0, 1.0, 1.0, 1.0, yaw] for x in xs], dtype=np.float64)
+
+
+def reference_nms(boxes, scores, labels, threshold):
+    """Textbook greedy NMS, one box at a time, for comparison."""
+    order = sorted(range(len(boxes)), key=lambda i: (-scores[i], i))
+    iou = box_iou_3d(boxes, boxes)
+    keep = []
+    for i in order:
+        if all(not (iou[i, k] > threshold and labels[i] == labels[k]) for k in keep):
+            keep.append(i)
+    return np.array(keep, dtype=np.int64)
+
+
+def test_nms_suppresses_overlapping_box_of_same_class_and_keeps_the_higher_score():
+    # Boxes 0 and 1 overlap with IoU 0.9 / 1.1 = 0.818; box 2 is far away.
+    boxes = boxes_at([0.0, 0.1, 5.0])
+    keep = rotated_nms_3d(boxes, np.array([0.6, 0.9, 0.5]), np.array([2, 2, 2]), 0.25)
+    np.testing.assert_array_equal(keep, [1, 2])
+    assert keep.dtype == np.int64
+
+
+def test_nms_keeps_overlapping_boxes_of_different_classes():
+    boxes = boxes_at([0.0, 0.1])
+    keep = rotated_nms_3d(boxes, np.array([0.9, 0.8]), np.array([0, 1]), 0.25)
+    np.testing.assert_array_equal(keep, [0, 1])
+
+
+def test_nms_without_labels_suppresses_across_classes():
+    boxes = boxes_at([0.0, 0.1])
+    keep = rotated_nms_3d(boxes, np.array([0.8, 0.9]), None, 0.25)
+    np.testing.assert_array_equal(keep, [1])
+
+
+def test_nms_keeps_all_disjoint_boxes_in_descending_score():
+    boxes = boxes_at([0.0, 2.0, 4.0, 6.0])
+    keep = rotated_nms_3d(boxes, np.array([0.1, 0.7, 0.4, 0.9]), np.array([0, 0, 0, 0]), 0.01)
+    np.testing.assert_array_equal(keep, [3, 1, 2, 0])
+
+
+def test_nms_is_greedy_so_a_suppressed_box_does_not_suppress_others():
+    # 0 overlaps 1 (IoU 1/3) and 1 overlaps 2 (IoU 1/3), but 0 and 2 only touch: 0 removes 1,
+    # so 2 survives.
+    boxes = boxes_at([0.0, 0.5, 1.0])
+    keep = rotated_nms_3d(boxes, np.array([0.9, 0.8, 0.7]), None, 0.25)
+    np.testing.assert_array_equal(keep, [0, 2])
+
+
+def test_nms_suppresses_only_above_the_threshold():
+    # Half-overlapping unit cubes have IoU 1/3.
+    boxes = boxes_at([0.0, 0.5])
+    scores = np.array([0.9, 0.8])
+    np.testing.assert_array_equal(rotated_nms_3d(boxes, scores, None, 0.3), [0])
+    np.testing.assert_array_equal(rotated_nms_3d(boxes, scores, None, 0.4), [0, 1])
+
+
+def test_nms_with_zero_threshold_suppresses_any_overlap_but_not_touching():
+    boxes = boxes_at([0.0, 0.99, 1.99])  # 0-1 and 1-2 overlap slightly; 0-2 are disjoint
+    keep = rotated_nms_3d(boxes, np.array([0.9, 0.8, 0.7]), None, 0.0)
+    np.testing.assert_array_equal(keep, [0, 2])
+
+
+def test_nms_uses_rotated_iou():
+    # A 45-degree cube inside an axis-aligned 2x2x1 box has IoU 1/4: suppressed at 0.2, not 0.3.
+    boxes = np.array([[0, 0, 0, 2, 2, 1, 0.0], [0, 0, 0, 1, 1, 1, np.pi / 4]], dtype=np.float64)
+    scores = np.array([0.9, 0.8])
+    np.testing.assert_array_equal(rotated_nms_3d(boxes, scores, None, 0.2), [0])
+    np.testing.assert_array_equal(rotated_nms_3d(boxes, scores, None, 0.3), [0, 1])
+
+
+def test_nms_breaks_score_ties_by_lower_index():
+    boxes = boxes_at([0.0, 0.0])
+    np.testing.assert_array_equal(rotated_nms_3d(boxes, np.array([0.5, 0.5]), None, 0.5), [0])
+
+
+def test_nms_of_no_boxes_is_empty_int64():
+    keep = rotated_nms_3d(np.zeros((0, 7)), np.zeros(0), np.zeros(0, dtype=np.int64), 0.25)
+    assert keep.shape == (0,)
+    assert keep.dtype == np.int64
+
+
+@pytest.mark.parametrize("with_labels", [True, False])
+def test_nms_matches_one_at_a_time_reference_on_random_boxes(with_labels):
+    rng = np.random.default_rng(11)
+    n = 300
+    boxes = np.concatenate(
+        [
+            rng.uniform(-2.0, 2.0, (n, 2)),
+            rng.uniform(0.0, 1.0, (n, 1)),
+            rng.uniform(0.3, 1.5, (n, 3)),
+            rng.uniform(-np.pi, np.pi, (n, 1)),
+        ],
+        axis=1,
+    )
+    scores = rng.uniform(0.0, 1.0, n)
+    labels = rng.integers(0, 3, n) if with_labels else np.zeros(n, dtype=np.int64)
+    keep = rotated_nms_3d(boxes, scores, labels if with_labels else None, 0.1)
+    np.testing.assert_array_equal(keep, reference_nms(boxes, scores, labels, 0.1))
+
+
+@pytest.mark.parametrize(
+    ("scores", "labels", "threshold", "message"),
+    [
+        (np.array([0.5]), None, 0.25, "scores must have shape"),
+        (np.array([0.5, np.nan]), None, 0.25, "finite"),
+        (np.array([0.5, 0.4]), np.array([0]), 0.25, "labels must have shape"),
+        (np.array([0.5, 0.4]), np.array([0.0, 1.0]), 0.25, "integers"),
+        (np.array([0.5, 0.4]), None, 1.5, "iou_threshold"),
+        (np.array([0.5, 0.4]), None, float("nan"), "iou_threshold"),
+    ],
+)
+def test_nms_rejects_bad_input_naming_the_problem(scores, labels, threshold, message):
+    with pytest.raises(ValueError, match=message):
+        rotated_nms_3d(boxes_at([0.0, 3.0]), scores, labels, threshold)
+
+
+def test_nms_rejects_invalid_boxes():
+    with pytest.raises(ValueError, match="shape"):
+        rotated_nms_3d(np.zeros((2, 6)), np.zeros(2), None, 0.25)
