@@ -1,0 +1,193 @@
+"""KNN graph, farthest point sampling (fpsample vs the numpy reference), ball query."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from runtime.sampling import (
+    _fps_reference,
+    as_points,
+    ball_query,
+    farthest_point_sampling,
+    knn_graph,
+)
+
+
+def _cloud(n, seed=0):
+    rng = np.random.default_rng(seed)
+    return (rng.random((n, 3)) * np.array([6.0, 6.0, 3.0])).astype(np.float32)
+
+
+def _sq_dist(a, b):
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    return ((a[:, None, :] - b[None, :, :]) ** 2).sum(-1)
+
+
+# ---------------------------------------------------------------- knn_graph
+
+
+def test_knn_graph_equals_brute_force():
+    pts = _cloud(500)
+    idx = knn_graph(pts, 16)
+    assert idx.shape == (500, 16) and idx.dtype == np.int64
+    d2 = _sq_dist(pts, pts)
+    expected = np.argsort(d2, axis=1, kind="stable")[:, :16]
+    np.testing.assert_array_equal(idx[:, 0], np.arange(500))
+    np.testing.assert_allclose(
+        np.take_along_axis(d2, idx, 1), np.take_along_axis(d2, expected, 1), rtol=1e-12
+    )
+
+
+def test_knn_graph_puts_self_first_with_duplicate_points():
+    pts = np.repeat(_cloud(20), 3, axis=0)  # every point three times
+    idx = knn_graph(pts, 4)
+    np.testing.assert_array_equal(idx[:, 0], np.arange(60))
+    assert all(np.unique(row).size == 4 for row in idx)
+    # the two copies are the next neighbours
+    np.testing.assert_array_equal(
+        np.sort(idx[:, 1:3] // 3, axis=1), np.repeat(idx[:, :1] // 3, 2, 1)
+    )
+
+
+def test_knn_graph_with_more_duplicates_than_k_keeps_self_first():
+    pts = np.zeros((10, 3), dtype=np.float32)
+    idx = knn_graph(pts, 3)
+    np.testing.assert_array_equal(idx[:, 0], np.arange(10))
+    assert all(np.unique(row).size == 3 for row in idx)
+
+
+def test_knn_graph_pads_with_farthest_when_fewer_points_than_k():
+    pts = np.array([[0.0, 0, 0], [1.0, 0, 0], [3.0, 0, 0]], dtype=np.float32)
+    idx = knn_graph(pts, 5)
+    np.testing.assert_array_equal(idx, [[0, 1, 2, 2, 2], [1, 0, 2, 2, 2], [2, 1, 0, 0, 0]])
+
+
+def test_knn_graph_empty_and_single_point():
+    assert knn_graph(np.zeros((0, 3), np.float32), 8).shape == (0, 8)
+    np.testing.assert_array_equal(knn_graph(np.ones((1, 3)), 3), [[0, 0, 0]])
+
+
+def test_knn_graph_rejects_bad_inputs():
+    with pytest.raises(ValueError, match="k must"):
+        knn_graph(_cloud(5), 0)
+    with pytest.raises(ValueError, match=r"\(N, 3\)"):
+        knn_graph(np.zeros((5, 2)), 2)
+    bad = _cloud(5)
+    bad[3, 1] = np.nan
+    with pytest.raises(ValueError, match=r"points\[3\]"):
+        knn_graph(bad, 2)
+
+
+# ---------------------------------------------------------------- farthest point sampling
+
+
+@pytest.mark.parametrize("start", [0, 17, 4999])
+def test_fps_equals_numpy_reference(start):
+    pts = _cloud(5000, seed=1)
+    idx = farthest_point_sampling(pts, 256, start=start)
+    assert idx.shape == (256,) and idx.dtype == np.int64
+    assert idx[0] == start
+    np.testing.assert_array_equal(idx, _fps_reference(pts, 256, start=start))
+
+
+def test_fps_reference_picks_the_farthest_point_each_step():
+    pts = _cloud(300, seed=2)
+    idx = _fps_reference(pts, 40)
+    d2 = _sq_dist(pts, pts)
+    for i in range(1, 40):
+        dmin = d2[idx[:i]].min(axis=0)
+        assert dmin[idx[i]] == pytest.approx(dmin.max(), rel=1e-5)
+    assert np.unique(idx).size == 40
+
+
+def test_fps_on_duplicates_and_grid_ties_equals_reference():
+    grid = np.stack(np.meshgrid(*[np.arange(6.0)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    pts = np.concatenate([grid, grid[:50]]).astype(np.float32)  # exact ties and duplicates
+    idx = farthest_point_sampling(pts, 100, start=3)
+    np.testing.assert_array_equal(idx, _fps_reference(pts, 100, start=3))
+    assert np.unique(pts[idx], axis=0).shape[0] == 100
+
+
+def test_fps_pads_with_first_index_when_fewer_points_than_k():
+    pts = _cloud(5)
+    idx = farthest_point_sampling(pts, 8, start=2)
+    assert idx[0] == 2
+    assert sorted(idx[:5].tolist()) == [0, 1, 2, 3, 4]
+    np.testing.assert_array_equal(idx[5:], 2)
+    np.testing.assert_array_equal(idx, _fps_reference(pts, 8, start=2))
+
+
+def test_fps_single_point():
+    np.testing.assert_array_equal(farthest_point_sampling(np.zeros((1, 3)), 3), [0, 0, 0])
+
+
+def test_fps_rejects_bad_inputs():
+    with pytest.raises(ValueError, match="at least one point"):
+        farthest_point_sampling(np.zeros((0, 3)), 4)
+    with pytest.raises(ValueError, match="start"):
+        farthest_point_sampling(_cloud(5), 4, start=5)
+    with pytest.raises(ValueError, match="start"):
+        farthest_point_sampling(_cloud(5), 4, start=-1)
+    with pytest.raises(ValueError, match="k must"):
+        farthest_point_sampling(_cloud(5), 0)
+
+
+# ---------------------------------------------------------------- ball query
+
+
+def test_ball_query_equals_brute_force():
+    pts = _cloud(2000, seed=3)
+    ctr = _cloud(64, seed=4)
+    radius, ns = 0.3, 16
+    idx = ball_query(pts, ctr, radius, ns)
+    assert idx.shape == (64, ns) and idx.dtype == np.int64
+    d = np.sqrt(_sq_dist(ctr, pts))
+    for c in range(64):
+        inside = np.flatnonzero(d[c] <= radius)
+        if inside.size == 0:
+            np.testing.assert_array_equal(idx[c], np.argmin(d[c]))
+            continue
+        nearest = inside[np.argsort(d[c, inside], kind="stable")][:ns]
+        m = nearest.size
+        np.testing.assert_allclose(d[c, idx[c, :m]], d[c, nearest], rtol=1e-12)
+        assert set(idx[c, :m].tolist()) <= set(inside.tolist())
+        np.testing.assert_array_equal(idx[c, m:], idx[c, 0])
+
+
+def test_ball_query_radius_is_inclusive():
+    pts = np.array([[0.0, 0, 0], [0.5, 0, 0], [1.0, 0, 0], [1.5, 0, 0]])
+    idx = ball_query(pts, np.zeros((1, 3)), 1.0, 4)
+    np.testing.assert_array_equal(idx, [[0, 1, 2, 0]])
+
+
+def test_ball_query_uses_nearest_point_when_ball_is_empty():
+    pts = np.array([[0.0, 0, 0], [5.0, 0, 0]])
+    idx = ball_query(pts, np.array([[4.0, 0, 0], [0.1, 0, 0]]), 0.5, 3)
+    np.testing.assert_array_equal(idx, [[1, 1, 1], [0, 0, 0]])
+
+
+def test_ball_query_more_samples_than_points_and_no_centres():
+    pts = _cloud(3)
+    idx = ball_query(pts, pts, 100.0, 6)
+    assert idx.shape == (3, 6)
+    np.testing.assert_array_equal(idx[:, 0], [0, 1, 2])
+    assert all(set(row.tolist()) == {0, 1, 2} for row in idx)
+    assert ball_query(pts, np.zeros((0, 3)), 1.0, 4).shape == (0, 4)
+
+
+def test_ball_query_rejects_bad_inputs():
+    with pytest.raises(ValueError, match="radius"):
+        ball_query(_cloud(5), _cloud(2), 0.0, 4)
+    with pytest.raises(ValueError, match="nsample"):
+        ball_query(_cloud(5), _cloud(2), 1.0, 0)
+    with pytest.raises(ValueError, match="at least one point"):
+        ball_query(np.zeros((0, 3)), _cloud(2), 1.0, 4)
+    with pytest.raises(ValueError, match="centers"):
+        ball_query(_cloud(5), np.zeros((2, 4)), 1.0, 4)
+
+
+def test_as_points_returns_float64_contiguous():
+    pts = as_points(_cloud(4)[:, :].T.copy().T)
+    assert pts.dtype == np.float64 and pts.flags.c_contiguous

@@ -1,0 +1,282 @@
+"""Points scattering: box pixels on an f*r/d grid, r-apart across frames, P <= p_max."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from runtime.scatter import ScatteredPoints, scatter_frame, scatter_points
+
+H, W = 30, 40
+K = np.array([[50.0, 0.0, 20.0], [0.0, 50.0, 15.0], [0.0, 0.0, 1.0]])
+
+
+def _look(centre, yaw, pitch=-0.2):
+    """Camera-to-world pose (OpenCV camera) at ``centre`` looking at heading ``yaw`` (rad)."""
+    f = np.array(
+        [math.cos(yaw) * math.cos(pitch), math.sin(yaw) * math.cos(pitch), math.sin(pitch)]
+    )
+    right = np.cross(f, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    down = np.cross(f, right)
+    T = np.eye(4)
+    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = right, down, f, centre
+    return T
+
+
+def _room_depth(T, K, h, w, lo=(0.0, 0.0, 0.0), hi=(6.0, 6.0, 3.0)):
+    """z-depth (h, w) float32 of the inside of an axis-aligned box room, seen from pose T."""
+    vs, us = np.mgrid[0:h, 0:w]
+    uv1 = np.stack([us + 0.5, vs + 0.5, np.ones((h, w))], axis=-1).reshape(-1, 3)
+    rays = uv1 @ np.linalg.inv(K).T @ T[:3, :3].T  # world direction per unit z-depth
+    with np.errstate(divide="ignore"):
+        t1 = (np.asarray(lo) - T[:3, 3]) / rays
+        t2 = (np.asarray(hi) - T[:3, 3]) / rays
+    return np.maximum(t1, t2).min(axis=1).reshape(h, w).astype(np.float32)
+
+
+def _room_scene(n, h=H, w=W, seed=0):
+    rng = np.random.default_rng(seed)
+    poses, depths = [], []
+    for i in range(n):
+        c = np.array([3 + 1.5 * math.cos(0.3 * i), 3 + 1.5 * math.sin(0.3 * i), 1.5])
+        T = _look(c + rng.normal(0, 0.05, 3), 0.5 * i + rng.normal(0, 0.1))
+        poses.append(T)
+        depths.append(_room_depth(T, K, h, w))
+    return np.stack(depths), np.repeat(K[None], n, axis=0), np.stack(poses)
+
+
+def _project(points, K, T):
+    """World points -> (u, v) continuous pixel coordinates and z-depth in camera T."""
+    Tcw = np.linalg.inv(T)
+    cam = points.astype(np.float64) @ Tcw[:3, :3].T + Tcw[:3, 3]
+    uvw = cam @ K.T
+    return uvw[:, :2] / uvw[:, 2:], cam[:, 2]
+
+
+def test_scatter_frame_back_projects_pixel_centres():
+    depths, Ks, poses = _room_scene(1)
+    pts, pix = scatter_frame(depths[0], Ks[0], poses[0], None, r=0.04)
+    assert pts.dtype == np.float32 and pix.dtype == np.float32
+    assert pts.shape[1] == 3 and pix.shape == (pts.shape[0], 2)
+    np.testing.assert_array_equal(pix % 1.0, 0.5)  # pixel centres, integer + 0.5
+    uv, z = _project(pts, K, poses[0])
+    np.testing.assert_allclose(uv, pix, atol=1e-3)
+    u, v = pix[:, 0].astype(int), pix[:, 1].astype(int)
+    np.testing.assert_allclose(z, depths[0][v, u], rtol=1e-5)
+
+
+def test_scatter_frame_stride_is_f_r_over_median_depth():
+    depth = np.full((H, W), 2.0, dtype=np.float32)  # fx * r / d = 50 * 0.08 / 2 = 2 px
+    _, pix = scatter_frame(depth, K, np.eye(4), np.array([[0.0, 0.0, 40.0, 30.0]]), r=0.08)
+    us, vs = np.unique(pix[:, 0]), np.unique(pix[:, 1])
+    np.testing.assert_array_equal(np.diff(us), 2.0)
+    np.testing.assert_array_equal(np.diff(vs), 2.0)
+    assert pix.shape[0] == us.size * vs.size == 20 * 15
+
+
+def test_scatter_frame_fractional_stride_spaces_points_about_r():
+    depth = np.full((H, W), 1.5, dtype=np.float32)  # stride 50 * 0.1 / 1.5 = 3.33 px
+    pts, pix = scatter_frame(depth, K, np.eye(4), np.array([[0.0, 0.0, 40.0, 30.0]]), r=0.1)
+    steps = np.diff(np.unique(pix[:, 0]))
+    assert set(steps.tolist()) <= {3.0, 4.0}
+    nn, _ = cKDTree(pts).query(pts, k=2)
+    np.testing.assert_allclose(np.median(nn[:, 1]), 0.1, rtol=0.25)
+
+
+def test_scatter_frame_stride_clamped_to_one_pixel():
+    depth = np.full((H, W), 5.0, dtype=np.float32)  # fx * r / d = 0.4 px -> 1 px
+    _, pix = scatter_frame(depth, K, np.eye(4), np.array([[4.0, 3.0, 14.0, 9.0]]), r=0.04)
+    assert pix.shape[0] == 10 * 6
+    np.testing.assert_array_equal(np.unique(pix[:, 0]), np.arange(4, 14) + 0.5)
+    np.testing.assert_array_equal(np.unique(pix[:, 1]), np.arange(3, 9) + 0.5)
+
+
+def test_scatter_frame_uses_median_depth_inside_each_box():
+    depth = np.full((H, W), 5.0, dtype=np.float32)
+    depth[:, 20:] = 1.0  # right half near: stride 50 * 0.08 / 1 = 4 px, left: 1 px
+    boxes = np.array([[0.0, 0.0, 20.0, 30.0], [20.0, 0.0, 40.0, 30.0]])
+    _, pix = scatter_frame(depth, K, np.eye(4), boxes, r=0.08)
+    left = pix[pix[:, 0] < 20]
+    right = pix[pix[:, 0] >= 20]
+    assert left.shape[0] == 20 * 30
+    np.testing.assert_array_equal(np.diff(np.unique(right[:, 0])), 4.0)
+
+
+def test_scatter_frame_only_back_projects_pixels_inside_boxes():
+    depths, Ks, poses = _room_scene(1)
+    boxes = np.array([[3.2, 4.7, 11.6, 12.1], [25.0, 10.0, 39.0, 29.5]])
+    _, pix = scatter_frame(depths[0], Ks[0], poses[0], boxes, r=0.02)
+    inside = np.zeros(pix.shape[0], dtype=bool)
+    for x0, y0, x1, y1 in boxes:
+        inside |= (pix[:, 0] >= x0) & (pix[:, 0] < x1) & (pix[:, 1] >= y0) & (pix[:, 1] < y1)
+    assert pix.shape[0] > 0 and inside.all()
+
+
+def test_scatter_frame_overlapping_boxes_do_not_repeat_pixels():
+    depth = np.full((H, W), 3.0, dtype=np.float32)
+    boxes = np.array([[0.0, 0.0, 30.0, 20.0], [10.0, 5.0, 40.0, 30.0], [0.0, 0.0, 30.0, 20.0]])
+    _, pix = scatter_frame(depth, K, np.eye(4), boxes, r=0.04)
+    assert np.unique(pix, axis=0).shape[0] == pix.shape[0]
+    single = scatter_frame(depth, K, np.eye(4), boxes[:1], r=0.04)[1]
+    assert pix.shape[0] > single.shape[0]
+
+
+def test_scatter_frame_skips_invalid_depth():
+    depth = np.full((H, W), 3.0, dtype=np.float32)
+    depth[:, :10] = 0.0
+    depth[0, 20] = np.nan
+    _, pix = scatter_frame(depth, K, np.eye(4), None, r=0.01)
+    assert pix.shape[0] == 30 * 30 - 1
+    assert (pix[:, 0] > 10).all()
+
+
+def test_scatter_frame_empty_inputs_give_no_points():
+    zero = np.zeros((H, W), dtype=np.float32)
+    for depth, boxes in [
+        (zero, None),
+        (np.ones((H, W), np.float32), np.zeros((0, 4))),
+        (np.ones((H, W), np.float32), np.array([[45.0, 0.0, 50.0, 10.0]])),  # clipped away
+        (np.ones((H, W), np.float32), np.array([[3.0, 3.0, 3.0, 8.0]])),  # zero width
+    ]:
+        pts, pix = scatter_frame(depth, K, np.eye(4), boxes, r=0.04)
+        assert pts.shape == (0, 3) and pix.shape == (0, 2)
+
+
+def test_scatter_frame_rejects_bad_inputs():
+    depth = np.ones((H, W), dtype=np.float32)
+    with pytest.raises(ValueError, match="x0 <= x1"):
+        scatter_frame(depth, K, np.eye(4), np.array([[5.0, 0.0, 2.0, 3.0]]), r=0.04)
+    with pytest.raises(ValueError, match=r"\(M, 4\)"):
+        scatter_frame(depth, K, np.eye(4), np.zeros((2, 3)), r=0.04)
+    with pytest.raises(ValueError, match="r "):
+        scatter_frame(depth, K, np.eye(4), None, r=0.0)
+    bad_pose = np.eye(4)
+    bad_pose[0, 3] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        scatter_frame(depth, K, bad_pose, None, r=0.04)
+
+
+def test_scatter_keeps_points_r_apart():
+    depths, Ks, poses = _room_scene(12)
+    r = 0.05
+    out = scatter_points(depths, Ks, poses, None, r=r, p_max=10**6, rng=np.random.default_rng(0))
+    assert isinstance(out, ScatteredPoints)
+    assert len(out) > 1000 and np.unique(out.frame).size > 5
+    for f in np.unique(out.frame):
+        mine = out.points[out.frame == f].astype(np.float64)
+        others = out.points[out.frame != f].astype(np.float64)
+        dist, _ = cKDTree(others).query(mine, k=1)
+        assert dist.min() >= r * (1 - 1e-9)
+
+
+def _scatter_reference(depths, Ks, poses, boxes, r):
+    """Brute force: all pairwise distances to every point kept from earlier frames."""
+    kept, frames = np.zeros((0, 3), np.float32), []
+    for f in range(depths.shape[0]):
+        pts, _ = scatter_frame(depths[f], Ks[f], poses[f], None if boxes is None else boxes[f], r)
+        if kept.shape[0] and pts.shape[0]:
+            d2 = ((pts[:, None, :].astype(np.float64) - kept[None].astype(np.float64)) ** 2).sum(-1)
+            pts = pts[~(np.sqrt(d2) < r).any(axis=1)]
+        kept = np.concatenate([kept, pts])
+        frames += [f] * pts.shape[0]
+    return kept, np.asarray(frames, dtype=np.int32)
+
+
+def test_scatter_points_equal_brute_force_reference():
+    depths, Ks, poses = _room_scene(20, h=15, w=20)
+    Ks = Ks.copy()
+    Ks[:, :2] /= 2.0
+    ref_pts, ref_frame = _scatter_reference(depths, Ks, poses, None, 0.15)
+    out = scatter_points(depths, Ks, poses, None, r=0.15, p_max=10**6, rng=np.random.default_rng(0))
+    np.testing.assert_array_equal(out.points, ref_pts)
+    np.testing.assert_array_equal(out.frame, ref_frame)
+
+
+def test_scatter_drops_points_seen_by_an_earlier_frame():
+    depths, Ks, poses = _room_scene(1)
+    twice = scatter_points(
+        np.repeat(depths, 2, 0),
+        np.repeat(Ks, 2, 0),
+        np.repeat(poses, 2, 0),
+        None,
+        r=0.04,
+        p_max=10**6,
+        rng=np.random.default_rng(0),
+    )
+    once = scatter_points(
+        depths, Ks, poses, None, r=0.04, p_max=10**6, rng=np.random.default_rng(0)
+    )
+    assert len(twice) == len(once) > 0
+    assert (twice.frame == 0).all()
+
+
+def test_scatter_points_pixels_and_frames_match_scatter_frame():
+    depths, Ks, poses = _room_scene(3)
+    boxes = [np.array([[0.0, 0.0, 20.0, 15.0]]), np.zeros((0, 4)), np.array([[5.0, 5, 40, 30]])]
+    out = scatter_points(
+        depths, Ks, poses, boxes, r=0.04, p_max=10**6, rng=np.random.default_rng(0)
+    )
+    assert out.frame.dtype == np.int32 and out.points.dtype == np.float32
+    assert set(np.unique(out.frame).tolist()) <= {0, 2}
+    for f in (0, 2):
+        pts, pix = scatter_frame(depths[f], Ks[f], poses[f], boxes[f], r=0.04)
+        sel = out.frame == f
+        lookup = {tuple(p): tuple(q) for p, q in zip(pix.tolist(), pts.tolist())}
+        for p, q in zip(out.pixels[sel].tolist(), out.points[sel].tolist()):
+            assert lookup[tuple(p)] == tuple(q)
+
+
+def test_scatter_respects_p_max_and_is_deterministic_given_rng():
+    depths, Ks, poses = _room_scene(6)
+    full = scatter_points(
+        depths, Ks, poses, None, r=0.04, p_max=10**6, rng=np.random.default_rng(0)
+    )
+    p_max = len(full) // 3
+    a = scatter_points(depths, Ks, poses, None, r=0.04, p_max=p_max, rng=np.random.default_rng(7))
+    b = scatter_points(depths, Ks, poses, None, r=0.04, p_max=p_max, rng=np.random.default_rng(7))
+    c = scatter_points(depths, Ks, poses, None, r=0.04, p_max=p_max, rng=np.random.default_rng(8))
+    assert len(a) == p_max
+    np.testing.assert_array_equal(a.points, b.points)
+    assert not np.array_equal(a.points, c.points)
+    # a subset of the unsampled points, in their original order
+    rows = {tuple(p): i for i, p in enumerate(full.points.tolist())}
+    picked = [rows[tuple(p)] for p in a.points.tolist()]
+    assert np.all(np.diff(picked) > 0)
+    np.testing.assert_array_equal(a.frame, full.frame[picked])
+
+
+def test_scatter_empty_input_gives_no_points():
+    depths, Ks, poses = _room_scene(3)
+    rng = np.random.default_rng(0)
+    cases = [
+        (np.zeros_like(depths), None),
+        (depths, [np.zeros((0, 4))] * 3),
+        (depths[:0], None),
+    ]
+    for d, b in cases:
+        n = d.shape[0]
+        out = scatter_points(d, Ks[:n], poses[:n], b, r=0.04, p_max=100, rng=rng)
+        assert out.points.shape == (0, 3) and out.points.dtype == np.float32
+        assert out.frame.shape == (0,) and out.frame.dtype == np.int32
+        assert out.pixels.shape == (0, 2)
+
+
+def test_scatter_points_rejects_bad_inputs():
+    depths, Ks, poses = _room_scene(2)
+    rng = np.random.default_rng(0)
+    with pytest.raises(ValueError, match="p_max"):
+        scatter_points(depths, Ks, poses, None, r=0.04, p_max=0, rng=rng)
+    with pytest.raises(ValueError, match="rng"):
+        scatter_points(depths, Ks, poses, None, r=0.04, p_max=10, rng=0)
+    with pytest.raises(ValueError, match="boxes"):
+        scatter_points(depths, Ks, poses, [np.zeros((0, 4))], r=0.04, p_max=10, rng=rng)
+    with pytest.raises(ValueError, match="Ks"):
+        scatter_points(depths, Ks[:1], poses, None, r=0.04, p_max=10, rng=rng)
+    bad = poses.copy()
+    bad[1, 0, 0] = np.inf
+    with pytest.raises(ValueError, match=r"poses\[1\]"):
+        scatter_points(depths, Ks, bad, None, r=0.04, p_max=10, rng=rng)
