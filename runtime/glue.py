@@ -1,0 +1,211 @@
+"""The glue between the learned stages, chained once and used by training, export parity and
+the onnxruntime pipeline alike. Each function takes plain numpy arrays and the bundle's glue
+parameters and returns a typed record of exactly the arrays the next learned stage takes.
+
+    depth -> build_point_inputs -> [point_features] -> build_voxel_inputs -> [backbone]
+          -> build_proposal_inputs -> [proposal] -> select_detections
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, fields
+from typing import Any
+
+import numpy as np
+
+from runtime.grid import grid_points
+from runtime.nms import rotated_nms_3d
+from runtime.sampling import ball_query, farthest_point_sampling, knn_graph
+from runtime.scatter import scatter_points
+from runtime.voxelize import build_unet_maps, voxelize
+
+
+@dataclass(frozen=True)
+class GlueParams:
+    """The glue's parameters; read from the bundle manifest (or a training config).
+
+    Lengths in metres; image_size is the network input (width, height).
+    """
+
+    image_size: tuple[int, int]
+    feature_stride: int
+    point_sampling: str
+    min_spacing: float
+    max_points: int
+    grid_spacing: float
+    multiview: bool
+    surface_filter: bool
+    knn_k: int
+    voxel_size: float
+    unet_levels: int
+    num_proposals: int
+    vote_radius: float
+    vote_nsample: int
+    nms_iou: float
+    score_threshold: float
+    max_detections: int
+
+    @classmethod
+    def from_config(cls, cfg: Mapping[str, Any]) -> GlueParams:
+        """From a ModelConfig dict (``unet_levels`` = the number of U-Net channel entries)."""
+        names = {f.name for f in fields(cls)}
+        vals = {k: v for k, v in cfg.items() if k in names}
+        vals["unet_levels"] = len(cfg["unet_channels"])
+        vals["image_size"] = tuple(cfg["image_size"])
+        missing = names - set(vals)
+        if missing:
+            raise ValueError(f"glue parameters missing from the config: {sorted(missing)}")
+        if vals["point_sampling"] not in ("scatter", "grid"):
+            raise ValueError(f"point_sampling must be 'scatter' or 'grid', got "
+                             f"{vals['point_sampling']!r}")
+        return cls(**vals)
+
+    @property
+    def feature_size(self) -> tuple[int, int]:
+        s = self.feature_stride
+        return (self.image_size[0] // s, self.image_size[1] // s)
+
+
+@dataclass(frozen=True, eq=False)
+class PointInputs:
+    """Inputs of the point-feature stage (besides the image maps).
+
+    points: (P, 3) float32 world, metres; frame: (P,) int32 source frame (-1 for grid points);
+    knn: (P, K) int64 neighbour indices (self first) for the surface filter's EdgeConv;
+    view_mask: (P, F) float32 views each point may use, or None for all.
+    """
+
+    points: np.ndarray
+    frame: np.ndarray
+    knn: np.ndarray
+    view_mask: np.ndarray | None
+
+
+@dataclass(frozen=True, eq=False)
+class VoxelInputs:
+    """Inputs of the backbone stage (besides the point features).
+
+    point_to_voxel: (P,) int64; voxel_xyz: (V0, 3) float32 voxel centres, world, metres;
+    neighbours: per level (V_l, 27) int64; down: per transition (V_{l+1}, 8) int64;
+    up_index: per transition (V_l,) int64 = parent * 8 + child slot.
+    """
+
+    point_to_voxel: np.ndarray
+    voxel_xyz: np.ndarray
+    neighbours: tuple[np.ndarray, ...]
+    down: tuple[np.ndarray, ...]
+    up_index: tuple[np.ndarray, ...]
+
+
+@dataclass(frozen=True, eq=False)
+class ProposalInputs:
+    """center_index: (K,) int64 votes chosen by FPS; group_index: (K, S) int64 ball query."""
+
+    center_index: np.ndarray
+    group_index: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class RawDetections:
+    """Kept detections. boxes: (N, 7) world; labels: (N,) int64; scores: (N,) float32;
+    class_probs: (N, C); proposal: (N,) int64 index of the proposal each came from."""
+
+    boxes: np.ndarray
+    labels: np.ndarray
+    scores: np.ndarray
+    class_probs: np.ndarray
+    proposal: np.ndarray
+
+
+def feature_boxes(
+    boxes: Sequence[np.ndarray] | None, params: GlueParams
+) -> list[np.ndarray] | None:
+    """Network-pixel 2D boxes (M, 4) per frame to feature-map pixels."""
+    if boxes is None:
+        return None
+    s = 1.0 / params.feature_stride
+    out = []
+    for b in boxes:
+        f = np.asarray(b, dtype=np.float32).reshape(-1, 4) * s
+        out.append(f)
+    return out
+
+
+def build_point_inputs(
+    depth: np.ndarray,
+    intrinsics: np.ndarray,
+    poses: np.ndarray,
+    boxes: Sequence[np.ndarray] | None,
+    params: GlueParams,
+    rng: np.random.Generator,
+) -> PointInputs:
+    """Scatter points (or lay the dense grid) and build the point stage's index inputs.
+
+    depth: (F, h, w) float32 metres at feature resolution; intrinsics: (F, 3, 3) at feature
+    resolution; poses: (F, 4, 4) camera-to-world; boxes: per frame (M_f, 4) feature pixels,
+    or None to scatter whole images.
+    """
+    if params.point_sampling == "grid":
+        pts = grid_points(depth, intrinsics, poses, params.grid_spacing)
+        frame = np.full(len(pts), -1, dtype=np.int32)
+    else:
+        sp = scatter_points(depth, intrinsics, poses, boxes, params.min_spacing,
+                            params.max_points, rng)
+        pts, frame = sp.points, sp.frame
+    knn = (knn_graph(pts, params.knn_k) if params.surface_filter and len(pts)
+           else np.zeros((len(pts), params.knn_k), dtype=np.int64))
+    view_mask = None
+    if not params.multiview:
+        if params.point_sampling == "grid":
+            raise ValueError("the no-multi-view ablation needs scattered points")
+        view_mask = np.zeros((len(pts), depth.shape[0]), dtype=np.float32)
+        view_mask[np.arange(len(pts)), frame] = 1.0
+    return PointInputs(points=pts.astype(np.float32), frame=frame, knn=knn, view_mask=view_mask)
+
+
+def build_voxel_inputs(points: np.ndarray, params: GlueParams) -> VoxelInputs:
+    """Voxelise points (P, 3) and build the U-Net's index maps for every level."""
+    vox = voxelize(points, params.voxel_size)
+    maps = build_unet_maps(vox.coords, params.unet_levels)
+    xyz = ((vox.coords.astype(np.float64) + 0.5) * params.voxel_size).astype(np.float32)
+    return VoxelInputs(
+        point_to_voxel=vox.point_to_voxel,
+        voxel_xyz=xyz,
+        neighbours=tuple(lv.neighbours for lv in maps.levels),
+        down=tuple(t.down for t in maps.transitions),
+        up_index=tuple(t.up_parent * 8 + t.up_offset for t in maps.transitions),
+    )
+
+
+def build_proposal_inputs(vote_xyz: np.ndarray, params: GlueParams) -> ProposalInputs:
+    """FPS of ``num_proposals`` votes (N, 3) and a ball query of votes around each."""
+    centers = farthest_point_sampling(vote_xyz, params.num_proposals)
+    groups = ball_query(vote_xyz, vote_xyz[centers], params.vote_radius, params.vote_nsample)
+    return ProposalInputs(center_index=centers, group_index=groups)
+
+
+def select_detections(
+    center: np.ndarray,
+    size: np.ndarray,
+    yaw: np.ndarray,
+    objectness: np.ndarray,
+    class_probs: np.ndarray,
+    params: GlueParams,
+    score_threshold: float | None = None,
+) -> RawDetections:
+    """Score, threshold and class-aware rotated 3D NMS of the decoded proposals.
+
+    center, size: (K, 3); yaw: (K,); objectness: (K,); class_probs: (K, C).
+    score = objectness x the probability of the best class.
+    """
+    thr = params.score_threshold if score_threshold is None else float(score_threshold)
+    labels = class_probs.argmax(axis=1).astype(np.int64)
+    scores = (objectness * class_probs.max(axis=1)).astype(np.float32)
+    boxes = np.concatenate([center, size, yaw[:, None]], axis=1).astype(np.float64)
+    keep = np.flatnonzero(scores >= thr)
+    order = keep[np.argsort(-scores[keep], kind="stable")]
+    kept = order[rotated_nms_3d(boxes[order], scores[order], labels[order], params.nms_iou)]
+    kept = kept[: params.max_detections]
+    return RawDetections(boxes=boxes[kept], labels=labels[kept], scores=scores[kept],
+                         class_probs=class_probs[kept], proposal=kept.astype(np.int64))

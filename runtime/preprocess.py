@@ -1,0 +1,112 @@
+"""Frame preprocessing shared by training, export and the runtime: one implementation.
+
+The network sees every frame at one fixed size (the bundle's ``image_size``); intrinsics and
+2D boxes are scaled with it. Depth, features and the PointPainting class maps live at
+``1 / feature_stride`` of that size.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import cv2
+import numpy as np
+
+from runtime.scene import scale_intrinsics
+
+
+def resize_image(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Resize (H, W, 3) uint8 RGB to ``size`` = (width, height); area filter when shrinking."""
+    w, h = size
+    if image.shape[1] == w and image.shape[0] == h:
+        return image
+    shrink = image.shape[1] > w or image.shape[0] > h
+    interp = cv2.INTER_AREA if shrink else cv2.INTER_LINEAR
+    return cv2.resize(image, (w, h), interpolation=interp)
+
+
+def resize_depth(depth: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Resize (h, w) float32 metres to ``size`` = (width, height) without mixing in holes.
+
+    Each output pixel takes the median of the valid input pixels it covers (nearest when
+    enlarging); a pixel with no valid input stays 0.
+    """
+    w, h = size
+    H, W = depth.shape
+    if (W, H) == (w, h):
+        return depth.astype(np.float32)
+    if W % w == 0 and H % h == 0:
+        fy, fx = H // h, W // w
+        blocks = depth.reshape(h, fy, w, fx).transpose(0, 2, 1, 3).reshape(h, w, fy * fx)
+        blocks = np.where(blocks > 0, blocks, np.nan)
+        with np.errstate(all="ignore"):
+            import warnings
+
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)
+                med = np.nanmedian(blocks, axis=2)
+        return np.nan_to_num(med, nan=0.0).astype(np.float32)
+    return cv2.resize(depth, (w, h), interpolation=cv2.INTER_NEAREST).astype(np.float32)
+
+
+def frame_to_network(
+    image: np.ndarray, K: np.ndarray, size: tuple[int, int]
+) -> tuple[np.ndarray, np.ndarray]:
+    """Image and intrinsics as the image encoder takes them.
+
+    image: (H, W, 3) uint8 RGB; K: (3, 3) of that image; size: network (width, height).
+    Returns (3, h, w) float32 RGB in [0, 1] and K (3, 3) float64 of the resized image.
+    """
+    H, W = image.shape[:2]
+    chw = images_to_tensor(resize_image(image, size)[None])[0]
+    return chw, scale_intrinsics(K, size[0] / W, size[1] / H)
+
+
+def images_to_tensor(images: np.ndarray) -> np.ndarray:
+    """(F, h, w, 3) uint8 RGB at network size -> (F, 3, h, w) float32 in [0, 1]."""
+    return np.ascontiguousarray(images.transpose(0, 3, 1, 2), dtype=np.float32) / 255.0
+
+
+def scale_boxes(boxes: np.ndarray, sx: float, sy: float) -> np.ndarray:
+    """Scale (M, 4) ``[x0, y0, x1, y1]`` pixel boxes by (sx, sy)."""
+    out = np.asarray(boxes, dtype=np.float32).reshape(-1, 4).copy()
+    out[:, [0, 2]] *= sx
+    out[:, [1, 3]] *= sy
+    return out
+
+
+def class_maps(
+    boxes: np.ndarray, labels: np.ndarray, scores: np.ndarray | None, shape: tuple[int, int],
+    num_classes: int,
+) -> np.ndarray:
+    """PointPainting channels: one map per class, 1 (or the box score) inside its 2D boxes.
+
+    boxes: (M, 4) pixels of a frame of ``shape`` = (h, w); labels: (M,) class ids.
+    A pixel belongs to a box when its centre (u + 0.5, v + 0.5) lies inside it; where boxes
+    of one class overlap, the higher score wins. Returns (num_classes, h, w) float32.
+    """
+    h, w = shape
+    out = np.zeros((num_classes, h, w), dtype=np.float32)
+    if scores is None:
+        scores = np.ones(len(boxes), dtype=np.float32)
+    for (x0, y0, x1, y1), lab, s in zip(np.asarray(boxes, dtype=np.float64), labels, scores):
+        u0, u1 = int(np.ceil(x0 - 0.5)), int(np.ceil(x1 - 0.5))
+        v0, v1 = int(np.ceil(y0 - 0.5)), int(np.ceil(y1 - 0.5))
+        u0, v0 = max(u0, 0), max(v0, 0)
+        u1, v1 = min(u1, w), min(v1, h)
+        if u1 > u0 and v1 > v0:
+            region = out[int(lab), v0:v1, u0:u1]
+            np.maximum(region, np.float32(s), out=region)
+    return out
+
+
+def stack_class_maps(
+    boxes: Sequence[np.ndarray | None], labels: Sequence[np.ndarray | None],
+    shape: tuple[int, int], num_classes: int,
+) -> np.ndarray:
+    """(F, num_classes, h, w) float32 class maps for F frames; None boxes give zeros."""
+    maps = np.zeros((len(boxes), num_classes, *shape), dtype=np.float32)
+    for i, (b, lab) in enumerate(zip(boxes, labels)):
+        if b is not None and lab is not None and len(b):
+            maps[i] = class_maps(b, lab, None, shape, num_classes)
+    return maps
