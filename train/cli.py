@@ -1,0 +1,62 @@
+"""`scatterdet train`: the three-stage schedule on a synthetic (or any contract) dataset."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from pathlib import Path
+
+ABLATIONS = {
+    "ps": {},  # the full method: scattered points, multi-view features, surface filter
+    "ps-nosf": {"surface_filter": False},
+    "ps-nomv": {"multiview": False, "surface_filter": False},
+    "gs": {"point_sampling": "grid", "surface_filter": False, "voxel_size": 0.16,
+           "num_proposals": 8192},
+}
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("train", help="train the detector (three stages: depth, surface, detect)")
+    p.add_argument("--data", default="data/synth", help="dataset with train/ and val/ splits")
+    p.add_argument("--out", default="runs/default", help="run directory (resumed if present)")
+    p.add_argument("--config", help="TrainConfig JSON to start from")
+    p.add_argument("--steps", help="steps per stage, e.g. depth=1500,surface=400,detect=2000; "
+                   "a stage left out is skipped")
+    p.add_argument("--ablation", choices=sorted(ABLATIONS), default="ps",
+                   help="paper Table 3 variant (default ps: the full method)")
+    p.add_argument("--init", help="weights to start from (another run's .safetensors)")
+    p.add_argument("--image-size", help="network input WxH (default 160x120)")
+    p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
+    p.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
+    p.add_argument("--no-resume", action="store_true", help="start over even if --out exists")
+    p.set_defaults(run=run)
+
+
+def build_config(args: argparse.Namespace):
+    from train.config import StageConfig, TrainConfig
+
+    cfg = TrainConfig.load(Path(args.config)) if args.config else TrainConfig()
+    model = dataclasses.replace(cfg.model, **ABLATIONS[args.ablation])
+    if args.image_size:
+        w, h = (int(v) for v in args.image_size.lower().split("x"))
+        model = dataclasses.replace(model, image_size=(w, h))
+    stages = cfg.stages
+    if args.steps:
+        wanted = dict(item.split("=") for item in args.steps.split(","))
+        unknown = set(wanted) - {"depth", "surface", "detect"}
+        if unknown:
+            raise ValueError(f"--steps: unknown stage(s) {sorted(unknown)}")
+        stages = tuple(StageConfig(name, int(wanted[name]))
+                       for name in ("depth", "surface", "detect") if name in wanted)
+    return dataclasses.replace(cfg, data=args.data, out=args.out, model=model, stages=stages,
+                               init=args.init or cfg.init, threads=args.threads)
+
+
+def run(args: argparse.Namespace) -> int:
+    from train.trainer import train
+
+    cfg = build_config(args)
+    final = train(cfg, device=args.device, resume=not args.no_resume)
+    print(json.dumps({"weights": str(final), "config": str(Path(cfg.out) / "config.json")}))
+    return 0

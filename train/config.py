@@ -1,0 +1,152 @@
+"""Configuration of the model and of a training run: plain dataclasses saved beside every
+checkpoint as JSON, and copied into the bundle's manifest (parameters travel with the model)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from runtime.scene import CLASSES
+
+# Mean box sizes (dx, dy, dz) per class in metres, the VoteNet size anchors. The trainer
+# replaces them with the means of its training split (see train.data.class_mean_sizes).
+DEFAULT_MEAN_SIZES: tuple[tuple[float, float, float], ...] = (
+    (0.55, 0.55, 0.90),  # chair
+    (1.20, 0.80, 0.75),  # table
+    (0.55, 0.20, 0.45),  # monitor
+    (1.90, 0.90, 0.85),  # sofa
+    (2.05, 1.50, 0.90),  # bed
+    (0.35, 0.35, 0.55),  # trashbin
+    (1.65, 0.75, 0.58),  # bathtub
+    (0.90, 0.35, 1.70),  # bookshelf
+    (0.90, 0.50, 1.00),  # cabinet
+)
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Everything that fixes the network and its glue. All lengths in metres."""
+
+    classes: tuple[str, ...] = CLASSES
+    image_size: tuple[int, int] = (160, 120)  # network input (width, height)
+    feature_stride: int = 4  # depth, features, class maps at 1/4 of the input
+    depth_bins: int = 64
+    depth_min: float = 0.25
+    depth_max: float = 8.0
+    encoder_channels: tuple[int, int, int, int] = (24, 48, 64, 96)
+    feature_channels: int = 32  # F, the backbone feature sampled at the points
+    surface_channels: int = 16  # the surface filter's three standalone convs
+    # point scattering
+    point_sampling: str = "scatter"  # "scatter" (PS) or "grid" (GS, the paper's baseline)
+    min_spacing: float = 0.04  # r
+    max_points: int = 40000  # P_max
+    grid_spacing: float = 0.16  # GS
+    multiview: bool = True  # False: every point sees only the frame it came from
+    surface_filter: bool = True
+    knn_k: int = 16
+    edge_channels: tuple[int, ...] = (32, 32)
+    surface_tau: float = 0.1  # a point is on the surface when nearer than tau to it
+    # sparse U-Net and VoteNet head
+    voxel_size: float = 0.04
+    unet_channels: tuple[int, ...] = (32, 48, 64, 96)
+    num_proposals: int = 1024
+    vote_radius: float = 0.3
+    vote_nsample: int = 16
+    heading_bins: int = 12
+    mean_sizes: tuple[tuple[float, float, float], ...] = DEFAULT_MEAN_SIZES
+    # decoding
+    nms_iou: float = 0.25
+    score_threshold: float = 0.05
+    max_detections: int = 128
+
+    @property
+    def num_classes(self) -> int:
+        return len(self.classes)
+
+    @property
+    def feature_size(self) -> tuple[int, int]:
+        """(width, height) of depth and feature maps."""
+        s = self.feature_stride
+        return (self.image_size[0] // s, self.image_size[1] // s)
+
+    @property
+    def point_channels(self) -> int:
+        """Channels of the aggregated point feature: mean and variance of F and the class
+        maps, and the fraction of frames that see the point."""
+        return 2 * (self.feature_channels + self.num_classes) + 1
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> ModelConfig:
+        return cls(**_tuples(cls, data))
+
+
+@dataclass(frozen=True)
+class StageConfig:
+    """One training stage: which losses, how long."""
+
+    name: str
+    steps: int
+    lr: float = 5e-4
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """A training run: data, schedule, augmentation. Saved as config.json beside checkpoints."""
+
+    data: str = "data/synth"
+    out: str = "runs/default"
+    seed: int = 0
+    keyframes: int = 32  # per training sample (the paper's)
+    depth_batch: int = 32  # frames per stage-1 step
+    stages: tuple[StageConfig, ...] = (
+        StageConfig("depth", 1500),
+        StageConfig("surface", 400),
+        StageConfig("detect", 2000),
+    )
+    no_box_fraction: float = 0.2  # samples trained with no 2D boxes at all
+    box_jitter: float = 0.1  # fraction of the box size
+    box_drop: float = 0.1
+    box_spurious: float = 0.05  # spurious boxes per frame (Poisson rate)
+    train_max_points: int = 20000
+    log_every: int = 20
+    checkpoint_every: int = 200
+    threads: int = 0  # 0: torch's default
+    init: str = ""  # weights to start from (e.g. another run's surface.safetensors)
+    model: ModelConfig = field(default_factory=ModelConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
+        d = dict(data)
+        d["model"] = ModelConfig.from_dict(d.get("model", {}))
+        d["stages"] = tuple(StageConfig(**s) for s in d.get("stages", []))
+        return cls(**_tuples(cls, d))
+
+    def save(self, path: Path) -> None:
+        path.write_text(json.dumps(self.to_dict(), indent=2))
+
+    @classmethod
+    def load(cls, path: Path) -> TrainConfig:
+        return cls.from_dict(json.loads(path.read_text()))
+
+
+def _tuples(cls: type, data: dict[str, Any]) -> dict[str, Any]:
+    """JSON lists back to the tuples the frozen dataclass declares; unknown keys refused."""
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(data) - names
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} fields: {sorted(unknown)}")
+    out = {}
+    for k, v in data.items():
+        if isinstance(v, list):
+            v = tuple(tuple(x) if isinstance(x, list) else x for x in v)
+        out[k] = v
+    return out

@@ -1,0 +1,186 @@
+"""The whole detector: the four learned stages (each one exported as one ONNX graph) and the
+training-time forward that chains them through the runtime's glue (``runtime.glue``).
+
+    ImageStage       images -> depth, features F, surface-filter features
+    PointFeatureNet  points x frames -> aggregated, surface-weighted point features
+    BackboneStage    voxel scatter-mean -> sparse U-Net -> seeds -> votes
+    ProposalModule   grouped votes -> decoded boxes, objectness, classes
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+from torch import nn
+
+from runtime.glue import (
+    GlueParams,
+    build_point_inputs,
+    build_proposal_inputs,
+    build_voxel_inputs,
+    feature_boxes,
+)
+from runtime.preprocess import stack_class_maps
+from runtime.scene import scale_intrinsics
+from train.config import ModelConfig
+from train.data import Sample
+from train.depth import DepthHead, ImageEncoder, depth_loss
+from train.losses import detection_loss
+from train.point_features import PointFeatureNet
+from train.sparse_unet import SparseUNet, scatter_mean
+from train.surface_filter import SurfaceImageConvs, focal_loss
+from train.vote_head import ProposalModule, Proposals, VotingModule
+
+
+class ImageStage(nn.Module):
+    """forward(images (F, 3, H, W) in [0, 1]) -> depth (F, 1, h, w) metres, ordinal logits
+    (F, K-1, h, w), features (F, C, h, w), surface features (F, Cs, h, w); h, w = H/4, W/4."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.encoder = ImageEncoder(cfg)
+        self.depth = DepthHead(cfg)
+        self.surface = SurfaceImageConvs(cfg)
+
+    def forward(self, images: torch.Tensor
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        feats = self.encoder(images)
+        depth, logits, _ = self.depth(feats)
+        return depth, logits, feats, self.surface(images)
+
+
+class BackboneStage(nn.Module):
+    """forward(point_feats (P, D), point_to_voxel (P,), voxel_xyz (V0, 3), neighbours, down,
+    up_index) -> seed_feats (V0, C0), vote_xyz (V0, 3), vote_feats (V0, C0)."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.unet = SparseUNet(cfg, cfg.point_channels)
+        self.voting = VotingModule(cfg.unet_channels[0])
+
+    def forward(
+        self,
+        point_feats: torch.Tensor,
+        point_to_voxel: torch.Tensor,
+        voxel_xyz: torch.Tensor,
+        neighbours: list[torch.Tensor],
+        down: list[torch.Tensor],
+        up_index: list[torch.Tensor],
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        vox = scatter_mean(point_feats, point_to_voxel, voxel_xyz.shape[0])  # (V0, D)
+        seeds = self.unet(vox, neighbours, down, up_index)  # (V0, C0)
+        vote_xyz, vote_feats = self.voting(voxel_xyz, seeds)
+        return seeds, vote_xyz, vote_feats
+
+
+@dataclass
+class ForwardOutput:
+    """What one training forward produced, for losses, logging and evaluation."""
+
+    loss: torch.Tensor
+    parts: dict[str, float]
+    proposals: Proposals | None = None
+    points: np.ndarray | None = None  # (P, 3)
+    surface_logit: torch.Tensor | None = None  # (P,)
+
+
+STAGES = ("depth", "surface", "detect")
+
+
+class ScatterDet(nn.Module):
+    """The four learned stages and their training forward."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.glue = GlueParams.from_config(cfg.to_dict())
+        self.image = ImageStage(cfg)
+        self.points = PointFeatureNet(cfg)
+        self.backbone = BackboneStage(cfg)
+        self.proposal = ProposalModule(cfg, cfg.unet_channels[0])
+
+    @property
+    def device(self) -> torch.device:
+        return self.proposal.mean_sizes.device
+
+    def _t(self, array: np.ndarray) -> torch.Tensor:
+        """A numpy array as a tensor on the model's device (float64 becomes float32)."""
+        t = torch.from_numpy(np.ascontiguousarray(array))
+        if t.dtype == torch.float64:
+            t = t.float()
+        return t.to(self.device)
+
+    def frame_inputs(self, sample: Sample) -> tuple[np.ndarray, np.ndarray, list | None]:
+        """Feature-resolution intrinsics (F, 3, 3), world-to-camera (F, 4, 4), boxes."""
+        s = 1.0 / self.cfg.feature_stride
+        kf = scale_intrinsics(sample.K, s, s)
+        intr = np.repeat(kf[None], len(sample.poses), axis=0)
+        w2c = np.linalg.inv(sample.poses)
+        return intr, w2c, feature_boxes(sample.boxes, self.glue)
+
+    def forward_sample(
+        self, sample: Sample, stage: str, rng: np.random.Generator, oracle_depth: bool = False,
+        max_points: int | None = None,
+    ) -> ForwardOutput:
+        """One training (or evaluation) forward of a sample through ``stage``'s losses.
+
+        stage "depth": depth loss only; "surface": + surface focal loss; "detect": + VoteNet.
+        oracle_depth scatters from the sample's ground-truth depth instead of the prediction.
+        """
+        if stage not in STAGES:
+            raise ValueError(f"stage must be one of {STAGES}, got {stage!r}")
+        cfg = self.cfg
+        t = self._t
+        images = t(sample.images)
+        depth_gt = t(sample.depth).unsqueeze(1)
+        depth, logits, feats, sfeats = self.image(images)
+        loss, parts = depth_loss(self.image.depth, depth, logits, depth_gt)
+        if stage == "depth":
+            return ForwardOutput(loss=loss, parts=parts)
+
+        intr, w2c, fboxes = self.frame_inputs(sample)
+        scatter_depth = sample.depth if oracle_depth else depth.detach().squeeze(1).cpu().numpy()
+        glue = self.glue
+        if max_points is not None:
+            from dataclasses import replace
+
+            glue = replace(glue, max_points=max_points)
+        pin = build_point_inputs(scatter_depth, intr, sample.poses, fboxes, glue, rng)
+        parts["points"] = float(len(pin.points))
+        if len(pin.points) < 8:
+            return ForwardOutput(loss=loss, parts=parts)
+        fh, fw = sample.depth.shape[1:]
+        cmaps = stack_class_maps(fboxes or [None] * len(intr), sample.labels or [None] * len(intr),
+                                 (fh, fw), cfg.num_classes)
+        point_feats, slogit = self.points(
+            t(pin.points), feats, t(cmaps), sfeats, t(intr), t(w2c), t(pin.knn),
+            None if pin.view_mask is None else t(pin.view_mask),
+        )
+        if cfg.surface_filter and len(sample.surface):
+            dist, _ = cKDTree(sample.surface).query(pin.points, k=1)
+            positive = t(dist < cfg.surface_tau)
+            sf = focal_loss(slogit, positive)
+            loss = loss + sf
+            parts["surface"] = float(sf)
+            parts["on_surface"] = float(positive.float().mean())
+        if stage == "surface":
+            return ForwardOutput(loss=loss, parts=parts, points=pin.points, surface_logit=slogit)
+
+        vin = build_voxel_inputs(pin.points, glue)
+        seeds, vote_xyz, vote_feats = self.backbone(
+            point_feats, t(vin.point_to_voxel), t(vin.voxel_xyz),
+            [t(a) for a in vin.neighbours], [t(a) for a in vin.down], [t(a) for a in vin.up_index],
+        )
+        prin = build_proposal_inputs(vote_xyz.detach().cpu().numpy(), glue)
+        prop = self.proposal(vote_xyz, vote_feats, t(prin.center_index), t(prin.group_index))
+        det, dparts = detection_loss(
+            t(vin.voxel_xyz), vote_xyz, prop, t(sample.gt_boxes), t(sample.gt_labels),
+            self.proposal.mean_sizes, cfg.heading_bins,
+        )
+        parts.update(dparts)
+        parts["voxels"] = float(len(vin.voxel_xyz))
+        return ForwardOutput(loss=loss + det, parts=parts, proposals=prop, points=pin.points,
+                             surface_logit=slogit)

@@ -1,0 +1,213 @@
+"""The paper's three-stage schedule (Sec. 4.2): (1) depth, (2) depth + surface filter from
+(1), (3) everything from (2); Adam at 5e-4. CPU or CUDA with the same command, a progress
+bar with the losses, safetensors checkpoints (never pickle), resumable, and the run's config
+and log beside its checkpoints.
+
+Run directory::
+
+    config.json            the TrainConfig (with the mean sizes measured on the train split)
+    log.jsonl              one line per logged step: stage, step, losses, seconds
+    last.safetensors       weights + optimiser state of the latest checkpoint
+    state.json             which stage and step last.safetensors holds
+    <stage>.safetensors    the weights at the end of each stage
+    model.safetensors      the final weights (= detect.safetensors)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+from tqdm import tqdm
+
+from train.config import StageConfig, TrainConfig
+from train.data import CachedScene, Sample, build_cache, class_mean_sizes, load_split, make_sample
+from train.model import ScatterDet
+
+
+def pick_device(name: str = "auto") -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ValueError("--device cuda was asked for but torch sees no CUDA device")
+    return torch.device(name)
+
+
+def depth_batch(scenes: Sequence[CachedScene], n: int, rng: np.random.Generator) -> Sample:
+    """A stage-1 batch: ``n`` random frames from random scenes (poses are not used)."""
+    picks = [(int(rng.integers(len(scenes))), 0) for _ in range(n)]
+    imgs, deps = [], []
+    for si, _ in picks:
+        s = scenes[si]
+        fi = int(rng.integers(s.num_frames))
+        img = s.images[fi]
+        dep = s.depth[fi]
+        if rng.random() < 0.5:  # horizontal flip: depth is invariant to it
+            img = img[:, ::-1]
+            dep = dep[:, ::-1]
+        imgs.append(img)
+        deps.append(dep)
+    from runtime.preprocess import images_to_tensor
+
+    images = images_to_tensor(np.stack(imgs))
+    empty = np.zeros((0, 4, 4))
+    return Sample(images=images, depth=np.ascontiguousarray(np.stack(deps)), K=scenes[0].K,
+                  poses=empty, boxes=None, labels=None, gt_boxes=np.zeros((0, 7)),
+                  gt_labels=np.zeros(0, np.int64), surface=np.zeros((0, 3), np.float32))
+
+
+def _optimizer_tensors(opt: torch.optim.Optimizer) -> dict[str, torch.Tensor]:
+    out = {}
+    for i, (pid, st) in enumerate(opt.state_dict()["state"].items()):
+        for k, v in st.items():
+            t = v if torch.is_tensor(v) else torch.tensor(v)
+            out[f"opt.{pid}.{k}"] = t.detach().cpu().contiguous()
+        del i
+    return out
+
+
+def _load_optimizer(opt: torch.optim.Optimizer, tensors: dict[str, torch.Tensor]) -> None:
+    sd = opt.state_dict()
+    state: dict[int, dict[str, torch.Tensor]] = {}
+    for key, v in tensors.items():
+        _, pid, name = key.split(".", 2)
+        state.setdefault(int(pid), {})[name] = v
+    sd["state"] = state
+    opt.load_state_dict(sd)
+
+
+def save_checkpoint(path: Path, model: ScatterDet, opt: torch.optim.Optimizer | None = None
+                    ) -> None:
+    tensors = {f"model.{k}": v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    if opt is not None:
+        tensors.update(_optimizer_tensors(opt))
+    tmp = path.with_suffix(".tmp")
+    save_file(tensors, str(tmp), metadata={"format": "scatterdet-checkpoint/1"})
+    tmp.replace(path)
+
+
+def load_weights(model: ScatterDet, path: Path, opt: torch.optim.Optimizer | None = None,
+                 strict: bool = True) -> None:
+    """Load a checkpoint's weights (and optimiser state). strict=False (for ``init``) takes
+    every tensor whose name and shape match and leaves the rest as initialised."""
+    if not Path(path).exists():
+        raise ValueError(f"{path}: no such checkpoint")
+    tensors = load_file(str(path))
+    weights = {k[6:]: v for k, v in tensors.items() if k.startswith("model.")}
+    if not strict:
+        own = model.state_dict()
+        weights = {k: v for k, v in weights.items() if k in own and own[k].shape == v.shape}
+    missing, unexpected = model.load_state_dict(weights, strict=False)
+    if strict and unexpected:
+        raise ValueError(f"{path}: unexpected weights {unexpected[:5]}")
+    if strict and missing:
+        raise ValueError(f"{path}: missing weights {missing[:5]}")
+    if opt is not None:
+        opt_t = {k: v for k, v in tensors.items() if k.startswith("opt.")}
+        if opt_t:
+            _load_optimizer(opt, opt_t)
+
+
+def _lr_at(stage: StageConfig, step: int) -> float:
+    """Adam at the stage's rate, a short warm-up, cosine decay to 10% over the stage."""
+    warm = min(50, stage.steps // 10)
+    if step < warm:
+        return stage.lr * (step + 1) / warm
+    t = (step - warm) / max(stage.steps - warm, 1)
+    return stage.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * t)))
+
+
+def train(cfg: TrainConfig, device: str = "auto", resume: bool = True,
+          progress: bool = True) -> Path:
+    """Run (or resume) every stage of ``cfg``; returns the final weights' path."""
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    dev = pick_device(device)
+    data = Path(cfg.data)
+    cache = build_cache(data, "train", cfg.model)
+    scenes = load_split(cache)
+    saved = out / "config.json"
+    if resume and saved.exists():
+        cfg = TrainConfig.load(saved)
+    else:
+        model_cfg = dataclasses.replace(cfg.model, mean_sizes=class_mean_sizes(scenes))
+        cfg = dataclasses.replace(cfg, model=model_cfg)
+        cfg.save(saved)
+    torch.manual_seed(cfg.seed)
+    model = ScatterDet(cfg.model).to(dev)
+    if cfg.init:
+        load_weights(model, Path(cfg.init), strict=False)
+    state_path = out / "state.json"
+    state = json.loads(state_path.read_text()) if resume and state_path.exists() else {}
+    log = (out / "log.jsonl").open("a")
+    try:
+        for si, stage in enumerate(cfg.stages):
+            done = out / f"{stage.name}.safetensors"
+            if resume and done.exists():
+                if si == len(cfg.stages) - 1 or not (out / f"{cfg.stages[si + 1].name}"
+                                                     ".safetensors").exists():
+                    load_weights(model, done)
+                continue
+            _run_stage(model, cfg, stage, scenes, out, state, log, progress)
+            save_checkpoint(done, model)
+            state = {}
+    finally:
+        log.close()
+    final = out / "model.safetensors"
+    save_checkpoint(final, model)
+    return final
+
+
+def _run_stage(model: ScatterDet, cfg: TrainConfig, stage: StageConfig,
+               scenes: list[CachedScene], out: Path, state: dict, log, progress: bool) -> None:
+    opt = torch.optim.Adam(model.parameters(), lr=stage.lr)
+    start = 0
+    if state.get("stage") == stage.name and (out / "last.safetensors").exists():
+        load_weights(model, out / "last.safetensors", opt)
+        start = int(state["step"])
+    rng = np.random.default_rng([cfg.seed, hash(stage.name) % 2**31, start])
+    model.train()
+    bar = tqdm(range(start, stage.steps), initial=start, total=stage.steps,
+               desc=f"{stage.name:>7}", disable=not progress, dynamic_ncols=True)
+    avg: dict[str, float] = {}
+    t0 = time.perf_counter()
+    for step in bar:
+        for g in opt.param_groups:
+            g["lr"] = _lr_at(stage, step)
+        if stage.name == "depth":
+            sample = depth_batch(scenes, cfg.depth_batch, rng)
+        else:
+            scene = scenes[int(rng.integers(len(scenes)))]
+            sample = make_sample(scene, cfg.keyframes, rng, cfg=cfg.model,
+                                 no_box_fraction=cfg.no_box_fraction, jitter=cfg.box_jitter,
+                                 drop=cfg.box_drop, spurious=cfg.box_spurious)
+        outp = model.forward_sample(sample, stage.name, rng, max_points=cfg.train_max_points)
+        opt.zero_grad(set_to_none=True)
+        if outp.loss.requires_grad:
+            outp.loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+            opt.step()
+        parts = {"loss": float(outp.loss.detach()), **outp.parts}
+        for k, v in parts.items():
+            avg[k] = v if k not in avg else 0.9 * avg[k] + 0.1 * v
+        bar.set_postfix({k: f"{avg[k]:.3g}" for k in ("loss", "depth_l1", "surface", "vote",
+                                                       "objectness", "center") if k in avg})
+        if (step + 1) % cfg.log_every == 0 or step + 1 == stage.steps:
+            rec = {"stage": stage.name, "step": step + 1, "lr": _lr_at(stage, step),
+                   "seconds": round(time.perf_counter() - t0, 2),
+                   **{k: round(v, 5) for k, v in avg.items()}}
+            log.write(json.dumps(rec) + "\n")
+            log.flush()
+        if (step + 1) % cfg.checkpoint_every == 0 and step + 1 < stage.steps:
+            save_checkpoint(out / "last.safetensors", model, opt)
+            (out / "state.json").write_text(json.dumps({"stage": stage.name, "step": step + 1}))
+    bar.close()
