@@ -1,0 +1,125 @@
+"""``scatterdet synth``: generate a synthetic ScanNet-like dataset.
+
+Light at import time (argparse only); the generator is imported when the command runs.
+
+    scatterdet synth --out data/synth --scenes 300 --seed 0 [--frames 50 --size 320x240
+                     --workers 2 --val-fraction 0.2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import sys
+from pathlib import Path
+
+_SIZE = re.compile(r"^\s*(\d+)\s*[xX]\s*(\d+)\s*$")
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """``"320x240"`` -> (320, 240) (width, height); argparse error on anything else."""
+    m = _SIZE.match(text)
+    if not m:
+        raise argparse.ArgumentTypeError(
+            f"size must look like 320x240 (WIDTHxHEIGHT), got {text!r}"
+        )
+    return int(m.group(1)), int(m.group(2))
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
+    return value
+
+
+def _non_negative_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value}")
+    return value
+
+
+def _fraction(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not 0.0 <= value < 1.0:
+        raise argparse.ArgumentTypeError(f"expected a fraction in [0, 1), got {value}")
+    return value
+
+
+def configure_parser(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Add the synth options to ``parser`` and make ``run`` its handler."""
+    parser.add_argument("--out", type=Path, required=True, help="output dataset directory")
+    parser.add_argument("--scenes", type=_positive_int, required=True, help="number of scenes")
+    parser.add_argument("--seed", type=_non_negative_int, required=True, help="dataset seed")
+    parser.add_argument("--frames", type=_positive_int, default=50, help="frames per scene (50)")
+    parser.add_argument(
+        "--size", type=parse_size, default=(320, 240), metavar="WxH", help="image size (320x240)"
+    )
+    parser.add_argument("--workers", type=_positive_int, default=2, help="processes (2)")
+    parser.add_argument(
+        "--val-fraction", type=_fraction, default=0.2, help="share of scenes in val (0.2)"
+    )
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.set_defaults(run=run, func=run)
+    return parser
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Register the ``synth`` subcommand on the main CLI's subparsers."""
+    parser = subparsers.add_parser(
+        "synth",
+        help="generate a synthetic ScanNet-like dataset",
+        description="Render procedural indoor scenes (train/ and val/ splits) in the scene "
+        "layout of FORMAT.md: colour, depth, poses, 2D boxes, 3D boxes, meshes, surface points.",
+    )
+    return configure_parser(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Generate the dataset that ``args`` describes; print a summary; return 0."""
+    from synth.generate import generate_dataset
+
+    summary = generate_dataset(
+        out=args.out,
+        scenes=args.scenes,
+        seed=args.seed,
+        frames=args.frames,
+        size=args.size,
+        val_fraction=args.val_fraction,
+        workers=args.workers,
+        progress=not args.no_progress,
+    )
+    per_class = ", ".join(f"{k} {v}" for k, v in summary.objects_per_class.items())
+    print(
+        f"wrote {summary.scenes} scenes ({len(summary.train)} train, {len(summary.val)} val) "
+        f"to {summary.out} in {summary.seconds:.1f} s "
+        f"({summary.scenes_per_minute:.1f} scenes/min with {summary.workers} workers)\n"
+        f"objects: {per_class}; 2D boxes: {summary.boxes2d}",
+        file=sys.stdout,
+    )
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Stand-alone entry point (``python -m synth.cli``), same options as ``scatterdet synth``."""
+    parser = configure_parser(argparse.ArgumentParser(prog="synth"))
+    args = parser.parse_args(argv)
+    try:
+        return run(args)
+    except ValueError as exc:
+        print(f"synth: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,417 @@
+"""Generate synthetic ScanNet-like scenes and datasets, written through ``runtime.scene``.
+
+``generate_scene(seed)`` builds one scene in memory: a room, 3-12 objects of the nine classes,
+a handheld camera path, and per frame a colour image, a depth map, a pose and the 2D boxes of
+the visible objects; plus the oriented 3D boxes, world-frame meshes and surface samples.
+``generate_dataset(out, scenes, seed)`` writes ``out/train/<id>/``, ``out/val/<id>/`` and
+``out/splits.json`` in parallel worker processes. Everything is deterministic by seed: scene
+``i`` of split ``s`` gets its own seed from (seed, s, i) whatever the worker count.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import time
+from collections import Counter
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+from runtime.scene import Box2D, Frame, Object3D, write_scene
+from synth.camera import (
+    HFOV_RANGE_DEG,
+    Trajectory,
+    frame_progress,
+    make_intrinsics,
+    sample_trajectory,
+)
+from synth.layout import MIN_OBJECTS, PlacedObject, furnish
+from synth.materials import make_texture_bank
+from synth.render import (
+    CameraModel,
+    build_geometry,
+    noise_buffer,
+    render_frame,
+    sample_lighting,
+    visible_boxes,
+)
+from synth.room import Room, make_room
+
+DEFAULT_FRAMES = 50
+DEFAULT_SIZE = (320, 240)
+DEFAULT_SCENE_POINTS = 100_000
+MIN_VISIBLE_FRACTION = 0.005
+"""A 2D box is kept when the object covers at least this fraction of the image..."""
+MIN_VISIBLE_PIXELS = 50
+"""...and at least this many pixels."""
+SPLITS = ("train", "val")
+
+
+@dataclass(frozen=True, eq=False)
+class GeneratedScene:
+    """One synthetic scene in memory.
+
+    frames: posed frames with ``image`` (H, W, 3) uint8 RGB, ``depth`` (H, W) float32 metres
+        (camera z), ``boxes2d`` of the visible objects; K (3, 3) and pose (4, 4) float64.
+    annotations: the oriented 3D boxes (world frame, z up, metres), one per object, ids 1..N.
+    instance_masks: (F, H, W) int16 object id seen at each pixel (0 = room, -1 = nothing).
+    scene_points: (N, 3) float32 samples of every surface (objects and room), world, metres.
+    """
+
+    seed: int
+    room: Room
+    objects: tuple[PlacedObject, ...]
+    annotations: tuple[Object3D, ...]
+    frames: tuple[Frame, ...]
+    instance_masks: np.ndarray
+    scene_points: np.ndarray
+    trajectory: Trajectory
+
+    @property
+    def boxes(self) -> np.ndarray:
+        """(N, 7) float64 ``[x, y, z, dx, dy, dz, yaw]`` of the objects, world frame."""
+        return np.array([o.box for o in self.objects], dtype=np.float64).reshape(-1, 7)
+
+    @property
+    def poses(self) -> np.ndarray:
+        """(F, 4, 4) float64 camera-to-world poses of the frames."""
+        return np.stack([f.pose for f in self.frames])
+
+    def meshes(self) -> dict[int, trimesh.Trimesh]:
+        """Object id -> its mesh in the world frame."""
+        return {o.id: o.world_mesh() for o in self.objects}
+
+    def write(self, root: str | Path, scene_id: str, color_format: str = "jpg") -> Path:
+        """Write the scene directory (the FORMAT.md layout) with ``runtime.scene.write_scene``."""
+        return write_scene(
+            Path(root),
+            scene_id,
+            self.frames,
+            objects=self.annotations,
+            scene_points=self.scene_points,
+            meshes=self.meshes(),
+            color_format=color_format,
+        )
+
+
+@dataclass(frozen=True)
+class DatasetSummary:
+    """What generate_dataset wrote and how fast.
+
+    train, val: scene ids per split; objects_per_class: total objects of each class;
+    seconds: wall time; scenes_per_minute: scenes / (seconds / 60).
+    """
+
+    out: Path
+    train: tuple[str, ...]
+    val: tuple[str, ...]
+    frames: int
+    size: tuple[int, int]
+    seed: int
+    workers: int
+    seconds: float
+    objects_per_class: dict[str, int] = field(default_factory=dict)
+    boxes2d: int = 0
+
+    @property
+    def scenes(self) -> int:
+        return len(self.train) + len(self.val)
+
+    @property
+    def scenes_per_minute(self) -> float:
+        return 60.0 * self.scenes / max(self.seconds, 1e-9)
+
+
+def _check_size(size: tuple[int, int]) -> tuple[int, int]:
+    try:
+        width, height = (int(v) for v in size)
+    except (TypeError, ValueError):
+        raise ValueError(f"size must be (width, height) integers, got {size!r}") from None
+    if width < 16 or height < 16 or width > 4096 or height > 4096:
+        raise ValueError(f"size must lie within 16..4096 pixels per side, got {width}x{height}")
+    return width, height
+
+
+def scene_seed(seed: int, split: str, index: int) -> int:
+    """The seed of scene ``index`` of ``split``: a 63-bit integer derived from all three."""
+    if split not in SPLITS:
+        raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
+    if seed < 0 or index < 0:
+        raise ValueError(f"seed and index must be non-negative, got {seed}, {index}")
+    ss = np.random.SeedSequence([seed, SPLITS.index(split), index])
+    return int(ss.generate_state(1, dtype=np.uint64)[0] >> np.uint64(1))
+
+
+def sample_surface(
+    vertices: np.ndarray, faces: np.ndarray, count: int, rng: np.random.Generator
+) -> np.ndarray:
+    """Area-uniform points on a triangle mesh.
+
+    vertices: (V, 3) float64 world frame; faces: (F, 3) int. Returns (count, 3) float32.
+    """
+    tri = vertices[faces]  # (F, 3, 3)
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    cdf = np.cumsum(area)
+    pick = np.searchsorted(cdf, rng.random(count) * cdf[-1], side="right")
+    pick = np.minimum(pick, len(faces) - 1)
+    r1, r2 = rng.random(count), rng.random(count)
+    flip = r1 + r2 > 1
+    r1[flip], r2[flip] = 1 - r1[flip], 1 - r2[flip]
+    t = tri[pick]
+    pts = t[:, 0] + r1[:, None] * (t[:, 1] - t[:, 0]) + r2[:, None] * (t[:, 2] - t[:, 0])
+    return pts.astype(np.float32)
+
+
+@dataclass(frozen=True, eq=False)
+class SceneLayout:
+    """The geometry of a scene before rendering: room, furniture and camera.
+
+    hfov_deg: horizontal field of view; principal_offset: (dx, dy) of the principal point
+    from the image centre, in pixels of a 320 pixel wide image (scaled with the width).
+    """
+
+    room: Room
+    objects: tuple[PlacedObject, ...]
+    trajectory: Trajectory
+    hfov_deg: float
+    principal_offset: tuple[float, float]
+
+    def intrinsics(self, size: tuple[int, int]) -> np.ndarray:
+        """(3, 3) float64 K of a (width, height) image."""
+        width, height = _check_size(size)
+        off = (self.principal_offset[0] * width / 320, self.principal_offset[1] * width / 320)
+        return make_intrinsics((width, height), self.hfov_deg, off)
+
+
+def _streams(seed: int) -> list[np.random.Generator]:
+    if int(seed) < 0:
+        raise ValueError(f"seed must be non-negative, got {seed}")
+    return [np.random.default_rng(s) for s in np.random.SeedSequence(int(seed)).spawn(7)]
+
+
+def scene_layout(seed: int) -> SceneLayout:
+    """Room, objects and camera path of scene ``seed`` (independent of image size and frames)."""
+    rng_room, rng_cam, rng_layout = _streams(seed)[:3]
+    room = make_room(rng_room)
+    hfov = float(rng_cam.uniform(*HFOV_RANGE_DEG))
+    offset = rng_cam.uniform(-2, 2, 2)
+    dense = np.linspace(0.0, 1.0, 400)
+    objects: tuple[PlacedObject, ...] = ()
+    for _attempt in range(20):
+        trajectory = sample_trajectory(rng_cam, room.size)
+        objects = furnish(room, trajectory.positions(dense)[:, :2], rng_layout)
+        if len(objects) >= MIN_OBJECTS:
+            break
+    return SceneLayout(room, objects, trajectory, hfov, (float(offset[0]), float(offset[1])))
+
+
+def generate_scene(
+    seed: int,
+    frames: int = DEFAULT_FRAMES,
+    size: tuple[int, int] = DEFAULT_SIZE,
+    *,
+    scene_points: int = DEFAULT_SCENE_POINTS,
+    shadows: bool = True,
+) -> GeneratedScene:
+    """Generate one scene in memory, deterministically from ``seed`` (a non-negative int).
+
+    frames: number of frames along the camera path; size: (width, height) pixels;
+    scene_points: number of surface samples; shadows: cast shadow rays for the first light.
+    """
+    if frames < 1:
+        raise ValueError(f"frames must be at least 1, got {frames}")
+    if scene_points < 0:
+        raise ValueError(f"scene_points must be non-negative, got {scene_points}")
+    width, height = _check_size(size)
+    layout = scene_layout(seed)
+    room, objects, trajectory = layout.room, layout.objects, layout.trajectory
+    K = layout.intrinsics((width, height))
+    rng_tex, rng_light, rng_noise, rng_pts = _streams(seed)[3:]
+    geom = build_geometry(room, objects)
+    textures = make_texture_bank(rng_tex)
+    lighting = sample_lighting(rng_light, room)
+    if not shadows:
+        lighting = replace(lighting, shadows=False)
+    poses = trajectory.poses(frame_progress(frames))
+    camera = CameraModel.create(K, (width, height))
+    noise = noise_buffer(rng_noise, camera)
+    labels = {o.id: o.label for o in objects}
+    min_pixels = max(MIN_VISIBLE_PIXELS, math.ceil(MIN_VISIBLE_FRACTION * width * height))
+    out_frames = []
+    masks = np.zeros((frames, height, width), dtype=np.int16)
+    for i, pose in enumerate(poses):
+        view = render_frame(geom, textures, lighting, camera, pose, rng_noise, noise)
+        ids, boxes, _ = visible_boxes(view.instance, min_pixels)
+        masks[i] = view.instance
+        out_frames.append(
+            Frame(
+                frame_id=i,
+                K=K,
+                pose=pose,
+                image_size=(width, height),
+                image=view.image,
+                depth=view.depth,
+                boxes2d=tuple(
+                    Box2D(labels[int(k)], (float(b[0]), float(b[1]), float(b[2]), float(b[3])))
+                    for k, b in zip(ids, boxes)
+                ),
+            )
+        )
+    annotations = tuple(
+        Object3D(
+            id=o.id,
+            label=o.label,
+            center=(float(box[0]), float(box[1]), float(box[2])),
+            size=(float(box[3]), float(box[4]), float(box[5])),
+            yaw=float(box[6]),
+        )
+        for o, box in ((o, o.box) for o in objects)
+    )
+    points = (
+        sample_surface(geom.vertices, geom.faces, scene_points, rng_pts)
+        if scene_points
+        else np.zeros((0, 3), dtype=np.float32)
+    )
+    return GeneratedScene(
+        seed=int(seed),
+        room=room,
+        objects=objects,
+        annotations=annotations,
+        frames=tuple(out_frames),
+        instance_masks=masks,
+        scene_points=points,
+        trajectory=trajectory,
+    )
+
+
+@dataclass(frozen=True)
+class _Job:
+    out: Path
+    split: str
+    scene_id: str
+    seed: int
+    frames: int
+    size: tuple[int, int]
+
+
+@dataclass(frozen=True)
+class _Done:
+    split: str
+    scene_id: str
+    labels: tuple[str, ...]
+    boxes2d: int
+    seconds: float
+
+
+def _run_job(job: _Job) -> _Done:
+    start = time.perf_counter()
+    scene = generate_scene(job.seed, job.frames, job.size)
+    root = job.out / job.split / job.scene_id
+    if root.exists():
+        shutil.rmtree(root)  # no stale frames from an earlier, longer run
+    scene.write(root, job.scene_id)
+    return _Done(
+        split=job.split,
+        scene_id=job.scene_id,
+        labels=tuple(o.label for o in scene.objects),
+        boxes2d=sum(len(f.boxes2d or ()) for f in scene.frames),
+        seconds=time.perf_counter() - start,
+    )
+
+
+def generate_dataset(
+    out: Path,
+    scenes: int,
+    seed: int,
+    frames: int = DEFAULT_FRAMES,
+    size: tuple[int, int] = DEFAULT_SIZE,
+    val_fraction: float = 0.2,
+    workers: int = 2,
+    progress: bool = True,
+) -> DatasetSummary:
+    """Generate ``scenes`` scenes into ``out/train/<id>/`` and ``out/val/<id>/``.
+
+    The last ``round(scenes * val_fraction)`` scene ids go to val. Scene ids are
+    ``synth_000000`` upwards across both splits; scene ``i`` of a split is seeded by
+    ``scene_seed(seed, split, i)``. ``out/splits.json`` lists the ids of each split.
+    workers: processes (1 = in this process); progress: a tqdm bar on stderr.
+    """
+    out = Path(out)
+    if scenes < 1:
+        raise ValueError(f"scenes must be at least 1, got {scenes}")
+    if seed < 0:
+        raise ValueError(f"seed must be non-negative, got {seed}")
+    if frames < 1:
+        raise ValueError(f"frames must be at least 1, got {frames}")
+    if not 0.0 <= val_fraction < 1.0:
+        raise ValueError(f"val_fraction must lie in [0, 1), got {val_fraction}")
+    if workers < 1:
+        raise ValueError(f"workers must be at least 1, got {workers}")
+    size = _check_size(size)
+    n_val = int(round(scenes * val_fraction))
+    n_train = scenes - n_val
+    jobs = [
+        _Job(out, "train", f"synth_{i:06d}", scene_seed(seed, "train", i), frames, size)
+        for i in range(n_train)
+    ] + [
+        _Job(out, "val", f"synth_{n_train + j:06d}", scene_seed(seed, "val", j), frames, size)
+        for j in range(n_val)
+    ]
+    out.mkdir(parents=True, exist_ok=True)
+    from tqdm import tqdm
+
+    start = time.perf_counter()
+    done: list[_Done] = []
+    if workers == 1:
+        with tqdm(total=len(jobs), unit="scene", desc="synth", disable=not progress) as bar:
+            for job in jobs:
+                done.append(_run_job(job))
+                bar.update(1)
+    else:
+        with ProcessPoolExecutor(max_workers=min(workers, len(jobs))) as pool:
+            # Workers start on the first submit, before tqdm starts its monitor thread.
+            futures = [pool.submit(_run_job, job) for job in jobs]
+            try:
+                with tqdm(total=len(jobs), unit="scene", desc="synth", disable=not progress) as bar:
+                    for fut in as_completed(futures):
+                        done.append(fut.result())
+                        bar.update(1)
+            except BaseException:
+                for fut in futures:
+                    fut.cancel()
+                raise
+    seconds = time.perf_counter() - start
+    train = tuple(j.scene_id for j in jobs if j.split == "train")
+    val = tuple(j.scene_id for j in jobs if j.split == "val")
+    counts = Counter(label for d in done for label in d.labels)
+    splits = {
+        "train": list(train),
+        "val": list(val),
+        "generator": "synth",
+        "seed": seed,
+        "frames": frames,
+        "size": list(size),
+    }
+    tmp = out / f".splits.json.{os.getpid()}"
+    tmp.write_text(json.dumps(splits, indent=1))
+    tmp.replace(out / "splits.json")
+    from synth.shapes import CLASSES
+
+    return DatasetSummary(
+        out=out,
+        train=train,
+        val=val,
+        frames=frames,
+        size=size,
+        seed=seed,
+        workers=workers,
+        seconds=seconds,
+        objects_per_class={c: counts.get(c, 0) for c in CLASSES},
+        boxes2d=sum(d.boxes2d for d in done),
+    )

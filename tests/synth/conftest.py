@@ -1,0 +1,20 @@
+"""Shared small synthetic scenes for the synth tests (few frames, small images: fast)."""
+
+from __future__ import annotations
+
+import pytest
+
+from synth.generate import GeneratedScene, generate_scene
+
+SMALL_SIZE = (160, 120)
+SMALL_FRAMES = 8
+
+
+@pytest.fixture(scope="session")
+def small_scene() -> GeneratedScene:
+    return generate_scene(7, frames=SMALL_FRAMES, size=SMALL_SIZE, scene_points=20_000)
+
+
+@pytest.fixture(scope="session")
+def small_scenes() -> list[GeneratedScene]:
+    return [generate_scene(s, frames=6, size=SMALL_SIZE, scene_points=5_000) for s in (1, 2, 3)]
