@@ -17,6 +17,7 @@ _COMMANDS: tuple[tuple[str, str], ...] = (
     ("synth.cli", "synth"),
     ("sdk.show_cli", "show"),
     ("train.cli", "train"),
+    ("sdk.eval_cli", "eval"),
 )
 
 

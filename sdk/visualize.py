@@ -223,6 +223,11 @@ def contact_sheet(scene: Scene, num_frames: int = 8, columns: int = 4) -> np.nda
         grid[r * th:(r + 1) * th, c * tw:(c + 1) * tw] = cv2.resize(t, (tw, th))
     poses = np.stack([f.pose for f in frames])
     points = scene.scene_points()
+    if points is not None and len(points):
+        # floor and ceiling would cover the view: keep what stands between them
+        z = points[:, 2]
+        lo, hi = np.percentile(z, [2, 98])
+        points = points[(z > lo + 0.05) & (z < hi - 0.05)]
     if points is not None and len(points) > 60000:
         points = points[np.random.default_rng(0).choice(len(points), 60000, replace=False)]
     top = draw_top_down(gt_boxes, gt_labels, poses[:, :3, 3], poses[:, :3, 2], points,

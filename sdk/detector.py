@@ -1,0 +1,289 @@
+"""``sdk.Detector``: posed RGB frames (or a scene directory) in, oriented 3D boxes out.
+
+    from sdk import Detector, load_scene
+    detector = Detector()                      # the shipped bundle under models/
+    result = detector.detect(load_scene("scans/scene0000_00"))
+    for d in result.detections:
+        print(d.label, d.score, d.center, d.size, d.yaw)
+
+Torch-free: numpy, onnxruntime and the glue of ``runtime/``. Inputs are validated here with
+the scene contract's helpers; anything a caller can get wrong raises ``ValueError`` (a
+``SceneError``) naming the frame and the field.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+import warnings
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from runtime.boxes import box_corners
+from runtime.bundle import Bundle, create_sessions, load_bundle
+from runtime.keyframes import select_keyframes
+from runtime.pipeline import Pipeline, StageRunner
+from runtime.preprocess import frame_to_network, resize_depth, scale_boxes
+from runtime.scene import (
+    Frame,
+    Scene,
+    SceneError,
+    SceneWarning,
+    read_color,
+    read_scene,
+    validate_boxes2d,
+    validate_depth,
+    validate_image,
+    validate_intrinsics,
+    validate_pose,
+)
+
+DEFAULT_KEYFRAMES = 50  # the paper's evaluation setting
+
+
+def default_bundle_path() -> Path:
+    """The bundle shipped with the package (``models/scatterdet-synth`` in the repository)."""
+    return Path(__file__).resolve().parent.parent / "models" / "scatterdet-synth"
+
+
+@dataclass(frozen=True)
+class Detection:
+    """One detected object.
+
+    center: (x, y, z) world frame, metres, the box's geometric centre; size: (dx, dy, dz)
+    full extents along the box axes; yaw: radians about +z; corners: (8, 3) world frame.
+    """
+
+    label: str
+    class_id: int
+    score: float
+    center: tuple[float, float, float]
+    size: tuple[float, float, float]
+    yaw: float
+    corners: np.ndarray
+
+    @property
+    def box(self) -> np.ndarray:
+        """(7,) float64 ``[x, y, z, dx, dy, dz, yaw]``."""
+        return np.array([*self.center, *self.size, self.yaw], dtype=np.float64)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"label": self.label, "score": round(self.score, 5),
+                "center": [round(v, 5) for v in self.center],
+                "size": [round(v, 5) for v in self.size], "yaw": round(self.yaw, 5),
+                "corners": np.round(self.corners, 5).tolist()}
+
+
+@dataclass(frozen=True, eq=False)
+class DetectionResult:
+    """What :meth:`Detector.detect` returns.
+
+    detections: kept objects, highest score first; points: (P, 3) float32 scattered points,
+    world frame; surface_scores: (P,) float32 in (0, 1); keyframes: ids of the frames used;
+    frames: those frames (for drawing); skipped: frames left out, with the reason;
+    timings: milliseconds per stage and glue step (and "total"), in pipeline order.
+    """
+
+    detections: tuple[Detection, ...]
+    points: np.ndarray
+    surface_scores: np.ndarray
+    keyframes: tuple[int, ...]
+    frames: tuple[Frame, ...]
+    skipped: tuple[str, ...]
+    timings: dict[str, float]
+    model: dict[str, str]
+    used_2d_boxes: bool
+
+    @property
+    def boxes(self) -> np.ndarray:
+        """(N, 7) float64 boxes of all detections."""
+        return np.array([d.box for d in self.detections]).reshape(-1, 7)
+
+    @property
+    def labels(self) -> np.ndarray:
+        return np.array([d.class_id for d in self.detections], dtype=np.int64)
+
+    @property
+    def scores(self) -> np.ndarray:
+        return np.array([d.score for d in self.detections], dtype=np.float32)
+
+    def to_dict(self, include_points: bool = False) -> dict[str, Any]:
+        out: dict[str, Any] = {
+            "model": self.model,
+            "detections": [d.to_dict() for d in self.detections],
+            "keyframes": list(self.keyframes),
+            "used_2d_boxes": self.used_2d_boxes,
+            "warnings": list(self.skipped),
+            "timings_ms": {k: round(v, 3) for k, v in self.timings.items()},
+        }
+        if include_points:
+            out["points"] = np.round(self.points, 4).tolist()
+            out["surface_scores"] = np.round(self.surface_scores, 4).tolist()
+        return out
+
+
+def _as_frame(item: Any, index: int) -> Frame | None:
+    """A caller's frame (a Frame or a mapping with image, K, pose[, boxes2d, depth]) as a
+    validated Frame; None (with a warning) when its pose holds NaN or inf."""
+    where = f"frame {index}"
+    if isinstance(item, Frame):
+        return item
+    if not isinstance(item, Mapping):
+        raise SceneError(f"{where}: expected a Frame or a mapping with image, K and pose, got "
+                         f"{type(item).__name__}")
+    for key in ("image", "K", "pose"):
+        if key not in item:
+            raise SceneError(f"{where}: missing '{key}'")
+    image = item["image"]
+    if isinstance(image, (str, Path)):
+        image = read_color(Path(image))
+    image = validate_image(image, f"{where}.image")
+    size = (int(image.shape[1]), int(image.shape[0]))
+    K = validate_intrinsics(item["K"], f"{where}.K")
+    pose = validate_pose(item["pose"], f"{where}.pose")
+    if pose is None:
+        warnings.warn(f"{where}.pose holds NaN or inf; frame skipped", SceneWarning,
+                      stacklevel=3)
+        return None
+    boxes = item.get("boxes2d")
+    b2 = None if boxes is None else validate_boxes2d(boxes, size, f"{where}.boxes2d")
+    depth = item.get("depth")
+    d = None if depth is None else validate_depth(depth, f"{where}.depth")
+    return Frame(frame_id=int(item.get("frame_id", index)), K=K, pose=pose, image_size=size,
+                 image=image, depth=d, boxes2d=b2)
+
+
+def load_scene(path: str | Path) -> Scene:
+    """Read a scene directory of the contract (``shared/FORMAT.md``)."""
+    return read_scene(path)
+
+
+class Detector:
+    """Multi-view 3D detection with an ONNX bundle.
+
+    bundle: a bundle directory (default: the shipped one); providers: onnxruntime execution
+    providers (default CPU; "cuda" / "tensorrt" when available, CPU last); threads: intra-op
+    threads per session (default: onnxruntime's).
+    """
+
+    def __init__(self, bundle: str | Path | Bundle | None = None, *,
+                 providers: Sequence[str] | None = None, threads: int | None = None) -> None:
+        self.bundle = bundle if isinstance(bundle, Bundle) else load_bundle(
+            bundle if bundle is not None else default_bundle_path())
+        self.pipeline = Pipeline(self.bundle, create_sessions(self.bundle, providers, threads))
+        m = self.bundle.manifest
+        self.classes = self.bundle.classes
+        self.model_info = {"name": str(m.get("model_name", "scatterdet")),
+                           "version": str(m.get("model_version", m.get("producer_version", "")))}
+        self.keyframes = int(m.get("inference", {}).get("keyframes", DEFAULT_KEYFRAMES))
+
+    @classmethod
+    def from_runner(cls, runner: StageRunner, glue: Any, classes: Sequence[str],
+                    model_info: Mapping[str, str] | None = None) -> Detector:
+        """A Detector over any StageRunner (e.g. eager PyTorch for evaluation and benchmarks)."""
+        self = cls.__new__(cls)
+        self.bundle = None  # type: ignore[assignment]
+        self.pipeline = Pipeline.with_params(glue, len(classes), runner)
+        self.classes = tuple(classes)
+        self.model_info = dict(model_info or {"name": "scatterdet", "version": "torch"})
+        self.keyframes = DEFAULT_KEYFRAMES
+        return self
+
+    def detect(
+        self,
+        scene: Scene | str | Path | Sequence[Any],
+        *,
+        use_2d_boxes: bool = True,
+        max_frames: int | None = None,
+        score_threshold: float | None = None,
+        oracle_depth: bool = False,
+        seed: int = 0,
+    ) -> DetectionResult:
+        """Detect objects.
+
+        scene: a Scene, a scene directory, or a sequence of frames (Frame, or mappings with
+            ``image`` ((H, W, 3) uint8 RGB array or a file path), ``K`` (3x3 or 4x4),
+            ``pose`` (4x4 camera-to-world) and optional ``boxes2d`` (list of
+            {"label", "bbox", "score"}) and ``depth``).
+        use_2d_boxes: scatter inside the frames' 2D boxes (when they have any); False
+            scatters whole images. max_frames: keyframes used (default 50).
+        oracle_depth: scatter from the frames' depth instead of the predicted depth.
+        """
+        t0 = time.perf_counter()
+        skipped: list[str] = []
+        if isinstance(scene, (str, Path)):
+            scene = read_scene(scene)
+        if isinstance(scene, Scene):
+            frames = list(scene.frames)
+            skipped = [s.reason for s in scene.skipped]
+        else:
+            if isinstance(scene, (bytes, np.ndarray)) or not isinstance(scene, Sequence):
+                raise SceneError("detect() takes a Scene, a scene directory or a sequence of "
+                                 "frames")
+            frames = []
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always", SceneWarning)
+                for i, item in enumerate(scene):
+                    f = _as_frame(item, i)
+                    if f is not None:
+                        frames.append(f)
+            skipped = [str(w.message) for w in caught if issubclass(w.category, SceneWarning)]
+        if not frames:
+            raise SceneError("no valid frame to detect in"
+                             + (f" ({len(skipped)} skipped)" if skipped else ""))
+        n_max = self.keyframes if max_frames is None else int(max_frames)
+        if n_max < 1:
+            raise ValueError(f"max_frames must be >= 1, got {max_frames}")
+        poses = np.stack([f.pose for f in frames])
+        with_boxes = use_2d_boxes and any(f.boxes2d is not None for f in frames)
+        has_boxes = np.array([bool(f.boxes2d) for f in frames]) if with_boxes else \
+            np.zeros(len(frames), bool)
+        keys = select_keyframes(poses, has_boxes, n_max)
+        chosen = [frames[int(i)] for i in keys]
+
+        glue = self.pipeline.glue
+        size = glue.image_size
+        images, Ks, boxes, labels, depths = [], [], [], [], []
+        for f in chosen:
+            chw, Kn = frame_to_network(f.color(), f.K, size)
+            images.append(chw)
+            Ks.append(Kn)
+            if with_boxes:
+                sx, sy = size[0] / f.image_size[0], size[1] / f.image_size[1]
+                b2 = f.boxes2d or ()
+                boxes.append(scale_boxes(np.array([b.bbox for b in b2]).reshape(-1, 4), sx, sy))
+                labels.append(np.array([b.class_id for b in b2], dtype=np.int64))
+            if oracle_depth:
+                d = f.depth_m()
+                if d is None:
+                    raise SceneError(f"frame {f.frame_id}: oracle depth asked for but the frame "
+                                     "has no depth")
+                depths.append(resize_depth(d, glue.feature_size))
+        prep_ms = (time.perf_counter() - t0) * 1e3
+        pipe = self.pipeline
+        if score_threshold is not None:
+            pipe = Pipeline.with_params(dataclasses.replace(glue, score_threshold=float(
+                score_threshold)), pipe.num_classes, pipe.runner)
+        res = pipe.run(np.stack(images), np.stack(Ks), np.stack([f.pose for f in chosen]),
+                       boxes if with_boxes else None, labels if with_boxes else None,
+                       rng=np.random.default_rng(seed),
+                       oracle_depth=np.stack(depths) if oracle_depth else None)
+        det = res.detections
+        corners = box_corners(det.boxes) if len(det.boxes) else np.zeros((0, 8, 3))
+        detections = tuple(
+            Detection(label=self.classes[int(lab)], class_id=int(lab), score=float(sc),
+                      center=tuple(float(v) for v in b[:3]),  # type: ignore[arg-type]
+                      size=tuple(float(v) for v in b[3:6]),  # type: ignore[arg-type]
+                      yaw=float(b[6]), corners=c)
+            for b, lab, sc, c in zip(det.boxes, det.labels, det.scores, corners))
+        timings = {"preprocess": prep_ms, **res.timings}
+        timings["total"] = (time.perf_counter() - t0) * 1e3
+        return DetectionResult(
+            detections=detections, points=res.points, surface_scores=res.surface_score,
+            keyframes=tuple(int(f.frame_id) for f in chosen), frames=tuple(chosen),
+            skipped=tuple(skipped), timings=timings, model=dict(self.model_info),
+            used_2d_boxes=bool(with_boxes))

@@ -1,0 +1,67 @@
+"""`scatterdet eval MODEL`: the paper's Table 2 on a split of scene directories.
+
+MODEL is a bundle directory (onnxruntime, torch-free) or a training checkpoint
+(``.safetensors`` with its run's ``config.json`` beside it; eager PyTorch).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("eval", help="score a bundle or checkpoint on a split (paper Table 2)")
+    p.add_argument("model", help="bundle directory, or a .safetensors checkpoint of a run")
+    p.add_argument("--data", default="data/synth", help="dataset root (with val/) or split dir")
+    p.add_argument("--split", default="val")
+    p.add_argument("--limit", type=int, help="evaluate only the first N scenes")
+    p.add_argument("--frames", type=int, default=50, help="keyframes per scene (default 50)")
+    p.add_argument("--no-2d-boxes", action="store_true", help="scatter whole images")
+    p.add_argument("--oracle-depth", action="store_true",
+                   help="scatter from the scenes' depth frames (an upper bound)")
+    p.add_argument("--threads", type=int, help="intra-op threads")
+    p.add_argument("--out", help="folder for metrics.json and metrics.md")
+    p.set_defaults(run=run)
+
+
+def load_detector(model: str, threads: int | None = None):
+    """A Detector for a bundle directory or a training checkpoint."""
+    from sdk.detector import Detector
+
+    path = Path(model)
+    if path.is_dir() and (path / "manifest.json").exists():
+        return Detector(path, threads=threads)
+    if path.is_dir() and (path / "model.safetensors").exists():
+        path = path / "model.safetensors"
+    if path.suffix == ".safetensors":
+        from export.checkpoint import load_torch_detector
+
+        return load_torch_detector(path, threads=threads)
+    raise ValueError(f"{model}: neither a bundle directory (manifest.json) nor a .safetensors "
+                     "checkpoint")
+
+
+def run(args: argparse.Namespace) -> int:
+    from sdk.evaluate import evaluate, scene_dirs
+
+    detector = load_detector(args.model, args.threads)
+    scenes = scene_dirs(Path(args.data), args.split, args.limit)
+    ev = evaluate(detector, scenes, max_frames=args.frames, use_2d_boxes=not args.no_2d_boxes,
+                  oracle_depth=args.oracle_depth)
+    table = ev.report.to_markdown()
+    print(table)
+    timing = ", ".join(f"{k} {v:.0f}" for k, v in ev.stage_ms.items())
+    print(f"\nmedian ms per scene: {timing}")
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        record = {"model": str(args.model), "data": str(args.data), "split": args.split,
+                  "scenes": len(scenes), "frames": args.frames,
+                  "use_2d_boxes": not args.no_2d_boxes, "oracle_depth": args.oracle_depth,
+                  "metrics": ev.report.to_dict(), "median_stage_ms": ev.stage_ms}
+        (out / "metrics.json").write_text(json.dumps(record, indent=2))
+        (out / "metrics.md").write_text(table + "\n")
+        print(f"wrote {out / 'metrics.json'} and {out / 'metrics.md'}")
+    return 0
