@@ -175,11 +175,9 @@ class Detector:
         self.bundle = bundle if isinstance(bundle, Bundle) else load_bundle(
             bundle if bundle is not None else default_bundle_path())
         self.pipeline = Pipeline(self.bundle, create_sessions(self.bundle, providers, threads))
-        m = self.bundle.manifest
         self.classes = self.bundle.classes
-        self.model_info = {"name": str(m.get("model_name", "scatterdet")),
-                           "version": str(m.get("model_version", m.get("producer_version", "")))}
-        self.keyframes = int(m.get("inference", {}).get("keyframes", DEFAULT_KEYFRAMES))
+        self.model_info = {"name": self.bundle.model_name, "version": self.bundle.model_version}
+        self.keyframes = self.bundle.keyframes or DEFAULT_KEYFRAMES
 
     @classmethod
     def from_runner(cls, runner: StageRunner, glue: Any, classes: Sequence[str],

@@ -101,7 +101,7 @@ def draw_boxes3d(
         if top is not None:
             name = CLASSES[int(labels[n])]
             text = name if scores is None else f"{name} {float(scores[n]):.2f}"
-            _label(out, text, top, color)
+            _label(out, text, (int(top[0]), int(top[1])), color)
     return out
 
 
@@ -164,7 +164,7 @@ def draw_top_down(
         keep = (px[:, 0] >= 0) & (px[:, 0] < size) & (px[:, 1] >= 0) & (px[:, 1] < size)
         canvas[px[keep, 1], px[keep, 0]] = (170, 170, 170)
     for bset, lset, dashed in ((boxes, labels, False), (pred_boxes, pred_labels, True)):
-        if bset is None or len(bset) == 0:
+        if bset is None or lset is None or len(bset) == 0:
             continue
         corners = box_corners(bset)[:, :4, :2]
         for n, poly in enumerate(to_px(corners)):
@@ -174,7 +174,8 @@ def draw_top_down(
                 cv2.polylines(canvas, [pts], True, color, 1, cv2.LINE_AA)
             else:
                 cv2.polylines(canvas, [pts], True, color, 2, cv2.LINE_AA)
-                _label(canvas, CLASSES[int(lset[n])], tuple(pts[:, 0].min(0)), color)
+                corner = pts[:, 0].min(0)
+                _label(canvas, CLASSES[int(lset[n])], (int(corner[0]), int(corner[1])), color)
     if camera_centers is not None and len(camera_centers):
         path = to_px(camera_centers[:, :2]).astype(np.int32)
         cv2.polylines(canvas, [path.reshape(-1, 1, 2)], False, (40, 40, 40), 1, cv2.LINE_AA)

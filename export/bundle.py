@@ -1,0 +1,196 @@
+"""Write a deployment bundle: the four verified ``.onnx`` stages and ``manifest.json``
+(DESIGN.md "Bundle"; read back by ``runtime.bundle.load_bundle``).
+
+Parameters travel with the model (STYLE.md rule 5): the manifest carries every glue
+parameter, the class list, mean sizes, heading bins, depth bins and thresholds, the full model
+config and the training config, data and metrics it came from, and the parity of every stage
+(onnxruntime vs PyTorch). The key fields are mirrored into each ``.onnx`` file's
+``metadata_props``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime as _dt
+import importlib.metadata
+import json
+import math
+import platform
+import tomllib
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnx
+import onnxruntime
+import torch
+
+from export.onnx_export import OPSET, PARITY_RTOL, export_stage
+from export.torch_runner import TorchStageRunner
+from runtime.bundle import FORMAT_VERSION, MANIFEST_NAME, STAGES, config_sha256
+from runtime.pipeline import Pipeline, RecordingRunner
+from train.model import ScatterDet
+
+__all__ = ["MODEL_NAME", "export_bundle", "producer_version", "scene_stage_inputs"]
+
+MODEL_NAME = "scatterdet"
+_ROOT = Path(__file__).resolve().parents[1]
+
+
+def producer_version() -> str:
+    """The scatterdet package version (installed metadata, else pyproject.toml)."""
+    try:
+        return importlib.metadata.version("scatterdet")
+    except importlib.metadata.PackageNotFoundError:
+        pass
+    try:
+        data = tomllib.loads((_ROOT / "pyproject.toml").read_text(encoding="utf-8"))
+        return str(data["project"]["version"])
+    except (OSError, KeyError, tomllib.TOMLDecodeError):
+        return "unknown"
+
+
+def _jsonable(value: Any) -> Any:
+    """Plain JSON data: tuples to lists, numpy scalars to Python, Paths to str, non-finite
+    floats to None (strict JSON has no NaN)."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        value = dataclasses.asdict(value)
+    if isinstance(value, Mapping):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _jsonable(value.tolist())
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, (str, int, float, bool)) or value is None:
+        return value
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(f"cannot write {type(value).__name__} into the manifest: {value!r}")
+
+
+def scene_stage_inputs(model: ScatterDet, scene: Any, seed: int = 0
+                       ) -> dict[str, dict[str, np.ndarray]]:
+    """The inputs every stage sees when ``model`` (eager PyTorch) runs the pipeline on a real
+    scene, for the export's parity check.
+
+    scene: anything with ``images`` (F, 3, H, W) float32 at network size, ``K`` (3, 3) or
+    (F, 3, 3) network-image intrinsics, ``poses`` (F, 4, 4) and optional ``boxes`` /
+    ``labels`` per frame (network pixels), e.g. a ``train.data.Sample``.
+    Stages the run did not reach (no points scattered) are absent.
+    """
+    rec = RecordingRunner(TorchStageRunner(model))
+    Pipeline.with_params(model.glue, model.cfg.num_classes, rec).run(
+        np.asarray(scene.images, dtype=np.float32), np.asarray(scene.K), np.asarray(scene.poses),
+        getattr(scene, "boxes", None), getattr(scene, "labels", None),
+        rng=np.random.default_rng(seed))
+    return rec.inputs
+
+
+def export_bundle(
+    model: ScatterDet,
+    out_dir: str | Path,
+    *,
+    train_config: Mapping[str, Any] | None = None,
+    data_info: Mapping[str, Any] | None = None,
+    metrics: Mapping[str, Any] | None = None,
+    parity_scene: Any = None,
+    model_name: str = MODEL_NAME,
+    model_version: str | None = None,
+    keyframes: int = 50,
+    opset: int = OPSET,
+    rtol: float = PARITY_RTOL,
+) -> dict[str, Any]:
+    """Export ``model`` as a bundle in ``out_dir``; returns the manifest written.
+
+    Every stage is exported, checked and held equal to PyTorch on its example inputs at two
+    sizes (and on ``parity_scene``'s real stage inputs when given, see
+    :func:`scene_stage_inputs`); a stage over ``rtol`` raises ``ParityError`` and no manifest
+    is written. train_config / data_info / metrics: JSON-able records of the run the weights
+    came from (a ``TrainConfig.to_dict()``, the data split, the scores), stored verbatim.
+    model_version defaults to the producing code's version; keyframes: frames per scene the
+    runtime should select (the paper evaluates with 50). The model's train/eval flags are
+    restored afterwards.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    manifest_path = out / MANIFEST_NAME
+    manifest_path.unlink(missing_ok=True)  # a failed export must not leave a stale manifest
+
+    cfg = model.cfg
+    cfg_dict = _jsonable(cfg.to_dict())
+    csha = config_sha256(cfg_dict)
+    version = producer_version()
+    mversion = model_version or version
+    meta = {
+        "format_version": FORMAT_VERSION,
+        "model_name": model_name,
+        "model_version": mversion,
+        "producer": f"scatterdet {version}",
+        "classes": json.dumps(list(cfg.classes)),
+        "image_size": json.dumps(list(cfg.image_size)),
+        "config_sha256": csha,
+    }
+
+    extra: dict[str, list[tuple[str, Mapping[str, np.ndarray]]]] = {}
+    if parity_scene is not None:
+        training = {m: m.training for m in model.modules()}
+        try:
+            for stage, arrays in scene_stage_inputs(model, parity_scene).items():
+                extra[stage] = [("scene", arrays)]
+        finally:
+            for m, t in training.items():
+                m.training = t
+
+    stages = {}
+    for stage in STAGES:
+        stages[stage] = export_stage(model, stage, out / f"{stage}.onnx", opset=opset,
+                                     metadata=meta, extra_cases=extra.get(stage, ()), rtol=rtol)
+
+    glue = model.glue
+    manifest: dict[str, Any] = {
+        "format_version": FORMAT_VERSION,
+        "model": {"name": model_name, "version": mversion},
+        "producer": {"name": "scatterdet", "version": version},
+        "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+        "versions": {
+            "python": platform.python_version(),
+            "torch": torch.__version__,
+            "onnx": onnx.__version__,
+            "onnxruntime": onnxruntime.__version__,
+            "numpy": np.__version__,
+            "opset": opset,
+        },
+        "config_sha256": csha,
+        "classes": list(cfg.classes),
+        "image_size": list(cfg.image_size),
+        "feature_size": list(cfg.feature_size),
+        "glue": _jsonable(dataclasses.asdict(glue)),
+        "depth": {"bins": cfg.depth_bins, "min": cfg.depth_min, "max": cfg.depth_max,
+                  "discretisation": "linear"},
+        "head": {"num_classes": cfg.num_classes, "mean_sizes": _jsonable(cfg.mean_sizes),
+                 "heading_bins": cfg.heading_bins},
+        "inference": {"keyframes": int(keyframes)},
+        "decode": {"nms_iou": glue.nms_iou, "score_threshold": glue.score_threshold,
+                   "max_detections": glue.max_detections},
+        "model_config": cfg_dict,
+        "train_config": None if train_config is None else _jsonable(train_config),
+        "data": None if data_info is None else _jsonable(data_info),
+        "metrics": None if metrics is None else _jsonable(metrics),
+        "parity": {
+            "definition": "max_rel = max|onnx - torch| / max(max|torch|, 1e-6), per output; "
+                          "a stage's figure is the maximum over its outputs and cases",
+            "rtol": rtol,
+            "stages": {s: e.parity_dict(rtol) for s, e in stages.items()},
+        },
+        "stages": {s: {**e.spec.to_dict(), "exporter": e.exporter, "opset": e.opset}
+                   for s, e in stages.items()},
+    }
+    tmp = manifest_path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(manifest, indent=2, allow_nan=False) + "\n", encoding="utf-8")
+    tmp.replace(manifest_path)
+    return manifest

@@ -1,0 +1,420 @@
+"""The deployment bundle: one ``manifest.json`` and the four ``.onnx`` stages (DESIGN.md,
+"Bundle"), loaded, verified and turned into onnxruntime sessions. Torch-free.
+
+A bundle directory::
+
+    <bundle>/manifest.json
+             image_encoder.onnx  point_features.onnx  backbone.onnx  proposal.onnx
+
+The manifest (written by ``export.bundle.export_bundle``) names the format version, the
+producing code and library versions, every stage's file, sha256 and typed inputs / outputs
+(dtype, shape with named dynamic axes), the glue parameters, the model and training configs,
+metrics and the export parity figures. :func:`load_bundle` refuses a bundle whose manifest is
+missing or invalid, whose format version is unknown, that misses a stage or whose file does
+not match its checksum, with a :class:`BundleError` saying which.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import warnings
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from runtime.glue import GlueParams
+
+__all__ = [
+    "FORMAT_VERSION",
+    "MANIFEST_NAME",
+    "STAGES",
+    "Bundle",
+    "BundleError",
+    "StageSpec",
+    "TensorSpec",
+    "check_stage_inputs",
+    "config_sha256",
+    "create_sessions",
+    "file_sha256",
+    "load_bundle",
+    "run_stage",
+]
+
+FORMAT_VERSION = "scatterdet-bundle/1"
+"""The manifest format this code writes and reads."""
+
+SUPPORTED_FORMATS: tuple[str, ...] = (FORMAT_VERSION,)
+
+MANIFEST_NAME = "manifest.json"
+
+STAGES: tuple[str, ...] = ("image_encoder", "point_features", "backbone", "proposal")
+"""The four learned stages, in pipeline order; each is one ``<stage>.onnx`` of the bundle."""
+
+_DTYPES = ("float32", "int64")
+
+# Short provider names accepted by create_sessions, besides onnxruntime's full names.
+_PROVIDER_ALIASES = {
+    "cpu": "CPUExecutionProvider",
+    "cuda": "CUDAExecutionProvider",
+    "tensorrt": "TensorrtExecutionProvider",
+    "trt": "TensorrtExecutionProvider",
+}
+
+
+class BundleError(ValueError):
+    """A bundle that cannot be used, or a stage fed the wrong arrays; the message says which
+    file, stage or input and what was expected."""
+
+
+def file_sha256(path: str | Path) -> str:
+    """Hex sha256 of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def config_sha256(config: Mapping[str, Any]) -> str:
+    """Hex sha256 of a config dict's canonical JSON (sorted keys, no spaces; tuples as lists).
+
+    The export mirrors it into every ``.onnx`` file's metadata, so a graph can be matched to
+    the manifest (and the model config) it was exported with.
+    """
+    text = json.dumps(config, sort_keys=True, separators=(",", ":"), allow_nan=False)
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+@dataclass(frozen=True)
+class TensorSpec:
+    """One input or output of a stage.
+
+    dtype: numpy dtype name ("float32" or "int64"); shape: one entry per axis, an int for a
+    static size or a str naming a dynamic axis ("frames", "points", "voxels_0", ...). Axes
+    that share a name must have equal sizes within one stage call.
+    """
+
+    name: str
+    dtype: str
+    shape: tuple[int | str, ...]
+
+    @property
+    def rank(self) -> int:
+        return len(self.shape)
+
+    @property
+    def dynamic_axes(self) -> dict[int, str]:
+        """{axis index: axis name} of the dynamic axes."""
+        return {i: d for i, d in enumerate(self.shape) if isinstance(d, str)}
+
+    def shape_str(self) -> str:
+        return "(" + ", ".join(str(d) for d in self.shape) + ")"
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"name": self.name, "dtype": self.dtype, "shape": list(self.shape),
+                "dynamic_axes": {str(i): d for i, d in self.dynamic_axes.items()}}
+
+    @classmethod
+    def from_dict(cls, data: Any, where: str) -> TensorSpec:
+        if not isinstance(data, Mapping):
+            raise BundleError(f"{where}: a tensor spec must be an object, got {data!r}")
+        name, dtype, shape = data.get("name"), data.get("dtype"), data.get("shape")
+        if not isinstance(name, str) or not name:
+            raise BundleError(f"{where}: tensor spec without a name: {dict(data)!r}")
+        if dtype not in _DTYPES:
+            raise BundleError(f"{where}: {name!r} has dtype {dtype!r}, expected one of {_DTYPES}")
+        if not isinstance(shape, list) or not all(
+                (isinstance(d, int) and not isinstance(d, bool) and d >= 0)
+                or (isinstance(d, str) and d) for d in shape):
+            raise BundleError(f"{where}: {name!r} has shape {shape!r}, expected a list of ints "
+                              "and axis names")
+        return cls(name=name, dtype=dtype, shape=tuple(shape))
+
+
+@dataclass(frozen=True)
+class StageSpec:
+    """A stage of the bundle: its file, checksum and typed inputs / outputs (in graph order)."""
+
+    name: str
+    file: str
+    sha256: str
+    inputs: tuple[TensorSpec, ...]
+    outputs: tuple[TensorSpec, ...]
+
+    @property
+    def input_names(self) -> tuple[str, ...]:
+        return tuple(t.name for t in self.inputs)
+
+    @property
+    def output_names(self) -> tuple[str, ...]:
+        return tuple(t.name for t in self.outputs)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"file": self.file, "sha256": self.sha256,
+                "inputs": [t.to_dict() for t in self.inputs],
+                "outputs": [t.to_dict() for t in self.outputs]}
+
+    @classmethod
+    def from_dict(cls, name: str, data: Any) -> StageSpec:
+        where = f"manifest stage {name!r}"
+        if not isinstance(data, Mapping):
+            raise BundleError(f"{where} must be an object, got {type(data).__name__}")
+        file, sha = data.get("file"), data.get("sha256")
+        if not isinstance(file, str) or not file or Path(file).name != file:
+            raise BundleError(f"{where}: 'file' must be a plain file name, got {file!r}")
+        if not isinstance(sha, str) or len(sha) != 64:
+            raise BundleError(f"{where}: 'sha256' must be 64 hex digits, got {sha!r}")
+        ins, outs = data.get("inputs"), data.get("outputs")
+        if not isinstance(ins, list) or not ins or not isinstance(outs, list) or not outs:
+            raise BundleError(f"{where}: 'inputs' and 'outputs' must be non-empty lists")
+        return cls(
+            name=name, file=file, sha256=sha.lower(),
+            inputs=tuple(TensorSpec.from_dict(t, f"{where} input") for t in ins),
+            outputs=tuple(TensorSpec.from_dict(t, f"{where} output") for t in outs),
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class Bundle:
+    """A verified bundle.
+
+    root: the bundle directory; manifest: the parsed manifest.json; glue: the glue parameters
+    (from the manifest's model config); classes: class names, index = class id;
+    stages: the four :class:`StageSpec` in pipeline order.
+    """
+
+    root: Path
+    manifest: dict[str, Any]
+    glue: GlueParams
+    classes: tuple[str, ...]
+    stages: Mapping[str, StageSpec]
+
+    @property
+    def format_version(self) -> str:
+        return str(self.manifest["format_version"])
+
+    @property
+    def model_config(self) -> dict[str, Any]:
+        return dict(self.manifest["model_config"])
+
+    @property
+    def config_sha256(self) -> str:
+        return str(self.manifest["config_sha256"])
+
+    @property
+    def num_classes(self) -> int:
+        return len(self.classes)
+
+    @property
+    def model_name(self) -> str:
+        return str(self.manifest.get("model", {}).get("name", "scatterdet"))
+
+    @property
+    def model_version(self) -> str:
+        return str(self.manifest.get("model", {}).get("version", ""))
+
+    @property
+    def keyframes(self) -> int | None:
+        """Keyframes per scene the bundle was meant to run with (manifest "inference"), or
+        None when the manifest does not say."""
+        k = self.manifest.get("inference", {}).get("keyframes")
+        return None if k is None else int(k)
+
+    def stage_path(self, stage: str) -> Path:
+        return self.root / self.stages[stage].file
+
+
+def load_bundle(path: str | Path) -> Bundle:
+    """Read and verify a bundle directory (or its manifest.json).
+
+    Checks, in order: the manifest exists and is a JSON object; its format version is one this
+    code reads; every stage of :data:`STAGES` is listed and its file exists with the listed
+    sha256; the model config parses into :class:`GlueParams`, its hash matches the manifest's
+    ``config_sha256`` and the manifest's ``glue`` section agrees with it.
+    Raises :class:`BundleError` naming what failed.
+    """
+    root = Path(path)
+    if root.is_file() and root.name == MANIFEST_NAME:
+        root = root.parent
+    if not root.is_dir():
+        raise BundleError(f"bundle directory {str(root)!r} does not exist")
+    mpath = root / MANIFEST_NAME
+    if not mpath.is_file():
+        raise BundleError(f"bundle {str(root)!r} has no {MANIFEST_NAME}")
+    try:
+        manifest = json.loads(mpath.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise BundleError(f"{mpath}: not valid JSON ({e})") from e
+    if not isinstance(manifest, dict):
+        raise BundleError(f"{mpath}: the manifest must be a JSON object, got "
+                          f"{type(manifest).__name__}")
+    version = manifest.get("format_version")
+    if version not in SUPPORTED_FORMATS:
+        raise BundleError(f"{mpath}: unknown bundle format version {version!r}; this runtime "
+                          f"reads {list(SUPPORTED_FORMATS)}")
+
+    stages_raw = manifest.get("stages")
+    if not isinstance(stages_raw, Mapping):
+        raise BundleError(f"{mpath}: 'stages' must be an object naming {list(STAGES)}")
+    missing = [s for s in STAGES if s not in stages_raw]
+    if missing:
+        raise BundleError(f"{mpath}: bundle misses stage(s) {missing}")
+    stages = {s: StageSpec.from_dict(s, stages_raw[s]) for s in STAGES}
+    for spec in stages.values():
+        fpath = root / spec.file
+        if not fpath.is_file():
+            raise BundleError(f"stage {spec.name!r}: file {spec.file!r} is missing from "
+                              f"{str(root)!r}")
+        digest = file_sha256(fpath)
+        if digest != spec.sha256:
+            raise BundleError(f"stage {spec.name!r}: checksum mismatch for {spec.file!r}: "
+                              f"manifest says sha256 {spec.sha256}, file has {digest}")
+
+    cfg = manifest.get("model_config")
+    if not isinstance(cfg, dict):
+        raise BundleError(f"{mpath}: 'model_config' must be an object")
+    if manifest.get("config_sha256") != config_sha256(cfg):
+        raise BundleError(f"{mpath}: 'config_sha256' does not match the model_config it "
+                          "describes (was the manifest edited?)")
+    try:
+        glue = GlueParams.from_config(cfg)
+    except (KeyError, TypeError, ValueError) as e:
+        raise BundleError(f"{mpath}: model_config does not give the glue parameters: {e}") from e
+    _check_glue_section(manifest.get("glue"), glue, mpath)
+    classes = cfg.get("classes")
+    if not isinstance(classes, list) or not classes or not all(isinstance(c, str)
+                                                               for c in classes):
+        raise BundleError(f"{mpath}: model_config 'classes' must be a non-empty list of names")
+    return Bundle(root=root, manifest=manifest, glue=glue, classes=tuple(classes), stages=stages)
+
+
+def _check_glue_section(section: Any, glue: GlueParams, where: Path) -> None:
+    """The manifest's ``glue`` section (the GlueParams fields) must agree with model_config."""
+    if not isinstance(section, Mapping):
+        raise BundleError(f"{where}: 'glue' must be an object of the glue parameters")
+    for f in fields(GlueParams):
+        want = getattr(glue, f.name)
+        got = section.get(f.name)
+        if isinstance(want, tuple):
+            got = tuple(got) if isinstance(got, list) else got
+        if got != want:
+            raise BundleError(f"{where}: glue parameter {f.name!r} is {got!r} in 'glue' but "
+                              f"{want!r} in model_config")
+
+
+# --------------------------------------------------------------------------------------------
+# Sessions
+
+
+def resolve_providers(providers: Sequence[str] | None, *, fallback: bool = False) -> list[str]:
+    """The execution providers to build sessions with, CPU always last.
+
+    providers: onnxruntime names ("CUDAExecutionProvider", ...) or the aliases "cpu", "cuda",
+    "tensorrt" / "trt", in order of preference; None means CPU only. A provider this
+    onnxruntime build lacks raises a BundleError, or with ``fallback`` is dropped with a
+    RuntimeWarning (the session then runs on what is left, CPU at worst).
+    """
+    import onnxruntime as ort
+
+    asked = ["CPUExecutionProvider"] if not providers else [
+        _PROVIDER_ALIASES.get(p.lower(), p) for p in providers]
+    available = ort.get_available_providers()
+    out: list[str] = []
+    for p in asked:
+        if p not in available:
+            msg = (f"execution provider {p!r} is not available in this onnxruntime build "
+                   f"(available: {available})")
+            if not fallback:
+                raise BundleError(msg)
+            warnings.warn(msg + "; falling back", RuntimeWarning, stacklevel=3)
+            continue
+        if p not in out:
+            out.append(p)
+    if "CPUExecutionProvider" in out:
+        out.remove("CPUExecutionProvider")
+    out.append("CPUExecutionProvider")
+    return out
+
+
+def create_sessions(
+    bundle: Bundle,
+    providers: Sequence[str] | None = None,
+    threads: int | None = None,
+    *,
+    fallback: bool = False,
+) -> dict[str, Any]:
+    """One onnxruntime InferenceSession per stage, built once; keys are :data:`STAGES`.
+
+    providers: see :func:`resolve_providers` (default CPU only; CUDA / TensorRT when asked,
+    with CPU last; an unavailable one raises unless ``fallback``). threads: intra-op threads
+    per session (None: onnxruntime's default, one per physical core). Graph optimisation is
+    ORT_ENABLE_ALL. Each graph's ``config_sha256`` metadata must match the manifest's.
+    """
+    import onnxruntime as ort
+
+    if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int)
+                                or threads < 1):
+        raise BundleError(f"threads must be an int >= 1 or None, got {threads!r}")
+    chosen = resolve_providers(providers, fallback=fallback)
+    sessions: dict[str, Any] = {}
+    for stage in STAGES:
+        opts = ort.SessionOptions()
+        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        if threads is not None:
+            opts.intra_op_num_threads = threads
+        sess = ort.InferenceSession(str(bundle.stage_path(stage)), sess_options=opts,
+                                    providers=chosen)
+        meta = sess.get_modelmeta().custom_metadata_map
+        if meta.get("config_sha256") != bundle.config_sha256:
+            raise BundleError(f"stage {stage!r}: {bundle.stages[stage].file!r} was exported "
+                              f"with config {meta.get('config_sha256')!r}, the manifest has "
+                              f"{bundle.config_sha256!r}")
+        names = tuple(i.name for i in sess.get_inputs())
+        if set(names) != set(bundle.stages[stage].input_names):
+            raise BundleError(f"stage {stage!r}: graph inputs {list(names)} differ from the "
+                              f"manifest's {list(bundle.stages[stage].input_names)}")
+        sessions[stage] = sess
+    return sessions
+
+
+def check_stage_inputs(spec: StageSpec, arrays: Mapping[str, Any]) -> dict[str, np.ndarray]:
+    """Check a stage's input arrays against its spec; return them C-contiguous.
+
+    Every input must be present (no extra ones), have the spec's dtype (no silent casts) and
+    rank, its static sizes, and one size per dynamic axis name across all inputs.
+    Raises BundleError naming the stage, the input and expected vs got.
+    """
+    names = set(spec.input_names)
+    missing = [n for n in spec.input_names if n not in arrays]
+    extra = sorted(set(arrays) - names)
+    if missing or extra:
+        raise BundleError(f"stage {spec.name!r}: inputs missing {missing}, unexpected {extra}; "
+                          f"expected {list(spec.input_names)}")
+    out: dict[str, np.ndarray] = {}
+    axes: dict[str, tuple[int, str]] = {}
+    for t in spec.inputs:
+        a = np.asarray(arrays[t.name])
+        bad = a.dtype != np.dtype(t.dtype) or a.ndim != t.rank or any(
+            isinstance(d, int) and a.shape[i] != d for i, d in enumerate(t.shape))
+        if bad:
+            raise BundleError(f"stage {spec.name!r}: input {t.name!r} expected {t.dtype} of "
+                              f"shape {t.shape_str()}, got {a.dtype} of shape {a.shape}")
+        for i, d in t.dynamic_axes.items():
+            if d in axes and axes[d][0] != a.shape[i]:
+                size, other = axes[d]
+                raise BundleError(f"stage {spec.name!r}: input {t.name!r} axis {i} ({d}) is "
+                                  f"{a.shape[i]} but {other!r} gives {d} = {size}")
+            axes.setdefault(d, (a.shape[i], t.name))
+        out[t.name] = np.ascontiguousarray(a)
+    return out
+
+
+def run_stage(session: Any, spec: StageSpec, **arrays: Any) -> dict[str, np.ndarray]:
+    """Run one stage's session on checked inputs; returns {output name: array} in spec order."""
+    feed = check_stage_inputs(spec, arrays)
+    outs = session.run(list(spec.output_names), feed)
+    return dict(zip(spec.output_names, outs))

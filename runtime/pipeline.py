@@ -1,0 +1,280 @@
+"""The inference pipeline: the four learned stages chained through the glue, timed. Torch-free.
+
+    images -> [image_encoder] -> depth (or oracle depth) -> glue.build_point_inputs
+           -> preprocess.stack_class_maps -> [point_features] -> glue.build_voxel_inputs
+           -> [backbone] -> glue.build_proposal_inputs -> [proposal] -> glue.select_detections
+
+The learned stages run behind a :class:`StageRunner`: four callables taking the stage's
+named input arrays and returning its named output arrays (names as in the bundle manifest).
+:class:`OnnxStageRunner` runs the bundle's onnxruntime sessions; ``export.torch_runner``
+provides the eager-PyTorch twin for parity and benchmarks (torch stays out of ``runtime/``).
+The chaining mirrors ``train.model.ScatterDet.forward_sample``: the same glue, called the same
+way, so that training, export parity and deployment agree.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+
+from runtime.bundle import Bundle, create_sessions, run_stage
+from runtime.glue import (
+    GlueParams,
+    RawDetections,
+    build_point_inputs,
+    build_proposal_inputs,
+    build_voxel_inputs,
+    feature_boxes,
+    select_detections,
+)
+from runtime.preprocess import stack_class_maps
+from runtime.scene import scale_intrinsics
+
+__all__ = ["OnnxStageRunner", "Pipeline", "PipelineResult", "RecordingRunner", "StageRunner"]
+
+Arrays = dict[str, np.ndarray]
+
+
+class StageRunner(Protocol):
+    """The four learned stages as callables: named input arrays in, named output arrays out.
+
+    Input and output names, dtypes and shapes are the bundle manifest's (see
+    ``export.wrappers``): e.g. ``image_encoder(images=...) -> {"depth", "features",
+    "surface_features"}``.
+    """
+
+    def image_encoder(self, **inputs: np.ndarray) -> Arrays: ...
+
+    def point_features(self, **inputs: np.ndarray) -> Arrays: ...
+
+    def backbone(self, **inputs: np.ndarray) -> Arrays: ...
+
+    def proposal(self, **inputs: np.ndarray) -> Arrays: ...
+
+
+class OnnxStageRunner:
+    """The bundle's onnxruntime sessions as a :class:`StageRunner`; every call's inputs are
+    checked against the manifest (``runtime.bundle.run_stage``)."""
+
+    def __init__(self, bundle: Bundle, sessions: Mapping[str, Any] | None = None, *,
+                 providers: Sequence[str] | None = None, threads: int | None = None) -> None:
+        self.bundle = bundle
+        self.sessions = dict(sessions) if sessions is not None else create_sessions(
+            bundle, providers, threads)
+
+    def _run(self, stage: str, inputs: Mapping[str, np.ndarray]) -> Arrays:
+        return run_stage(self.sessions[stage], self.bundle.stages[stage], **inputs)
+
+    def image_encoder(self, **inputs: np.ndarray) -> Arrays:
+        return self._run("image_encoder", inputs)
+
+    def point_features(self, **inputs: np.ndarray) -> Arrays:
+        return self._run("point_features", inputs)
+
+    def backbone(self, **inputs: np.ndarray) -> Arrays:
+        return self._run("backbone", inputs)
+
+    def proposal(self, **inputs: np.ndarray) -> Arrays:
+        return self._run("proposal", inputs)
+
+
+class RecordingRunner:
+    """Wraps a runner and keeps the last inputs and outputs of every stage (copies), e.g. to
+    replay a real scene's stage inputs through another backend."""
+
+    def __init__(self, inner: StageRunner) -> None:
+        self.inner = inner
+        self.inputs: dict[str, Arrays] = {}
+        self.outputs: dict[str, Arrays] = {}
+
+    def _record(self, stage: str, fn: Callable[..., Arrays], inputs: Arrays) -> Arrays:
+        self.inputs[stage] = {k: np.array(v, copy=True) for k, v in inputs.items()}
+        out = fn(**inputs)
+        self.outputs[stage] = {k: np.array(v, copy=True) for k, v in out.items()}
+        return out
+
+    def image_encoder(self, **inputs: np.ndarray) -> Arrays:
+        return self._record("image_encoder", self.inner.image_encoder, inputs)
+
+    def point_features(self, **inputs: np.ndarray) -> Arrays:
+        return self._record("point_features", self.inner.point_features, inputs)
+
+    def backbone(self, **inputs: np.ndarray) -> Arrays:
+        return self._record("backbone", self.inner.backbone, inputs)
+
+    def proposal(self, **inputs: np.ndarray) -> Arrays:
+        return self._record("proposal", self.inner.proposal, inputs)
+
+
+@dataclass(frozen=True, eq=False)
+class PipelineResult:
+    """One run of the pipeline.
+
+    detections: kept boxes (N, 7) world ``[x, y, z, dx, dy, dz, yaw]``, labels, scores;
+    points: (P, 3) float32 scattered points, world, metres; point_frame: (P,) int32 source
+    frame (-1 for grid points); surface_score: (P,) float32 in (0, 1); depth: (F, h, w)
+    float32 metres, the image encoder's prediction at feature resolution; timings: wall-clock
+    milliseconds of every stage and glue step, in pipeline order, plus "total".
+    """
+
+    detections: RawDetections
+    points: np.ndarray
+    point_frame: np.ndarray
+    surface_score: np.ndarray
+    depth: np.ndarray
+    timings: dict[str, float]
+
+
+def _empty_detections(num_classes: int) -> RawDetections:
+    return RawDetections(boxes=np.zeros((0, 7)), labels=np.zeros(0, dtype=np.int64),
+                         scores=np.zeros(0, dtype=np.float32),
+                         class_probs=np.zeros((0, num_classes), dtype=np.float32),
+                         proposal=np.zeros(0, dtype=np.int64))
+
+
+class Pipeline:
+    """Posed frames (+ optional 2D boxes) to 3D detections through a :class:`StageRunner`.
+
+    ``Pipeline(bundle, sessions)`` runs the bundle with onnxruntime (``sessions`` from
+    ``create_sessions``, or any StageRunner); :meth:`with_params` builds one from bare glue
+    parameters, for a runner that has no bundle (eager PyTorch).
+    """
+
+    def __init__(self, bundle: Bundle, runner: StageRunner | Mapping[str, Any]) -> None:
+        self.glue: GlueParams = bundle.glue
+        self.num_classes = bundle.num_classes
+        self.runner: StageRunner = (OnnxStageRunner(bundle, runner)
+                                    if isinstance(runner, Mapping) else runner)
+
+    @classmethod
+    def with_params(cls, glue: GlueParams, num_classes: int, runner: StageRunner) -> Pipeline:
+        self = cls.__new__(cls)
+        self.glue = glue
+        self.num_classes = int(num_classes)
+        self.runner = runner
+        return self
+
+    def _check(self, images: np.ndarray, K_net: np.ndarray, poses: np.ndarray,
+               boxes: Sequence[np.ndarray | None] | None,
+               labels: Sequence[np.ndarray | None] | None,
+               oracle_depth: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        w, h = self.glue.image_size
+        imgs = np.asarray(images)
+        if imgs.ndim != 4 or imgs.shape[1:] != (3, h, w) or imgs.shape[0] < 1:
+            raise ValueError(f"images must have shape (F, 3, {h}, {w}) (network size), got "
+                             f"{imgs.shape}")
+        if imgs.dtype != np.float32:
+            raise ValueError(f"images must be float32 RGB in [0, 1], got dtype {imgs.dtype}")
+        f = imgs.shape[0]
+        K = np.asarray(K_net, dtype=np.float64)
+        if K.shape == (3, 3):
+            K = np.repeat(K[None], f, axis=0)
+        if K.shape != (f, 3, 3):
+            raise ValueError(f"K_net must have shape ({f}, 3, 3) or (3, 3), got {K.shape}")
+        P = np.asarray(poses, dtype=np.float64)
+        if P.shape != (f, 4, 4):
+            raise ValueError(f"poses must have shape ({f}, 4, 4), got {P.shape}")
+        for name, per_frame in (("boxes", boxes), ("labels", labels)):
+            if per_frame is not None and len(per_frame) != f:
+                raise ValueError(f"{name} must hold one entry per frame ({f}), got "
+                                 f"{len(per_frame)}")
+        if oracle_depth is not None:
+            fw, fh = self.glue.feature_size
+            d = np.asarray(oracle_depth)
+            if d.shape != (f, fh, fw):
+                raise ValueError(f"oracle_depth must have shape ({f}, {fh}, {fw}), got "
+                                 f"{d.shape}")
+        return np.ascontiguousarray(imgs), K, P
+
+    def run(
+        self,
+        images: np.ndarray,
+        K_net: np.ndarray,
+        poses: np.ndarray,
+        boxes: Sequence[np.ndarray | None] | None = None,
+        labels: Sequence[np.ndarray | None] | None = None,
+        rng: np.random.Generator | None = None,
+        oracle_depth: np.ndarray | None = None,
+    ) -> PipelineResult:
+        """Detect objects in F posed frames.
+
+        images: (F, 3, H, W) float32 RGB in [0, 1] at the bundle's network size (W, H);
+        K_net: (F, 3, 3) (or one (3, 3)) intrinsics of the network images, pixels;
+        poses: (F, 4, 4) camera-to-world; boxes: per frame (M_f, 4) float ``[x0, y0, x1, y1]``
+        network pixels, or None for whole images (a frame's None: no boxes in that frame);
+        labels: per frame (M_f,) class ids for the PointPainting maps, or None (no class
+        maps); rng: the scattering's random sampling (default: seeded 0);
+        oracle_depth: (F, h, w) float32 metres at feature resolution to scatter from instead
+        of the predicted depth.
+        """
+        t_start = time.perf_counter()
+        imgs, K, P = self._check(images, K_net, poses, boxes, labels, oracle_depth)
+        rng = np.random.default_rng(0) if rng is None else rng
+        glue = self.glue
+        f = imgs.shape[0]
+        timings: dict[str, float] = {}
+
+        def timed(name: str, fn: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
+            t0 = time.perf_counter()
+            out = fn(*args, **kwargs)
+            timings[name] = (time.perf_counter() - t0) * 1e3
+            return out
+
+        enc = timed("image_encoder", self.runner.image_encoder, images=imgs)
+        depth = enc["depth"]  # (F, h, w)
+        fh, fw = depth.shape[1:]
+        s = 1.0 / glue.feature_stride
+        intr = np.stack([scale_intrinsics(k, s, s) for k in K])  # (F, 3, 3) feature pixels
+        frame_boxes = None if boxes is None else [
+            np.zeros((0, 4), np.float32) if b is None else np.asarray(b, np.float32).reshape(-1, 4)
+            for b in boxes]
+        fboxes = feature_boxes(frame_boxes, glue)
+        scatter_depth = depth if oracle_depth is None else np.asarray(oracle_depth, np.float32)
+        pin = timed("build_point_inputs", build_point_inputs, scatter_depth, intr, P, fboxes,
+                    glue, rng)
+        map_boxes: Sequence[np.ndarray | None] = [None] * f if fboxes is None else fboxes
+        map_labels: Sequence[np.ndarray | None] = [None] * f if labels is None else labels
+        cmaps = timed("class_maps", stack_class_maps, map_boxes, map_labels, (fh, fw),
+                      self.num_classes)  # (F, NC, h, w)
+
+        n_points = len(pin.points)
+        if n_points == 0:
+            timings["total"] = (time.perf_counter() - t_start) * 1e3
+            return PipelineResult(
+                detections=_empty_detections(self.num_classes), points=pin.points,
+                point_frame=pin.frame, surface_score=np.zeros(0, np.float32), depth=depth,
+                timings=timings)
+
+        pf_inputs = {
+            "points": pin.points, "features": enc["features"], "class_maps": cmaps,
+            "surface_features": enc["surface_features"],
+            "intrinsics": intr.astype(np.float32),
+            "world_to_camera": np.linalg.inv(P).astype(np.float32),
+            "knn": pin.knn,
+        }
+        if pin.view_mask is not None:
+            pf_inputs["view_mask"] = pin.view_mask
+        pf = timed("point_features", self.runner.point_features, **pf_inputs)
+
+        vin = timed("build_voxel_inputs", build_voxel_inputs, pin.points, glue)
+        bb = timed(
+            "backbone", self.runner.backbone,
+            point_features=pf["point_features"], point_to_voxel=vin.point_to_voxel,
+            voxel_xyz=vin.voxel_xyz,
+            **{f"neighbours_{i}": a for i, a in enumerate(vin.neighbours)},
+            **{f"down_{i}": a for i, a in enumerate(vin.down)},
+            **{f"up_index_{i}": a for i, a in enumerate(vin.up_index)},
+        )
+        prin = timed("build_proposal_inputs", build_proposal_inputs, bb["vote_xyz"], glue)
+        prop = timed("proposal", self.runner.proposal, vote_xyz=bb["vote_xyz"],
+                     vote_features=bb["vote_features"], center_index=prin.center_index,
+                     group_index=prin.group_index)
+        det = timed("select_detections", select_detections, prop["center"], prop["size"],
+                    prop["yaw"], prop["objectness"], prop["class_probs"], glue)
+        timings["total"] = (time.perf_counter() - t_start) * 1e3
+        return PipelineResult(detections=det, points=pin.points, point_frame=pin.frame,
+                              surface_score=pf["surface_score"], depth=depth, timings=timings)

@@ -1,0 +1,185 @@
+"""Each stage exports to ONNX, passes the checker, keeps its named dynamic axes and is
+reproduced by onnxruntime within relative error 1e-4 of PyTorch at several input sizes, for
+the default config and the paper's ablations."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import onnx
+import pytest
+import torch
+
+from export import onnx_export
+from export.onnx_export import (
+    PARITY_RTOL,
+    ParityError,
+    export_stage,
+    ort_session,
+    relative_error,
+    run_torch,
+    stage_spec,
+)
+from export.wrappers import WRAPPERS, make_wrapper
+from runtime.bundle import STAGES, load_bundle
+
+pytestmark = pytest.mark.slow  # the session's bundle exports take ~15 s per config
+
+
+def _graph_shape(value):
+    return tuple(d.dim_param if d.HasField("dim_param") else d.dim_value
+                 for d in value.type.tensor_type.shape.dim)
+
+
+def _ort_vs_torch(model, stage, path, arrays):
+    spec = stage_spec(model.cfg, stage)
+    feed = {t.name: arrays[t.name] for t in spec.inputs}
+    got = dict(zip(spec.output_names, ort_session(path).run(list(spec.output_names), feed)))
+    ref = run_torch(make_wrapper(model, stage), spec, feed)
+    return got, ref
+
+
+@pytest.mark.parametrize("config", ["default", "single_view"])
+@pytest.mark.parametrize("stage", STAGES)
+def test_stage_exports_checks_and_matches_torch_at_two_sizes(bundles, config, stage):
+    model, root, manifest = bundles(config)
+    path = root / f"{stage}.onnx"
+    onnx.checker.check_model(str(path), full_check=True)
+    graph = onnx.load(str(path))
+    spec = stage_spec(model.cfg, stage)
+    assert [i.name for i in graph.graph.input] == list(spec.input_names)
+    assert [o.name for o in graph.graph.output] == list(spec.output_names)
+    for value, t in zip(graph.graph.input, spec.inputs):
+        assert _graph_shape(value) == t.shape, t.name
+    assert graph.opset_import[0].version >= 17
+    assert manifest["stages"][stage]["exporter"] == "dynamo"
+
+    # the export's own parity report: both example sizes, distinct sizes on every dynamic axis
+    cases = {c["case"]: c for c in manifest["parity"]["stages"][stage]["cases"]}
+    assert {"dummy", "dummy_resized", "scene"} <= set(cases)
+    small, large = cases["dummy"]["sizes"], cases["dummy_resized"]["sizes"]
+    assert small.keys() == large.keys() and all(small[k] != large[k] for k in small)
+    assert max(c["max_rel"] for c in cases.values()) <= PARITY_RTOL
+
+    # and independently here, at a third size
+    cls = WRAPPERS[stage]
+    for scale, seed in ((1, 0), (3, 7)):
+        got, ref = _ort_vs_torch(model, stage, path, cls.dummy_inputs(model.cfg, scale=scale,
+                                                                      seed=seed))
+        for name in spec.output_names:
+            assert got[name].shape == ref[name].shape
+            assert relative_error(got[name], ref[name]) <= PARITY_RTOL, (stage, name, scale)
+
+
+def test_single_view_point_stage_takes_a_view_mask(bundles):
+    _, root, manifest = bundles("single_view")
+    names = [i["name"] for i in manifest["stages"]["point_features"]["inputs"]]
+    assert names[-1] == "view_mask"
+    graph = onnx.load(str(root / "point_features.onnx"))
+    assert _graph_shape(graph.graph.input[-1]) == ("points", "frames")
+    _, root, manifest = bundles("default")
+    assert "view_mask" not in [i["name"] for i in manifest["stages"]["point_features"]["inputs"]]
+
+
+def test_grid_points_stage_matches_torch(tmp_path, configs, model_factory):
+    """The dense-grid baseline changes only the glue: its point stage, fed grid points,
+    exports and matches like the default's."""
+    model = model_factory(configs["grid"])
+    out = export_stage(model, "point_features", tmp_path / "pf.onnx")
+    assert out.exporter == "dynamo"
+    assert out.max_rel <= PARITY_RTOL
+    sizes = [p.sizes["points"] for p in out.parity]
+    assert len(set(sizes)) == len(sizes)
+
+
+def test_backbone_scatter_add_is_stock_scatter_elements_add(bundles):
+    _, root, _ = bundles("default")
+    graph = onnx.load(str(root / "backbone.onnx"))
+    scatters = [n for n in graph.graph.node if n.op_type == "ScatterElements"]
+    assert scatters
+    for n in scatters:
+        attrs = {a.name: onnx.helper.get_attribute_value(a) for a in n.attribute}
+        assert attrs["reduction"] == b"add"
+    assert {n.domain for n in graph.graph.node} <= {"", "ai.onnx"}
+
+
+def test_point_stage_grid_sample_is_stock_bilinear_border(bundles):
+    _, root, _ = bundles("default")
+    graph = onnx.load(str(root / "point_features.onnx"))
+    samples = [n for n in graph.graph.node if n.op_type == "GridSample"]
+    assert len(samples) == 2  # backbone features + class maps, and the surface features
+    for n in samples:
+        attrs = {a.name: onnx.helper.get_attribute_value(a) for a in n.attribute}
+        assert attrs["mode"] in (b"bilinear", b"linear")
+        assert attrs["padding_mode"] == b"border"
+        assert attrs["align_corners"] == 0
+
+
+def test_onnx_files_mirror_the_manifest_key_fields(bundles):
+    _, root, manifest = bundles("default")
+    bundle = load_bundle(root)
+    for stage in STAGES:
+        props = {p.key: p.value for p in onnx.load(str(root / f"{stage}.onnx")).metadata_props}
+        assert props["format_version"] == manifest["format_version"] == "scatterdet-bundle/1"
+        assert props["config_sha256"] == manifest["config_sha256"] == bundle.config_sha256
+        assert props["model_name"] == manifest["model"]["name"]
+        assert props["model_version"] == manifest["model"]["version"]
+        assert props["classes"] == '["' + '", "'.join(manifest["classes"]) + '"]'
+        assert props["image_size"] == "[64, 48]"
+        assert props["stage"] == stage
+
+
+def test_torchscript_exporter_gives_equal_graphs(tmp_path, configs, model_factory):
+    model = model_factory(configs["default"])
+    for stage in STAGES:
+        out = export_stage(model, stage, tmp_path / f"{stage}.onnx", exporters=["torchscript"])
+        assert out.exporter == "torchscript"
+        assert out.max_rel <= PARITY_RTOL, stage
+
+
+def test_falls_back_to_torchscript_when_dynamo_fails(tmp_path, monkeypatch, configs, model_factory):
+    def broken(*args, **kwargs):
+        raise RuntimeError("dynamo cannot trace this")
+
+    monkeypatch.setitem(onnx_export._EXPORT_FNS, "dynamo", broken)
+    model = model_factory(configs["default"])
+    with pytest.warns(RuntimeWarning, match="dynamo cannot trace this"):
+        out = export_stage(model, "proposal", tmp_path / "proposal.onnx")
+    assert out.exporter == "torchscript"
+    props = {p.key: p.value for p in onnx.load(str(out.path)).metadata_props}
+    assert props["exporter"] == "torchscript"
+
+
+def test_parity_over_tolerance_raises(tmp_path, configs, model_factory):
+    model = model_factory(configs["default"])
+    with pytest.raises(ParityError, match=r"(?s)stage .image_encoder.*rtol=0"):
+        export_stage(model, "image_encoder", tmp_path / "ie.onnx", rtol=0.0,
+                     exporters=["torchscript"])
+
+
+def test_parity_catches_a_graph_that_differs_from_the_model(tmp_path, configs, model_factory):
+    """A case whose PyTorch reference is computed by a changed model must fail loudly."""
+    model = model_factory(configs["default"])
+    out = export_stage(model, "proposal", tmp_path / "p.onnx", exporters=["torchscript"])
+    with torch.no_grad():
+        model.proposal.out.bias.add_(0.5)
+    arrays = WRAPPERS["proposal"].dummy_inputs(model.cfg)
+    got, ref = _ort_vs_torch(model, "proposal", out.path, arrays)
+    assert max(relative_error(got[k], ref[k]) for k in ref) > 1e-2
+
+
+def test_export_restores_training_flags(tmp_path, configs, model_factory):
+    model = model_factory(configs["default"]).train()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        export_stage(model, "proposal", tmp_path / "p.onnx", exporters=["torchscript"])
+    assert all(m.training for m in model.modules())
+
+
+def test_relative_error_is_scaled_by_the_reference_magnitude():
+    ref = np.array([0.0, 10.0, -20.0], dtype=np.float32)
+    got = ref + np.array([1e-3, 0.0, 0.0], dtype=np.float32)
+    assert relative_error(got, ref) == pytest.approx(1e-3 / 20.0, rel=1e-3)
+    assert relative_error(np.zeros(3), np.zeros(3)) == 0.0
+    assert relative_error(np.zeros(0), np.zeros(0)) == 0.0

@@ -1,0 +1,231 @@
+"""Loading and verifying a bundle, building its sessions and checking stage inputs.
+
+The bundle here is hand-made (tiny onnx graphs from onnx.helper, no torch), so these tests
+exercise runtime/bundle.py alone; tests/export covers real exported bundles."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from runtime.bundle import (
+    FORMAT_VERSION,
+    STAGES,
+    BundleError,
+    config_sha256,
+    create_sessions,
+    file_sha256,
+    load_bundle,
+    resolve_providers,
+    run_stage,
+)
+from runtime.glue import GlueParams
+from train.config import ModelConfig
+
+onnx = pytest.importorskip("onnx")
+helper = onnx.helper
+
+INPUTS = [
+    {"name": "x", "dtype": "float32", "shape": ["points", 3], "dynamic_axes": {"0": "points"}},
+    {"name": "idx", "dtype": "int64", "shape": ["points"], "dynamic_axes": {"0": "points"}},
+]
+OUTPUTS = [{"name": "y", "dtype": "float32", "shape": ["points"], "dynamic_axes": {"0": "points"}}]
+
+
+def _tiny_graph(path, config_sha):
+    """y = sum(x, axis=1) + float(idx), with the metadata an export writes."""
+    x = helper.make_tensor_value_info("x", onnx.TensorProto.FLOAT, ["points", 3])
+    idx = helper.make_tensor_value_info("idx", onnx.TensorProto.INT64, ["points"])
+    y = helper.make_tensor_value_info("y", onnx.TensorProto.FLOAT, ["points"])
+    axes = helper.make_tensor("axes", onnx.TensorProto.INT64, [1], [1])
+    nodes = [
+        helper.make_node("ReduceSum", ["x", "axes"], ["s"], keepdims=0),
+        helper.make_node("Cast", ["idx"], ["f"], to=onnx.TensorProto.FLOAT),
+        helper.make_node("Add", ["s", "f"], ["y"]),
+    ]
+    graph = helper.make_graph(nodes, "tiny", [x, idx], [y], initializer=[axes])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
+    model.ir_version = 10
+    helper.set_model_props(model, {"format_version": FORMAT_VERSION,
+                                   "config_sha256": config_sha})
+    onnx.checker.check_model(model)
+    onnx.save(model, str(path))
+
+
+@pytest.fixture()
+def bundle_dir(tmp_path):
+    cfg = json.loads(json.dumps(ModelConfig(image_size=(64, 48)).to_dict()))
+    sha = config_sha256(cfg)
+    glue = GlueParams.from_config(cfg)
+    stages = {}
+    for stage in STAGES:
+        _tiny_graph(tmp_path / f"{stage}.onnx", sha)
+        stages[stage] = {"file": f"{stage}.onnx",
+                         "sha256": file_sha256(tmp_path / f"{stage}.onnx"),
+                         "inputs": INPUTS, "outputs": OUTPUTS}
+    glue_section = {k: (list(v) if isinstance(v, tuple) else v)
+                    for k, v in glue.__dict__.items()}
+    manifest = {"format_version": FORMAT_VERSION, "model_config": cfg, "config_sha256": sha,
+                "glue": glue_section, "classes": cfg["classes"], "stages": stages}
+    (tmp_path / "manifest.json").write_text(json.dumps(manifest, indent=2))
+    return tmp_path
+
+
+def _edit_manifest(root, fn):
+    path = root / "manifest.json"
+    m = json.loads(path.read_text())
+    fn(m)
+    path.write_text(json.dumps(m))
+
+
+def test_load_bundle_reads_a_valid_bundle(bundle_dir):
+    b = load_bundle(bundle_dir)
+    assert b.root == bundle_dir
+    assert b.format_version == FORMAT_VERSION
+    assert tuple(b.stages) == STAGES
+    assert b.glue.image_size == (64, 48) and b.glue.unet_levels == 4
+    assert b.classes[0] == "chair" and b.num_classes == 9
+    spec = b.stages["backbone"]
+    assert spec.input_names == ("x", "idx") and spec.inputs[0].shape == ("points", 3)
+    assert spec.inputs[0].dynamic_axes == {0: "points"}
+    assert load_bundle(bundle_dir / "manifest.json").root == bundle_dir
+
+
+def test_load_bundle_refuses_a_wrong_checksum(bundle_dir):
+    with open(bundle_dir / "backbone.onnx", "ab") as f:
+        f.write(b"\0")
+    with pytest.raises(BundleError, match=r"stage 'backbone': checksum mismatch for "
+                                          r"'backbone.onnx'"):
+        load_bundle(bundle_dir)
+
+
+def test_load_bundle_refuses_an_unknown_format_version(bundle_dir):
+    _edit_manifest(bundle_dir, lambda m: m.update(format_version="scatterdet-bundle/99"))
+    with pytest.raises(BundleError,
+                       match=r"unknown bundle format version 'scatterdet-bundle/99'"):
+        load_bundle(bundle_dir)
+
+
+def test_load_bundle_refuses_a_manifest_without_a_stage(bundle_dir):
+    _edit_manifest(bundle_dir, lambda m: m["stages"].pop("proposal"))
+    with pytest.raises(BundleError, match=r"misses stage\(s\) \['proposal'\]"):
+        load_bundle(bundle_dir)
+
+
+def test_load_bundle_refuses_a_missing_stage_file(bundle_dir):
+    (bundle_dir / "point_features.onnx").unlink()
+    with pytest.raises(BundleError, match=r"stage 'point_features': file "
+                                          r"'point_features.onnx' is missing"):
+        load_bundle(bundle_dir)
+
+
+def test_load_bundle_refuses_a_missing_or_broken_manifest(bundle_dir, tmp_path_factory):
+    empty = tmp_path_factory.mktemp("empty")
+    with pytest.raises(BundleError, match="has no manifest.json"):
+        load_bundle(empty)
+    with pytest.raises(BundleError, match="does not exist"):
+        load_bundle(empty / "nope")
+    (bundle_dir / "manifest.json").write_text("{not json")
+    with pytest.raises(BundleError, match="not valid JSON"):
+        load_bundle(bundle_dir)
+    (bundle_dir / "manifest.json").write_text("[1, 2]")
+    with pytest.raises(BundleError, match="must be a JSON object"):
+        load_bundle(bundle_dir)
+
+
+def test_load_bundle_refuses_an_edited_model_config(bundle_dir):
+    _edit_manifest(bundle_dir, lambda m: m["model_config"].update(voxel_size=0.5))
+    with pytest.raises(BundleError, match="'config_sha256' does not match"):
+        load_bundle(bundle_dir)
+
+
+def test_load_bundle_refuses_a_glue_section_that_disagrees(bundle_dir):
+    _edit_manifest(bundle_dir, lambda m: m["glue"].update(nms_iou=0.9))
+    with pytest.raises(BundleError, match="glue parameter 'nms_iou' is 0.9 in 'glue'"):
+        load_bundle(bundle_dir)
+
+
+def test_load_bundle_refuses_a_bad_tensor_spec(bundle_dir):
+    def bad(m):
+        m["stages"]["backbone"]["inputs"][1]["dtype"] = "int32"
+
+    _edit_manifest(bundle_dir, bad)
+    with pytest.raises(BundleError, match=r"stage 'backbone' input: 'idx' has dtype 'int32'"):
+        load_bundle(bundle_dir)
+
+
+def test_create_sessions_builds_one_cpu_session_per_stage(bundle_dir):
+    b = load_bundle(bundle_dir)
+    sessions = create_sessions(b, threads=1)
+    assert tuple(sessions) == STAGES
+    for s in sessions.values():
+        assert s.get_providers() == ["CPUExecutionProvider"]
+    out = run_stage(sessions["proposal"], b.stages["proposal"],
+                    x=np.ones((5, 3), np.float32), idx=np.arange(5, dtype=np.int64))
+    np.testing.assert_allclose(out["y"], 3.0 + np.arange(5), rtol=0, atol=0)
+
+
+def test_create_sessions_refuses_a_graph_of_another_config(bundle_dir, tmp_path):
+    _tiny_graph(tmp_path / "other.onnx", "0" * 64)
+    shutil.copy(tmp_path / "other.onnx", bundle_dir / "backbone.onnx")
+    _edit_manifest(bundle_dir, lambda m: m["stages"]["backbone"].update(
+        sha256=file_sha256(bundle_dir / "backbone.onnx")))
+    with pytest.raises(BundleError, match="stage 'backbone': 'backbone.onnx' was exported "
+                                          "with config '0000"):
+        create_sessions(load_bundle(bundle_dir))
+
+
+def test_unavailable_provider_raises_or_falls_back():
+    with pytest.raises(BundleError, match="'NoSuchExecutionProvider' is not available"):
+        resolve_providers(["NoSuchExecutionProvider"])
+    with pytest.warns(RuntimeWarning, match="falling back"):
+        assert resolve_providers(["NoSuchExecutionProvider"], fallback=True) == [
+            "CPUExecutionProvider"]
+    assert resolve_providers(None) == ["CPUExecutionProvider"]
+    assert resolve_providers(["cpu"]) == ["CPUExecutionProvider"]
+
+
+def test_create_sessions_rejects_bad_thread_counts(bundle_dir):
+    with pytest.raises(BundleError, match="threads must be an int >= 1"):
+        create_sessions(load_bundle(bundle_dir), threads=0)
+
+
+@pytest.fixture()
+def stage(bundle_dir):
+    b = load_bundle(bundle_dir)
+    return create_sessions(b)["backbone"], b.stages["backbone"]
+
+
+def test_run_stage_rejects_a_wrong_dtype(stage):
+    sess, spec = stage
+    with pytest.raises(BundleError, match=r"stage 'backbone': input 'idx' expected int64 of "
+                                          r"shape \(points\), got int32 of shape \(4,\)"):
+        run_stage(sess, spec, x=np.zeros((4, 3), np.float32), idx=np.zeros(4, np.int32))
+    with pytest.raises(BundleError, match=r"input 'x' expected float32 of shape "
+                                          r"\(points, 3\), got float64"):
+        run_stage(sess, spec, x=np.zeros((4, 3)), idx=np.zeros(4, np.int64))
+
+
+def test_run_stage_rejects_a_wrong_rank_or_static_size(stage):
+    sess, spec = stage
+    with pytest.raises(BundleError, match=r"input 'x' expected float32 of shape \(points, 3\), "
+                                          r"got float32 of shape \(4, 3, 1\)"):
+        run_stage(sess, spec, x=np.zeros((4, 3, 1), np.float32), idx=np.zeros(4, np.int64))
+    with pytest.raises(BundleError, match=r"got float32 of shape \(4, 2\)"):
+        run_stage(sess, spec, x=np.zeros((4, 2), np.float32), idx=np.zeros(4, np.int64))
+
+
+def test_run_stage_rejects_inconsistent_dynamic_axes(stage):
+    sess, spec = stage
+    with pytest.raises(BundleError, match=r"input 'idx' axis 0 \(points\) is 5 but 'x' gives "
+                                          r"points = 4"):
+        run_stage(sess, spec, x=np.zeros((4, 3), np.float32), idx=np.zeros(5, np.int64))
+
+
+def test_run_stage_rejects_missing_or_unknown_inputs(stage):
+    sess, spec = stage
+    with pytest.raises(BundleError, match=r"inputs missing \['idx'\], unexpected \['knn'\]"):
+        run_stage(sess, spec, x=np.zeros((4, 3), np.float32), knn=np.zeros(4, np.int64))
