@@ -13,7 +13,7 @@ import torch
 from export.onnx_export import run_torch, stage_spec
 from export.wrappers import WRAPPERS, make_wrapper
 from runtime.bundle import check_stage_inputs
-from runtime.pipeline import Pipeline
+from runtime.pipeline import Pipeline, StageDispatch
 from train.model import ScatterDet
 
 __all__ = ["TorchStageRunner", "torch_pipeline"]
@@ -21,7 +21,7 @@ __all__ = ["TorchStageRunner", "torch_pipeline"]
 Arrays = dict[str, np.ndarray]
 
 
-class TorchStageRunner:
+class TorchStageRunner(StageDispatch):
     """A ``runtime.pipeline.StageRunner`` running ``model``'s stages in eager PyTorch.
 
     The model is put in eval mode (BatchNorm on running statistics) for good; inputs are
@@ -39,18 +39,6 @@ class TorchStageRunner:
     def _run(self, stage: str, inputs: Mapping[str, np.ndarray]) -> Arrays:
         spec = self.specs[stage]
         return run_torch(self.wrappers[stage], spec, check_stage_inputs(spec, inputs))
-
-    def image_encoder(self, **inputs: np.ndarray) -> Arrays:
-        return self._run("image_encoder", inputs)
-
-    def point_features(self, **inputs: np.ndarray) -> Arrays:
-        return self._run("point_features", inputs)
-
-    def backbone(self, **inputs: np.ndarray) -> Arrays:
-        return self._run("backbone", inputs)
-
-    def proposal(self, **inputs: np.ndarray) -> Arrays:
-        return self._run("proposal", inputs)
 
 
 def torch_pipeline(model: ScatterDet, threads: int | None = None) -> Pipeline:

@@ -34,7 +34,14 @@ from runtime.glue import (
 from runtime.preprocess import stack_class_maps
 from runtime.scene import scale_intrinsics
 
-__all__ = ["OnnxStageRunner", "Pipeline", "PipelineResult", "RecordingRunner", "StageRunner"]
+__all__ = [
+    "OnnxStageRunner",
+    "Pipeline",
+    "PipelineResult",
+    "RecordingRunner",
+    "StageDispatch",
+    "StageRunner",
+]
 
 Arrays = dict[str, np.ndarray]
 
@@ -56,18 +63,12 @@ class StageRunner(Protocol):
     def proposal(self, **inputs: np.ndarray) -> Arrays: ...
 
 
-class OnnxStageRunner:
-    """The bundle's onnxruntime sessions as a :class:`StageRunner`; every call's inputs are
-    checked against the manifest (``runtime.bundle.run_stage``)."""
-
-    def __init__(self, bundle: Bundle, sessions: Mapping[str, Any] | None = None, *,
-                 providers: Sequence[str] | None = None, threads: int | None = None) -> None:
-        self.bundle = bundle
-        self.sessions = dict(sessions) if sessions is not None else create_sessions(
-            bundle, providers, threads)
+class StageDispatch:
+    """The four StageRunner methods, each forwarding to ``_run(stage, inputs)``: a runner
+    subclasses this and implements ``_run`` once."""
 
     def _run(self, stage: str, inputs: Mapping[str, np.ndarray]) -> Arrays:
-        return run_stage(self.sessions[stage], self.bundle.stages[stage], **inputs)
+        raise NotImplementedError
 
     def image_encoder(self, **inputs: np.ndarray) -> Arrays:
         return self._run("image_encoder", inputs)
@@ -82,7 +83,21 @@ class OnnxStageRunner:
         return self._run("proposal", inputs)
 
 
-class RecordingRunner:
+class OnnxStageRunner(StageDispatch):
+    """The bundle's onnxruntime sessions as a :class:`StageRunner`; every call's inputs are
+    checked against the manifest (``runtime.bundle.run_stage``)."""
+
+    def __init__(self, bundle: Bundle, sessions: Mapping[str, Any] | None = None, *,
+                 providers: Sequence[str] | None = None, threads: int | None = None) -> None:
+        self.bundle = bundle
+        self.sessions = dict(sessions) if sessions is not None else create_sessions(
+            bundle, providers, threads)
+
+    def _run(self, stage: str, inputs: Mapping[str, np.ndarray]) -> Arrays:
+        return run_stage(self.sessions[stage], self.bundle.stages[stage], **inputs)
+
+
+class RecordingRunner(StageDispatch):
     """Wraps a runner and keeps the last inputs and outputs of every stage (copies), e.g. to
     replay a real scene's stage inputs through another backend."""
 
@@ -91,23 +106,12 @@ class RecordingRunner:
         self.inputs: dict[str, Arrays] = {}
         self.outputs: dict[str, Arrays] = {}
 
-    def _record(self, stage: str, fn: Callable[..., Arrays], inputs: Arrays) -> Arrays:
+    def _run(self, stage: str, inputs: Mapping[str, np.ndarray]) -> Arrays:
+        fn: Callable[..., Arrays] = getattr(self.inner, stage)
         self.inputs[stage] = {k: np.array(v, copy=True) for k, v in inputs.items()}
         out = fn(**inputs)
         self.outputs[stage] = {k: np.array(v, copy=True) for k, v in out.items()}
         return out
-
-    def image_encoder(self, **inputs: np.ndarray) -> Arrays:
-        return self._record("image_encoder", self.inner.image_encoder, inputs)
-
-    def point_features(self, **inputs: np.ndarray) -> Arrays:
-        return self._record("point_features", self.inner.point_features, inputs)
-
-    def backbone(self, **inputs: np.ndarray) -> Arrays:
-        return self._record("backbone", self.inner.backbone, inputs)
-
-    def proposal(self, **inputs: np.ndarray) -> Arrays:
-        return self._record("proposal", self.inner.proposal, inputs)
 
 
 @dataclass(frozen=True, eq=False)
