@@ -18,6 +18,7 @@ _COMMANDS: tuple[tuple[str, str], ...] = (
     ("sdk.show_cli", "show"),
     ("train.cli", "train"),
     ("sdk.eval_cli", "eval"),
+    ("sdk.detect_cli", "detect"),
 )
 
 
