@@ -95,12 +95,30 @@ def relative_error(got: np.ndarray, ref: np.ndarray) -> float:
 
 @dataclass(frozen=True)
 class OutputParity:
-    """One output of one case: its shape and errors (see :func:`relative_error`)."""
+    """One output of one case: its shape and errors (see :func:`relative_error`).
+
+    flips: elements of a count-decoded output (the DORN depth: a count of ordinal logits
+    above 0) that moved by whole decoding steps because a logit sits within float rounding
+    of 0; they are left out of max_abs / max_rel and may be at most FLIP_FRACTION of it.
+    """
 
     name: str
     shape: tuple[int, ...]
     max_abs: float
     max_rel: float
+    flips: int = 0
+
+
+FLIP_FRACTION = 1e-3
+"""Largest share of a count-decoded output's elements allowed to differ by whole steps."""
+
+
+def discrete_steps(stage: str, cfg: Any) -> dict[str, float]:
+    """Outputs of ``stage`` decoded from a count, with the size of one step: the depth is
+    ``depth_min + (count + 0.5) * bin_width + residual`` (train/depth.py)."""
+    if stage == "image_encoder":
+        return {"depth": (cfg.depth_max - cfg.depth_min) / cfg.depth_bins}
+    return {}
 
 
 @dataclass(frozen=True)
@@ -131,7 +149,8 @@ class StageParity:
             "max_abs": self.max_abs,
             "max_rel": self.max_rel,
             "outputs": {o.name: {"shape": list(o.shape), "max_abs": o.max_abs,
-                                 "max_rel": o.max_rel} for o in self.outputs},
+                                 "max_rel": o.max_rel, "flips": o.flips}
+                        for o in self.outputs},
         }
 
 
@@ -200,17 +219,33 @@ def run_torch(wrapper: nn.Module, spec: StageSpec, arrays: Mapping[str, np.ndarr
 
 
 def compare_outputs(stage: str, case: str, sizes: dict[str, int], got: Mapping[str, np.ndarray],
-                    ref: Mapping[str, np.ndarray]) -> StageParity:
-    """Per-output errors of ``got`` against ``ref`` (shapes must agree)."""
+                    ref: Mapping[str, np.ndarray],
+                    steps: Mapping[str, float] | None = None) -> StageParity:
+    """Per-output errors of ``got`` against ``ref`` (shapes must agree).
+
+    steps: outputs decoded from a count and their step size (see :func:`discrete_steps`);
+    their elements that differ by one or more whole steps are counted as flips instead.
+    """
     outs = []
     for name, r in ref.items():
         g = got[name]
         if g.shape != r.shape:
             raise ParityError(f"stage {stage!r} case {case!r}: output {name!r} has shape "
                               f"{g.shape} in onnxruntime, {r.shape} in PyTorch")
+        flips = 0
+        step = (steps or {}).get(name)
+        if step and r.size:
+            d = g.astype(np.float64) - r
+            flipped = np.abs(d) > 0.5 * step
+            flips = int(flipped.sum())
+            if flips > FLIP_FRACTION * r.size:
+                raise ParityError(f"stage {stage!r} case {case!r}: output {name!r} has {flips} "
+                                  f"of {r.size} elements a whole step apart (more than "
+                                  f"{FLIP_FRACTION:.1%})")
+            g = np.where(flipped, r, g)
         diff = 0.0 if r.size == 0 else float(np.abs(g.astype(np.float64) - r).max())
         outs.append(OutputParity(name=name, shape=tuple(r.shape), max_abs=diff,
-                                 max_rel=relative_error(g, r)))
+                                 max_rel=relative_error(g, r), flips=flips))
     return StageParity(stage=stage, case=case, sizes=sizes, outputs=tuple(outs))
 
 
@@ -342,7 +377,10 @@ def _parity(wrapper: nn.Module, spec: StageSpec, path: Path,
         feed = {t.name: np.ascontiguousarray(arrays[t.name]) for t in spec.inputs}
         ref = run_torch(wrapper, spec, feed)
         got = dict(zip(spec.output_names, sess.run(list(spec.output_names), feed)))
-        parity.append(compare_outputs(spec.name, case, _sizes(spec.inputs, feed), got, ref))
+        cfg = getattr(wrapper, "cfg", None)
+        steps = discrete_steps(spec.name, cfg) if cfg is not None else {}
+        parity.append(compare_outputs(spec.name, case, _sizes(spec.inputs, feed), got, ref,
+                                      steps))
     return parity
 
 

@@ -19,6 +19,7 @@ _COMMANDS: tuple[tuple[str, str], ...] = (
     ("train.cli", "train"),
     ("sdk.eval_cli", "eval"),
     ("sdk.detect_cli", "detect"),
+    ("export.cli", "export"),
 )
 
 

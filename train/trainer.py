@@ -160,6 +160,7 @@ def train(cfg: TrainConfig, device: str = "auto", resume: bool = True,
             _run_stage(model, cfg, stage, scenes, out, state, log, progress)
             save_checkpoint(done, model)
             state = {}
+            state_path.unlink(missing_ok=True)  # the stage checkpoint supersedes it
     finally:
         log.close()
     final = out / "model.safetensors"

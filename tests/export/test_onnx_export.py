@@ -183,3 +183,23 @@ def test_relative_error_is_scaled_by_the_reference_magnitude():
     assert relative_error(got, ref) == pytest.approx(1e-3 / 20.0, rel=1e-3)
     assert relative_error(np.zeros(3), np.zeros(3)) == 0.0
     assert relative_error(np.zeros(0), np.zeros(0)) == 0.0
+
+
+def test_depth_flips_by_whole_bins_are_counted_not_failed():
+    from export.onnx_export import FLIP_FRACTION, ParityError, compare_outputs
+
+    ref = np.full((1, 40, 50), 2.0, dtype=np.float32)
+    got = ref.copy()
+    got[0, 0, 0] += 0.121  # one pixel moved one bin (7.75 m / 64 bins)
+    got[0, 1, 1] += 1e-6
+    parity = compare_outputs("image_encoder", "x", {}, {"depth": got}, {"depth": ref},
+                             {"depth": 7.75 / 64})
+    (out,) = parity.outputs
+    assert out.flips == 1
+    assert out.max_abs < 1e-5
+    too_many = ref.copy()
+    too_many[0, :3] += 0.121  # 150 of 2000 pixels
+    assert 150 > FLIP_FRACTION * ref.size
+    with pytest.raises(ParityError, match="a whole step apart"):
+        compare_outputs("image_encoder", "x", {}, {"depth": too_many}, {"depth": ref},
+                        {"depth": 7.75 / 64})

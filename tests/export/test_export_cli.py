@@ -1,0 +1,387 @@
+"""`scatterdet export`: a checkpoint becomes a bundle that loads, whose manifest records the
+end-to-end parity against PyTorch and the val metrics; a parity failure is loud and leaves no
+valid manifest; ``--quantize`` adds an int8 bundle with its parity and speed."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import onnx
+import pytest
+
+import export.bundle
+from export import cli
+from export.cli import (
+    MIN_SPEEDUP,
+    ExportParityError,
+    end_to_end_parity,
+    export_checkpoint,
+    gemm_as_matmul,
+    match_scene,
+    quantize_bundle,
+)
+from export.onnx_export import ParityError, ort_session
+from runtime.bundle import STAGES, BundleError, file_sha256, load_bundle
+from runtime.pipeline import OnnxStageRunner, RecordingRunner
+from sdk.detector import Detector
+from sdk.evaluate import evaluate
+from synth.generate import generate_scene
+from train.config import TrainConfig
+from train.trainer import save_checkpoint
+
+FRAMES = 6
+GLUE = {"score_threshold": 0.05, "max_detections": 128, "nms_iou": 0.25}
+
+
+def _cli(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="scatterdet")
+    cli.add_parser(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(argv)
+    return args.run(args)
+
+
+def _argv(ckpt: Path, out: Path, data: Path, *extra: str) -> list[str]:
+    return ["export", str(ckpt), "--out", str(out), "--data", str(data), "--frames",
+            str(FRAMES), "--parity-scenes", "2", *extra]
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory, configs, model_factory):
+    """One export of a small random model (with --quantize of backbone and proposal) over two
+    tiny generated val scenes; the paths and the CLI's exit code."""
+    root = tmp_path_factory.mktemp("export_cli")
+    run = root / "run"
+    run.mkdir()
+    cfg = configs["default"]
+    save_checkpoint(run / "model.safetensors", model_factory(cfg))
+    TrainConfig(model=cfg).save(run / "config.json")
+    run_metrics = {"note": "training-side metrics", "map25": 0.125}
+    (run / "metrics.json").write_text(json.dumps(run_metrics))
+    data = root / "data"
+    ids = []
+    for i, seed in enumerate((101, 102)):
+        sid = f"synth_{i:06d}"
+        generate_scene(seed, frames=FRAMES, size=(160, 120)).write(data / "val" / sid, sid)
+        ids.append(sid)
+    (data / "splits.json").write_text(json.dumps(
+        {"train": [], "val": ids, "generator": "synth", "seed": 7, "frames": FRAMES,
+         "size": [160, 120]}))
+    out = root / "bundles" / "tiny"
+    rc = _cli(_argv(run / "model.safetensors", out, data, "--quantize", "--quantize-stages",
+                    "backbone,proposal", "--timing-repeats", "3"))
+    return SimpleNamespace(rc=rc, run=run, ckpt=run / "model.safetensors", data=data, out=out,
+                           int8=out.with_name("tiny-int8"), ids=ids,
+                           scenes=[data / "val" / s for s in ids], run_metrics=run_metrics)
+
+
+def _manifest(path: Path) -> dict:
+    return json.loads((path / "manifest.json").read_text())
+
+
+# --------------------------------------------------------------------------------------------
+# The matching rule (no export needed)
+
+
+def _dets(boxes, labels, scores, points=10):
+    return SimpleNamespace(boxes=np.asarray(boxes, np.float64).reshape(-1, 7),
+                           labels=np.asarray(labels, np.int64), scores=np.asarray(scores),
+                           points=np.zeros((points, 3), np.float32))
+
+
+BOX = [0.0, 0.0, 0.5, 1.0, 1.0, 1.0, 0.0]
+
+
+def _shift(dx):
+    return [BOX[0] + dx, *BOX[1:]]
+
+
+def test_match_scene_matches_nearly_equal_boxes_of_the_same_label():
+    a = _dets([BOX, _shift(3.0)], [1, 2], [0.9, 0.5])
+    b = _dets([_shift(0.01), _shift(3.0)], [1, 2], [0.90003, 0.5])
+    m = match_scene(a, b, **GLUE)
+    assert (m["matched"], m["unmatched_a"], m["unmatched_b"], m["unexcused"]) == (2, 0, 0, [])
+
+
+def test_match_scene_excuses_a_detection_at_the_score_threshold_only():
+    a = _dets([BOX, _shift(3.0)], [1, 2], [0.9, 0.05004])
+    b = _dets([BOX], [1], [0.9])
+    m = match_scene(a, b, **GLUE)
+    assert m["matched"] == 1 and m["excused_a"] == 1 and m["unexcused"] == []
+    a = _dets([BOX, _shift(3.0)], [1, 2], [0.9, 0.3])
+    m = match_scene(a, b, **GLUE)
+    assert m["excused_a"] == 0 and [u["score"] for u in m["unexcused"]] == [0.3]
+
+
+def test_match_scene_excuses_swapped_nms_survivors_with_tied_scores():
+    # IoU(BOX, shifted by 0.4) = 0.6 / 1.4 > nms_iou: the two are each other's NMS victims
+    a = _dets([BOX], [1], [0.5])
+    b = _dets([_shift(0.4)], [1], [0.50005])
+    m = match_scene(a, b, **GLUE)
+    assert m["matched"] == 0 and m["excused_a"] == m["excused_b"] == 1
+    b = _dets([_shift(0.4)], [1], [0.52])
+    assert len(match_scene(a, b, **GLUE)["unexcused"]) == 2
+
+
+def test_match_scene_never_matches_other_labels_but_excuses_label_ties():
+    a = _dets([BOX], [1], [0.5])
+    assert len(match_scene(a, _dets([BOX], [2], [0.6]), **GLUE)["unexcused"]) == 2
+    m = match_scene(a, _dets([BOX], [2], [0.50002]), **GLUE)
+    assert m["matched"] == 0 and m["unexcused"] == []
+
+
+def test_match_scene_excuses_ties_at_the_max_detections_cut():
+    glue = {**GLUE, "max_detections": 2}
+    a = _dets([BOX, _shift(3.0)], [1, 2], [0.9, 0.4])
+    b = _dets([BOX, _shift(6.0)], [1, 3], [0.9, 0.40006])
+    m = match_scene(a, b, **glue)
+    assert m["matched"] == 1 and m["excused_a"] == m["excused_b"] == 1
+    assert len(match_scene(a, b, **GLUE)["unexcused"]) == 2  # no cut without a full side
+
+
+def _evaluation(results, maps):
+    report = SimpleNamespace(at=lambda t: SimpleNamespace(mean_ap=maps[t], mean_recall=None))
+    return SimpleNamespace(scenes=tuple(f"s{i}" for i in range(len(results))),
+                           results=tuple(results), report=report)
+
+
+def test_end_to_end_parity_fails_on_an_unmatched_box_or_a_map_difference():
+    same = [_dets([BOX], [1], [0.9]), _dets([], [], [])]
+    ok = end_to_end_parity(_evaluation(same, {0.25: 0.5, 0.5: 0.2}),
+                           _evaluation(same, {0.25: 0.504, 0.5: 0.2}), **GLUE)
+    assert ok["passed"] and ok["totals"]["matched"] == 1 and ok["matched_fraction"] == 1.0
+    bad_map = end_to_end_parity(_evaluation(same, {0.25: 0.5, 0.5: 0.2}),
+                                _evaluation(same, {0.25: 0.51, 0.5: 0.2}), **GLUE)
+    assert not bad_map["passed"] and "mAP@0.25" in bad_map["failures"][0]
+    moved = [_dets([_shift(3.0)], [1], [0.9]), same[1]]
+    bad_box = end_to_end_parity(_evaluation(same, {0.25: 0.5, 0.5: 0.2}),
+                                _evaluation(moved, {0.25: 0.5, 0.5: 0.2}), **GLUE)
+    assert not bad_box["passed"] and bad_box["totals"]["unexcused"] == 2
+    assert bad_box["failures"][0].startswith("scene s0: 2 detection(s) unmatched")
+
+
+def test_end_to_end_parity_budgets_the_tie_excuses():
+    # boxes that all moved by 0.3 m with unchanged scores look like NMS ties one by one
+    boxes = [_shift(3.0 * i) for i in range(5)]
+    scores = [0.9 - 0.1 * i for i in range(5)]
+    a = [_dets(boxes, [1] * 5, scores)]
+    b = [_dets([[x + 0.3, *rest] for x, *rest in boxes], [1] * 5, scores)]
+    maps = {0.25: 0.5, 0.5: 0.2}
+    one = end_to_end_parity(_evaluation([_dets(boxes[:1], [1], scores[:1])], maps),
+                            _evaluation([_dets(b[0].boxes[:1], [1], scores[:1])], maps), **GLUE)
+    assert one["passed"] and one["totals"]["excused_a"] == 1  # a single tie: within budget
+    five = end_to_end_parity(_evaluation(a, maps), _evaluation(b, maps), **GLUE)
+    assert not five["passed"] and five["totals"]["unexcused"] == 0
+    assert "more than the budget of 2" in five["failures"][0]
+
+
+def test_export_module_imports_without_torch_or_numpy():
+    code = ("import sys, export.cli; bad = [m for m in ('torch', 'numpy', 'onnx', "
+            "'onnxruntime') if m in sys.modules]; assert not bad, bad")
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(cli.__file__).parents[1])
+
+
+def test_export_refuses_an_output_that_is_not_a_bundle(tmp_path):
+    out = tmp_path / "notes"
+    out.mkdir()
+    (out / "readme.txt").write_text("keep me")
+    ckpt = tmp_path / "model.safetensors"
+    with pytest.raises(ValueError, match="no such checkpoint"):
+        export_checkpoint(ckpt, tmp_path / "b")
+    ckpt.write_bytes(b"")  # refused before it is read
+    with pytest.raises(ValueError, match="not a bundle directory"):
+        export_checkpoint(ckpt, out)
+    assert (out / "readme.txt").read_text() == "keep me"
+
+
+# --------------------------------------------------------------------------------------------
+# The exported bundle
+
+# the module's export (fixture `exported`) takes ~25 s on 2 cores: the tests below are slow
+
+
+@pytest.mark.slow
+def test_cli_writes_a_bundle_that_loads(exported):
+    assert exported.rc == 0
+    bundle = load_bundle(exported.out)
+    assert set(bundle.stages) == set(STAGES) and bundle.keyframes == FRAMES
+    assert not exported.out.with_name("tiny.partial").exists()
+    assert not exported.out.with_name("tiny.failed").exists()
+    m = bundle.manifest
+    assert m["train_config"] == json.loads((exported.run / "config.json").read_text())
+    assert m["data"]["scenes"] == exported.ids and m["data"]["split"] == "val"
+    assert m["data"]["generator_seed"] == 7 and m["data"]["dataset"] == str(exported.data)
+    # the stage parity of export_bundle is kept, real-scene case included
+    for stage in STAGES:
+        assert m["parity"]["stages"][stage]["max_rel"] <= 1e-4
+        assert "scene" in [c["case"] for c in m["parity"]["stages"][stage]["cases"]]
+
+
+@pytest.mark.slow
+def test_manifest_records_end_to_end_parity(exported):
+    e2e = _manifest(exported.out)["parity"]["end_to_end"]
+    assert e2e["passed"] and e2e["failures"] == [] and e2e["scenes"] == exported.ids
+    t = e2e["totals"]
+    assert t["onnx"] == t["torch"] == t["matched"] > 0 and t["unexcused"] == 0
+    assert e2e["matched_fraction"] == 1.0
+    assert e2e["match_iou"] == 0.9 and e2e["score_tie"] == 1e-4 and "score tie" in e2e["rule"]
+    for key in ("mAP@0.25", "mAP@0.5"):
+        assert abs(e2e["map"][key]["delta"]) <= e2e["map_tolerance"] == 0.005
+    for rec in e2e["per_scene"].values():
+        assert rec["points"][0] == rec["points"][1] > 0
+    assert "backbone" in e2e["torch_median_stage_ms"]
+
+
+@pytest.mark.slow
+def test_manifest_metrics_are_the_onnx_val_scores_with_their_settings(exported):
+    metrics = _manifest(exported.out)["metrics"]
+    ev = metrics["evaluation"]
+    assert (ev["scenes"], ev["frames"], ev["seed"], ev["split"]) == (exported.ids, FRAMES, 0,
+                                                                     "val")
+    assert set(metrics["median_stage_ms"]) >= {*STAGES, "total"}
+    assert metrics["training_run"] == exported.run_metrics
+    # the recorded settings reproduce the recorded scores
+    again = evaluate(Detector(exported.out), exported.scenes, max_frames=FRAMES, progress=False)
+    assert metrics["mAP@0.25"] == again.report.at(0.25).mean_ap
+    assert metrics["mAP@0.5"] == again.report.at(0.5).mean_ap
+    assert metrics["report"] == json.loads(json.dumps(again.report.to_dict()))
+    per_scene = _manifest(exported.out)["parity"]["end_to_end"]["per_scene"]
+    assert [per_scene[s]["onnx"] for s in exported.ids] == [len(r.detections)
+                                                           for r in again.results]
+
+
+@pytest.mark.slow
+def test_parity_failure_is_loud_and_leaves_no_valid_manifest(exported, tmp_path, monkeypatch,
+                                                             capsys):
+    good = exported.out
+
+    def reuse_export(model, out_dir, **kwargs):  # the module's stages, without re-exporting
+        out_dir = Path(out_dir)
+        for f in good.glob("*.onnx"):
+            shutil.copyfile(f, out_dir / f.name)
+        manifest = _manifest(good)
+        del manifest["parity"]["end_to_end"]
+        (out_dir / "manifest.json").write_text(json.dumps(manifest))
+        return manifest
+
+    run_stage = OnnxStageRunner._run
+
+    def perturbed(self, stage, inputs):  # the ONNX side's boxes move by 0.3 m
+        outputs = run_stage(self, stage, inputs)
+        if stage == "proposal":
+            outputs = {**outputs, "center": outputs["center"] + np.float32(0.3)}
+        return outputs
+
+    monkeypatch.setattr(export.bundle, "export_bundle", reuse_export)
+    monkeypatch.setattr(OnnxStageRunner, "_run", perturbed)
+    out = tmp_path / "bundle"
+    shutil.copytree(good, out)  # a previous good bundle at --out
+    before = file_sha256(out / "manifest.json")
+
+    assert _cli(_argv(exported.ckpt, out, exported.data)) == 1
+    assert "FAILED" in capsys.readouterr().err
+    failed = tmp_path / "bundle.failed"
+    assert not (failed / "manifest.json").exists()
+    assert not (tmp_path / "bundle.partial").exists()
+    record = json.loads((failed / "manifest.failed.json").read_text())
+    assert record["status"] == "failed"
+    e2e = record["parity"]["end_to_end"]
+    assert not e2e["passed"] and e2e["totals"]["unexcused"] > 0
+    assert all(f.startswith("scene ") for f in e2e["failures"][:1])
+    with pytest.raises(BundleError, match="no manifest.json"):
+        load_bundle(failed)
+    assert file_sha256(out / "manifest.json") == before  # the previous bundle is untouched
+    load_bundle(out)
+
+    with pytest.raises(ExportParityError, match="does not reproduce PyTorch") as err:
+        export_checkpoint(exported.ckpt, tmp_path / "other", data=exported.data,
+                          parity_scenes=2, frames=FRAMES, progress=False)
+    assert err.value.path == tmp_path / "other.failed" and not (tmp_path / "other").exists()
+
+
+@pytest.mark.slow
+def test_a_stage_that_fails_to_export_fails_the_command(exported, tmp_path, monkeypatch,
+                                                        capsys):
+    def failing_export(model, out_dir, **kwargs):
+        (Path(out_dir) / "backbone.onnx").write_bytes(b"half-written")
+        raise ParityError("stage 'image_encoder': no exporter produced a graph that passes")
+
+    monkeypatch.setattr(export.bundle, "export_bundle", failing_export)
+    out = tmp_path / "bundle"
+    assert _cli(_argv(exported.ckpt, out, exported.data)) == 1
+    assert "no exporter produced a graph" in capsys.readouterr().err
+    assert not out.exists() and not (tmp_path / "bundle.partial").exists()
+    assert sorted(p.name for p in (tmp_path / "bundle.failed").iterdir()) == ["backbone.onnx"]
+
+
+# --------------------------------------------------------------------------------------------
+# INT8
+
+
+@pytest.mark.slow
+def test_int8_bundle_loads_runs_and_records_parity_and_speed(exported):
+    bundle = load_bundle(exported.int8)  # checksums recomputed, format unchanged
+    m = bundle.manifest
+    q = m["quantization"]
+    assert q["stages"] == ["backbone", "proposal"] and q["weight_type"] == "QInt8"
+    assert bundle.model_version.endswith("-int8")
+    for stage in STAGES:
+        spec = m["stages"][stage]
+        assert spec["quantized"] == (stage in q["stages"])
+        ops = {n.op_type for n in onnx.load(str(bundle.stage_path(stage))).graph.node}
+        assert ("DynamicQuantizeLinear" in ops) == (stage in q["stages"])
+        speed = q["speed"][stage]
+        if "skipped" not in speed:
+            assert speed["fp32_ms"] > 0 and speed["int8_ms"] > 0 and speed["repeats"] == 3
+            assert speed["speedup"] > 0 and speed["max_rel_vs_fp32"] >= 0
+    assert "Conv" in q["speed"]["image_encoder"]["ops"]["quantized_ops"]
+    e2e = q["end_to_end"]
+    assert e2e == m["parity"]["end_to_end"] and e2e["compared"] == "int8 vs fp32"
+    assert e2e["passed"] and set(e2e["map"]) == {"mAP@0.25", "mAP@0.5"}
+    assert e2e["totals"]["int8"] > 0 and e2e["totals"]["fp32"] > 0
+    assert q["fp32_bundle"]["manifest_sha256"] == file_sha256(exported.out / "manifest.json")
+    assert m["metrics"]["source"] == "onnx int8 bundle" and "mAP@0.25" in m["metrics"]
+    res = Detector(exported.int8).detect(exported.scenes[0], max_frames=FRAMES)
+    assert len(res.detections) > 0 and res.model["version"].endswith("-int8")
+
+
+@pytest.mark.slow
+def test_gemm_as_matmul_keeps_the_stage_outputs(exported, tmp_path):
+    bundle = load_bundle(exported.out)
+    rec = RecordingRunner(OnnxStageRunner(bundle))
+    Detector.from_runner(rec, bundle.glue, bundle.classes).detect(exported.scenes[0],
+                                                                  max_frames=FRAMES)
+    for stage in ("backbone", "proposal"):
+        model = onnx.load(str(bundle.stage_path(stage)))
+        assert gemm_as_matmul(model) > 0
+        assert "Gemm" not in {n.op_type for n in model.graph.node}
+        path = tmp_path / f"{stage}.onnx"
+        onnx.save(model, str(path))
+        ref = rec.outputs[stage]
+        got = ort_session(path).run(list(ref), rec.inputs[stage])
+        for name, g in zip(ref, got):
+            np.testing.assert_allclose(g, ref[name], rtol=1e-4, atol=1e-4, err_msg=name)
+
+
+@pytest.mark.slow
+def test_int8_selection_follows_the_measured_speed_and_fails_loudly(exported, tmp_path):
+    settings = _manifest(exported.out)["metrics"]["evaluation"]
+    out = tmp_path / "auto-int8"
+    q = quantize_bundle(exported.out, out, exported.scenes, settings, repeats=2,
+                        progress=False)
+    speed = _manifest(out)["quantization"]["speed"]
+    assert q["stages"] == [s for s in STAGES if speed[s].get("speedup", 0) >= MIN_SPEEDUP]
+    load_bundle(out)
+    # an impossible accuracy requirement: the int8 bundle is set aside, loudly
+    with pytest.raises(ExportParityError, match="int8 bundle loses accuracy"):
+        quantize_bundle(exported.out, tmp_path / "strict-int8", exported.scenes, settings,
+                        stages=["proposal"], map_tolerance=-1.0, repeats=1, progress=False)
+    assert not (tmp_path / "strict-int8").exists()
+    assert (tmp_path / "strict-int8.failed" / "manifest.failed.json").is_file()
+    assert not (tmp_path / "strict-int8.failed" / "manifest.json").exists()
