@@ -1,10 +1,14 @@
 #!/usr/bin/env bash
-# The main job on a fresh machine: set up, generate a sample scene, draw its contact sheet.
+# The main job on a fresh machine: set up, generate a scene the model has never seen, draw its
+# contact sheet, and detect its objects with the shipped bundle (models/scatterdet-synth).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 OUT=${OUT:-out/demo}
+# seed 7: scenes the shipped model was not trained on (its data used seed 0)
 .venv/bin/scatterdet synth --out "$OUT/data" --scenes 1 --seed 7 --val-fraction 0
 SCENE=$(ls -d "$OUT"/data/train/*/ | head -n 1)
 .venv/bin/scatterdet show "$SCENE" --out "$OUT/sheet.png"
+.venv/bin/scatterdet detect "$SCENE" --out "$OUT/detect"
 echo "contact sheet: $OUT/sheet.png"
+echo "detections:    $OUT/detect/overview.png, $OUT/detect/detections.json, $OUT/detect/scene.glb"

@@ -20,6 +20,7 @@ _COMMANDS: tuple[tuple[str, str], ...] = (
     ("sdk.eval_cli", "eval"),
     ("sdk.detect_cli", "detect"),
     ("export.cli", "export"),
+    ("service.cli", "serve"),
 )
 
 

@@ -1,0 +1,177 @@
+"""Pydantic models of the service's requests and responses (they make its OpenAPI schema).
+
+The ``POST /detect`` body is multipart/form-data (images are files), so its schema is
+:func:`detect_request_body`; the JSON part ``cameras`` follows :class:`CameraParameters`.
+Arrays are nested lists: ``center`` (3,) world frame, metres; ``corners`` (8, 3); ``K``
+(3, 3) or (4, 4) pixels; ``pose`` (4, 4) camera-to-world (OpenCV camera, world z up).
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+Vector3 = Annotated[list[float], Field(min_length=3, max_length=3)]
+Matrix = Annotated[list[list[float]], Field(min_length=3, max_length=4)]
+
+
+class Box2DInput(BaseModel):
+    """One 2D detection of a frame (the boxes2d contract of FORMAT.md)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    label: str = Field(description="one of the model's classes")
+    bbox: Annotated[list[float], Field(min_length=4, max_length=4)] = Field(
+        description="[x0, y0, x1, y1] pixels of the image, x0 < x1, y0 < y1, inside it")
+    score: float = Field(1.0, ge=0.0, le=1.0)
+
+
+class CameraParameters(BaseModel):
+    """The camera of one image, in the order of the images."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    K: Matrix = Field(description="intrinsics 3x3 or 4x4 (top-left 3x3 used), pixels")
+    pose: Matrix = Field(description="4x4 camera-to-world; NaN/inf (or null) entries mark "
+                                     "the frame invalid: it is skipped with a warning")
+    boxes2d: list[Box2DInput] | None = Field(None, description="2D detections of the frame")
+
+
+class ModelIdentity(BaseModel):
+    name: str
+    version: str
+
+
+class DetectedObject3D(BaseModel):
+    """One detected object: an oriented box in the world frame (z up, metres)."""
+
+    label: str
+    score: float
+    center: Vector3 = Field(description="geometric centre of the box")
+    size: Vector3 = Field(description="full extents (dx, dy, dz) along the box's own axes")
+    yaw: float = Field(description="radians about world +z, counter-clockwise from above")
+    corners: Annotated[list[Vector3], Field(min_length=8, max_length=8)]
+
+
+class DetectionResponse(BaseModel):
+    """What ``POST /detect`` answers in JSON."""
+
+    model: ModelIdentity
+    detections: list[DetectedObject3D] = Field(description="highest score first")
+    keyframes: list[int] = Field(description="indices of the images used")
+    used_2d_boxes: bool
+    warnings: list[str] = Field(description="frames skipped (NaN/inf poses) and why")
+    timings_ms: dict[str, float] = Field(description="milliseconds per stage, in order")
+    points: list[Vector3] | None = Field(
+        None, description="scattered points, world frame, metres (with return_points)")
+    surface_scores: list[float] | None = Field(
+        None, description="surface score of each point in (0, 1) (with return_points)")
+
+
+class ProblemDetails(BaseModel):
+    """An error (RFC 9457 ``application/problem+json``)."""
+
+    model_config = ConfigDict(extra="allow")
+
+    type: str = Field(description="urn:scatterdet:problem:<kind>")
+    title: str
+    status: int
+    detail: str = Field(description="what is wrong, and where")
+    limit: str | None = Field(None, description="the limit crossed (413)")
+    limit_value: float | None = None
+    actual: float | None = None
+    frame: int | None = Field(None, description="index of the offending image / camera")
+    field: str | None = Field(None, description="the offending field (image, K, pose, ...)")
+    retry_after: int | None = Field(None, description="seconds (503), as in Retry-After")
+
+
+class HealthStatus(BaseModel):
+    status: Literal["ok"]
+
+
+class ReadinessStatus(BaseModel):
+    status: Literal["ready", "not_ready"]
+    bundle_verified: bool = Field(description="bundle loaded through load_bundle (checksums)")
+    warmed_up: bool
+    warmup_ms: float | None = None
+    reason: str | None = None
+
+
+class ModelManifestSummary(BaseModel):
+    """The served bundle's manifest without internals (no files, paths or hashes)."""
+
+    name: str
+    version: str
+    format_version: str | None = None
+    created: str | None = None
+    producer: dict[str, str] | None = None
+    classes: list[str]
+    image_size: list[int] | None = None
+    feature_size: list[int] | None = None
+    keyframes: int | None = None
+    glue: dict[str, Any] = Field(default_factory=dict)
+    decode: dict[str, Any] = Field(default_factory=dict)
+    metrics: dict[str, Any] | None = None
+
+
+DETECT_FORM_FIELDS = ("frames", "cameras", "score_threshold", "max_frames", "return_points",
+                      "use_2d_boxes", "seed")
+
+
+def _inline_refs(schema: dict[str, Any]) -> dict[str, Any]:
+    """A pydantic JSON schema with its ``$defs`` references replaced by their bodies."""
+    defs = schema.pop("$defs", {})
+
+    def walk(node: Any) -> Any:
+        if isinstance(node, dict):
+            ref = node.get("$ref")
+            if isinstance(ref, str) and ref.startswith("#/$defs/"):
+                return walk(dict(defs[ref.split("/")[-1]]))
+            return {k: walk(v) for k, v in node.items()}
+        if isinstance(node, list):
+            return [walk(v) for v in node]
+        return node
+
+    out: dict[str, Any] = walk(schema)
+    return out
+
+
+def detect_request_body() -> dict[str, Any]:
+    """The OpenAPI ``requestBody`` of ``POST /detect``."""
+    cameras = _inline_refs(CameraParameters.model_json_schema())
+    return {
+        "required": True,
+        "content": {
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "required": ["frames", "cameras"],
+                    "additionalProperties": False,
+                    "properties": {
+                        "frames": {"type": "array", "minItems": 1,
+                                   "items": {"type": "string", "format": "binary"},
+                                   "description": "the images (JPEG or PNG), one file part "
+                                                  "each, in frame order"},
+                        "cameras": {"type": "array", "items": cameras,
+                                    "description": "JSON: one camera per image, in order"},
+                        "score_threshold": {"type": "number", "minimum": 0, "maximum": 1,
+                                            "description": "keep detections scoring at "
+                                                           "least this (default: bundle's)"},
+                        "max_frames": {"type": "integer", "minimum": 1,
+                                       "maximum": 2**31 - 1,
+                                       "description": "keyframes used (default: bundle's)"},
+                        "return_points": {"type": "boolean", "default": False,
+                                          "description": "add the scattered points"},
+                        "use_2d_boxes": {"type": "boolean", "default": True,
+                                         "description": "scatter inside the 2D boxes"},
+                        "seed": {"type": "integer", "minimum": 0, "default": 0,
+                                 "maximum": 2**32 - 1,
+                                 "description": "seed of the point sampling"},
+                    },
+                },
+                "encoding": {"frames": {"contentType": "image/jpeg, image/png"},
+                             "cameras": {"contentType": "application/json"}},
+            }
+        },
+    }

@@ -1,0 +1,238 @@
+"""Scheduling and failure paths in process, with fake detectors whose timing the tests
+control: the wait queue (503 + Retry-After), the deadline (504), readiness during and after
+the warm-up, and the 500 handler that only genuine bugs reach."""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+import warnings
+
+import numpy as np
+import pytest
+
+from runtime.scene import CLASSES
+from sdk.detector import DetectionResult
+from service.app import create_app
+from service.limits import ServiceSettings
+from service.problems import NotAcceptable
+from service.routes_detect import GLB, JSON, negotiate
+
+PROBLEM = "application/problem+json"
+
+
+class FakeDetector:
+    """A detector whose detect() calls ``behaviour(call_number)`` and returns nothing."""
+
+    classes = CLASSES
+    model_info = {"name": "fake", "version": "0"}
+
+    def __init__(self, behaviour=None):
+        self.behaviour = behaviour
+        self.calls = 0
+
+    def detect(self, scene, *, use_2d_boxes=True, max_frames=None, score_threshold=None,
+               seed=0):
+        self.calls += 1
+        if self.behaviour is not None:
+            self.behaviour(self.calls)
+        return DetectionResult(detections=(), points=np.zeros((0, 3), np.float32),
+                               surface_scores=np.zeros(0, np.float32),
+                               keyframes=tuple(f.frame_id for f in getattr(scene, "frames", ())),
+                               frames=(), skipped=(),
+                               timings={"total": 1.0}, model=dict(self.model_info),
+                               used_2d_boxes=False)
+
+
+@pytest.fixture(scope="module")
+def tiny_request(svc):
+    """Two 32x24 PNG frames with valid cameras: (files, data) for POST /detect."""
+    rng = np.random.default_rng(0)
+    images = [svc.encode_image(rng.integers(0, 255, (24, 32, 3), dtype=np.uint8))
+              for _ in range(2)]
+    K = [[30.0, 0.0, 16.0], [0.0, 30.0, 12.0], [0.0, 0.0, 1.0]]
+    cameras = [{"K": K, "pose": np.eye(4).tolist()} for _ in images]
+    files = [("frames", (f"{i}.png", b, "image/png")) for i, b in enumerate(images)]
+    return files, {"cameras": json.dumps(cameras)}
+
+
+def TestClient(app, **kwargs):  # noqa: N802 - starlette's TestClient, its httpx warning muted
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Using `httpx` with `starlette.testclient`")
+        from fastapi.testclient import TestClient as _TestClient
+    return _TestClient(app, **kwargs)
+
+
+def _client(detector, **settings):
+    return TestClient(create_app(detector, ServiceSettings(**settings)),
+                      raise_server_exceptions=False)
+
+
+def _wait_for(predicate, timeout=10.0):
+    t0 = time.monotonic()
+    while not predicate():
+        if time.monotonic() - t0 > timeout:
+            raise AssertionError("condition not reached")
+        time.sleep(0.01)
+
+
+def test_full_wait_queue_answers_503_with_retry_after(tiny_request):
+    release = threading.Event()
+    detector = FakeDetector(lambda n: release.wait(10))
+    with _client(detector, max_concurrency=1, queue=1, warmup=False) as client:
+        state = client.app.state.service
+        files, data = tiny_request
+        results = []
+        threads = [threading.Thread(target=lambda: results.append(
+            client.post("/detect", files=files, data=data))) for _ in range(2)]
+        for t in threads:
+            t.start()
+        _wait_for(lambda: state.limiter.running == 1 and state.limiter.waiting == 1)
+        r = client.post("/detect", files=files, data=data)
+        assert r.status_code == 503
+        assert r.headers["content-type"] == PROBLEM
+        assert int(r.headers["retry-after"]) >= 1
+        body = r.json()
+        assert body["type"] == "urn:scatterdet:problem:overloaded"
+        assert body["retry_after"] == int(r.headers["retry-after"])
+        assert client.get("/healthz").status_code == 200  # the loop is free meanwhile
+        release.set()
+        for t in threads:
+            t.join(10)
+        assert [x.status_code for x in results] == [200, 200]
+        assert client.post("/detect", files=files, data=data).status_code == 200
+
+
+def test_deadline_answers_504_and_the_slot_is_held_until_the_work_ends(tiny_request):
+    detector = FakeDetector(lambda n: time.sleep(0.6))
+    with _client(detector, max_concurrency=1, queue=1, timeout=0.2, warmup=False) as client:
+        state = client.app.state.service
+        files, data = tiny_request
+        t0 = time.monotonic()
+        running = client.post("/detect", files=files, data=data)
+        assert running.status_code == 504
+        assert time.monotonic() - t0 < 0.55
+        assert running.headers["content-type"] == PROBLEM
+        assert "while running inference" in running.json()["detail"]
+        assert state.limiter.running == 1  # the abandoned job keeps its slot
+        waiting = client.post("/detect", files=files, data=data)
+        assert waiting.status_code == 504
+        assert "waiting for inference" in waiting.json()["detail"]
+        _wait_for(lambda: state.limiter.running == 0 and state.limiter.waiting == 0)
+        assert detector.calls == 1  # the job that never started was dropped
+
+
+def test_genuine_bug_is_a_logged_problem_500(tiny_request, caplog):
+    def boom(n):
+        raise RuntimeError("secret internal detail")
+
+    with _client(FakeDetector(boom), warmup=False) as client:
+        files, data = tiny_request
+        with caplog.at_level(logging.ERROR, logger="scatterdet.service"):
+            r = client.post("/detect", files=files, data=data)
+        assert r.status_code == 500
+        assert r.headers["content-type"] == PROBLEM
+        assert r.json()["type"] == "urn:scatterdet:problem:internal-error"
+        assert "secret" not in r.text
+        assert any("unhandled error" in rec.message and rec.exc_info for rec in caplog.records)
+        assert client.get("/healthz").status_code == 200
+
+
+def test_not_ready_until_the_warmup_inference_ran(tiny_request):
+    release = threading.Event()
+    detector = FakeDetector(lambda n: release.wait(10) if n == 1 else None)
+    with _client(detector) as client:
+        files, data = tiny_request
+        r = client.get("/readyz")
+        assert r.status_code == 503 and r.json()["status"] == "not_ready"
+        assert "still running" in r.json()["reason"]
+        assert client.get("/healthz").status_code == 200
+        d = client.post("/detect", files=files, data=data)
+        assert d.status_code == 503
+        assert d.json()["type"] == "urn:scatterdet:problem:not-ready"
+        release.set()
+        _wait_for(lambda: client.get("/readyz").status_code == 200)
+        assert detector.calls == 1
+        assert client.post("/detect", files=files, data=data).status_code == 200
+
+
+def test_failed_warmup_keeps_the_service_not_ready(tiny_request):
+    def fail(n):
+        raise RuntimeError("session broke")
+
+    with _client(FakeDetector(fail)) as client:
+        _wait_for(lambda: client.get("/readyz").json().get("reason", "").startswith(
+            "warm-up inference failed"))
+        assert client.get("/readyz").status_code == 503
+        files, data = tiny_request
+        assert client.post("/detect", files=files, data=data).status_code == 503
+
+
+def test_warmup_runs_the_real_pipeline_on_a_synthetic_scene(local_detector):
+    with TestClient(create_app(local_detector)) as client:
+        _wait_for(lambda: client.get("/readyz").status_code == 200, timeout=60)
+        assert client.get("/readyz").json()["warmup_ms"] > 0
+
+
+@pytest.mark.parametrize("accept, expected", [
+    (None, JSON), ("", JSON), ("*/*", JSON), ("application/json", JSON),
+    ("model/gltf-binary", GLB), ("model/*", GLB),
+    ("model/gltf-binary, application/json;q=0.5", GLB),
+    ("application/json;q=0.2, model/gltf-binary;q=0.9", GLB),
+    ("*/*;q=0.1, model/gltf-binary;q=0", JSON),
+    ("text/html, */*;q=0.01", JSON),
+])
+def test_negotiate_picks_the_preferred_response_type(accept, expected):
+    assert negotiate(accept) == expected
+
+
+@pytest.mark.parametrize("accept", ["text/html", "application/json;q=0, image/png",
+                                    "*/*;q=0"])
+def test_negotiate_refuses_what_it_cannot_give(accept):
+    with pytest.raises(NotAcceptable):
+        negotiate(accept)
+
+
+@pytest.mark.parametrize("bad", [{"max_frames": 0}, {"queue": -1}, {"timeout": 0},
+                                 {"timeout": float("nan")}, {"max_body_bytes": 1.5},
+                                 {"warmup": 1}, {"max_concurrency": True}])
+def test_settings_refuse_unsafe_values(bad):
+    with pytest.raises(ValueError):
+        ServiceSettings(**bad)
+
+
+def test_settings_round_trip_and_refuse_unknown_names():
+    s = ServiceSettings(max_frames=7, timeout=2.5)
+    assert ServiceSettings.from_dict(s.to_dict()) == s
+    with pytest.raises(ValueError, match="unknown service settings"):
+        ServiceSettings.from_dict({"max_franes": 3})
+
+
+def test_concurrent_inferences_each_report_their_own_skipped_frames(local_detector, scene,
+                                                                    svc):
+    def request_with_nan_pose(index):
+        req = svc.scene_request(scene)
+        req.cameras[index]["pose"] = [[float("nan")] * 4 for _ in range(4)]
+        return index, req.files(), req.data()
+
+    cases = [request_with_nan_pose(i) for i in (1, 3, 1, 3)]
+    with TestClient(create_app(local_detector, ServiceSettings(
+            max_concurrency=2, queue=4, warmup=False))) as client:
+        results = {}
+
+        def post(k, files, data):
+            results[k] = client.post("/detect", files=files, data=data)
+
+        threads = [threading.Thread(target=post, args=(k, files, data))
+                   for k, (_, files, data) in enumerate(cases)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(120)
+    for k, (index, _, _) in enumerate(cases):
+        assert results[k].status_code == 200, results[k].text
+        assert results[k].json()["warnings"] == [
+            f"frame {index}.pose holds NaN or inf; frame skipped"]
+        assert index not in results[k].json()["keyframes"]
