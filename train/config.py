@@ -118,6 +118,9 @@ class TrainConfig:
     checkpoint_every: int = 200
     threads: int = 0  # 0: torch's default
     init: str = ""  # weights to start from (e.g. another run's surface.safetensors)
+    # after stage 1, keep the image encoder's BatchNorm statistics: a sample's 32 frames of one
+    # room are a far narrower batch than stage 1's frames from many rooms
+    freeze_image_bn: bool = True
     model: ModelConfig = field(default_factory=ModelConfig)
 
     def to_dict(self) -> dict[str, Any]:

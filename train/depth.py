@@ -121,4 +121,4 @@ def depth_loss(
     bce = Fn.binary_cross_entropy_with_logits(logits, target, reduction="none")
     ordinal = (bce.sum(dim=1, keepdim=True) * valid).sum() / n
     l1 = ((depth - depth_gt).abs() * valid).sum() / n
-    return ordinal + l1, {"ordinal": float(ordinal), "depth_l1": float(l1)}
+    return ordinal + l1, {"ordinal": float(ordinal.detach()), "depth_l1": float(l1.detach())}

@@ -73,7 +73,7 @@ def detection_loss(
                              device=seed_xyz.device)
         w = torch.tensor(OBJ_WEIGHTS, dtype=seed_xyz.dtype, device=seed_xyz.device)
         obj = Fn.cross_entropy(prop.objectness_logits, target, weight=w)
-        return 0.5 * obj, {"objectness": float(obj)}
+        return 0.5 * obj, {"objectness": float(obj.detach())}
 
     owner = points_in_boxes(seed_xyz, gt_boxes)  # (N,)
     on = owner >= 0
@@ -81,7 +81,7 @@ def detection_loss(
         vote = (vote_xyz[on] - gt_boxes[owner[on], :3]).abs().sum(dim=1).mean()
     else:
         vote = zero
-    parts["vote"] = float(vote)
+    parts["vote"] = float(vote.detach())
 
     dist = torch.cdist(prop.base_xyz, gt_boxes[:, :3])  # (K, M)
     dmin, assign = dist.min(dim=1)
@@ -93,7 +93,7 @@ def detection_loss(
     mask = (positive | negative).to(ce.dtype)
     weights = torch.where(positive, w[1], w[0]) * mask
     obj = (ce * weights).sum() / weights.sum().clamp(min=1e-6)
-    parts["objectness"] = float(obj)
+    parts["objectness"] = float(obj.detach())
 
     if positive.any():
         gt = gt_boxes[assign[positive]]  # (Kp, 7)
@@ -112,8 +112,8 @@ def detection_loss(
         s_res = Fn.huber_loss(s_pred, s_target, delta=1.0, reduction="sum") / positive.sum()
         sem = Fn.cross_entropy(prop.class_logits[positive], lab)
         box = center + 0.1 * h_cls + h_res + 0.1 * s_cls + s_res
-        parts.update(center=float(center), heading=float(h_cls), size=float(s_res),
-                     sem=float(sem))
+        parts.update(center=float(center.detach()), heading=float(h_cls.detach()), size=float(s_res.detach()),
+                     sem=float(sem.detach()))
     else:
         box = zero
         sem = zero

@@ -164,7 +164,7 @@ class ScatterDet(nn.Module):
             positive = t(dist < cfg.surface_tau)
             sf = focal_loss(slogit, positive)
             loss = loss + sf
-            parts["surface"] = float(sf)
+            parts["surface"] = float(sf.detach())
             parts["on_surface"] = float(positive.float().mean())
         if stage == "surface":
             return ForwardOutput(loss=loss, parts=parts, points=pin.points, surface_logit=slogit)

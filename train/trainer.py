@@ -177,6 +177,10 @@ def _run_stage(model: ScatterDet, cfg: TrainConfig, stage: StageConfig,
         start = int(state["step"])
     rng = np.random.default_rng([cfg.seed, hash(stage.name) % 2**31, start])
     model.train()
+    if stage.name != "depth" and cfg.freeze_image_bn:
+        for m in model.image.modules():
+            if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+                m.eval()
     bar = tqdm(range(start, stage.steps), initial=start, total=stage.steps,
                desc=f"{stage.name:>7}", disable=not progress, dynamic_ncols=True)
     avg: dict[str, float] = {}
