@@ -25,55 +25,20 @@ SCENE_SIZE = (160, 120)  # (width, height) of the generated frames
 OUTPUTS = ("detections.json", "points.ply", "scene.glb", "overview.png")
 
 
-def tiny_bundle(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A random-weight bundle of tests/export/conftest.py's SMALL config, exported once per
-    session (the folder is shared with tests/sdk/test_io.py)."""
-    root = tmp_path_factory.getbasetemp() / "sdk_tiny_bundle"
-    if (root / "manifest.json").is_file():
-        return root
-    torch = pytest.importorskip("torch")
-    from export.bundle import export_bundle
-    from train.config import ModelConfig
-    from train.model import ScatterDet
-
-    cfg = ModelConfig(image_size=(64, 48), min_spacing=0.08, max_points=400, voxel_size=0.08,
-                      num_proposals=32, vote_nsample=8)
-    torch.manual_seed(0)
-    model = ScatterDet(cfg)
-    with torch.no_grad():  # spread the head's outputs so that proposals differ
-        for m in model.proposal.modules():
-            if isinstance(m, torch.nn.Linear):
-                m.weight.mul_(3.0)
-    export_bundle(model.eval(), root, train_config={"steps": 0, "note": "random init"},
-                  data_info={"data": "none"}, metrics={})
-    return root
-
-
-def tiny_scene(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A generated scene of 6 frames of 160x120 with ground truth, written once per session."""
-    root = tmp_path_factory.getbasetemp() / "sdk_tiny_scene"
-    if not (root / "annotation.json").is_file():
-        from synth.generate import generate_scene
-
-        generate_scene(3, frames=6, size=SCENE_SIZE).write(root, "synth_test")
-    return root
+@pytest.fixture(scope="module")
+def bundle_dir(tiny_bundle):
+    return tiny_bundle
 
 
 @pytest.fixture(scope="module")
-def bundle_dir(tmp_path_factory):
-    return tiny_bundle(tmp_path_factory)
-
-
-@pytest.fixture(scope="module")
-def scene_dir(tmp_path_factory):
-    return tiny_scene(tmp_path_factory)
+def scene_dir(tiny_scene_dir):
+    return tiny_scene_dir
 
 
 @pytest.fixture
-def main(monkeypatch):
-    """sdk.cli.main with the detect subcommand registered (until sdk/cli.py lists it)."""
-    if DETECT not in sdk.cli._COMMANDS:
-        monkeypatch.setattr(sdk.cli, "_COMMANDS", (*sdk.cli._COMMANDS, DETECT))
+def main():
+    """sdk.cli.main, which must list the detect subcommand."""
+    assert DETECT in sdk.cli._COMMANDS
     return sdk.cli.main
 
 

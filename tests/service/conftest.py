@@ -52,46 +52,10 @@ SERVER_BOOT = (
 SCENE_SEED = 11
 
 
-def small_config():
-    """The SMALL model config of tests/export/conftest.py (64x48 network images)."""
-    from train.config import ModelConfig
-
-    return ModelConfig(image_size=(64, 48), min_spacing=0.08, max_points=400, voxel_size=0.08,
-                       num_proposals=32, vote_nsample=8)
-
-
-def make_model(cfg, seed: int = 0):
-    """A random model in eval mode whose detections vary (as tests/export/conftest.py)."""
-    import torch
-
-    from train.model import ScatterDet
-
-    torch.manual_seed(seed)
-    model = ScatterDet(cfg)
-    gen = torch.Generator().manual_seed(seed + 1)
-    with torch.no_grad():
-        for m in model.modules():
-            if isinstance(m, (torch.nn.BatchNorm1d, torch.nn.BatchNorm2d)):
-                m.running_mean.normal_(0.0, 0.1, generator=gen)
-                m.running_var.uniform_(0.5, 1.5, generator=gen)
-                m.weight.uniform_(0.8, 1.2, generator=gen)
-                m.bias.normal_(0.0, 0.1, generator=gen)
-        for m in model.proposal.modules():
-            if isinstance(m, torch.nn.Linear):
-                m.weight.mul_(3.0)
-    return model.eval()
-
-
 @pytest.fixture(scope="session")
-def service_bundle(tmp_path_factory) -> Path:
-    """A tiny random bundle (SMALL config), exported once per session."""
-    from export.bundle import export_bundle
-
-    out = tmp_path_factory.mktemp("service_bundle")
-    export_bundle(make_model(small_config()), out, train_config={"steps": 0},
-                  data_info={"data": "synthetic", "root": str(out / "data")},
-                  metrics={"map25": 0.0, "note": "/secret/path"}, model_version="test-1")
-    return out
+def service_bundle(tiny_bundle) -> Path:
+    """The shared tiny random bundle (tests/conftest.py)."""
+    return tiny_bundle
 
 
 @pytest.fixture(scope="session")

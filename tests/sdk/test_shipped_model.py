@@ -1,0 +1,49 @@
+"""The shipped bundle's quality is a tested fact: regenerate the val scenes its manifest was
+scored on (the generator is deterministic by seed), run ``sdk.Detector()`` on them, and reach
+the mAP the manifest states, within 0.02."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from runtime.bundle import load_bundle
+from sdk import Detector, default_bundle_path
+from sdk.evaluate import evaluate
+from synth.generate import generate_scene, scene_seed
+
+TOLERANCE = 0.02
+
+
+@pytest.fixture(scope="module")
+def manifest() -> dict:
+    return json.loads((default_bundle_path() / "manifest.json").read_text())
+
+
+def test_shipped_bundle_loads_and_verifies():
+    bundle = load_bundle(default_bundle_path())
+    assert bundle.classes[0] == "chair"
+    assert bundle.manifest["parity"]["end_to_end"]["passed"] is True
+
+
+@pytest.mark.slow
+def test_shipped_model_reaches_its_manifest_map_on_freshly_generated_val_scenes(
+        manifest, tmp_path):
+    data = manifest["data"]
+    settings = manifest["metrics"]["evaluation"]
+    ids = settings["scenes"]
+    first_val = data["split_sizes"]["train"]  # val ids follow the train ids
+    dirs = []
+    for sid in ids:
+        j = int(sid.split("_")[1]) - first_val
+        scene = generate_scene(scene_seed(int(data["generator_seed"]), "val", j),
+                               frames=int(data["generator_frames"]),
+                               size=tuple(data["generator_size"]))
+        dirs.append(scene.write(tmp_path / sid, sid))
+    ev = evaluate(Detector(), dirs, max_frames=int(settings["frames"]), progress=False)
+    for t, key in ((0.25, "mAP@0.25"), (0.5, "mAP@0.5")):
+        got = ev.report.at(t).mean_ap
+        assert got is not None
+        assert abs(got - manifest["metrics"][key]) <= TOLERANCE, (key, got,
+                                                                  manifest["metrics"][key])
