@@ -13,19 +13,23 @@ import pytest
 SCENE_SIZE = (160, 120)  # (width, height) of the small generated scene
 
 
-def _random_model():
-    """A SMALL-config model (64x48 network images) in eval mode with non-trivial BatchNorm
-    statistics and a proposal head whose outputs vary between proposals."""
+SMALL = dict(image_size=(64, 48), min_spacing=0.08, max_points=400, voxel_size=0.08,
+             num_proposals=32, vote_nsample=8)
+"""The small model config of the tests (64x48 network images), as ModelConfig keywords."""
+
+
+def make_model(cfg=None, seed: int = 0):
+    """A randomly initialised model (default: the SMALL config) in eval mode, with non-trivial
+    BatchNorm statistics and a proposal head whose outputs vary between proposals."""
     import torch
 
     from train.config import ModelConfig
     from train.model import ScatterDet
 
-    cfg = ModelConfig(image_size=(64, 48), min_spacing=0.08, max_points=400, voxel_size=0.08,
-                      num_proposals=32, vote_nsample=8)
-    torch.manual_seed(0)
+    cfg = cfg if cfg is not None else ModelConfig(**SMALL)
+    torch.manual_seed(seed)
     model = ScatterDet(cfg)
-    gen = torch.Generator().manual_seed(1)
+    gen = torch.Generator().manual_seed(seed + 1)
     with torch.no_grad():
         for m in model.modules():
             if isinstance(m, (torch.nn.BatchNorm1d, torch.nn.BatchNorm2d)):
@@ -33,10 +37,17 @@ def _random_model():
                 m.running_var.uniform_(0.5, 1.5, generator=gen)
                 m.weight.uniform_(0.8, 1.2, generator=gen)
                 m.bias.normal_(0.0, 0.1, generator=gen)
+        # spread the head's outputs so that labels, scores and boxes differ between proposals
         for m in model.proposal.modules():
             if isinstance(m, torch.nn.Linear):
                 m.weight.mul_(3.0)
     return model.eval()
+
+
+@pytest.fixture(scope="session")
+def model_factory():
+    """make_model(cfg=None, seed=0): a randomly initialised model in eval mode."""
+    return make_model
 
 
 @pytest.fixture(scope="session")
@@ -46,7 +57,7 @@ def tiny_bundle(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from export.bundle import export_bundle
 
     out = tmp_path_factory.mktemp("tiny_bundle")
-    export_bundle(_random_model(), out, train_config={"steps": 0, "note": "random init"},
+    export_bundle(make_model(), out, train_config={"steps": 0, "note": "random init"},
                   data_info={"data": "synthetic", "root": str(out / "data")},
                   metrics={"map25": 0.0, "note": "/secret/path"}, model_version="test-1")
     return out

@@ -8,7 +8,6 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-import torch
 
 from export.bundle import export_bundle
 from export.wrappers import ImageEncoderExport, synthetic_cameras
@@ -29,26 +28,6 @@ CONFIGS = {
     "single_view": replace(SMALL, multiview=False, surface_filter=False),
     "grid": replace(SMALL, point_sampling="grid", grid_spacing=0.3),
 }
-
-
-def make_model(cfg: ModelConfig, seed: int = 0) -> ScatterDet:
-    """A randomly initialised model in eval mode, with non-trivial BatchNorm statistics and
-    a proposal head whose outputs vary from proposal to proposal."""
-    torch.manual_seed(seed)
-    model = ScatterDet(cfg)
-    gen = torch.Generator().manual_seed(seed + 1)
-    with torch.no_grad():
-        for m in model.modules():
-            if isinstance(m, (torch.nn.BatchNorm1d, torch.nn.BatchNorm2d)):
-                m.running_mean.normal_(0.0, 0.1, generator=gen)
-                m.running_var.uniform_(0.5, 1.5, generator=gen)
-                m.weight.uniform_(0.8, 1.2, generator=gen)
-                m.bias.normal_(0.0, 0.1, generator=gen)
-        # spread the head's outputs so that labels, scores and boxes differ between proposals
-        for m in model.proposal.modules():
-            if isinstance(m, torch.nn.Linear):
-                m.weight.mul_(3.0)
-    return model.eval()
 
 
 def synthetic_scene(cfg: ModelConfig, frames: int = 3, seed: int = 0) -> SimpleNamespace:
@@ -74,14 +53,14 @@ def synthetic_scene(cfg: ModelConfig, frames: int = 3, seed: int = 0) -> SimpleN
 
 
 @pytest.fixture(scope="session")
-def bundles(tmp_path_factory):
+def bundles(tmp_path_factory, model_factory):
     """Exported bundles by config name ("default", "single_view"): (model, dir, manifest)."""
     cache: dict[str, tuple[ScatterDet, object, dict]] = {}
 
     def get(name: str):
         if name not in cache:
             cfg = CONFIGS[name]
-            model = make_model(cfg)
+            model = model_factory(cfg)
             out = tmp_path_factory.mktemp(f"bundle_{name}")
             manifest = export_bundle(
                 model, out, train_config={"steps": 0, "note": "random init"},
@@ -97,12 +76,6 @@ def bundles(tmp_path_factory):
 def configs():
     """The test configs by name (see CONFIGS)."""
     return CONFIGS
-
-
-@pytest.fixture(scope="session")
-def model_factory():
-    """make_model(cfg, seed=0): a randomly initialised model in eval mode."""
-    return make_model
 
 
 @pytest.fixture(scope="session")
