@@ -139,6 +139,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-scene-stage-parity", action="store_true",
                    help="skip the per-stage check on the first scene's real stage inputs (its "
                    "max-error rule trips on a single depth-bin flip); end-to-end still runs")
+    p.add_argument("--min-matched-fraction", type=float, default=1.0,
+                   help="end-to-end box rule: 1.0 (default) fails on any unmatched detection "
+                        "in any scene; below 1 the per-scene divergences are reported and the "
+                        "share of all detections matched must reach this value (mAPs are "
+                        "gated either way)")
     p.add_argument("--model-version", help="version recorded in the bundle (default: the "
                    "code's version)")
     p.add_argument("--threads", type=int, help="intra-op threads (onnxruntime and torch)")
@@ -161,7 +166,8 @@ def run(args: argparse.Namespace) -> int:
             int8_map_tolerance=args.int8_map_tolerance,
             model_version=args.model_version, threads=args.threads,
             timing_repeats=args.timing_repeats,
-            scene_stage_parity=not args.no_scene_stage_parity)
+            scene_stage_parity=not args.no_scene_stage_parity,
+            min_matched_fraction=args.min_matched_fraction)
     except ExportParityError as e:
         print(f"scatterdet export: FAILED: {e}", file=sys.stderr)
         return 1
@@ -197,6 +203,7 @@ def export_checkpoint(
     threads: int | None = None,
     timing_repeats: int = 7,
     scene_stage_parity: bool = True,
+    min_matched_fraction: float = 1.0,
     progress: bool = True,
 ) -> dict[str, Any]:
     """Export ``checkpoint`` to the bundle ``out`` (and ``<out>-int8`` with ``quantize``),
@@ -259,7 +266,8 @@ def export_checkpoint(
         glue = model.glue
         e2e = end_to_end_parity(ev_onnx, ev_torch, score_threshold=glue.score_threshold,
                                 max_detections=glue.max_detections, nms_iou=glue.nms_iou,
-                                names=("onnx", "torch"))
+                                names=("onnx", "torch"),
+                                min_matched_fraction=min_matched_fraction)
         e2e["torch_median_stage_ms"] = dict(ev_torch.stage_ms)
         manifest["parity"]["end_to_end"] = e2e
         manifest["metrics"] = _metrics_section(ev_onnx, settings, run_metrics, "onnx fp32 bundle")
@@ -415,12 +423,16 @@ def _mean_ap(report: Any, t: float) -> float | None:
 def end_to_end_parity(ev_a: Any, ev_b: Any, *, score_threshold: float, max_detections: int,
                       nms_iou: float, names: tuple[str, str] = ("a", "b"),
                       map_tolerance: float = MAP_TOLERANCE, iou: float = MATCH_IOU,
-                      tie: float = SCORE_TIE, require_matches: bool = True) -> dict[str, Any]:
+                      tie: float = SCORE_TIE, require_matches: bool = True,
+                      min_matched_fraction: float = 1.0) -> dict[str, Any]:
     """Compare two ``sdk.evaluate.Evaluation`` of the same scenes: per-scene matching
     (:func:`match_scene`) and mAP@0.25 / mAP@0.5 of each.
 
     passed: no unexcused unmatched detection (when ``require_matches``) and every mAP
     difference within ``map_tolerance``; failures: why not, in words.
+    min_matched_fraction < 1 turns the per-scene box rule into a report ("diverged" scenes)
+    and gates on the share of all detections matched instead: farthest point sampling and
+    NMS are discontinuous, so a 1e-6 difference in a vote can pick another proposal set.
     """
     import math
 
@@ -432,6 +444,7 @@ def end_to_end_parity(ev_a: Any, ev_b: Any, *, score_threshold: float, max_detec
     totals = {na: 0, nb: 0, "matched": 0, f"unmatched_{na}": 0, f"unmatched_{nb}": 0,
               f"excused_{na}": 0, f"excused_{nb}": 0, "unexcused": 0}
     failures: list[str] = []
+    diverged: list[str] = []
     for sid, ra, rb in zip(ev_a.scenes, ev_a.results, ev_b.results):
         m = match_scene(ra, rb, score_threshold=score_threshold, max_detections=max_detections,
                         nms_iou=nms_iou, iou=iou, tie=tie)
@@ -449,14 +462,15 @@ def end_to_end_parity(ev_a: Any, ev_b: Any, *, score_threshold: float, max_detec
                                             math.floor(EXCUSE_FRACTION * (m["a"] + m["b"])))
         pts = "" if rec["points"][0] == rec["points"][1] else (
             f", scattered points differ: {rec['points'][0]} vs {rec['points'][1]}")
+        sink = failures if min_matched_fraction >= 1.0 else diverged
         if require_matches and rec["unexcused"]:
-            failures.append(f"scene {sid}: {len(rec['unexcused'])} detection(s) unmatched "
-                            f"beyond score ties ({rec[na]} {na} vs {rec[nb]} {nb}, "
-                            f"{rec['matched']} matched{pts})")
+            sink.append(f"scene {sid}: {len(rec['unexcused'])} detection(s) unmatched "
+                        f"beyond score ties ({rec[na]} {na} vs {rec[nb]} {nb}, "
+                        f"{rec['matched']} matched{pts})")
         elif require_matches and n_excused > budget:
-            failures.append(f"scene {sid}: {n_excused} unmatched detections excused as score "
-                            f"ties, more than the budget of {budget} ({rec[na]} {na} vs "
-                            f"{rec[nb]} {nb}, {rec['matched']} matched{pts})")
+            sink.append(f"scene {sid}: {n_excused} unmatched detections excused as score "
+                        f"ties, more than the budget of {budget} ({rec[na]} {na} vs "
+                        f"{rec[nb]} {nb}, {rec['matched']} matched{pts})")
     maps: dict[str, Any] = {}
     for t, key in _MAP_KEYS.items():
         va, vb = _mean_ap(ev_a.report, t), _mean_ap(ev_b.report, t)
@@ -468,6 +482,10 @@ def end_to_end_parity(ev_a: Any, ev_b: Any, *, score_threshold: float, max_detec
             failures.append(f"{key} differs by {delta:+.4f} ({na} {va:.4f}, {nb} {vb:.4f}; "
                             f"tolerance {map_tolerance})")
     total = totals[na] + totals[nb]
+    matched_fraction = 1.0 if total == 0 else 2 * totals["matched"] / total
+    if require_matches and matched_fraction < min_matched_fraction:
+        failures.append(f"{matched_fraction:.4f} of all detections matched, fewer than "
+                        f"{min_matched_fraction}")
     return {
         "compared": f"{na} vs {nb}",
         "rule": (f"per scene, detections of the same label with 3D IoU >= {iou} are matched "
@@ -484,10 +502,12 @@ def end_to_end_parity(ev_a: Any, ev_b: Any, *, score_threshold: float, max_detec
         "scenes": list(ev_a.scenes),
         "per_scene": per_scene,
         "totals": totals,
-        "matched_fraction": 1.0 if total == 0 else 2 * totals["matched"] / total,
+        "matched_fraction": matched_fraction,
+        "min_matched_fraction": min_matched_fraction,
         "map": maps,
         "passed": not failures,
         "failures": failures,
+        "diverged_scenes": diverged,
     }
 
 
