@@ -112,8 +112,8 @@ def detection_loss(
         s_res = Fn.huber_loss(s_pred, s_target, delta=1.0, reduction="sum") / positive.sum()
         sem = Fn.cross_entropy(prop.class_logits[positive], lab)
         box = center + 0.1 * h_cls + h_res + 0.1 * s_cls + s_res
-        parts.update(center=float(center.detach()), heading=float(h_cls.detach()), size=float(s_res.detach()),
-                     sem=float(sem.detach()))
+        parts.update(center=float(center.detach()), heading=float(h_cls.detach()),
+                     size=float(s_res.detach()), sem=float(sem.detach()))
     else:
         box = zero
         sem = zero
