@@ -1,0 +1,93 @@
+"""Detector on a scene in real ScanNet layout, and its refusals of bad caller frames."""
+
+from __future__ import annotations
+
+import warnings
+
+import cv2
+import numpy as np
+import pytest
+
+from runtime.scene import SceneError, SceneWarning
+from sdk import Detector
+
+
+def _pose(yaw: float) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    T = np.eye(4)
+    T[:3, :3] = np.stack([[s, -c, 0.0], [0.0, 0.0, -1.0], [c, s, 0.0]], axis=1)
+    T[:3, 3] = (1.0, 1.0, 1.4)
+    return T
+
+
+def _scannet_scene(root):
+    """ScanNet SensReader layout: 1296x968 colour, 640x480 depth, 4x4 intrinsics for both,
+    a frame with a -inf pose, and boxes2d for the valid frames."""
+    rng = np.random.default_rng(0)
+    for sub in ("color", "depth", "pose", "intrinsic", "boxes2d"):
+        (root / sub).mkdir(parents=True)
+    kc = np.array([[1170.19, 0, 647.75, 0], [0, 1170.19, 483.75, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
+    kd = np.array([[577.59, 0, 318.91, 0], [0, 578.73, 242.68, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
+    np.savetxt(root / "intrinsic" / "intrinsic_color.txt", kc)
+    np.savetxt(root / "intrinsic" / "intrinsic_depth.txt", kd)
+    for i in range(4):
+        img = cv2.GaussianBlur(rng.integers(0, 255, (968, 1296, 3), dtype=np.uint8), (0, 0), 9)
+        cv2.imwrite(str(root / "color" / f"{i}.jpg"), img)
+        cv2.imwrite(str(root / "depth" / f"{i}.png"),
+                    rng.integers(1500, 3000, (480, 640)).astype(np.uint16))
+        T = _pose(0.15 * i)
+        if i == 2:
+            T[:] = -np.inf
+        np.savetxt(root / "pose" / f"{i}.txt", T)
+        (root / "boxes2d" / f"{i}.json").write_text(
+            '[{"label": "chair", "bbox": [300, 200, 900, 800], "score": 0.9}]')
+    return root
+
+
+def test_detector_runs_on_a_scannet_layout_scene(tiny_bundle, tmp_path):
+    root = _scannet_scene(tmp_path / "scene0000_00")
+    detector = Detector(tiny_bundle)
+    with pytest.warns(SceneWarning, match=r"pose/2\.txt"):
+        result = detector.detect(root, score_threshold=0.0)
+    assert result.keyframes == (0, 1, 3)
+    assert result.used_2d_boxes
+    assert any("pose/2.txt" in w for w in result.skipped)
+    assert len(result.points) > 0
+    oracle = detector.detect(root, oracle_depth=True, score_threshold=0.0)
+    assert len(oracle.points) > 0
+
+
+def _frames(n=3):
+    rng = np.random.default_rng(1)
+    K = np.array([[277.0, 0, 160], [0, 277.0, 120], [0, 0, 1]])
+    return [{"image": rng.integers(0, 255, (240, 320, 3), dtype=np.uint8), "K": K,
+             "pose": _pose(0.2 * i)} for i in range(n)]
+
+
+@pytest.mark.parametrize("field, value, message", [
+    ("pose", np.diag([1.0, 1.0, 2.0, 1.0]), r"frame 1\.pose: pose is not rigid"),
+    ("K", np.zeros((3, 3)), r"frame 1\.K: focal lengths must be positive"),
+    ("K", np.eye(2), r"frame 1\.K: intrinsics must be 3x3 or 4x4"),
+    ("boxes2d", [{"label": "chair", "bbox": [0, 0, 400, 10]}], r"frame 1\.boxes2d\[0\]: bbox"),
+    ("boxes2d", [{"label": "piano", "bbox": [0, 0, 4, 10]}], r"label 'piano' is not one of"),
+    ("image", np.zeros((240, 320), np.float32), r"frame 1\.image: image must be uint8"),
+])
+def test_detector_refuses_bad_frames_naming_frame_and_field(tiny_bundle, field, value,
+                                                            message):
+    frames = _frames()
+    frames[1][field] = value
+    with pytest.raises(SceneError, match=message):
+        Detector(tiny_bundle).detect(frames)
+
+
+def test_detector_skips_nan_pose_and_refuses_when_none_is_left(tiny_bundle):
+    frames = _frames(2)
+    frames[0]["pose"] = np.full((4, 4), np.nan)
+    result = Detector(tiny_bundle).detect(frames)  # the skip is reported in the result
+    assert result.keyframes == (1,)
+    assert any("frame 0.pose holds NaN or inf" in w for w in result.skipped)
+    frames[1]["pose"] = np.full((4, 4), np.inf)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", SceneWarning)
+        with pytest.raises(SceneError, match="no valid frame"):
+            Detector(tiny_bundle).detect(frames)
