@@ -483,7 +483,7 @@ def end_to_end_parity(ev_a: Any, ev_b: Any, *, score_threshold: float, max_detec
                             f"tolerance {map_tolerance})")
     total = totals[na] + totals[nb]
     matched_fraction = 1.0 if total == 0 else 2 * totals["matched"] / total
-    if require_matches and matched_fraction < min_matched_fraction:
+    if require_matches and min_matched_fraction < 1.0 and matched_fraction < min_matched_fraction:
         failures.append(f"{matched_fraction:.4f} of all detections matched, fewer than "
                         f"{min_matched_fraction}")
     return {

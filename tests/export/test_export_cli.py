@@ -385,3 +385,19 @@ def test_int8_selection_follows_the_measured_speed_and_fails_loudly(exported, tm
     assert not (tmp_path / "strict-int8").exists()
     assert (tmp_path / "strict-int8.failed" / "manifest.failed.json").is_file()
     assert not (tmp_path / "strict-int8.failed" / "manifest.json").exists()
+
+
+def test_end_to_end_parity_with_a_matched_fraction_reports_diverged_scenes():
+    boxes = [_shift(3.0 * i) for i in range(50)]
+    scores = [0.9 - 0.01 * i for i in range(50)]
+    maps = {0.25: 0.5, 0.5: 0.2}
+    moved = [[x + 3.0, *rest] if i == 0 else [x, *rest] for i, (x, *rest) in enumerate(boxes)]
+    a = _evaluation([_dets(boxes, [1] * 50, scores)], maps)
+    b = _evaluation([_dets(moved, [1] * 50, scores)], maps)
+    strict = end_to_end_parity(a, b, **GLUE)
+    assert not strict["passed"] and strict["diverged_scenes"] == []
+    loose = end_to_end_parity(a, b, **GLUE, min_matched_fraction=0.95)
+    assert loose["passed"] and loose["matched_fraction"] == 49 / 50
+    assert loose["diverged_scenes"][0].startswith("scene s0:")
+    tight = end_to_end_parity(a, b, **GLUE, min_matched_fraction=0.99)
+    assert not tight["passed"] and "fewer than 0.99" in tight["failures"][0]
