@@ -9,6 +9,6 @@ OUT=${OUT:-out/demo}
 .venv/bin/scatterdet synth --out "$OUT/data" --scenes 1 --seed 7 --val-fraction 0
 SCENE=$(ls -d "$OUT"/data/train/*/ | head -n 1)
 .venv/bin/scatterdet show "$SCENE" --out "$OUT/sheet.png"
-.venv/bin/scatterdet detect "$SCENE" --out "$OUT/detect"
+.venv/bin/scatterdet detect "$SCENE" --out "$OUT/detect" --score-threshold 0.2
 echo "contact sheet: $OUT/sheet.png"
 echo "detections:    $OUT/detect/overview.png, $OUT/detect/detections.json, $OUT/detect/scene.glb"
