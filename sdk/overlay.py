@@ -15,7 +15,7 @@ import numpy as np
 
 from runtime.scene import Frame, scale_intrinsics
 from sdk.detector import DetectionResult
-from sdk.visualize import draw_boxes2d, draw_boxes3d, draw_top_down, legend_strip
+from sdk.visualize import draw_boxes2d, draw_boxes3d, draw_top_down, legend_strip, tile_grid
 
 __all__ = ["detection_sheet", "frame_overlay", "pick_frames"]
 
@@ -91,12 +91,7 @@ def detection_sheet(
         img = frame_overlay(result, frames[i], thickness=1, width=TILE_WIDTH)
         _text(img, f"frame {frames[i].frame_id}", (4, 14), (255, 255, 255), bg=(0, 0, 0))
         tiles.append(img)
-    th, tw = tiles[0].shape[:2]
-    rows = (len(tiles) + columns - 1) // columns
-    grid = np.full((rows * th, columns * tw, 3), 255, dtype=np.uint8)
-    for k, t in enumerate(tiles):
-        r, c = divmod(k, columns)
-        grid[r * th:(r + 1) * th, c * tw:(c + 1) * tw] = cv2.resize(t, (tw, th))
+    grid = tile_grid(tiles, columns)
 
     poses = np.stack([f.pose for f in frames])  # (F, 4, 4)
     points = np.asarray(result.points, dtype=np.float32).reshape(-1, 3)

@@ -216,12 +216,7 @@ def contact_sheet(scene: Scene, num_frames: int = 8, columns: int = 4) -> np.nda
                          interpolation=cv2.INTER_AREA)
         _label(img, f"frame {f.frame_id}", (4, 14), (255, 255, 255), bg=(0, 0, 0))
         tiles.append(img)
-    th, tw = tiles[0].shape[:2]
-    rows = (len(tiles) + columns - 1) // columns
-    grid = np.full((rows * th, columns * tw, 3), 255, dtype=np.uint8)
-    for k, t in enumerate(tiles):
-        r, c = divmod(k, columns)
-        grid[r * th:(r + 1) * th, c * tw:(c + 1) * tw] = cv2.resize(t, (tw, th))
+    grid = tile_grid(tiles, columns)
     poses = np.stack([f.pose for f in frames])
     points = scene.scene_points()
     if points is not None and len(points):
@@ -243,6 +238,18 @@ def contact_sheet(scene: Scene, num_frames: int = 8, columns: int = 4) -> np.nda
     _label(header, f"{scene.scene_id}: {len(frames)} frames, {n_obj} objects "
            "(solid: 3D ground truth, dashed: 2D boxes)", (6, 17), (0, 0, 0))
     return np.concatenate([header, sheet, legend], axis=0)
+
+
+def tile_grid(tiles: Sequence[np.ndarray], columns: int) -> np.ndarray:
+    """Images laid out row by row, ``columns`` per row, each resized to the first's size, on
+    white; returns (rows * h, columns * w, 3) uint8."""
+    th, tw = tiles[0].shape[:2]
+    rows = (len(tiles) + columns - 1) // columns
+    grid = np.full((rows * th, columns * tw, 3), 255, dtype=np.uint8)
+    for k, t in enumerate(tiles):
+        r, c = divmod(k, columns)
+        grid[r * th:(r + 1) * th, c * tw:(c + 1) * tw] = cv2.resize(t, (tw, th))
+    return grid
 
 
 def legend_strip(width: int) -> np.ndarray:
