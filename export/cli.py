@@ -25,6 +25,13 @@ parity allows to fall either way):
 * label tie: an unmatched detection of the other side has the same box (IoU >= MATCH_IOU)
   and a score within SCORE_TIE (two class probabilities tied for the argmax).
 
+Because the glue is discontinuous (KNN dedup at distance r, farthest point sampling, NMS), a
+1e-6 difference can send the two free-running detectors down different paths on a few scenes;
+``--min-matched-fraction`` below 1 reports those scenes instead of failing on them. The export
+also runs the **glue replay** (``export.replay``, manifest ``parity.glue_replay``): the PyTorch
+stages on the ONNX run's own glue decisions, every scene, whose boxes must match the ONNX
+boxes by the rule above on every scene, whatever ``--min-matched-fraction`` says.
+
 Genuine ties are rare, and a box that moved while its score stayed put looks like an NMS
 tie, so the excuses are budgeted: at most ``max(EXCUSE_MIN, EXCUSE_FRACTION x detections)``
 (2, or 5% of both sides' detections) per scene. The export fails when any detection is
@@ -270,12 +277,15 @@ def export_checkpoint(
                                 min_matched_fraction=min_matched_fraction)
         e2e["torch_median_stage_ms"] = dict(ev_torch.stage_ms)
         manifest["parity"]["end_to_end"] = e2e
+        replay = glue_replay_parity(model, staging, scenes, frames, threads, progress)
+        manifest["parity"]["glue_replay"] = replay
         manifest["metrics"] = _metrics_section(ev_onnx, settings, run_metrics, "onnx fp32 bundle")
-        if not e2e["passed"]:
+        failures = e2e["failures"] + replay["failures"]
+        if failures:
             failed = _fail(staging, out, manifest)
             raise ExportParityError(
                 f"{out}: the ONNX bundle does not reproduce PyTorch end to end "
-                f"({'; '.join(e2e['failures'])}); left as {failed}", e2e, failed)
+                f"({'; '.join(failures)}); left as {failed}", e2e, failed)
         _write_manifest(staging, manifest)
         load_bundle(staging)  # what was written must load
         _promote(staging, out)
@@ -283,6 +293,7 @@ def export_checkpoint(
     summary: dict[str, Any] = {
         "bundle": str(out),
         "end_to_end": _brief(e2e),
+        "glue_replay": {k: replay[k] for k in ("passed", "totals", "matched_fraction")},
         "metrics": {k: manifest["metrics"][k] for k in _MAP_KEYS.values()},
         "median_stage_ms": manifest["metrics"]["median_stage_ms"],
     }
@@ -293,6 +304,29 @@ def export_checkpoint(
                             progress=progress)
         summary["int8"] = q
     return summary
+
+
+def glue_replay_parity(model: Any, bundle_dir: Path, scenes: list[Path], frames: int,
+                       threads: int | None, progress: bool) -> dict[str, Any]:
+    """The bundle's stages and the eager model on the ONNX run's own glue decisions, every
+    scene (``export.replay``)."""
+    from export.replay import ReplayRunner, replay_parity
+    from export.torch_runner import TorchStageRunner
+    from runtime.bundle import load_bundle
+    from runtime.pipeline import OnnxStageRunner
+    from sdk.detector import Detector
+    from sdk.evaluate import evaluate
+
+    glue = model.glue
+    runner = ReplayRunner(OnnxStageRunner(load_bundle(bundle_dir), threads=threads),
+                          TorchStageRunner(model, threads), glue, len(model.cfg.classes))
+    detector = Detector.from_runner(runner, glue, model.cfg.classes,
+                                    {"name": "scatterdet", "version": "replay"})
+    ev = evaluate(detector, scenes, max_frames=frames, progress=progress)
+    return replay_parity(list(ev.scenes), list(ev.results), runner.results,
+                         score_threshold=glue.score_threshold,
+                         max_detections=glue.max_detections, nms_iou=glue.nms_iou,
+                         errors=runner.errors)
 
 
 def torch_detector(model: Any, threads: int | None = None) -> Any:

@@ -56,6 +56,9 @@ class ModelConfig:
     vote_radius: float = 0.3
     vote_nsample: int = 16
     heading_bins: int = 12
+    # loss weights of the heading-bin and semantic cross-entropies (VoteNet: 0.1 each)
+    heading_cls_weight: float = 0.1
+    sem_weight: float = 0.1
     mean_sizes: tuple[tuple[float, float, float], ...] = DEFAULT_MEAN_SIZES
     # decoding
     nms_iou: float = 0.25

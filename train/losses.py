@@ -59,6 +59,8 @@ def detection_loss(
     gt_labels: torch.Tensor,
     mean_sizes: torch.Tensor,
     heading_bins: int,
+    heading_cls_weight: float = 0.1,
+    sem_weight: float = 0.1,
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """The total VoteNet loss and its parts.
 
@@ -111,12 +113,12 @@ def detection_loss(
         s_pred = torch.gather(prop.size_res[positive], 1, idx).squeeze(1)
         s_res = Fn.huber_loss(s_pred, s_target, delta=1.0, reduction="sum") / positive.sum()
         sem = Fn.cross_entropy(prop.class_logits[positive], lab)
-        box = center + 0.1 * h_cls + h_res + 0.1 * s_cls + s_res
+        box = center + heading_cls_weight * h_cls + h_res + 0.1 * s_cls + s_res
         parts.update(center=float(center.detach()), heading=float(h_cls.detach()),
                      size=float(s_res.detach()), sem=float(sem.detach()))
     else:
         box = zero
         sem = zero
     parts["positives"] = float(positive.sum())
-    total = vote + 0.5 * obj + box + 0.1 * sem
+    total = vote + 0.5 * obj + box + sem_weight * sem
     return total * 10.0, parts

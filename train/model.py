@@ -178,7 +178,7 @@ class ScatterDet(nn.Module):
         prop = self.proposal(vote_xyz, vote_feats, t(prin.center_index), t(prin.group_index))
         det, dparts = detection_loss(
             t(vin.voxel_xyz), vote_xyz, prop, t(sample.gt_boxes), t(sample.gt_labels),
-            self.proposal.mean_sizes, cfg.heading_bins,
+            self.proposal.mean_sizes, cfg.heading_bins, cfg.heading_cls_weight, cfg.sem_weight,
         )
         parts.update(dparts)
         parts["voxels"] = float(len(vin.voxel_xyz))

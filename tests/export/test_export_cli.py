@@ -236,6 +236,10 @@ def test_manifest_records_end_to_end_parity(exported):
     for rec in e2e["per_scene"].values():
         assert rec["points"][0] == rec["points"][1] > 0
     assert "backbone" in e2e["torch_median_stage_ms"]
+    replay = _manifest(exported.out)["parity"]["glue_replay"]
+    assert replay["passed"] and replay["scenes"] == len(exported.ids)
+    assert replay["totals"]["matched"] == replay["totals"]["onnx"] == t["onnx"]
+    assert replay["stage_errors"]["proposal"]["center"]["max_rel"] < 1e-4
 
 
 @pytest.mark.slow
