@@ -2,7 +2,7 @@
 # Paper Table 3 on the synthetic val split: every variant trains the detection stage for the
 # same number of steps from the same stage-2 weights (depth + surface filter of the shipped
 # run; its backbone and heads dropped), then is evaluated on the same val scenes.
-#   [CONFIG=train_config.json] bash scripts/ablation.sh [DETECT_STEPS] [OUT_ROOT] [VARIANT ...]
+#   [CONFIG=train_config.json] [THREADS=2] bash scripts/ablation.sh [DETECT_STEPS] [OUT_ROOT] [VARIANT ...]
 set -euo pipefail
 cd "$(dirname "$0")/.."
 STEPS=${1:-500}
@@ -12,6 +12,7 @@ VARIANTS=${*:-ps ps-nosf ps-nomv gs}
 CFG=()
 if [ -n "${CONFIG:-}" ]; then CFG=(--config "$CONFIG"); fi
 PY=.venv/bin/python
+THREADS=${THREADS:-2}
 mkdir -p "$ROOT"
 INIT="$ROOT/stage2.safetensors"
 if [ ! -f "$INIT" ]; then
@@ -26,9 +27,10 @@ PYEOF
 fi
 for v in $VARIANTS; do
   .venv/bin/scatterdet train "${CFG[@]}" --ablation "$v" --init "$INIT" \
-    --steps "detect=$STEPS" --threads 2 --out "$ROOT/$v"
-  .venv/bin/scatterdet eval "$ROOT/$v/model.safetensors" --threads 2 --out "$ROOT/$v/eval"
+    --steps "detect=$STEPS" --threads "$THREADS" --out "$ROOT/$v"
+  .venv/bin/scatterdet eval "$ROOT/$v/model.safetensors" --threads "$THREADS" --out "$ROOT/$v/eval"
 done
-[ -f "$ROOT/ps/model.safetensors" ] && .venv/bin/scatterdet eval "$ROOT/ps/model.safetensors" --oracle-depth --threads 2 \
-  --out "$ROOT/ps/eval_oracle"
+case " $VARIANTS " in *" ps "*) .venv/bin/scatterdet eval "$ROOT/ps/model.safetensors" --oracle-depth --threads "$THREADS" \
+    --out "$ROOT/ps/eval_oracle" ;;
+esac
 "$PY" scripts/ablation_table.py "$ROOT"

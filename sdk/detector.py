@@ -14,6 +14,7 @@ the scene contract's helpers; anything a caller can get wrong raises ``ValueErro
 from __future__ import annotations
 
 import dataclasses
+import os
 import time
 import warnings
 from collections.abc import Mapping, Sequence
@@ -24,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from runtime.boxes import box_corners
-from runtime.bundle import Bundle, create_sessions, load_bundle
+from runtime.bundle import Bundle, BundleError, create_sessions, load_bundle
 from runtime.keyframes import select_keyframes
 from runtime.pipeline import Pipeline, StageRunner
 from runtime.preprocess import frame_to_network, resize_depth, scale_boxes
@@ -45,8 +46,17 @@ from runtime.scene import (
 DEFAULT_KEYFRAMES = 50  # the paper's evaluation setting
 
 
+BUNDLE_ENV = "SCATTERDET_BUNDLE"
+"""Environment variable naming the default bundle directory (overrides the shipped one)."""
+
+
 def default_bundle_path() -> Path:
-    """The bundle shipped with the package (``models/scatterdet-synth`` in the repository)."""
+    """The default bundle: ``$SCATTERDET_BUNDLE`` when set, else the one shipped in the
+    repository (``models/scatterdet-synth`` beside the packages; a wheel install does not carry
+    it, so point the variable, or ``Detector(path)``, at a bundle directory)."""
+    env = os.environ.get(BUNDLE_ENV)
+    if env:
+        return Path(env).expanduser()
     return Path(__file__).resolve().parent.parent / "models" / "scatterdet-synth"
 
 
@@ -172,6 +182,10 @@ class Detector:
 
     def __init__(self, bundle: str | Path | Bundle | None = None, *,
                  providers: Sequence[str] | None = None, threads: int | None = None) -> None:
+        if bundle is None and not default_bundle_path().is_dir():
+            raise BundleError(
+                f"no default bundle at {default_bundle_path()}: pass Detector(bundle_dir) or "
+                f"set {BUNDLE_ENV} to a bundle directory (`scatterdet export` writes one)")
         self.bundle = bundle if isinstance(bundle, Bundle) else load_bundle(
             bundle if bundle is not None else default_bundle_path())
         self.pipeline = Pipeline(self.bundle, create_sessions(self.bundle, providers, threads))

@@ -19,6 +19,7 @@ import dataclasses
 import json
 import math
 import time
+import zlib
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -175,7 +176,9 @@ def _run_stage(model: ScatterDet, cfg: TrainConfig, stage: StageConfig,
     if state.get("stage") == stage.name and (out / "last.safetensors").exists():
         load_weights(model, out / "last.safetensors", opt)
         start = int(state["step"])
-    rng = np.random.default_rng([cfg.seed, hash(stage.name) % 2**31, start])
+    # crc32, not hash(): str hashes change between processes, and a resumed run must draw
+    # the same samples
+    rng = np.random.default_rng([cfg.seed, zlib.crc32(stage.name.encode()), start])
     model.train()
     if stage.name != "depth" and cfg.freeze_image_bn:
         for m in model.image.modules():

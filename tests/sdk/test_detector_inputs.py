@@ -91,3 +91,16 @@ def test_detector_skips_nan_pose_and_refuses_when_none_is_left(tiny_bundle):
         warnings.simplefilter("ignore", SceneWarning)
         with pytest.raises(SceneError, match="no valid frame"):
             Detector(tiny_bundle).detect(frames)
+
+
+def test_default_bundle_follows_the_environment_and_says_what_to_do_without_one(
+        tiny_bundle, tmp_path, monkeypatch):
+    from runtime.bundle import BundleError
+    from sdk.detector import BUNDLE_ENV, default_bundle_path
+
+    monkeypatch.setenv(BUNDLE_ENV, str(tiny_bundle))
+    assert default_bundle_path() == tiny_bundle
+    assert Detector().model_info["version"] == "test-1"
+    monkeypatch.setenv(BUNDLE_ENV, str(tmp_path / "nowhere"))
+    with pytest.raises(BundleError, match=f"no default bundle at .*nowhere.*{BUNDLE_ENV}"):
+        Detector()
