@@ -3,24 +3,13 @@
 import numpy as np
 import pytest
 
-from runtime.boxes import box_iou_3d
 from runtime.nms import rotated_nms_3d
+from runtime.reference import nms_reference
 
 
 def boxes_at(xs, yaw=0.0):
     """Unit cubes centred at (x, 0, 0)."""
     return np.array([[x, 0.0, 0.0, 1.0, 1.0, 1.0, yaw] for x in xs], dtype=np.float64)
-
-
-def reference_nms(boxes, scores, labels, threshold):
-    """Textbook greedy NMS, one box at a time, for comparison."""
-    order = sorted(range(len(boxes)), key=lambda i: (-scores[i], i))
-    iou = box_iou_3d(boxes, boxes)
-    keep = []
-    for i in order:
-        if all(not (iou[i, k] > threshold and labels[i] == labels[k]) for k in keep):
-            keep.append(i)
-    return np.array(keep, dtype=np.int64)
 
 
 def test_nms_suppresses_overlapping_box_of_same_class_and_keeps_the_higher_score():
@@ -106,7 +95,7 @@ def test_nms_matches_one_at_a_time_reference_on_random_boxes(with_labels):
     scores = rng.uniform(0.0, 1.0, n)
     labels = rng.integers(0, 3, n) if with_labels else np.zeros(n, dtype=np.int64)
     keep = rotated_nms_3d(boxes, scores, labels if with_labels else None, 0.1)
-    np.testing.assert_array_equal(keep, reference_nms(boxes, scores, labels, 0.1))
+    np.testing.assert_array_equal(keep, nms_reference(boxes, scores, labels, 0.1))
 
 
 @pytest.mark.parametrize(

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
+from runtime.reference import dedup_reference
 from runtime.scatter import ScatteredPoints, scatter_frame, scatter_points
 
 H, W = 30, 40
@@ -173,24 +174,11 @@ def test_scatter_keeps_points_r_apart():
         assert dist.min() >= r * (1 - 1e-9)
 
 
-def _scatter_reference(depths, Ks, poses, boxes, r):
-    """Brute force: all pairwise distances to every point kept from earlier frames."""
-    kept, frames = np.zeros((0, 3), np.float32), []
-    for f in range(depths.shape[0]):
-        pts, _ = scatter_frame(depths[f], Ks[f], poses[f], None if boxes is None else boxes[f], r)
-        if kept.shape[0] and pts.shape[0]:
-            d2 = ((pts[:, None, :].astype(np.float64) - kept[None].astype(np.float64)) ** 2).sum(-1)
-            pts = pts[~(np.sqrt(d2) < r).any(axis=1)]
-        kept = np.concatenate([kept, pts])
-        frames += [f] * pts.shape[0]
-    return kept, np.asarray(frames, dtype=np.int32)
-
-
 def test_scatter_points_equal_brute_force_reference():
     depths, Ks, poses = _room_scene(20, h=15, w=20)
     Ks = Ks.copy()
     Ks[:, :2] /= 2.0
-    ref_pts, ref_frame = _scatter_reference(depths, Ks, poses, None, 0.15)
+    ref_pts, ref_frame = dedup_reference(depths, Ks, poses, None, 0.15)
     out = scatter_points(depths, Ks, poses, None, r=0.15, p_max=10**6, rng=np.random.default_rng(0))
     np.testing.assert_array_equal(out.points, ref_pts)
     np.testing.assert_array_equal(out.frame, ref_frame)

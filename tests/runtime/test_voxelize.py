@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
+from runtime.reference import voxel_maps_reference
 from runtime.voxelize import (
     CHILD_OFFSETS,
     NEIGHBOUR_OFFSETS,
@@ -100,6 +101,22 @@ def test_neighbours_equal_brute_force_dict_lookup():
         np.testing.assert_array_equal(level.neighbours, expected)
         np.testing.assert_array_equal(level.neighbours[:, 13], np.arange(n))
     np.testing.assert_array_equal(maps.levels[0].coords, coords)  # level 0 keeps input order
+
+
+def test_voxelize_and_maps_equal_pure_python_reference():
+    rng = np.random.default_rng(7)
+    pts = (rng.random((3000, 3)) * np.array([2.0, 2.0, 1.0]) - 0.5).astype(np.float32)
+    vox = voxelize(pts, 0.08)
+    maps = build_unet_maps(vox.coords, levels=3)
+    ref = voxel_maps_reference(pts, 0.08, levels=3)
+    np.testing.assert_array_equal(vox.point_to_voxel, ref.point_to_voxel)
+    for level, coords, nbr in zip(maps.levels, ref.coords, ref.neighbours):
+        np.testing.assert_array_equal(level.coords, coords)
+        np.testing.assert_array_equal(level.neighbours, nbr)
+    for tr, down, parent, offset in zip(maps.transitions, ref.down, ref.up_parent, ref.up_offset):
+        np.testing.assert_array_equal(tr.down, down)
+        np.testing.assert_array_equal(tr.up_parent, parent)
+        np.testing.assert_array_equal(tr.up_offset, offset)
 
 
 def _sparse_conv(feats, neighbours, weights):

@@ -1,0 +1,144 @@
+"""Plain references of the glue kernels: slow, obvious implementations that the tests hold the
+runtime's fast paths equal to, and that ``scatterdet bench`` times them against.
+
+- :func:`dedup_reference`: the cross-frame KNN dedup of :func:`runtime.scatter.scatter_points`
+  by brute-force distances to every point kept so far (numpy, in row blocks).
+- :func:`voxel_maps_reference`: voxelisation and the U-Net index maps of
+  :func:`runtime.voxelize.voxelize` / :func:`runtime.voxelize.build_unet_maps` with Python
+  dicts and sets, one voxel at a time.
+- :func:`fps_reference`: farthest point sampling in plain numpy (it lives beside the compiled
+  path in :mod:`runtime.sampling`).
+- :func:`nms_reference`: textbook greedy rotated 3D NMS, one box at a time.
+
+None of these is used at inference. Torch-free.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from runtime.boxes import box_iou_3d
+from runtime.sampling import _fps_reference as fps_reference
+from runtime.scatter import scatter_frame
+
+__all__ = [
+    "VoxelMapsReference",
+    "dedup_reference",
+    "fps_reference",
+    "nms_reference",
+    "voxel_maps_reference",
+]
+
+_BLOCK_PAIRS = 4_000_000  # distances computed at once by dedup_reference (~100 MB of float64)
+
+
+def dedup_reference(
+    depths: np.ndarray,
+    Ks: np.ndarray,
+    poses: np.ndarray,
+    boxes: Sequence[np.ndarray] | None,
+    r: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Scatter every frame and drop points closer than ``r`` to a point kept from an earlier
+    frame, by brute-force distances (no tree, no sampling to ``p_max``).
+
+    depths: (F, h, w) float32 metres; Ks: (F, 3, 3) at depth resolution; poses: (F, 4, 4)
+    camera-to-world; boxes: per frame (M_f, 4) depth pixels, or None for whole images;
+    r: metres. Returns (points (P, 3) float32 world, frame (P,) int32), frame order, the same
+    as ``scatter_points`` with ``p_max`` at least P.
+    """
+    kept = np.zeros((0, 3), np.float64)
+    out_pts, out_frame = [], []
+    for f in range(depths.shape[0]):
+        pts, _ = scatter_frame(depths[f], Ks[f], poses[f], None if boxes is None else boxes[f], r)
+        if kept.shape[0] and pts.shape[0]:
+            near = np.zeros(pts.shape[0], dtype=bool)
+            p64 = pts.astype(np.float64)
+            step = max(1, _BLOCK_PAIRS // kept.shape[0])
+            for i in range(0, p64.shape[0], step):
+                d2 = ((p64[i : i + step, None, :] - kept[None]) ** 2).sum(-1)  # (b, kept)
+                near[i : i + step] = (np.sqrt(d2) < r).any(axis=1)
+            pts = pts[~near]
+        kept = np.concatenate([kept, pts.astype(np.float64)])
+        out_pts.append(pts)
+        out_frame.append(np.full(pts.shape[0], f, dtype=np.int32))
+    if not out_pts:
+        return np.zeros((0, 3), np.float32), np.zeros(0, np.int32)
+    return np.concatenate(out_pts).astype(np.float32), np.concatenate(out_frame)
+
+
+@dataclass(frozen=True, eq=False)
+class VoxelMapsReference:
+    """What :func:`voxel_maps_reference` returns, in the conventions of ``runtime.voxelize``.
+
+    point_to_voxel: (P,) int64; coords: per level (V_l, 3) int64 sorted lexicographically;
+    neighbours: per level (V_l, 27) int64 (V_l where missing); down: per transition
+    (V_{l+1}, 8) int64 (V_l where missing); up_parent, up_offset: per transition (V_l,) int64.
+    """
+
+    point_to_voxel: np.ndarray
+    coords: tuple[np.ndarray, ...]
+    neighbours: tuple[np.ndarray, ...]
+    down: tuple[np.ndarray, ...]
+    up_parent: tuple[np.ndarray, ...]
+    up_offset: tuple[np.ndarray, ...]
+
+
+_NEIGHBOURS = [(dx, dy, dz) for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1)]
+_CHILDREN = [(dx, dy, dz) for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)]
+
+
+def voxel_maps_reference(points: np.ndarray, voxel_size: float, levels: int) -> VoxelMapsReference:
+    """Voxelise points (P, 3) (metres) at ``voxel_size`` and build ``levels`` levels of
+    neighbour / down / up maps, one voxel at a time with dicts (pure Python)."""
+    vs = float(voxel_size)
+    cells = [
+        (math.floor(x / vs), math.floor(y / vs), math.floor(z / vs))
+        for x, y, z in np.asarray(points, dtype=np.float64).tolist()
+    ]
+    level = sorted(set(cells))
+    index = {c: i for i, c in enumerate(level)}
+    point_to_voxel = np.array([index[c] for c in cells], dtype=np.int64)
+    coords, neighbours, down, up_parent, up_offset = [], [], [], [], []
+    for lv in range(int(levels)):
+        n = len(level)
+        coords.append(np.array(level, dtype=np.int64).reshape(-1, 3))
+        neighbours.append(np.array(
+            [[index.get((x + a, y + b, z + c), n) for a, b, c in _NEIGHBOURS]
+             for x, y, z in level], dtype=np.int64).reshape(-1, 27))
+        if lv == levels - 1:
+            break
+        parents = sorted({(x >> 1, y >> 1, z >> 1) for x, y, z in level})
+        parent_index = {p: i for i, p in enumerate(parents)}
+        down.append(np.array(
+            [[index.get((2 * x + a, 2 * y + b, 2 * z + c), n) for a, b, c in _CHILDREN]
+             for x, y, z in parents], dtype=np.int64).reshape(-1, 8))
+        up_parent.append(np.array([parent_index[(x >> 1, y >> 1, z >> 1)] for x, y, z in level],
+                                  dtype=np.int64))
+        up_offset.append(np.array([4 * (x & 1) + 2 * (y & 1) + (z & 1) for x, y, z in level],
+                                  dtype=np.int64))
+        level, index = parents, parent_index
+    return VoxelMapsReference(point_to_voxel=point_to_voxel, coords=tuple(coords),
+                              neighbours=tuple(neighbours), down=tuple(down),
+                              up_parent=tuple(up_parent), up_offset=tuple(up_offset))
+
+
+def nms_reference(
+    boxes: np.ndarray, scores: np.ndarray, labels: np.ndarray | None, threshold: float
+) -> np.ndarray:
+    """Textbook greedy NMS, one box at a time: walk boxes by descending score (ties: lower
+    index first) and keep a box unless a kept box of the same label overlaps it with 3D IoU
+    greater than ``threshold``. boxes: (N, 7); scores, labels: (N,). Returns kept (K,) int64."""
+    n = len(boxes)
+    lab = np.zeros(n, dtype=np.int64) if labels is None else np.asarray(labels)
+    order = sorted(range(n), key=lambda i: (-float(scores[i]), i))
+    iou = box_iou_3d(boxes, boxes) if n else np.zeros((0, 0))
+    keep: list[int] = []
+    for i in order:
+        if all(not (iou[i, k] > threshold and lab[i] == lab[k]) for k in keep):
+            keep.append(i)
+    return np.array(keep, dtype=np.int64)
