@@ -346,6 +346,7 @@ def create_sessions(
     threads: int | None = None,
     *,
     fallback: bool = False,
+    cpu_mem_arena: bool = True,
 ) -> dict[str, Any]:
     """One onnxruntime InferenceSession per stage, built once; keys are :data:`STAGES`.
 
@@ -353,6 +354,8 @@ def create_sessions(
     with CPU last; an unavailable one raises unless ``fallback``). threads: intra-op threads
     per session (None: onnxruntime's default, one per physical core). Graph optimisation is
     ORT_ENABLE_ALL. Each graph's ``config_sha256`` metadata must match the manifest's.
+    cpu_mem_arena=False turns off onnxruntime's CPU memory arena, so that memory a stage frees
+    goes back to the allocator (the benchmark's peak-memory runs; the default keeps it on).
     """
     import onnxruntime as ort
 
@@ -366,6 +369,7 @@ def create_sessions(
         opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         if threads is not None:
             opts.intra_op_num_threads = threads
+        opts.enable_cpu_mem_arena = bool(cpu_mem_arena)
         sess = ort.InferenceSession(str(bundle.stage_path(stage)), sess_options=opts,
                                     providers=chosen)
         meta = sess.get_modelmeta().custom_metadata_map

@@ -153,15 +153,30 @@ def build_point_inputs(
         sp = scatter_points(depth, intrinsics, poses, boxes, params.min_spacing,
                             params.max_points, rng)
         pts, frame = sp.points, sp.frame
+    return point_index_inputs(pts, frame, depth.shape[0], params)
+
+
+def point_index_inputs(
+    points: np.ndarray, frame: np.ndarray, num_frames: int, params: GlueParams
+) -> PointInputs:
+    """The point stage's index inputs for given points: the KNN graph (zeros without the
+    surface filter) and, for the no-multi-view ablation, the one-view mask.
+
+    points: (P, 3) float world, metres; frame: (P,) int32 source frame, -1 for points that
+    come from no frame (grid points); num_frames: F.
+    """
+    pts = np.asarray(points)
     knn = (knn_graph(pts, params.knn_k) if params.surface_filter and len(pts)
            else np.zeros((len(pts), params.knn_k), dtype=np.int64))
     view_mask = None
     if not params.multiview:
-        if params.point_sampling == "grid":
-            raise ValueError("the no-multi-view ablation needs scattered points")
-        view_mask = np.zeros((len(pts), depth.shape[0]), dtype=np.float32)
+        if (np.asarray(frame) < 0).any():
+            raise ValueError("the no-multi-view ablation needs scattered points (each from a "
+                             "frame), got grid points")
+        view_mask = np.zeros((len(pts), num_frames), dtype=np.float32)
         view_mask[np.arange(len(pts)), frame] = 1.0
-    return PointInputs(points=pts.astype(np.float32), frame=frame, knn=knn, view_mask=view_mask)
+    return PointInputs(points=pts.astype(np.float32), frame=np.asarray(frame, np.int32),
+                       knn=knn, view_mask=view_mask)
 
 
 def build_voxel_inputs(points: np.ndarray, params: GlueParams) -> VoxelInputs:

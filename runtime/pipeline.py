@@ -14,8 +14,10 @@ way, so that training, export parity and deployment agree.
 
 from __future__ import annotations
 
+import contextlib
 import time
 from collections.abc import Callable, Mapping, Sequence
+from contextlib import AbstractContextManager
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -29,6 +31,7 @@ from runtime.glue import (
     build_proposal_inputs,
     build_voxel_inputs,
     feature_boxes,
+    point_index_inputs,
     select_detections,
 )
 from runtime.preprocess import stack_class_maps
@@ -41,9 +44,14 @@ __all__ = [
     "RecordingRunner",
     "StageDispatch",
     "StageRunner",
+    "StepHook",
 ]
 
 Arrays = dict[str, np.ndarray]
+
+StepHook = Callable[[str], AbstractContextManager[Any]]
+"""``hook(step_name)`` returns a context manager entered around one stage or glue step (its
+timing included), e.g. a memory probe of the benchmark."""
 
 
 class StageRunner(Protocol):
@@ -203,6 +211,9 @@ class Pipeline:
         labels: Sequence[np.ndarray | None] | None = None,
         rng: np.random.Generator | None = None,
         oracle_depth: np.ndarray | None = None,
+        *,
+        points: np.ndarray | None = None,
+        step_hook: StepHook | None = None,
     ) -> PipelineResult:
         """Detect objects in F posed frames.
 
@@ -213,7 +224,10 @@ class Pipeline:
         labels: per frame (M_f,) class ids for the PointPainting maps, or None (no class
         maps); rng: the scattering's random sampling (default: seeded 0);
         oracle_depth: (F, h, w) float32 metres at feature resolution to scatter from instead
-        of the predicted depth.
+        of the predicted depth; points: (P, 3) float32 world points, metres, to aggregate
+        features at instead of scattering or laying the grid (e.g. a crop of the dense grid,
+        which the benchmark measures where the whole grid does not fit); step_hook: see
+        :data:`StepHook`.
         """
         t_start = time.perf_counter()
         imgs, K, P = self._check(images, K_net, poses, boxes, labels, oracle_depth)
@@ -223,9 +237,10 @@ class Pipeline:
         timings: dict[str, float] = {}
 
         def timed(name: str, fn: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
-            t0 = time.perf_counter()
-            out = fn(*args, **kwargs)
-            timings[name] = (time.perf_counter() - t0) * 1e3
+            with step_hook(name) if step_hook is not None else contextlib.nullcontext():
+                t0 = time.perf_counter()
+                out = fn(*args, **kwargs)
+                timings[name] = (time.perf_counter() - t0) * 1e3
             return out
 
         enc = timed("image_encoder", self.runner.image_encoder, images=imgs)
@@ -238,8 +253,15 @@ class Pipeline:
             for b in boxes]
         fboxes = feature_boxes(frame_boxes, glue)
         scatter_depth = depth if oracle_depth is None else np.asarray(oracle_depth, np.float32)
-        pin = timed("build_point_inputs", build_point_inputs, scatter_depth, intr, P, fboxes,
-                    glue, rng)
+        if points is None:
+            pin = timed("build_point_inputs", build_point_inputs, scatter_depth, intr, P, fboxes,
+                        glue, rng)
+        else:
+            given = np.asarray(points, dtype=np.float32)
+            if given.ndim != 2 or given.shape[1] != 3:
+                raise ValueError(f"points must have shape (P, 3), got {given.shape}")
+            pin = timed("build_point_inputs", point_index_inputs, given,
+                        np.full(len(given), -1, np.int32), f, glue)
         map_boxes: Sequence[np.ndarray | None] = [None] * f if fboxes is None else fboxes
         map_labels: Sequence[np.ndarray | None] = [None] * f if labels is None else labels
         cmaps = timed("class_maps", stack_class_maps, map_boxes, map_labels, (fh, fw),

@@ -126,6 +126,29 @@ class DetectionResult:
         return out
 
 
+@dataclass(frozen=True, eq=False)
+class NetworkInputs:
+    """A scene's keyframes at the network's input, what :meth:`Detector.prepare` returns and
+    ``Pipeline.run`` takes.
+
+    images: (F, 3, H, W) float32 RGB in [0, 1] at the bundle's network size; K_net: (F, 3, 3)
+    float64 intrinsics of those images, pixels; poses: (F, 4, 4) float64 camera-to-world;
+    boxes: per frame (M_f, 4) float network pixels and labels: per frame (M_f,) int64, or
+    None (whole images); oracle_depth: (F, h, w) float32 metres at feature resolution, or
+    None; frames: the keyframes; skipped: frames left out, with the reason.
+    """
+
+    images: np.ndarray
+    K_net: np.ndarray
+    poses: np.ndarray
+    boxes: list[np.ndarray] | None
+    labels: list[np.ndarray] | None
+    oracle_depth: np.ndarray | None
+    frames: tuple[Frame, ...]
+    skipped: tuple[str, ...]
+    used_2d_boxes: bool
+
+
 def _as_frame(item: Any, index: int) -> Frame | None:
     """A caller's frame (a Frame or a mapping with image, K, pose[, boxes2d, depth]) as a
     validated Frame; None (with a warning) when its pose holds NaN or inf."""
@@ -191,27 +214,16 @@ class Detector:
         self.keyframes = DEFAULT_KEYFRAMES
         return self
 
-    def detect(
+    def prepare(
         self,
         scene: Scene | str | Path | Sequence[Any],
         *,
         use_2d_boxes: bool = True,
         max_frames: int | None = None,
-        score_threshold: float | None = None,
         oracle_depth: bool = False,
-        seed: int = 0,
-    ) -> DetectionResult:
-        """Detect objects.
-
-        scene: a Scene, a scene directory, or a sequence of frames (Frame, or mappings with
-            ``image`` ((H, W, 3) uint8 RGB array or a file path), ``K`` (3x3 or 4x4),
-            ``pose`` (4x4 camera-to-world) and optional ``boxes2d`` (list of
-            {"label", "bbox", "score"}) and ``depth``).
-        use_2d_boxes: scatter inside the frames' 2D boxes (when they have any); False
-            scatters whole images. max_frames: keyframes used (default 50).
-        oracle_depth: scatter from the frames' depth instead of the predicted depth.
-        """
-        t0 = time.perf_counter()
+    ) -> NetworkInputs:
+        """Validate a scene, select its keyframes and bring them to the network's input: what
+        :meth:`detect` runs the pipeline on (arguments as there)."""
         skipped: list[str] = []
         if isinstance(scene, (str, Path)):
             scene = read_scene(scene)
@@ -261,15 +273,42 @@ class Detector:
                     raise SceneError(f"frame {f.frame_id}: oracle depth asked for but the frame "
                                      "has no depth")
                 depths.append(resize_depth(d, glue.feature_size))
+        return NetworkInputs(
+            images=np.stack(images), K_net=np.stack(Ks), poses=np.stack([f.pose for f in chosen]),
+            boxes=boxes if with_boxes else None, labels=labels if with_boxes else None,
+            oracle_depth=np.stack(depths) if oracle_depth else None, frames=tuple(chosen),
+            skipped=tuple(skipped), used_2d_boxes=bool(with_boxes))
+
+    def detect(
+        self,
+        scene: Scene | str | Path | Sequence[Any],
+        *,
+        use_2d_boxes: bool = True,
+        max_frames: int | None = None,
+        score_threshold: float | None = None,
+        oracle_depth: bool = False,
+        seed: int = 0,
+    ) -> DetectionResult:
+        """Detect objects.
+
+        scene: a Scene, a scene directory, or a sequence of frames (Frame, or mappings with
+            ``image`` ((H, W, 3) uint8 RGB array or a file path), ``K`` (3x3 or 4x4),
+            ``pose`` (4x4 camera-to-world) and optional ``boxes2d`` (list of
+            {"label", "bbox", "score"}) and ``depth``).
+        use_2d_boxes: scatter inside the frames' 2D boxes (when they have any); False
+            scatters whole images. max_frames: keyframes used (default 50).
+        oracle_depth: scatter from the frames' depth instead of the predicted depth.
+        """
+        t0 = time.perf_counter()
+        net = self.prepare(scene, use_2d_boxes=use_2d_boxes, max_frames=max_frames,
+                           oracle_depth=oracle_depth)
         prep_ms = (time.perf_counter() - t0) * 1e3
         pipe = self.pipeline
         if score_threshold is not None:
-            pipe = Pipeline.with_params(dataclasses.replace(glue, score_threshold=float(
+            pipe = Pipeline.with_params(dataclasses.replace(pipe.glue, score_threshold=float(
                 score_threshold)), pipe.num_classes, pipe.runner)
-        res = pipe.run(np.stack(images), np.stack(Ks), np.stack([f.pose for f in chosen]),
-                       boxes if with_boxes else None, labels if with_boxes else None,
-                       rng=np.random.default_rng(seed),
-                       oracle_depth=np.stack(depths) if oracle_depth else None)
+        res = pipe.run(net.images, net.K_net, net.poses, net.boxes, net.labels,
+                       rng=np.random.default_rng(seed), oracle_depth=net.oracle_depth)
         det = res.detections
         corners = box_corners(det.boxes) if len(det.boxes) else np.zeros((0, 8, 3))
         detections = tuple(
@@ -282,6 +321,6 @@ class Detector:
         timings["total"] = (time.perf_counter() - t0) * 1e3
         return DetectionResult(
             detections=detections, points=res.points, surface_scores=res.surface_score,
-            keyframes=tuple(int(f.frame_id) for f in chosen), frames=tuple(chosen),
-            skipped=tuple(skipped), timings=timings, model=dict(self.model_info),
-            used_2d_boxes=bool(with_boxes))
+            keyframes=tuple(int(f.frame_id) for f in net.frames), frames=net.frames,
+            skipped=net.skipped, timings=timings, model=dict(self.model_info),
+            used_2d_boxes=net.used_2d_boxes)

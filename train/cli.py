@@ -7,13 +7,7 @@ import dataclasses
 import json
 from pathlib import Path
 
-ABLATIONS = {
-    "ps": {},  # the full method: scattered points, multi-view features, surface filter
-    "ps-nosf": {"surface_filter": False},
-    "ps-nomv": {"multiview": False, "surface_filter": False},
-    "gs": {"point_sampling": "grid", "surface_filter": False, "voxel_size": 0.16,
-           "num_proposals": 8192},
-}
+from runtime.ablations import ABLATIONS
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
