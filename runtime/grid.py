@@ -35,6 +35,30 @@ def scene_bounds(
     return (np.percentile(pts, percentile, axis=0), np.percentile(pts, 100 - percentile, axis=0))
 
 
+def grid_box(
+    depths: np.ndarray, intrinsics: np.ndarray, poses: np.ndarray, spacing: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The dense grid over the scene's bounds as integer cells: (first cell (3,) int64, cells
+    per axis (3,) int64); cell ``i`` has its centre at ``(i + 0.5) * spacing`` metres, world.
+
+    Arguments as :func:`grid_points`; nothing is allocated per cell, so it also sizes grids
+    too large to lay out.
+    """
+    if not np.isfinite(spacing) or spacing <= 0:
+        raise ValueError(f"grid spacing must be > 0, got {spacing!r}")
+    lo, hi = scene_bounds(depths, intrinsics, poses)
+    i0 = np.floor(lo / spacing).astype(np.int64)
+    i1 = np.ceil(hi / spacing).astype(np.int64)
+    return i0, np.maximum(i1 - i0, 1)
+
+
+def cell_centres(first: np.ndarray, dims: np.ndarray, spacing: float) -> np.ndarray:
+    """(prod(dims), 3) float32 world centres of the cells ``first + [0, dims)``, x-major."""
+    axes = [(np.arange(first[k], first[k] + dims[k]) + 0.5) * spacing for k in range(3)]
+    gx, gy, gz = np.meshgrid(*axes, indexing="ij")
+    return np.stack([gx.ravel(), gy.ravel(), gz.ravel()], axis=1).astype(np.float32)
+
+
 def grid_points(
     depths: np.ndarray, intrinsics: np.ndarray, poses: np.ndarray, spacing: float
 ) -> np.ndarray:
@@ -43,16 +67,9 @@ def grid_points(
     Returns (G, 3) float32 world-frame points; a ValueError when the grid would exceed
     MAX_GRID_POINTS (the dense grid's memory is exactly what scattering avoids).
     """
-    if not np.isfinite(spacing) or spacing <= 0:
-        raise ValueError(f"grid spacing must be > 0, got {spacing!r}")
-    lo, hi = scene_bounds(depths, intrinsics, poses)
-    i0 = np.floor(lo / spacing).astype(np.int64)
-    i1 = np.ceil(hi / spacing).astype(np.int64)
-    dims = np.maximum(i1 - i0, 1)
+    first, dims = grid_box(depths, intrinsics, poses, spacing)
     total = int(np.prod(dims))
     if total > MAX_GRID_POINTS:
         raise ValueError(f"a {dims.tolist()} grid at {spacing} m has {total} points, more than "
                          f"{MAX_GRID_POINTS}")
-    axes = [(np.arange(i0[k], i0[k] + dims[k]) + 0.5) * spacing for k in range(3)]
-    gx, gy, gz = np.meshgrid(*axes, indexing="ij")
-    return np.stack([gx.ravel(), gy.ravel(), gz.ravel()], axis=1).astype(np.float32)
+    return cell_centres(first, dims, spacing)

@@ -21,6 +21,7 @@ _COMMANDS: tuple[tuple[str, str], ...] = (
     ("sdk.detect_cli", "detect"),
     ("export.cli", "export"),
     ("service.cli", "serve"),
+    ("sdk.bench_cli", "bench"),
 )
 
 

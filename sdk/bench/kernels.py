@@ -1,0 +1,192 @@
+"""Section 5: the glue kernels against their plain references (``runtime/reference.py``) and
+the best library alternative installed, on one scene's real inputs, as ratios."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import fpsample
+import numpy as np
+from scipy.spatial import cKDTree
+
+from runtime.glue import feature_boxes
+from runtime.nms import rotated_nms_3d
+from runtime.reference import dedup_reference, fps_reference, nms_reference, voxel_maps_reference
+from runtime.sampling import farthest_point_sampling
+from runtime.scatter import scatter_points
+from runtime.scene import scale_intrinsics
+from runtime.voxelize import NEIGHBOUR_OFFSETS, build_unet_maps, voxelize
+from sdk.bench.context import BenchContext
+from sdk.bench.measure import interleaved, summarize
+from sdk.bench.plots import PLOTS_MISSING, bar_chart
+from sdk.bench.report import Section
+from sdk.bench.stages import record_stage_inputs
+from sdk.detector import Detector
+
+__all__ = ["kernels_section"]
+
+
+def _dedup_one_tree(depths: np.ndarray, Ks: np.ndarray, poses: np.ndarray,
+                    boxes: list[np.ndarray] | None, r: float) -> np.ndarray:
+    """The dedup with one scipy cKDTree of all kept points, rebuilt after every frame (the
+    straightforward library use that runtime.scatter's tree forest replaces)."""
+    from runtime.scatter import scatter_frame
+
+    kept = np.zeros((0, 3), np.float32)
+    for f in range(depths.shape[0]):
+        pts, _ = scatter_frame(depths[f], Ks[f], poses[f], None if boxes is None else boxes[f], r)
+        if kept.shape[0] and pts.shape[0]:
+            d, _ = cKDTree(kept).query(pts, k=1, distance_upper_bound=r)
+            pts = pts[~(d < r)]
+        kept = np.concatenate([kept, pts])
+    return kept
+
+
+def _maps_ckdtree(points: np.ndarray, voxel_size: float, levels: int) -> list[np.ndarray]:
+    """Voxelisation by np.unique(axis=0) and every level's neighbour map by cKDTree lookups of
+    the 27 offsets (a library stand-in for the sorted-key search of runtime.voxelize)."""
+    coords, _ = np.unique(np.floor(points / voxel_size).astype(np.int64), axis=0,
+                          return_inverse=True)
+    out = []
+    for lv in range(levels):
+        tree = cKDTree(coords)
+        q = (coords[:, None, :] + NEIGHBOUR_OFFSETS[None]).reshape(-1, 3)  # (V * 27, 3)
+        _, idx = tree.query(q, k=1, distance_upper_bound=0.5)
+        out.append(np.asarray(idx).reshape(-1, 27))
+        if lv < levels - 1:
+            coords = np.unique(coords >> 1, axis=0)
+    return out
+
+
+def _runtime_maps(points: np.ndarray, voxel_size: float, levels: int) -> Any:
+    return build_unet_maps(voxelize(points, voxel_size).coords, levels)
+
+
+def _row(name: str, inputs: str, fns: dict[str, Callable[[], Any]], repeats: int,
+         warmup: int, same: bool | None, ref_repeats: int | None = None) -> dict[str, Any]:
+    reps = max(1, repeats)
+    times = interleaved({k: v for k, v in fns.items() if k != "reference"}, reps, warmup)
+    if "reference" in fns:  # slow: fewer rounds
+        times["reference"] = interleaved({"reference": fns["reference"]},
+                                         ref_repeats or max(1, min(3, reps)), warmup=0)[
+            "reference"]
+    s = {k: summarize(v)["p50"] for k, v in times.items()}
+    row: dict[str, Any] = {"name": name, "inputs": inputs, "runtime_ms": s["runtime"],
+                           "same_output": same}
+    for k, v in s.items():
+        if k != "runtime":
+            row[f"{k}_ms"] = v
+            row[f"{k}_ratio"] = v / s["runtime"]
+    return row
+
+
+def kernels_section(ctx: BenchContext) -> Section:
+    sec = Section("kernels", "5. Glue kernels vs references")
+    det = Detector(ctx.bundle, threads=ctx.threads)
+    glue = det.pipeline.glue
+    frames = ctx.sizes.frames
+    net = det.prepare(ctx.scenes[0], max_frames=frames, oracle_depth=True)
+    assert net.oracle_depth is not None  # asked for above
+    s = 1.0 / glue.feature_stride
+    intr = np.stack([scale_intrinsics(k, s, s) for k in net.K_net])
+    fboxes = feature_boxes(net.boxes, glue)
+    depth = net.oracle_depth
+    fh, fw = depth.shape[1:]
+    r = glue.min_spacing
+    rng = np.random.default_rng(0)
+
+    # KNN dedup (scattering included: every variant back-projects the same pixels)
+    sp = scatter_points(depth, intr, net.poses, fboxes, r, 10**9, rng)
+    ref_pts, _ = dedup_reference(depth, intr, net.poses, fboxes, r)
+    inputs = (f"{depth.shape[0]} frames of {fw}x{fh} rendered depth inside 2D boxes, r = {r} m, "
+              f"{len(sp.points):,} points kept")
+    sec.rows.append(_row("KNN dedup", inputs, {
+        "runtime": lambda: scatter_points(depth, intr, net.poses, fboxes, r, 10**9, rng),
+        "reference": lambda: dedup_reference(depth, intr, net.poses, fboxes, r),
+        "library": lambda: _dedup_one_tree(depth, intr, net.poses, fboxes, r)},
+        ctx.repeats, ctx.warmup, bool(np.array_equal(sp.points, ref_pts))))
+    sec.rows[-1]["library_name"] = "one cKDTree rebuilt per frame"
+
+    # voxelisation + index maps of the scattered points (P_max applied as at inference)
+    pts = scatter_points(depth, intr, net.poses, fboxes, r, glue.max_points,
+                         np.random.default_rng(0)).points
+    levels = glue.unet_levels
+    ref = voxel_maps_reference(pts, glue.voxel_size, levels)
+    got = _runtime_maps(pts, glue.voxel_size, levels)
+    same = all(np.array_equal(a.neighbours, b) for a, b in zip(got.levels, ref.neighbours))
+    sec.rows.append(_row(
+        "voxelisation + index maps",
+        f"{len(pts):,} points, {len(ref.coords[0]):,} voxels at {glue.voxel_size} m, {levels} "
+        "levels", {
+            "runtime": lambda: _runtime_maps(pts, glue.voxel_size, levels),
+            "reference": lambda: voxel_maps_reference(pts, glue.voxel_size, levels),
+            "library": lambda: _maps_ckdtree(pts, glue.voxel_size, levels)},
+        ctx.repeats, ctx.warmup, same))
+    sec.rows[-1]["library_name"] = "np.unique + cKDTree lookups (neighbours only)"
+
+    # farthest point sampling of the votes of a real run
+    rec = record_stage_inputs(det, ctx.scenes[0], frames)
+    votes = rec.outputs["backbone"]["vote_xyz"]
+    k = glue.num_proposals
+    pc = np.ascontiguousarray(votes, dtype=np.float32)
+    fps_rt = farthest_point_sampling(votes, k)
+    sec.rows.append(_row(
+        "farthest point sampling", f"{len(votes):,} votes -> {k:,} samples", {
+            "runtime": lambda: farthest_point_sampling(votes, k),
+            "reference": lambda: fps_reference(votes, k),
+            "library": lambda: fpsample.bucket_fps_kdline_sampling(pc, min(k, len(pc)), h=7,
+                                                                   start_idx=0),
+            "library2": lambda: fpsample.bucket_fps_kdtree_sampling(pc, min(k, len(pc)),
+                                                                    start_idx=0)},
+        ctx.repeats, ctx.warmup, bool(np.array_equal(fps_rt, fps_reference(votes, k)))))
+    sec.rows[-1]["library_name"] = "fpsample bucket_fps_kdline (h=7)"
+    sec.rows[-1]["library2_name"] = "fpsample bucket_fps_kdtree"
+
+    # rotated NMS of every proposal of that run
+    prop = rec.outputs["proposal"]
+    boxes = np.concatenate([prop["center"], prop["size"], prop["yaw"][:, None]], 1).astype(
+        np.float64)
+    scores = (prop["objectness"] * prop["class_probs"].max(1)).astype(np.float64)
+    labels = prop["class_probs"].argmax(1).astype(np.int64)
+    thr = glue.nms_iou
+    sec.rows.append(_row(
+        "rotated 3D NMS", f"{len(boxes):,} proposals, 9 classes, IoU > {thr}", {
+            "runtime": lambda: rotated_nms_3d(boxes, scores, labels, thr),
+            "reference": lambda: nms_reference(boxes, scores, labels, thr)},
+        ctx.repeats, ctx.warmup, bool(np.array_equal(
+            rotated_nms_3d(boxes, scores, labels, thr),
+            nms_reference(boxes, scores, labels, thr)))))
+    sec.rows[-1]["library_name"] = "none installed"
+    sec.missing.append("rotated 3D NMS: no CPU library for oriented 3D box NMS is installed "
+                       "(mmcv / pytorch3d are GPU- or torch-bound): reference only")
+    sec.columns = [("name", "kernel"), ("runtime_ms", "runtime p50 ms"),
+                   ("reference_ms", "reference ms"), ("reference_ratio", "reference / runtime"),
+                   ("library_name", "library"), ("library_ms", "library ms"),
+                   ("library_ratio", "library / runtime"), ("library2_name", "library 2"),
+                   ("library2_ms", "library 2 ms"), ("library2_ratio", "library 2 / runtime"),
+                   ("same_output", "runtime = reference"), ("inputs", "inputs")]
+    sec.method = (
+        f"One scene ({ctx.scenes[0].name}, {frames} keyframes): the dedup and the voxel maps "
+        "on its rendered depth at feature resolution inside its 2D boxes, FPS and NMS on the "
+        "votes and proposals of one onnxruntime run. Runtime and library variants run "
+        f"interleaved, {ctx.repeats} rounds after {ctx.warmup} warm-up round(s); the slow "
+        "references up to 3 rounds. Ratios > 1: the runtime is that many times faster. The "
+        "references are `runtime/reference.py`, the ones the tests hold the runtime equal to.")
+    for row in sec.rows:
+        sec.findings.append(f"{row['name']}: the runtime is {row['reference_ratio']:.1f}x as "
+                            "fast as the reference"
+                            + (f", {row['library_ratio']:.2f}x the {row['library_name']}"
+                               if "library_ratio" in row else "")
+                            + (f", {row['library2_ratio']:.2f}x the {row['library2_name']}"
+                               if "library2_ratio" in row else "") + ".")
+    try:
+        sec.plots.append(bar_chart(
+            ctx.out / "kernels.png", [r["name"] for r in sec.rows],
+            {"runtime": [r["runtime_ms"] for r in sec.rows],
+             "reference": [r.get("reference_ms", 0.0) for r in sec.rows],
+             "library": [r.get("library_ms", 0.0) for r in sec.rows]},
+            title="glue kernels, p50 ms", ylabel="ms", log=True))
+    except ImportError:
+        sec.missing.append(PLOTS_MISSING)
+    return sec

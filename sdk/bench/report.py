@@ -1,0 +1,223 @@
+"""The benchmark's results as report.md and report.json, its plots, and the targets of issue 7
+(each met, not met, or not measured with the reason)."""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+__all__ = ["Section", "Target", "evaluate_targets", "write_report"]
+
+
+@dataclass
+class Section:
+    """One section of the report.
+
+    key: short name (also the ``--sections`` name); title; method: one paragraph on how it was
+    measured; columns: (row key, header) of the table in order; rows: one dict per row, each
+    with an ``inputs`` string naming what it ran on (frames, image size, points, voxels);
+    findings: statements computed from the data; missing: what could not be measured and
+    why; plots: PNG file names beside the report; data: anything else worth keeping in JSON.
+    """
+
+    key: str
+    title: str
+    method: str = ""
+    columns: list[tuple[str, str]] = field(default_factory=list)
+    rows: list[dict[str, Any]] = field(default_factory=list)
+    findings: list[str] = field(default_factory=list)
+    missing: list[str] = field(default_factory=list)
+    plots: list[str] = field(default_factory=list)
+    data: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class Target:
+    """A target of issue 7: ``status`` is "met", "not met" or "not measured"; ``measured``
+    states the measurement (or why there is none)."""
+
+    name: str
+    goal: str
+    status: str
+    measured: str
+    value: float | None = None
+    threshold: float | None = None
+
+
+def _fmt(v: Any) -> str:
+    if v is None:
+        return "—"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, float):
+        if not math.isfinite(v):
+            return "—"
+        a = abs(v)
+        if a >= 100:
+            return f"{v:,.0f}"
+        if a >= 10:
+            return f"{v:.1f}"
+        if a >= 0.01 or a == 0:
+            return f"{v:.2f}"
+        return f"{v:.2g}"
+    if isinstance(v, int):
+        return f"{v:,}"
+    return str(v).replace("|", "\\|")
+
+
+def _table(columns: Sequence[tuple[str, str]], rows: Sequence[dict[str, Any]]) -> list[str]:
+    lines = ["| " + " | ".join(h for _, h in columns) + " |",
+             "| " + " | ".join("---" for _ in columns) + " |"]
+    for r in rows:
+        lines.append("| " + " | ".join(_fmt(r.get(k)) for k, _ in columns) + " |")
+    return lines
+
+
+def _row_value(sections: dict[str, Section], key: str, name: str, col: str) -> Any:
+    sec = sections.get(key)
+    if sec is None:
+        return None
+    for r in sec.rows:
+        if r.get("name") == name:
+            return r.get(col)
+    return None
+
+
+def evaluate_targets(sections: dict[str, Section]) -> list[Target]:
+    """The five targets of issue 7 from the measured sections."""
+    out: list[Target] = []
+
+    def ratio_target(name: str, goal: str, value: float | None, threshold: float,
+                     higher_is_better: bool, measured: str, why_missing: str) -> Target:
+        if value is None or not math.isfinite(value):
+            return Target(name, goal, "not measured", why_missing, None, threshold)
+        met = value >= threshold if higher_is_better else value <= threshold
+        return Target(name, goal, "met" if met else "not met", measured, float(value), threshold)
+
+    back = sections.get("backends")
+    speedup = _row_value(sections, "backends", "end to end", "ratio")
+    out.append(ratio_target(
+        "onnxruntime vs eager", "onnxruntime >= 1.5x faster than PyTorch eager end to end",
+        speedup, 1.5, True,
+        f"eager p50 / onnxruntime p50 = {_fmt(speedup)}x",
+        "; ".join(back.missing) if back and back.missing else "section 'backends' not run"))
+
+    stages = sections.get("stages")
+    share = stages.data.get("glue_share_p50") if stages else None
+    frames = stages.data.get("frames") if stages else None
+    out.append(ratio_target(
+        "glue share", "glue <= 20% of end-to-end time at 50 frames",
+        None if share is None else 100.0 * share, 20.0, False,
+        f"glue (everything outside the four ONNX stages, keyframes and resizing included) = "
+        f"{_fmt(None if share is None else 100.0 * share)}% of the total at {frames} frames"
+        + ("" if frames == 50 else " (not 50 frames: a --quick or --frames run)"),
+        "section 'stages' not run"))
+
+    dense = sections.get("dense")
+    ps_mem = _row_value(sections, "dense", "PS 0.04 m", "pipeline_peak_mib")
+    gs_mem = _row_value(sections, "dense", "GS 0.16 m", "pipeline_peak_mib")
+    ps_ap = _row_value(sections, "dense", "PS 0.04 m", "ap25")
+    gs_ap = _row_value(sections, "dense", "GS 0.16 m", "ap25")
+    goal = "PS at 0.04 m: less peak memory than GS at 0.16 m, and higher AP"
+    if ps_mem is None or gs_mem is None:
+        out.append(Target("points vs grid", goal, "not measured",
+                          "; ".join(dense.missing) if dense else "section 'dense' not run"))
+    else:
+        mem_ok = ps_mem < gs_mem
+        text = f"peak memory PS {_fmt(ps_mem)} MiB vs GS {_fmt(gs_mem)} MiB"
+        if ps_ap is None or gs_ap is None:
+            out.append(Target("points vs grid", goal, "not measured" if mem_ok else "not met",
+                              text + " (memory " + ("met" if mem_ok else "not met")
+                              + "); AP: " + (dense.data.get("ap_missing", "not available")
+                                             if dense else "not available"),
+                              ps_mem / gs_mem, 1.0))
+        else:
+            ap_ok = ps_ap > gs_ap
+            out.append(Target("points vs grid", goal, "met" if mem_ok and ap_ok else "not met",
+                              text + f"; AP@0.25 PS {_fmt(ps_ap)} vs GS {_fmt(gs_ap)}",
+                              ps_mem / gs_mem, 1.0))
+
+    roof = sections.get("roofline")
+    frac = roof.data.get("encoder_fraction_of_peak") if roof else None
+    out.append(ratio_target(
+        "encoder vs GEMM peak", "image encoder at >= 40% of the measured GEMM peak",
+        None if frac is None else 100.0 * frac, 40.0, True,
+        f"{_fmt(None if frac is None else 100.0 * frac)}% of the peak "
+        f"({_fmt(roof.data.get('encoder_gflops') if roof else None)} of "
+        f"{_fmt(roof.data.get('peak_gflops') if roof else None)} GFLOP/s)",
+        "; ".join(roof.missing) if roof and roof.missing else "section 'roofline' not run"))
+
+    svc = sections.get("service")
+    over = svc.data.get("overhead_fraction") if svc else None
+    sframes = svc.data.get("frames") if svc else None
+    out.append(ratio_target(
+        "HTTP overhead", "HTTP overhead <= 10% of the SDK's latency for a 50-frame request",
+        None if over is None else 100.0 * over, 10.0, False,
+        f"POST /detect p50 is {_fmt(None if over is None else 100.0 * over)}% over "
+        f"Detector.detect p50 at {sframes} frames"
+        + ("" if sframes == 50 else " (not 50 frames: a --quick or --frames run)"),
+        "; ".join(svc.missing) if svc and svc.missing else "section 'service' not run"))
+    return out
+
+
+def _clean(obj: Any) -> Any:
+    """JSON-safe: non-finite floats to None, tuples to lists, recursively."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {str(k): _clean(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_clean(v) for v in obj]
+    return obj
+
+
+def write_report(out: Path, machine: dict[str, Any], settings: dict[str, Any],
+                 sections: dict[str, Section], targets: list[Target],
+                 elapsed_s: float) -> tuple[Path, Path]:
+    """Write report.json and report.md into ``out``; returns their paths."""
+    out.mkdir(parents=True, exist_ok=True)
+    doc = {"machine": machine, "settings": settings, "elapsed_s": elapsed_s,
+           "targets": [asdict(t) for t in targets],
+           "sections": {k: asdict(s) for k, s in sections.items()}}
+    jpath = out / "report.json"
+    jpath.write_text(json.dumps(_clean(doc), indent=1, default=str, allow_nan=False) + "\n")
+
+    v = machine.get("versions", {})
+    lines = ["# ScatterDet benchmark", "",
+             f"Machine: {machine.get('cpu')}, {machine.get('physical_cores')} physical / "
+             f"{machine.get('logical_cores')} logical cores, {machine.get('memory_gib')} GiB; "
+             f"{settings.get('threads')} threads for onnxruntime, PyTorch and BLAS; load average "
+             f"{machine.get('load_average_1m_at_start')} when the run began.", "",
+             f"Versions: onnxruntime {v.get('onnxruntime')}, torch {v.get('torch')}, numpy "
+             f"{v.get('numpy')}, scipy {v.get('scipy')}, fpsample {v.get('fpsample')}, onnx "
+             f"{v.get('onnx')}; Python {machine.get('python')} on {machine.get('platform')}.", "",
+             f"Run: `{settings.get('command')}` — bundle `{settings.get('bundle')}`, "
+             f"{settings.get('repeats')} repeats, {elapsed_s:.0f} s"
+             + (" (**--quick: small inputs, proves the command works; not figures to quote**)"
+                if settings.get("quick") else "") + ".", "",
+             "## Targets", ""]
+    lines += _table([("name", "target"), ("goal", "goal"), ("status", "status"),
+                     ("measured", "measurement")], [asdict(t) for t in targets])
+    missing = [(s.title, m) for s in sections.values() for m in s.missing]
+    lines += ["", "## What is missing", ""]
+    lines += [f"- {title}: {m}" for title, m in missing] or ["- nothing: every section ran."]
+    for s in sections.values():
+        lines += ["", f"## {s.title}", ""]
+        if s.method:
+            lines += [s.method, ""]
+        if s.rows:
+            lines += _table(s.columns, s.rows)
+            lines.append("")
+        for f in s.findings:
+            lines.append(f"- {f}")
+        for m in s.missing:
+            lines.append(f"- **missing:** {m}")
+        for p in s.plots:
+            lines += ["", f"![{s.title}]({p})"]
+    mpath = out / "report.md"
+    mpath.write_text("\n".join(lines) + "\n")
+    return jpath, mpath

@@ -1,0 +1,208 @@
+"""Sections 1 and 2: the stage breakdown of ``Detector.detect``, and onnxruntime against eager
+PyTorch (and the INT8 bundle) on the same inputs with the same threads."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from runtime.pipeline import RecordingRunner
+from runtime.voxelize import voxelize
+from sdk.bench.context import ONNX_STAGES, BenchContext
+from sdk.bench.measure import interleaved, summarize
+from sdk.bench.plots import PLOTS_MISSING, bar_chart
+from sdk.bench.report import Section
+from sdk.detector import Detector
+
+__all__ = ["backends_section", "record_stage_inputs", "scene_inputs", "stages_section"]
+
+
+def scene_inputs(det: Detector, scene: Path, frames: int) -> dict[str, Any]:
+    """What a row names: keyframes, network image size, points and voxels of one detect."""
+    res = det.detect(scene, max_frames=frames)
+    glue = det.pipeline.glue
+    n_vox = len(voxelize(res.points, glue.voxel_size).coords) if len(res.points) else 0
+    return {"frames": len(res.keyframes), "image_size": tuple(glue.image_size),
+            "points": int(len(res.points)), "voxels": int(n_vox)}
+
+
+def inputs_text(info: dict[str, Any]) -> str:
+    w, h = info["image_size"]
+    return (f"{info['frames']} frames of {w}x{h}, {info['points']:,} points, "
+            f"{info['voxels']:,} voxels")
+
+
+def record_stage_inputs(det: Detector, scene: Path, frames: int) -> RecordingRunner:
+    """Run one detect through a recorder: the real inputs and outputs of every learned stage."""
+    rec = RecordingRunner(det.pipeline.runner)
+    Detector.from_runner(rec, det.pipeline.glue, det.classes).detect(scene, max_frames=frames)
+    return rec
+
+
+def stages_section(ctx: BenchContext) -> Section:
+    sec = Section("stages", "1. Stage breakdown of Detector.detect")
+    det = Detector(ctx.bundle, threads=ctx.threads)
+    frames = ctx.sizes.frames
+    runs: list[dict[str, float]] = []
+    infos = []
+    for scene in ctx.scenes:
+        infos.append(scene_inputs(det, scene, frames))  # also the warm-up
+        for _ in range(ctx.repeats):
+            runs.append(det.detect(scene, max_frames=frames).timings)
+    steps = [k for k in runs[0] if k != "total"]
+    total = summarize([r["total"] for r in runs])
+    onnx_ms = [sum(r.get(s, 0.0) for s in ONNX_STAGES) for r in runs]
+    glue_share = [(r["total"] - o) / r["total"] for r, o in zip(runs, onnx_ms)]
+    inputs = "; ".join(f"{s.name}: {inputs_text(i)}" for s, i in zip(ctx.scenes, infos))
+    sec.method = (f"`Detector.detect` (onnxruntime, {ctx.threads} threads) on {len(ctx.scenes)} "
+                  f"scene(s) x {ctx.repeats} repeats after one warm-up each, {frames} keyframes, "
+                  f"2D boxes on; the pipeline's own timings of every step. Inputs: {inputs}.")
+    for s in steps:
+        summ = summarize([r[s] for r in runs])
+        sec.rows.append({"name": s, "kind": "onnx" if s in ONNX_STAGES else "glue",
+                         "inputs": inputs_text(infos[0]), "p50_ms": summ["p50"],
+                         "p95_ms": summ["p95"], "share": 100.0 * summ["p50"] / total["p50"]})
+    sec.rows.append({"name": "total", "kind": "all", "inputs": inputs_text(infos[0]),
+                     "p50_ms": total["p50"], "p95_ms": total["p95"], "share": 100.0})
+    share = summarize(glue_share)
+    sec.rows.append({"name": "glue (all but the ONNX stages)", "kind": "glue",
+                     "inputs": inputs_text(infos[0]),
+                     "p50_ms": summarize([r["total"] - o for r, o in zip(runs, onnx_ms)])["p50"],
+                     "p95_ms": summarize([r["total"] - o for r, o in zip(runs, onnx_ms)])["p95"],
+                     "share": 100.0 * share["p50"]})
+    sec.columns = [("name", "step"), ("kind", "kind"), ("p50_ms", "p50 ms"),
+                   ("p95_ms", "p95 ms"), ("share", "% of total p50"), ("inputs", "inputs")]
+    sec.data = {"frames": frames, "glue_share_p50": share["p50"], "glue_share_p95": share["p95"],
+                "runs": runs, "inputs": infos}
+    top = max((r for r in sec.rows[:-2]), key=lambda r: r["p50_ms"])
+    sec.findings.append(f"The largest step is {top['name']} ({top['share']:.0f}% of the total "
+                        f"p50); the glue takes {100 * share['p50']:.0f}% (p50 over runs).")
+    try:
+        sec.plots.append(bar_chart(ctx.out / "stages.png", steps,
+                                   {"p50": [summarize([r[s] for r in runs])["p50"] for s in steps],
+                                    "p95": [summarize([r[s] for r in runs])["p95"] for s in steps]},
+                                   title=f"Detector.detect steps, {frames} frames", ylabel="ms"))
+    except ImportError:
+        sec.missing.append(PLOTS_MISSING)
+    return sec
+
+
+def _metrics_of(bundle: Path) -> dict[str, Any]:
+    try:
+        m = json.loads((bundle / "manifest.json").read_text()).get("metrics", {})
+    except (OSError, ValueError):
+        return {}
+    return m if isinstance(m, dict) else {}
+
+
+def backends_section(ctx: BenchContext) -> Section:
+    sec = Section("backends", "2. onnxruntime vs PyTorch eager (and INT8)")
+    frames = ctx.sizes.frames
+    scene = ctx.scenes[0]
+    ort_det = Detector(ctx.bundle, threads=ctx.threads)
+    info = scene_inputs(ort_det, scene, frames)
+    dets: dict[str, Detector] = {"onnxruntime": ort_det}
+    runners: dict[str, Any] = {"onnxruntime": ort_det.pipeline.runner}
+
+    if ctx.checkpoint is None:
+        sec.missing.append("no training checkpoint beside the bundle (give --checkpoint): no "
+                           "eager-PyTorch rows")
+    else:
+        try:
+            import torch  # noqa: F401 - only to learn whether it is there
+
+            from export.checkpoint import load_torch_detector
+        except ImportError:
+            sec.missing.append("torch not installed (pip install 'scatterdet[train]'): no "
+                               "eager-PyTorch rows")
+        else:
+            tdet = load_torch_detector(ctx.checkpoint, threads=ctx.threads)
+            dets["pytorch"] = tdet
+            runners["pytorch"] = tdet.pipeline.runner
+    if ctx.int8_bundle is None:
+        sec.missing.append(f"no INT8 bundle ({ctx.bundle.name}-int8 beside the bundle, or "
+                           "--int8-bundle; `scatterdet export --quantize` writes one): no INT8 "
+                           "rows")
+    else:
+        idet = Detector(ctx.int8_bundle, threads=ctx.threads)
+        dets["int8"] = idet
+        runners["int8"] = idet.pipeline.runner
+
+    e2e = interleaved({k: _detect(d, scene, frames) for k, d in dets.items()}, ctx.repeats,
+                      ctx.warmup)
+    e2e_s = {k: summarize(v) for k, v in e2e.items()}
+    row: dict[str, Any] = {"name": "end to end", "inputs": inputs_text(info)}
+    for k, s in e2e_s.items():
+        row[f"{k}_p50_ms"], row[f"{k}_p95_ms"] = s["p50"], s["p95"]
+    if "pytorch" in e2e_s:
+        row["ratio"] = e2e_s["pytorch"]["p50"] / e2e_s["onnxruntime"]["p50"]
+    if "int8" in e2e_s:
+        row["int8_ratio"] = e2e_s["onnxruntime"]["p50"] / e2e_s["int8"]["p50"]
+    sec.rows.append(row)
+
+    rec = record_stage_inputs(ort_det, scene, frames)
+    for stage in ONNX_STAGES:
+        inputs = rec.inputs[stage]
+        fns = {k: _stage_call(r, stage, inputs) for k, r in runners.items()}
+        st = {k: summarize(v) for k, v in interleaved(fns, ctx.repeats, ctx.warmup).items()}
+        srow: dict[str, Any] = {"name": stage, "inputs": _array_text(inputs)}
+        for k, s in st.items():
+            srow[f"{k}_p50_ms"], srow[f"{k}_p95_ms"] = s["p50"], s["p95"]
+        if "pytorch" in st:
+            srow["ratio"] = st["pytorch"]["p50"] / st["onnxruntime"]["p50"]
+        if "int8" in st:
+            srow["int8_ratio"] = st["onnxruntime"]["p50"] / st["int8"]["p50"]
+        sec.rows.append(srow)
+
+    fp32 = _metrics_of(ctx.bundle)
+    sec.data = {"fp32_map25": fp32.get("mAP@0.25"), "fp32_map50": fp32.get("mAP@0.5"),
+                "frames": frames}
+    if ctx.int8_bundle is not None:
+        m8 = _metrics_of(ctx.int8_bundle)
+        sec.data.update({"int8_map25": m8.get("mAP@0.25"), "int8_map50": m8.get("mAP@0.5")})
+        sec.findings.append(
+            f"INT8 bundle: mAP@0.25 {m8.get('mAP@0.25')} / mAP@0.5 {m8.get('mAP@0.5')} (its "
+            f"manifest) against fp32 {fp32.get('mAP@0.25')} / {fp32.get('mAP@0.5')}; end to "
+            f"end {row.get('int8_ratio', float('nan')):.2f}x the fp32 bundle's speed.")
+    sec.columns = [("name", "stage"), ("onnxruntime_p50_ms", "onnxruntime p50 ms"),
+                   ("onnxruntime_p95_ms", "p95"), ("pytorch_p50_ms", "eager p50 ms"),
+                   ("pytorch_p95_ms", "p95"), ("ratio", "eager / onnxruntime"),
+                   ("int8_p50_ms", "int8 p50 ms"), ("int8_ratio", "fp32 / int8"),
+                   ("inputs", "inputs")]
+    sec.method = (f"The same scene ({scene.name}, {frames} keyframes) through "
+                  f"{', '.join(dets)}, {ctx.threads} threads each (onnxruntime intra-op, "
+                  f"torch.set_num_threads), {ctx.repeats} interleaved rounds after "
+                  f"{ctx.warmup} warm-up round(s). "
+                  "End to end is `Detector.detect`; per stage, every backend runs the very "
+                  "stage inputs recorded from one onnxruntime run (`RecordingRunner`). "
+                  "Ratios are of p50s.")
+    if "ratio" in row:
+        sec.findings.append(f"onnxruntime is {row['ratio']:.2f}x as fast as eager PyTorch end "
+                            "to end.")
+    try:
+        sec.plots.append(bar_chart(
+            ctx.out / "backends.png", [r["name"] for r in sec.rows],
+            {k: [r.get(f"{k}_p50_ms", 0.0) for r in sec.rows] for k in dets},
+            title="p50 ms per backend", ylabel="ms", log=True))
+    except ImportError:
+        sec.missing.append(PLOTS_MISSING)
+    return sec
+
+
+def _detect(det: Detector, scene: Path, frames: int) -> Callable[[], Any]:
+    return lambda: det.detect(scene, max_frames=frames)
+
+
+def _stage_call(runner: Any, stage: str, inputs: dict[str, np.ndarray]) -> Callable[[], Any]:
+    fn = getattr(runner, stage)
+    return lambda: fn(**inputs)
+
+
+def _array_text(inputs: dict[str, np.ndarray], limit: int = 3) -> str:
+    items: Sequence[tuple[str, np.ndarray]] = list(inputs.items())[:limit]
+    return ", ".join(f"{k} {'x'.join(str(d) for d in v.shape)}" for k, v in items) + (
+        ", …" if len(inputs) > limit else "")
