@@ -1,0 +1,172 @@
+"""`scatterdet bench`: the quick run writes a complete report, and the arithmetic it rests on
+(FLOPs from an ONNX graph, GEMM rates, growth slopes, extrapolation) is right."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from sdk.bench.context import SECTIONS
+from sdk.bench.dense import extrapolate, linear_fit
+from sdk.bench.flops import count_flops, gemm_gflops, measure_gemm_peak
+from sdk.bench.scaling import classify_growth, loglog_slope
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+STATUSES = {"met", "not met", "not measured"}
+TARGETS = {"onnxruntime vs eager", "glue share", "points vs grid", "encoder vs GEMM peak",
+           "HTTP overhead"}
+
+
+def _numbers(obj, path=""):
+    """(path, value) of every int / float in a JSON value (bools left out)."""
+    if isinstance(obj, bool):
+        return
+    if isinstance(obj, (int, float)):
+        yield path, obj
+    elif isinstance(obj, dict):
+        for k, v in obj.items():
+            yield from _numbers(v, f"{path}.{k}")
+    elif isinstance(obj, list):
+        for i, v in enumerate(obj):
+            yield from _numbers(v, f"{path}[{i}]")
+
+
+@pytest.mark.slow
+def test_bench_quick_writes_every_section_with_well_formed_numbers(tmp_path, tiny_scene_dir):
+    from sdk.cli import main
+
+    out = tmp_path / "bench"
+    rc = main(["bench", "--quick", "--out", str(out), "--scenes", str(tiny_scene_dir),
+               "--no-progress"])
+    assert rc == 0
+    report = json.loads((out / "report.json").read_text())
+    md = (out / "report.md").read_text()
+
+    assert report["machine"]["cpu"] and report["machine"]["versions"]["onnxruntime"]
+    assert set(report["sections"]) == set(SECTIONS)
+    for key, sec in report["sections"].items():
+        assert sec["rows"], f"section {key} has no rows: {sec['missing']}"
+        assert f"## {sec['title']}" in md
+        failed = [m for m in sec["missing"] if "failed" in m]
+        assert not failed, failed
+        for row in sec["rows"]:
+            assert row["inputs"], f"{key} row {row['name']} does not name its inputs"
+            for path, v in _numbers(row):
+                assert math.isfinite(v) and v >= 0, f"{key}{path} = {v}"
+                if path.endswith(("_ms", "gflops")):
+                    assert v > 0, f"{key}{path} = {v}"
+        for name in sec["plots"]:
+            assert (out / name).read_bytes()[:8] == PNG_MAGIC
+            assert f"]({name})" in md
+    assert len(list(out.glob("*.png"))) >= 7
+
+    targets = {t["name"]: t for t in report["targets"]}
+    assert set(targets) == TARGETS
+    for t in targets.values():
+        assert t["status"] in STATUSES and t["measured"]
+        if t["status"] != "not measured":
+            assert math.isfinite(t["value"]) and t["value"] > 0
+    # every target is measured in a complete quick run, except the AP half of points vs grid
+    # where no ablation table exists
+    assert targets["onnxruntime vs eager"]["status"] != "not measured"
+    assert targets["HTTP overhead"]["status"] != "not measured"
+    assert "## Targets" in md and "## What is missing" in md
+
+
+def _conv_model(group: int = 1):
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    w = numpy_helper.from_array(np.zeros((8, 4 // group, 3, 3), np.float32), "w")
+    b = numpy_helper.from_array(np.zeros(8, np.float32), "b")
+    x = helper.make_tensor_value_info("x", TensorProto.FLOAT, ["frames", 4, 10, 12])
+    y = helper.make_tensor_value_info("y", TensorProto.FLOAT, ["frames", 8, 10, 12])
+    conv = helper.make_node("Conv", ["x", "w", "b"], ["c"], pads=[1, 1, 1, 1], group=group)
+    relu = helper.make_node("Relu", ["c"], ["y"])
+    graph = helper.make_graph([conv, relu], "g", [x], [y], initializer=[w, b])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    onnx.checker.check_model(model)
+    return model
+
+
+def test_count_flops_of_one_conv_at_the_given_batch():
+    pytest.importorskip("onnx")
+    count = count_flops(_conv_model(), {"x": (2, 4, 10, 12)})
+    # 2 FLOPs x N=2 x C_out=8 x 10 x 12 outputs x C_in=4 x 3 x 3 kernel
+    assert count.total == 2 * 2 * 8 * 10 * 12 * 4 * 3 * 3 == 138_240
+    assert count.by_op == {"Conv": 138_240} and count.uncounted == []
+    assert count_flops(_conv_model(), {"x": (5, 4, 10, 12)}).total == 138_240 * 5 // 2
+
+
+def test_count_flops_of_grouped_conv_and_matmul_and_gemm(tmp_path):
+    onnx = pytest.importorskip("onnx")
+    from onnx import TensorProto, helper, numpy_helper
+
+    assert count_flops(_conv_model(group=2), {"x": (1, 4, 10, 12)}).total == \
+        2 * 8 * 10 * 12 * 2 * 3 * 3
+    a = helper.make_tensor_value_info("a", TensorProto.FLOAT, ["n", 6, 5])
+    y = helper.make_tensor_value_info("y", TensorProto.FLOAT, ["rows", 3])
+    w = numpy_helper.from_array(np.zeros((5, 7), np.float32), "w")
+    g = numpy_helper.from_array(np.zeros((3, 7), np.float32), "g")  # Gemm B, transB=1
+    nodes = [helper.make_node("MatMul", ["a", "w"], ["m"]),           # (n, 6, 7)
+             helper.make_node("Reshape", ["m", "shape"], ["r"]),      # (6n, 7)
+             helper.make_node("Gemm", ["r", "g"], ["y"], transB=1)]   # (6n, 3)
+    shape = numpy_helper.from_array(np.array([-1, 7], np.int64), "shape")
+    graph = helper.make_graph(nodes, "g", [a], [y], initializer=[w, g, shape])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    onnx.save(model, tmp_path / "m.onnx")
+    count = count_flops(tmp_path / "m.onnx", {"a": (4, 6, 5)})
+    assert count.by_op == {"MatMul": 2 * 4 * 6 * 5 * 7, "Gemm": 2 * 24 * 7 * 3}
+
+
+def test_count_flops_rejects_a_shape_of_the_wrong_rank():
+    pytest.importorskip("onnx")
+    with pytest.raises(ValueError, match="rank"):
+        count_flops(_conv_model(), {"x": (2, 4, 10)})
+
+
+def test_gemm_gflops_is_two_m_k_n_over_seconds():
+    assert gemm_gflops(1000, 1000, 1000, 2.0) == pytest.approx(1.0)
+    assert gemm_gflops(2048, 2048, 2048, 0.0573) == pytest.approx(2 * 2048**3 / 0.0573 / 1e9)
+    with pytest.raises(ValueError, match="seconds"):
+        gemm_gflops(1, 1, 1, 0.0)
+
+
+def test_measure_gemm_peak_takes_the_best_of_the_timed_calls():
+    durations = iter([2.0, 1.0, 4.0])  # seconds of the three timed calls
+    now = [0.0]
+    calls = []
+
+    def clock():
+        return now[0]
+
+    def matmul():
+        calls.append(1)
+        if len(calls) > 1:  # the first call is the untimed warm-up
+            now[0] += next(durations)
+
+    out = measure_gemm_peak(matmul, 1000, 1000, 1000, repeats=3, clock=clock)
+    assert len(calls) == 4
+    assert out["best_gflops"] == pytest.approx(2.0)  # 2e9 FLOPs in 1 s
+    assert out["median_gflops"] == pytest.approx(1.0)  # rates 1, 2, 0.5
+
+
+def test_growth_slopes_tell_linear_from_levelling_off():
+    frames = [10, 25, 50, 100, 200]
+    assert loglog_slope(frames, [3 * f for f in frames]) == pytest.approx(1.0)
+    capped = [min(f, 50) * 10 for f in frames]
+    assert loglog_slope(frames[-3:], capped[-3:]) == pytest.approx(0.0, abs=1e-12)
+    assert classify_growth(1.0) == "grows linearly"
+    assert classify_growth(0.0) == "levels off"
+    assert classify_growth(0.5) == "grows sub-linearly"
+    assert classify_growth(loglog_slope([10], [1.0])) == "too few points"
+
+
+def test_extrapolation_is_linear_and_never_below_the_largest_measurement():
+    assert linear_fit([1000, 2000], [15.0, 25.0]) == pytest.approx((5.0, 0.01))
+    assert extrapolate([1000, 2000], [15.0, 25.0], 10_000) == pytest.approx(105.0)
+    assert extrapolate([1000, 2000], [30.0, 25.0], 10_000) == 25.0  # noisy: falls back
+    assert extrapolate([500], [4.0], 2000) == pytest.approx(16.0)  # one crop: through 0
