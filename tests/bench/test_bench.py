@@ -170,3 +170,29 @@ def test_extrapolation_is_linear_and_never_below_the_largest_measurement():
     assert extrapolate([1000, 2000], [15.0, 25.0], 10_000) == pytest.approx(105.0)
     assert extrapolate([1000, 2000], [30.0, 25.0], 10_000) == 25.0  # noisy: falls back
     assert extrapolate([500], [4.0], 2000) == pytest.approx(16.0)  # one crop: through 0
+
+
+@pytest.mark.slow
+def test_bench_without_torch_says_so_in_the_backends_section(tmp_path, tiny_scene_dir):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    code = ("import sys\n"
+            "sys.modules['torch'] = None  # any import of torch fails, as in a base install\n"
+            "from sdk.cli import main\n"
+            "raise SystemExit(main(sys.argv[1:]))\n")
+    out = tmp_path / "bench"
+    proc = subprocess.run(
+        [sys.executable, "-c", code, "bench", "--quick", "--sections", "backends", "--out",
+         str(out), "--scenes", str(tiny_scene_dir), "--no-progress"],
+        cwd=root, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    sec = json.loads((out / "report.json").read_text())["sections"]["backends"]
+    assert any("torch not installed" in m for m in sec["missing"])
+    assert sec["rows"][0]["name"] == "end to end" and sec["rows"][0]["onnxruntime_p50_ms"] > 0
+    assert "pytorch_p50_ms" not in sec["rows"][0]
+    target = {t["name"]: t for t in
+              json.loads((out / "report.json").read_text())["targets"]}["onnxruntime vs eager"]
+    assert target["status"] == "not measured" and "torch not installed" in target["measured"]
