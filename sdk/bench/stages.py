@@ -149,7 +149,8 @@ def backends_section(ctx: BenchContext) -> Section:
         inputs = rec.inputs[stage]
         fns = {k: _stage_call(r, stage, inputs) for k, r in runners.items()}
         st = {k: summarize(v) for k, v in interleaved(fns, ctx.repeats, ctx.warmup).items()}
-        srow: dict[str, Any] = {"name": stage, "inputs": _array_text(inputs)}
+        srow: dict[str, Any] = {"name": stage,
+                                "inputs": f"{inputs_text(info)}: {_array_text(inputs)}"}
         for k, s in st.items():
             srow[f"{k}_p50_ms"], srow[f"{k}_p95_ms"] = s["p50"], s["p95"]
         if "pytorch" in st:
@@ -161,8 +162,10 @@ def backends_section(ctx: BenchContext) -> Section:
     fp32 = _metrics_of(ctx.bundle)
     sec.data = {"fp32_map25": fp32.get("mAP@0.25"), "fp32_map50": fp32.get("mAP@0.5"),
                 "frames": frames}
+    row["onnxruntime_map25"] = _number(fp32.get("mAP@0.25"))
     if ctx.int8_bundle is not None:
         m8 = _metrics_of(ctx.int8_bundle)
+        row["int8_map25"] = _number(m8.get("mAP@0.25"))
         sec.data.update({"int8_map25": m8.get("mAP@0.25"), "int8_map50": m8.get("mAP@0.5")})
         sec.findings.append(
             f"INT8 bundle: mAP@0.25 {m8.get('mAP@0.25')} / mAP@0.5 {m8.get('mAP@0.5')} (its "
@@ -172,6 +175,8 @@ def backends_section(ctx: BenchContext) -> Section:
                    ("onnxruntime_p95_ms", "p95"), ("pytorch_p50_ms", "eager p50 ms"),
                    ("pytorch_p95_ms", "p95"), ("ratio", "eager / onnxruntime"),
                    ("int8_p50_ms", "int8 p50 ms"), ("int8_ratio", "fp32 / int8"),
+                   ("onnxruntime_map25", "fp32 mAP@0.25 (manifest)"),
+                   ("int8_map25", "int8 mAP@0.25 (manifest)"),
                    ("inputs", "inputs")]
     sec.method = (f"The same scene ({scene.name}, {frames} keyframes) through "
                   f"{', '.join(dets)}, {ctx.threads} threads each (onnxruntime intra-op, "
@@ -191,6 +196,10 @@ def backends_section(ctx: BenchContext) -> Section:
     except ImportError:
         sec.missing.append(PLOTS_MISSING)
     return sec
+
+
+def _number(v: Any) -> float | None:
+    return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else None
 
 
 def _detect(det: Detector, scene: Path, frames: int) -> Callable[[], Any]:

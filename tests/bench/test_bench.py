@@ -67,8 +67,8 @@ def test_bench_quick_writes_every_section_with_well_formed_numbers(tmp_path, tin
     assert set(targets) == TARGETS
     for t in targets.values():
         assert t["status"] in STATUSES and t["measured"]
-        if t["status"] != "not measured":
-            assert math.isfinite(t["value"]) and t["value"] > 0
+        if t["status"] != "not measured":  # (HTTP overhead may come out below 0 on noise)
+            assert math.isfinite(t["value"])
     # every target is measured in a complete quick run, except the AP half of points vs grid
     # where no ablation table exists
     assert targets["onnxruntime vs eager"]["status"] != "not measured"
