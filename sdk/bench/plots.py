@@ -65,6 +65,9 @@ def line_chart(path: Path, x: Sequence[float], series: Mapping[str, Sequence[flo
     if loglog:
         ax.set_xscale("log")
         ax.set_yscale("log")
+    ax.set_xticks(list(x))
+    ax.set_xticklabels([f"{v:g}" for v in x])
+    ax.xaxis.set_minor_locator(plt.NullLocator())
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     ax.set_title(title, fontsize=10)

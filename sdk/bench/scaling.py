@@ -96,6 +96,14 @@ def scaling_section(ctx: BenchContext) -> Section:
                 f"{verdict.capitalize()} from {lo} to {hi} frames (time ~ frames^b, b fitted "
                 "in log-log): " + ", ".join(f"{s} (b = {growth[s]['slope_upper']:.2f})"
                                             for s in names) + ".")
+    mem = {s: g["memory_slope_upper"] for s, g in growth.items()
+           if s != "points" and math.isfinite(g["memory_slope_upper"])}
+    if mem:
+        sec.findings.append(
+            f"Peak memory from {lo} to {hi} frames (MiB ~ frames^b): "
+            + ", ".join(f"{s} b = {b:.2f} ({classify_growth(b)})" for s, b in mem.items())
+            + f"; whole pipeline b = "
+            f"{loglog_slope(frames[-upper:], [r['peak_mib'] for r in results[-upper:]]):.2f}.")
     counts = ", ".join(f"{int(r['points']):,}" for r in results)
     sec.findings.append(
         f"Points: {counts} at {', '.join(str(int(f)) for f in frames)} frames — KNN dedup "
