@@ -109,11 +109,14 @@ def evaluate_targets(sections: dict[str, Section]) -> list[Target]:
     stages = sections.get("stages")
     share = stages.data.get("glue_share_p50") if stages else None
     frames = stages.data.get("frames") if stages else None
+    steps_share = stages.data.get("glue_steps_share_p50") if stages else None
     out.append(ratio_target(
         "glue share", "glue <= 20% of end-to-end time at 50 frames",
         None if share is None else 100.0 * share, 20.0, False,
         f"glue (everything outside the four ONNX stages, keyframes and resizing included) = "
         f"{_fmt(None if share is None else 100.0 * share)}% of the total at {frames} frames"
+        + (f"; the glue steps between the stages alone: {_fmt(100.0 * steps_share)}%"
+           if steps_share is not None else "")
         + ("" if frames == 50 else " (not 50 frames: a --quick or --frames run)"),
         "section 'stages' not run"))
 

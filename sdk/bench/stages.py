@@ -69,6 +69,9 @@ def stages_section(ctx: BenchContext) -> Section:
     sec.rows.append({"name": "total", "kind": "all", "inputs": inputs_text(infos[0]),
                      "p50_ms": total["p50"], "p95_ms": total["p95"], "share": 100.0})
     share = summarize(glue_share)
+    steps_share = summarize([sum(v for k, v in r.items() if k not in (*ONNX_STAGES, "total",
+                                                                      "preprocess"))
+                             / r["total"] for r in runs])
     sec.rows.append({"name": "glue (all but the ONNX stages)", "kind": "glue",
                      "inputs": inputs_text(infos[0]),
                      "p50_ms": summarize([r["total"] - o for r, o in zip(runs, onnx_ms)])["p50"],
@@ -77,10 +80,13 @@ def stages_section(ctx: BenchContext) -> Section:
     sec.columns = [("name", "step"), ("kind", "kind"), ("p50_ms", "p50 ms"),
                    ("p95_ms", "p95 ms"), ("share", "% of total p50"), ("inputs", "inputs")]
     sec.data = {"frames": frames, "glue_share_p50": share["p50"], "glue_share_p95": share["p95"],
+                "glue_steps_share_p50": steps_share["p50"],
                 "runs": runs, "inputs": infos}
     top = max((r for r in sec.rows[:-2]), key=lambda r: r["p50_ms"])
     sec.findings.append(f"The largest step is {top['name']} ({top['share']:.0f}% of the total "
-                        f"p50); the glue takes {100 * share['p50']:.0f}% (p50 over runs).")
+                        f"p50); the glue takes {100 * share['p50']:.0f}% (p50 over runs), of "
+                        f"which the glue steps between the stages (preprocessing left out) "
+                        f"{100 * steps_share['p50']:.0f}%.")
     try:
         sec.plots.append(bar_chart(ctx.out / "stages.png", steps,
                                    {"p50": [summarize([r[s] for r in runs])["p50"] for s in steps],
