@@ -1,0 +1,95 @@
+"""runtime.pipeline.Pipeline with a stand-in StageRunner: given points replace scattering, the
+step hook wraps every timed step; runtime.grid's box and cell centres rebuild grid_points."""
+
+from __future__ import annotations
+
+import contextlib
+
+import numpy as np
+import pytest
+
+from runtime.glue import GlueParams
+from runtime.grid import cell_centres, grid_box, grid_points
+from runtime.pipeline import Pipeline, StageDispatch
+
+GLUE = GlueParams(image_size=(64, 48), feature_stride=4, point_sampling="scatter",
+                  min_spacing=0.08, max_points=400, grid_spacing=0.16, multiview=True,
+                  surface_filter=True, knn_k=4, voxel_size=0.08, unet_levels=2,
+                  num_proposals=16, vote_radius=0.3, vote_nsample=4, nms_iou=0.25,
+                  score_threshold=0.05, max_detections=10)
+K = np.array([[50.0, 0.0, 32.0], [0.0, 50.0, 24.0], [0.0, 0.0, 1.0]])
+
+
+class FakeStages(StageDispatch):
+    """Outputs of the right names and shapes: depth 2 m everywhere, votes at the voxels."""
+
+    def __init__(self) -> None:
+        self.calls: list[tuple[str, dict]] = []
+
+    def _run(self, stage, inputs):
+        self.calls.append((stage, dict(inputs)))
+        if stage == "image_encoder":
+            f = inputs["images"].shape[0]
+            w, h = GLUE.feature_size
+            return {"depth": np.full((f, h, w), 2.0, np.float32),
+                    "features": np.zeros((f, 4, h, w), np.float32),
+                    "surface_features": np.zeros((f, 2, h, w), np.float32)}
+        if stage == "point_features":
+            p = len(inputs["points"])
+            return {"point_features": np.zeros((p, 5), np.float32),
+                    "surface_score": np.full(p, 0.5, np.float32)}
+        if stage == "backbone":
+            v = len(inputs["voxel_xyz"])
+            return {"seed_features": np.zeros((v, 4), np.float32),
+                    "vote_xyz": inputs["voxel_xyz"], "vote_features": np.zeros((v, 4), np.float32)}
+        k = len(inputs["center_index"])
+        probs = np.zeros((k, 3), np.float32)
+        probs[:, 0] = 1.0
+        return {"center": inputs["vote_xyz"][inputs["center_index"]],
+                "size": np.full((k, 3), 0.3, np.float32), "yaw": np.zeros(k, np.float32),
+                "objectness": np.full(k, 0.9, np.float32), "class_probs": probs}
+
+
+def _frames(f=3):
+    images = np.zeros((f, 3, 48, 64), np.float32)
+    poses = np.repeat(np.eye(4)[None], f, axis=0)
+    poses[:, 0, 3] = np.arange(f) * 0.1
+    return images, np.repeat(K[None], f, axis=0), poses
+
+
+def test_pipeline_aggregates_at_given_points_instead_of_scattering():
+    stages = FakeStages()
+    pipe = Pipeline.with_params(GLUE, 3, stages)
+    pts = (np.random.default_rng(0).random((30, 3)) + [0.0, 0.0, 1.5]).astype(np.float32)
+    res = pipe.run(*_frames(), points=pts)
+    fed = dict(stages.calls)["point_features"]
+    np.testing.assert_array_equal(fed["points"], pts)
+    assert fed["knn"].shape == (30, GLUE.knn_k)
+    np.testing.assert_array_equal(res.points, pts)
+    np.testing.assert_array_equal(res.point_frame, np.full(30, -1))
+    with pytest.raises(ValueError, match=r"points must have shape \(P, 3\)"):
+        pipe.run(*_frames(), points=pts[:, :2])
+
+
+def test_step_hook_is_entered_around_every_timed_step_in_order():
+    entered: list[str] = []
+
+    @contextlib.contextmanager
+    def hook(name):
+        entered.append(name)
+        yield
+
+    res = Pipeline.with_params(GLUE, 3, FakeStages()).run(*_frames(), step_hook=hook)
+    assert entered == [k for k in res.timings if k != "total"]
+    assert entered[0] == "image_encoder" and entered[-1] == "select_detections"
+    assert len(res.points) > 0
+
+
+def test_grid_box_and_cell_centres_rebuild_grid_points():
+    depth = np.full((2, 12, 16), 2.0, np.float32)
+    Ks = np.repeat(np.array([[12.0, 0, 8], [0, 12.0, 6], [0, 0, 1]])[None], 2, axis=0)
+    poses = np.repeat(np.eye(4)[None], 2, axis=0)
+    first, dims = grid_box(depth, Ks, poses, 0.2)
+    assert dims.dtype == np.int64 and (dims >= 1).all()
+    np.testing.assert_array_equal(cell_centres(first, dims, 0.2),
+                                  grid_points(depth, Ks, poses, 0.2))
