@@ -76,7 +76,8 @@ def _generate(root: Path, seed: int, frames: int, size: tuple[int, int]) -> Path
     from synth.generate import generate_scene
 
     sid = f"bench_{seed}_{frames}f"
-    generate_scene(seed, frames=frames, size=size, scene_points=0).write(root / sid, sid)
+    # a few surface points: the bench reads none, and the writer needs some
+    generate_scene(seed, frames=frames, size=size, scene_points=1000).write(root / sid, sid)
     return root / sid
 
 
