@@ -6,8 +6,9 @@ on stdin and prints its result as JSON on stdout.
   in a process that has loaded nothing else: sessions with onnxruntime's CPU arena off and
   large allocations returned to the system (``MALLOC_MMAP_THRESHOLD_``), the high-water mark
   reset around each step (:class:`~sdk.bench.measure.MemoryProbe`), all relative to the
-  resident memory after loading the bundle and the scene. onnxruntime allocates outside
-  Python's allocator, so tracemalloc would not see it.
+  resident memory after loading the bundle and the scene and one warm-up run (onnxruntime
+  and the libraries initialise lazily on the first run; that is not the run's memory).
+  onnxruntime allocates outside Python's allocator, so tracemalloc would not see it.
 - ``roofline``: this machine's float32 GEMM peak (numpy and onnxruntime) and the image
   encoder's achieved rate, with the BLAS and onnxruntime thread counts fixed before numpy
   loads (environment set by :func:`run_child`).
@@ -84,6 +85,8 @@ def _pipeline_task(task: dict[str, Any]) -> dict[str, Any]:
         points = cell_centres(first + (dims - sub) // 2, sub, glue.grid_spacing)  # centred box
         del depth
 
+    for _ in range(int(task.get("warmup", 1))):  # lazy initialisation is not the run's memory
+        pipe.run(net.images, net.K_net, net.poses, net.boxes, net.labels, points=points)
     probe = MemoryProbe()
     probe.baseline()
     first_run = pipe.run(net.images, net.K_net, net.poses, net.boxes, net.labels,

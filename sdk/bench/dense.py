@@ -62,7 +62,7 @@ def ablation_ap(path: Path) -> tuple[dict[str, dict[str, float]], str | None]:
 def _task(ctx: BenchContext, glue: dict[str, Any], crop: int | None = None) -> dict[str, Any]:
     return {"task": "pipeline", "bundle": str(ctx.bundle), "scene": str(ctx.scenes[0]),
             "frames": ctx.sizes.frames, "threads": ctx.threads, "repeats": ctx.repeats,
-            "glue": glue, "crop_points": crop}
+            "warmup": ctx.warmup, "glue": glue, "crop_points": crop}
 
 
 def _row(name: str, r: dict[str, Any], ap: dict[str, float] | None, how: str) -> dict[str, Any]:
@@ -145,7 +145,7 @@ def dense_section(ctx: BenchContext) -> Section:
         "with the GS ablation's glue: no surface filter, voxels at the grid spacing, 8192 "
         "proposals). Peak memory: the resident high-water mark during the run minus the "
         "resident memory after loading the bundle and the scene (onnxruntime arena off, large "
-        "blocks returned to the system; see docs/BENCH.md); time: p50 of "
+        "blocks returned to the system, after one warm-up run; see docs/BENCH.md); time: p50 of "
         f"{ctx.repeats} runs after the measured one. AP: the mean over classes of the "
         "ablation's models (docs/ablation.json), trained for each configuration; the timing "
         "rows run the shipped PS weights, which cost the same per point.")

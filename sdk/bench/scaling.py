@@ -49,7 +49,7 @@ def scaling_section(ctx: BenchContext) -> Section:
     for n in ctx.sizes.frames_list:
         r = run_child({"task": "pipeline", "bundle": str(ctx.bundle),
                        "scene": str(ctx.scaling_scene), "frames": n, "threads": ctx.threads,
-                       "repeats": ctx.repeats}, ctx.threads)
+                       "repeats": ctx.repeats, "warmup": ctx.warmup}, ctx.threads)
         if "error" in r:
             sec.missing.append(f"{n} frames: {r['error']}")
             continue
