@@ -122,7 +122,7 @@ def dense_section(ctx: BenchContext) -> Section:
         est["pf_peak_mib"] = extrapolate(
             pts, [c["steps"]["point_features"]["peak_mib"] for c in crops], full)
         est["pipeline_ms"] = sum(step_ms.values())
-        est["pipeline_peak_mib"] = max(step_top.values())
+        est["pipeline_peak_mib"] = max(*step_top.values(), est["pf_peak_mib"])
         est["extrapolated_steps_ms"] = step_ms
         est["extrapolated_steps_top_mib"] = step_top
         sec.rows.append(est)

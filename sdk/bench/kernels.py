@@ -107,6 +107,8 @@ def kernels_section(ctx: BenchContext) -> Section:
         "library": lambda: _dedup_one_tree(depth, intr, net.poses, fboxes, r)},
         ctx.repeats, ctx.warmup, bool(np.array_equal(sp.points, ref_pts))))
     sec.rows[-1]["library_name"] = "one cKDTree rebuilt per frame"
+    sec.rows[-1]["library_same"] = bool(np.array_equal(
+        _dedup_one_tree(depth, intr, net.poses, fboxes, r), sp.points))
 
     # voxelisation + index maps of the scattered points (P_max applied as at inference)
     pts = scatter_points(depth, intr, net.poses, fboxes, r, glue.max_points,
@@ -124,6 +126,9 @@ def kernels_section(ctx: BenchContext) -> Section:
             "library": lambda: _maps_ckdtree(pts, glue.voxel_size, levels)},
         ctx.repeats, ctx.warmup, same))
     sec.rows[-1]["library_name"] = "np.unique + cKDTree lookups (neighbours only)"
+    sec.rows[-1]["library_same"] = all(
+        np.array_equal(a.neighbours, b)
+        for a, b in zip(got.levels, _maps_ckdtree(pts, glue.voxel_size, levels)))
 
     # farthest point sampling of the votes of a real run
     rec = record_stage_inputs(det, ctx.scenes[0], frames)
@@ -142,6 +147,15 @@ def kernels_section(ctx: BenchContext) -> Section:
         ctx.repeats, ctx.warmup, bool(np.array_equal(fps_rt, fps_reference(votes, k)))))
     sec.rows[-1]["library_name"] = "fpsample bucket_fps_kdline (h=7)"
     sec.rows[-1]["library2_name"] = "fpsample bucket_fps_kdtree"
+    bucket = np.asarray(fpsample.bucket_fps_kdline_sampling(pc, min(k, len(pc)), h=7,
+                                                            start_idx=0), dtype=np.int64)
+    sec.rows[-1]["library_same"] = bool(np.array_equal(bucket, fps_rt[: len(bucket)]))
+    if not sec.rows[-1]["library_same"]:
+        sec.findings.append(
+            "farthest point sampling: the bucket variants return other samples than the "
+            "runtime's exact FPS from point 0 (fpsample 1.0.2 reads start_idx after its tree "
+            "has reordered the points, see runtime/sampling.py), so they are no drop-in "
+            "replacement despite their speed.")
 
     # rotated NMS of every proposal of that run
     prop = rec.outputs["proposal"]
@@ -165,7 +179,8 @@ def kernels_section(ctx: BenchContext) -> Section:
                    ("library_name", "library"), ("library_ms", "library ms"),
                    ("library_ratio", "library / runtime"), ("library2_name", "library 2"),
                    ("library2_ms", "library 2 ms"), ("library2_ratio", "library 2 / runtime"),
-                   ("same_output", "runtime = reference"), ("inputs", "inputs")]
+                   ("same_output", "runtime = reference"),
+                   ("library_same", "runtime = library"), ("inputs", "inputs")]
     sec.method = (
         f"One scene ({ctx.scenes[0].name}, {frames} keyframes): the dedup and the voxel maps "
         "on its rendered depth at feature resolution inside its 2D boxes, FPS and NMS on the "
