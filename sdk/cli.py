@@ -17,6 +17,7 @@ _COMMANDS: tuple[tuple[str, str], ...] = (
     ("synth.cli", "synth"),
     ("sdk.show_cli", "show"),
     ("train.cli", "train"),
+    ("train.shape_cli", "shape-decoder"),
     ("sdk.eval_cli", "eval"),
     ("sdk.detect_cli", "detect"),
     ("export.cli", "export"),

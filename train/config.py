@@ -61,6 +61,12 @@ class ModelConfig:
     nms_iou: float = 0.25
     score_threshold: float = 0.05
     max_detections: int = 128
+    # reconstruction (train/shape_decoder.py); shape_code_dim 0 = no reconstruction branch
+    shape_code_dim: int = 0
+    shape_hidden: int = 128
+    shape_layers: int = 4
+    shape_frequencies: int = 6
+    shape_grid: int = 32  # marching-cubes cells per axis of the unit box in the runtime
 
     @property
     def num_classes(self) -> int:
@@ -118,6 +124,7 @@ class TrainConfig:
     checkpoint_every: int = 200
     threads: int = 0  # 0: torch's default
     init: str = ""  # weights to start from (e.g. another run's surface.safetensors)
+    shape_library: str = ""  # stage "recon": a `scatterdet shape-decoder` run directory
     # after stage 1, keep the image encoder's BatchNorm statistics: a sample's 32 frames of one
     # room are a far narrower batch than stage 1's frames from many rooms
     freeze_image_bn: bool = True
