@@ -1,4 +1,5 @@
-"""`scatterdet train`: the three-stage schedule on a synthetic (or any contract) dataset."""
+"""`scatterdet train`: the three-stage schedule on a synthetic (or any contract) dataset, and
+the optional fourth stage ``recon`` (reconstruction head, train/recon.py)."""
 
 from __future__ import annotations
 
@@ -6,6 +7,8 @@ import argparse
 import dataclasses
 import json
 from pathlib import Path
+
+STAGE_NAMES = ("depth", "surface", "detect", "recon")
 
 ABLATIONS = {
     "ps": {},  # the full method: scattered points, multi-view features, surface filter
@@ -22,10 +25,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default="runs/default", help="run directory (resumed if present)")
     p.add_argument("--config", help="TrainConfig JSON to start from")
     p.add_argument("--steps", help="steps per stage, e.g. depth=1500,surface=400,detect=2000; "
-                   "a stage left out is skipped")
+                   "a stage left out is skipped; recon=N adds the fourth stage (the "
+                   "reconstruction head on the frozen detector, needs --shape-library)")
     p.add_argument("--ablation", choices=sorted(ABLATIONS), default="ps",
                    help="paper Table 3 variant (default ps: the full method)")
     p.add_argument("--init", help="weights to start from (another run's .safetensors)")
+    p.add_argument("--shape-library", help="stage recon: a `scatterdet shape-decoder` run "
+                   "directory (the decoder and the training objects' shape codes)")
     p.add_argument("--image-size", help="network input WxH (default 160x120)")
     p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
@@ -44,13 +50,14 @@ def build_config(args: argparse.Namespace):
     stages = cfg.stages
     if args.steps:
         wanted = dict(item.split("=") for item in args.steps.split(","))
-        unknown = set(wanted) - {"depth", "surface", "detect"}
+        unknown = set(wanted) - set(STAGE_NAMES)
         if unknown:
             raise ValueError(f"--steps: unknown stage(s) {sorted(unknown)}")
         stages = tuple(StageConfig(name, int(wanted[name]))
-                       for name in ("depth", "surface", "detect") if name in wanted)
+                       for name in STAGE_NAMES if name in wanted)
     return dataclasses.replace(cfg, data=args.data, out=args.out, model=model, stages=stages,
-                               init=args.init or cfg.init, threads=args.threads)
+                               init=args.init or cfg.init, threads=args.threads,
+                               shape_library=args.shape_library or cfg.shape_library)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -30,6 +30,7 @@ from train.data import Sample
 from train.depth import DepthHead, ImageEncoder, depth_loss
 from train.losses import detection_loss
 from train.point_features import PointFeatureNet
+from train.shape_decoder import ShapeCodeHead, ShapeDecoder
 from train.sparse_unet import SparseUNet, scatter_mean
 from train.surface_filter import SurfaceImageConvs, focal_loss
 from train.vote_head import ProposalModule, Proposals, VotingModule
@@ -101,6 +102,9 @@ class ScatterDet(nn.Module):
         self.points = PointFeatureNet(cfg)
         self.backbone = BackboneStage(cfg)
         self.proposal = ProposalModule(cfg, cfg.unet_channels[0])
+        if cfg.shape_code_dim:  # the reconstruction branch (train/shape_decoder.py, stage recon)
+            self.shape_head = ShapeCodeHead(cfg)
+            self.shape_decoder = ShapeDecoder(cfg)
 
     @property
     def device(self) -> torch.device:

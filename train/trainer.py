@@ -1,5 +1,7 @@
 """The paper's three-stage schedule (Sec. 4.2): (1) depth, (2) depth + surface filter from
-(1), (3) everything from (2); Adam at 5e-4. CPU or CUDA with the same command, a progress
+(1), (3) everything from (2); Adam at 5e-4. An optional fourth stage ``recon`` trains the
+reconstruction head on the frozen detector (``train/recon.py``; needs ``shape_library``).
+CPU or CUDA with the same command, a progress
 bar with the losses, safetensors checkpoints (never pickle), resumable, and the run's config
 and log beside its checkpoints.
 
@@ -139,6 +141,10 @@ def train(cfg: TrainConfig, device: str = "auto", resume: bool = True,
     if resume and saved.exists():
         cfg = TrainConfig.load(saved)
     else:
+        if any(s.name == "recon" for s in cfg.stages):  # the shape library fixes the decoder
+            from train.recon import recon_config
+
+            cfg = recon_config(cfg)
         model_cfg = dataclasses.replace(cfg.model, mean_sizes=class_mean_sizes(scenes))
         cfg = dataclasses.replace(cfg, model=model_cfg)
         cfg.save(saved)
@@ -170,13 +176,22 @@ def train(cfg: TrainConfig, device: str = "auto", resume: bool = True,
 
 def _run_stage(model: ScatterDet, cfg: TrainConfig, stage: StageConfig,
                scenes: list[CachedScene], out: Path, state: dict, log, progress: bool) -> None:
-    opt = torch.optim.Adam(model.parameters(), lr=stage.lr)
+    recon = stage.name == "recon"  # the fourth stage: shape-code head, detector frozen
+    params: list[torch.nn.Parameter] = []
+    targets: dict = {}
+    if recon:
+        from train.recon import recon_forward, recon_setup
+
+        params, targets = recon_setup(model, cfg, scenes)
+    opt = torch.optim.Adam(params if recon else model.parameters(), lr=stage.lr)
     start = 0
     if state.get("stage") == stage.name and (out / "last.safetensors").exists():
         load_weights(model, out / "last.safetensors", opt)
         start = int(state["step"])
     rng = np.random.default_rng([cfg.seed, hash(stage.name) % 2**31, start])
-    model.train()
+    model.train(not recon)
+    if recon:
+        model.shape_head.train()
     if stage.name != "depth" and cfg.freeze_image_bn:
         for m in model.image.modules():
             if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
@@ -195,7 +210,12 @@ def _run_stage(model: ScatterDet, cfg: TrainConfig, stage: StageConfig,
             sample = make_sample(scene, cfg.keyframes, rng, cfg=cfg.model,
                                  no_box_fraction=cfg.no_box_fraction, jitter=cfg.box_jitter,
                                  drop=cfg.box_drop, spurious=cfg.box_spurious)
-        outp = model.forward_sample(sample, stage.name, rng, max_points=cfg.train_max_points)
+        if recon:
+            outp = recon_forward(model, sample, targets[scene.scene_id], rng,
+                                 max_points=cfg.train_max_points)
+        else:
+            outp = model.forward_sample(sample, stage.name, rng,
+                                        max_points=cfg.train_max_points)
         opt.zero_grad(set_to_none=True)
         if outp.loss.requires_grad:
             outp.loss.backward()
@@ -204,8 +224,8 @@ def _run_stage(model: ScatterDet, cfg: TrainConfig, stage: StageConfig,
         parts = {"loss": float(outp.loss.detach()), **outp.parts}
         for k, v in parts.items():
             avg[k] = v if k not in avg else 0.9 * avg[k] + 0.1 * v
-        bar.set_postfix({k: f"{avg[k]:.3g}" for k in ("loss", "depth_l1", "surface", "vote",
-                                                       "objectness", "center") if k in avg})
+        shown = ("loss", "depth_l1", "surface", "vote", "objectness", "center", "code", "occ")
+        bar.set_postfix({k: f"{avg[k]:.3g}" for k in shown if k in avg})
         if (step + 1) % cfg.log_every == 0 or step + 1 == stage.steps:
             rec = {"stage": stage.name, "step": step + 1, "lr": _lr_at(stage, step),
                    "seconds": round(time.perf_counter() - t0, 2),

@@ -61,6 +61,7 @@ class Proposals(NamedTuple):
     size_logits: torch.Tensor  # (K, NC)
     size_res: torch.Tensor  # (K, NC, 3) normalised by the mean size
     class_logits: torch.Tensor  # (K, NC)
+    features: torch.Tensor | None = None  # (K, 128) the proposal feature (reconstruction head)
 
 
 class ProposalModule(nn.Module):
@@ -122,4 +123,5 @@ class ProposalModule(nn.Module):
             size_logits=size_logits,
             size_res=size_res,
             class_logits=class_logits,
+            features=g,
         )
