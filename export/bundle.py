@@ -1,4 +1,5 @@
-"""Write a deployment bundle: the four verified ``.onnx`` stages and ``manifest.json``
+"""Write a deployment bundle: the four verified ``.onnx`` stages (and ``shape_decoder.onnx``
+when the model has the reconstruction branch) and ``manifest.json``
 (DESIGN.md "Bundle"; read back by ``runtime.bundle.load_bundle``).
 
 Parameters travel with the model (STYLE.md rule 5): the manifest carries every glue
@@ -28,7 +29,9 @@ import torch
 
 from export.onnx_export import OPSET, PARITY_RTOL, export_stage
 from export.torch_runner import TorchStageRunner
-from runtime.bundle import FORMAT_VERSION, MANIFEST_NAME, STAGES, config_sha256
+from export.wrappers import model_stages
+from runtime.bundle import FORMAT_VERSION, MANIFEST_NAME, config_sha256
+from runtime.meshing import GRID_MARGIN
 from runtime.pipeline import Pipeline, RecordingRunner
 from train.model import ScatterDet
 
@@ -147,7 +150,7 @@ def export_bundle(
                 m.training = t
 
     stages = {}
-    for stage in STAGES:
+    for stage in model_stages(cfg):
         stages[stage] = export_stage(model, stage, out / f"{stage}.onnx", opset=opset,
                                      metadata=meta, extra_cases=extra.get(stage, ()), rtol=rtol)
 
@@ -177,6 +180,12 @@ def export_bundle(
         "inference": {"keyframes": int(keyframes)},
         "decode": {"nms_iou": glue.nms_iou, "score_threshold": glue.score_threshold,
                    "max_detections": glue.max_detections},
+        "reconstruction": None if not cfg.shape_code_dim else {
+            "code_dim": cfg.shape_code_dim, "grid": cfg.shape_grid, "grid_margin": GRID_MARGIN,
+            "level": 0.0, "frame": "unit box: the box's local axes (x forward, y left, z up), "
+            "centre at the origin, each axis divided by the box size, box = [-0.5, 0.5]^3",
+            "decoder": "occupancy logits (> 0 inside), auto-decoder trained on the synth "
+                       "shape library; meshed with marching cubes"},
         "model_config": cfg_dict,
         "train_config": None if train_config is None else _jsonable(train_config),
         "data": None if data_info is None else _jsonable(data_info),

@@ -37,7 +37,9 @@ def load_torch_detector(checkpoint: str | Path, threads: int | None = None) -> A
     model = load_model(checkpoint)
     info = {"name": "scatterdet", "version": f"torch:{Path(checkpoint).name}"}
     return Detector.from_runner(TorchStageRunner(model, threads), model.glue,
-                                model.cfg.classes, info)
+                                model.cfg.classes, info,
+                                shape_grid=model.cfg.shape_grid if model.cfg.shape_code_dim
+                                else None)
 
 
 def describe(checkpoint: str | Path) -> dict[str, Any]:

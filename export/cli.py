@@ -774,7 +774,7 @@ def quantize_bundle(
     import onnx
 
     from export.onnx_export import compare_outputs, ort_session
-    from runtime.bundle import STAGES, file_sha256, load_bundle
+    from runtime.bundle import file_sha256, load_bundle
     from runtime.pipeline import OnnxStageRunner, RecordingRunner
     from sdk.detector import Detector
     from sdk.evaluate import evaluate
@@ -793,7 +793,7 @@ def quantize_bundle(
         speed: dict[str, Any] = {}
         chosen: list[str] = []
         stage_parity: dict[str, Any] = {}
-        for stage in STAGES:
+        for stage in fp32.stages:
             src_file = fp32.stage_path(stage)
             cand = staging / f"{stage}.int8.onnx"
             info = quantize_stage(src_file, cand, per_channel=per_channel)
@@ -837,7 +837,7 @@ def quantize_bundle(
         manifest = copy.deepcopy(fp32.manifest)
         version = f"{fp32.model_version}-int8"
         manifest["model"] = {**manifest.get("model", {}), "version": version}
-        for stage in STAGES:
+        for stage in fp32.stages:
             path = staging / f"{stage}.onnx"
             g = onnx.load(str(path))
             meta = {p.key: p.value for p in g.metadata_props}

@@ -45,7 +45,7 @@ import onnxruntime as ort
 import torch
 from torch import nn
 
-from export.wrappers import WRAPPERS, make_wrapper
+from export.wrappers import make_wrapper, wrapper_class
 from runtime.bundle import StageSpec, TensorSpec, file_sha256
 from train.model import ScatterDet
 
@@ -180,7 +180,7 @@ class ExportedStage:
 
 def stage_spec(model_cfg: Any, stage: str, file: str = "", sha256: str = "") -> StageSpec:
     """The typed interface of a stage (from its wrapper) as a runtime StageSpec."""
-    w = WRAPPERS[stage]
+    w = wrapper_class(stage)
     return StageSpec(name=stage, file=file, sha256=sha256, inputs=w.input_specs(model_cfg),
                      outputs=w.output_specs(model_cfg))
 
@@ -405,8 +405,7 @@ def export_stage(
     ``rtol`` (relative, see the module doc) on some case, ExportError when none even gave a
     valid graph; the message holds every attempt.
     """
-    if stage not in WRAPPERS:
-        raise ValueError(f"unknown stage {stage!r}; stages are {list(WRAPPERS)}")
+    cls = wrapper_class(stage)
     unknown = [e for e in exporters if e not in _EXPORT_FNS]
     if unknown or not exporters:
         raise ValueError(f"exporters must be a non-empty subset of {EXPORTERS}, got "
@@ -414,7 +413,6 @@ def export_stage(
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
     cfg = model.cfg
-    cls = WRAPPERS[stage]
     spec = stage_spec(cfg, stage, file=out.name)
     cases: list[tuple[str, Mapping[str, np.ndarray]]] = [
         ("dummy", cls.dummy_inputs(cfg, scale=1, seed=0)),
@@ -475,11 +473,14 @@ def export_stages(
     rtol: float = PARITY_RTOL,
     exporters: Sequence[str] = EXPORTERS,
 ) -> dict[str, ExportedStage]:
-    """All four stages as ``<out_dir>/<stage>.onnx`` (see :func:`export_stage`)."""
+    """All four stages (and the reconstruction ones when the model has them) as
+    ``<out_dir>/<stage>.onnx`` (see :func:`export_stage`)."""
+    from export.wrappers import model_stages
+
     root = Path(out_dir)
     return {
         stage: export_stage(model, stage, root / f"{stage}.onnx", opset=opset, metadata=metadata,
                             extra_cases=(extra_cases or {}).get(stage, ()), rtol=rtol,
                             exporters=exporters)
-        for stage in WRAPPERS
+        for stage in model_stages(model.cfg)
     }

@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 from export.onnx_export import run_torch, stage_spec
-from export.wrappers import WRAPPERS, make_wrapper
+from export.wrappers import make_wrapper, model_stages
 from runtime.bundle import check_stage_inputs
 from runtime.pipeline import Pipeline, StageDispatch
 from train.model import ScatterDet
@@ -31,8 +31,8 @@ class TorchStageRunner(StageDispatch):
 
     def __init__(self, model: ScatterDet, threads: int | None = None) -> None:
         self.model = model.eval()
-        self.specs = {s: stage_spec(model.cfg, s) for s in WRAPPERS}
-        self.wrappers = {s: make_wrapper(model, s) for s in WRAPPERS}
+        self.specs = {s: stage_spec(model.cfg, s) for s in model_stages(model.cfg)}
+        self.wrappers = {s: make_wrapper(model, s) for s in model_stages(model.cfg)}
         if threads is not None:
             torch.set_num_threads(int(threads))
 

@@ -12,6 +12,8 @@ are the ONNX input names, in graph order.
     point_features  points, maps, cameras, knn [, view_mask] -> point_features, surface_score
     backbone        point_features, voxel index maps -> seed_features, vote_xyz, vote_features
     proposal        votes, FPS centres, ball-query groups -> decoded boxes and scores
+                    [, shape codes: when the model has the reconstruction branch]
+    shape_decoder   shape codes, unit-frame points -> occupancy logits (reconstruction only)
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ from torch import nn
 
 from runtime.bundle import TensorSpec
 from runtime.glue import GlueParams, build_point_inputs, build_proposal_inputs, build_voxel_inputs
+from runtime.meshing import unit_grid
 from runtime.preprocess import stack_class_maps
 from train.config import ModelConfig
 from train.model import ScatterDet
@@ -34,9 +37,13 @@ __all__ = [
     "ImageEncoderExport",
     "PointFeaturesExport",
     "ProposalExport",
+    "RECON_WRAPPERS",
+    "ShapeDecoderExport",
     "StageExport",
     "make_wrapper",
+    "model_stages",
     "synthetic_cameras",
+    "wrapper_class",
 ]
 
 Arrays = dict[str, np.ndarray]
@@ -315,7 +322,9 @@ class ProposalExport(StageExport):
 
     forward(vote_xyz (N, 3) float32 world metres, vote_features (N, C0), center_index (K,)
     int64 FPS picks, group_index (K, S) int64 ball query) -> center (K, 3) metres, size (K, 3)
-    metres, yaw (K,) radians, objectness (K,) probability, class_probs (K, NC).
+    metres, yaw (K,) radians, objectness (K,) probability, class_probs (K, NC)
+    [, shape_code (K, D): the reconstruction head on the proposal feature, when the model's
+    config has ``shape_code_dim`` > 0].
     """
 
     stage = "proposal"
@@ -324,11 +333,15 @@ class ProposalExport(StageExport):
         super().__init__()
         self.cfg = model.cfg
         self.proposal = model.proposal
+        self.shape_head = model.shape_head if model.cfg.shape_code_dim else None
 
     def forward(self, vote_xyz: torch.Tensor, vote_features: torch.Tensor,
                 center_index: torch.Tensor, group_index: torch.Tensor
                 ) -> tuple[torch.Tensor, ...]:
         p = self.proposal(vote_xyz, vote_features, center_index, group_index)
+        if self.shape_head is not None:
+            code = self.shape_head(p.features)  # (K, D)
+            return p.center, p.size, p.yaw, p.objectness, p.class_probs, code
         return p.center, p.size, p.yaw, p.objectness, p.class_probs
 
     @staticmethod
@@ -349,6 +362,8 @@ class ProposalExport(StageExport):
             TensorSpec("yaw", "float32", ("proposals",)),
             TensorSpec("objectness", "float32", ("proposals",)),
             TensorSpec("class_probs", "float32", ("proposals", cfg.num_classes)),
+            *((TensorSpec("shape_code", "float32", ("proposals", cfg.shape_code_dim)),)
+              if cfg.shape_code_dim else ()),
         )
 
     @staticmethod
@@ -371,6 +386,44 @@ class ProposalExport(StageExport):
                 "center_index": prin.center_index, "group_index": prin.group_index}
 
 
+class ShapeDecoderExport(StageExport):
+    """Export-only wrapper of ``ShapeDecoder`` (the reconstruction branch's mesh decoder).
+
+    forward(shape_code (B, D) float32, points (Q, 3) float32 unit box frame, shared by every
+    code) -> occupancy_logits (B, Q) float32, > 0 inside. The runtime evaluates it on the
+    marching-cubes grid (``runtime.meshing``).
+    """
+
+    stage = "shape_decoder"
+
+    def __init__(self, model: ScatterDet) -> None:
+        super().__init__()
+        self.cfg = model.cfg
+        self.decoder = model.shape_decoder
+
+    def forward(self, shape_code: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+        return self.decoder(shape_code, points.unsqueeze(0))  # (B, Q)
+
+    @staticmethod
+    def input_specs(cfg: ModelConfig) -> tuple[TensorSpec, ...]:
+        return (
+            TensorSpec("shape_code", "float32", ("codes", cfg.shape_code_dim)),
+            TensorSpec("points", "float32", ("grid_points", 3)),
+        )
+
+    @staticmethod
+    def output_specs(cfg: ModelConfig) -> tuple[TensorSpec, ...]:
+        return (TensorSpec("occupancy_logits", "float32", ("codes", "grid_points")),)
+
+    @staticmethod
+    def dummy_inputs(cfg: ModelConfig, *, scale: int = 1, seed: int = 0) -> Arrays:
+        """3 * scale + 1 random codes (about the spread of trained ones) on a coarse grid
+        (4 + 2 * scale cells per axis) of the unit box."""
+        rng = np.random.default_rng(seed)
+        codes = rng.normal(0.0, 0.1, size=(3 * scale + 1, cfg.shape_code_dim))
+        return {"shape_code": codes.astype(np.float32), "points": unit_grid(4 + 2 * scale)}
+
+
 WRAPPERS: dict[str, type[StageExport]] = {
     "image_encoder": ImageEncoderExport,
     "point_features": PointFeaturesExport,
@@ -379,9 +432,25 @@ WRAPPERS: dict[str, type[StageExport]] = {
 }
 """Stage name -> export wrapper class, in pipeline order (= runtime.bundle.STAGES)."""
 
+RECON_WRAPPERS: dict[str, type[StageExport]] = {"shape_decoder": ShapeDecoderExport}
+"""The optional stages of the reconstruction branch (= runtime.bundle.OPTIONAL_STAGES),
+exported when the model's config has ``shape_code_dim`` > 0."""
+
+
+def model_stages(cfg: ModelConfig) -> tuple[str, ...]:
+    """The stages a model of ``cfg`` exports: the four, then the reconstruction ones."""
+    return (*WRAPPERS, *(RECON_WRAPPERS if cfg.shape_code_dim else ()))
+
+
+def wrapper_class(stage: str) -> type[StageExport]:
+    """The export wrapper class of a stage name; ValueError for an unknown one."""
+    cls = WRAPPERS.get(stage) or RECON_WRAPPERS.get(stage)
+    if cls is None:
+        raise ValueError(f"unknown stage {stage!r}; stages are "
+                         f"{[*WRAPPERS, *RECON_WRAPPERS]}")
+    return cls
+
 
 def make_wrapper(model: ScatterDet, stage: str) -> StageExport:
     """The eval-mode export wrapper of one stage of ``model``."""
-    if stage not in WRAPPERS:
-        raise ValueError(f"unknown stage {stage!r}; stages are {list(WRAPPERS)}")
-    return WRAPPERS[stage](model).eval()
+    return wrapper_class(stage)(model).eval()

@@ -5,6 +5,11 @@ A bundle directory::
 
     <bundle>/manifest.json
              image_encoder.onnx  point_features.onnx  backbone.onnx  proposal.onnx
+             [shape_decoder.onnx]   (optional: the reconstruction branch)
+
+A bundle with the reconstruction branch lists the optional stage ``shape_decoder`` (shape code
+and unit-frame points -> occupancy logits) and its proposal stage has the extra output
+``shape_code``; :attr:`Bundle.has_reconstruction` tells. Bundles without it work as before.
 
 The manifest (written by ``export.bundle.export_bundle``) names the format version, the
 producing code and library versions, every stage's file, sha256 and typed inputs / outputs
@@ -31,6 +36,7 @@ from runtime.glue import GlueParams
 __all__ = [
     "FORMAT_VERSION",
     "MANIFEST_NAME",
+    "OPTIONAL_STAGES",
     "STAGES",
     "Bundle",
     "BundleError",
@@ -53,6 +59,12 @@ MANIFEST_NAME = "manifest.json"
 
 STAGES: tuple[str, ...] = ("image_encoder", "point_features", "backbone", "proposal")
 """The four learned stages, in pipeline order; each is one ``<stage>.onnx`` of the bundle."""
+
+OPTIONAL_STAGES: tuple[str, ...] = ("shape_decoder",)
+"""Stages a bundle may add: the reconstruction branch's mesh decoder."""
+
+SHAPE_CODE = "shape_code"
+"""The proposal output that carries each proposal's shape code in a reconstruction bundle."""
 
 _DTYPES = ("float32", "int64")
 
@@ -184,7 +196,7 @@ class Bundle:
 
     root: the bundle directory; manifest: the parsed manifest.json; glue: the glue parameters
     (from the manifest's model config); classes: class names, index = class id;
-    stages: the four :class:`StageSpec` in pipeline order.
+    stages: the four :class:`StageSpec` in pipeline order, then the optional ones present.
     """
 
     root: Path
@@ -223,6 +235,18 @@ class Bundle:
         None when the manifest does not say."""
         k = self.manifest.get("inference", {}).get("keyframes")
         return None if k is None else int(k)
+
+    @property
+    def has_reconstruction(self) -> bool:
+        """True when the bundle has the reconstruction branch: the ``shape_decoder`` stage and
+        the proposal stage's ``shape_code`` output."""
+        return ("shape_decoder" in self.stages
+                and SHAPE_CODE in self.stages["proposal"].output_names)
+
+    @property
+    def shape_grid(self) -> int:
+        """Marching-cubes cells per axis of the unit box (model config ``shape_grid``)."""
+        return int(self.manifest["model_config"].get("shape_grid", 32))
 
     def stage_path(self, stage: str) -> Path:
         return self.root / self.stages[stage].file
@@ -263,7 +287,8 @@ def load_bundle(path: str | Path) -> Bundle:
     missing = [s for s in STAGES if s not in stages_raw]
     if missing:
         raise BundleError(f"{mpath}: bundle misses stage(s) {missing}")
-    stages = {s: StageSpec.from_dict(s, stages_raw[s]) for s in STAGES}
+    present = (*STAGES, *(s for s in OPTIONAL_STAGES if s in stages_raw))
+    stages = {s: StageSpec.from_dict(s, stages_raw[s]) for s in present}
     for spec in stages.values():
         fpath = root / spec.file
         if not fpath.is_file():
@@ -347,7 +372,8 @@ def create_sessions(
     *,
     fallback: bool = False,
 ) -> dict[str, Any]:
-    """One onnxruntime InferenceSession per stage, built once; keys are :data:`STAGES`.
+    """One onnxruntime InferenceSession per stage, built once; keys are :data:`STAGES`, then
+    the optional stages the bundle has.
 
     providers: see :func:`resolve_providers` (default CPU only; CUDA / TensorRT when asked,
     with CPU last; an unavailable one raises unless ``fallback``). threads: intra-op threads
@@ -361,7 +387,7 @@ def create_sessions(
         raise BundleError(f"threads must be an int >= 1 or None, got {threads!r}")
     chosen = resolve_providers(providers, fallback=fallback)
     sessions: dict[str, Any] = {}
-    for stage in STAGES:
+    for stage in bundle.stages:
         opts = ort.SessionOptions()
         opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         if threads is not None:

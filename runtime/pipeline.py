@@ -3,6 +3,8 @@
     images -> [image_encoder] -> depth (or oracle depth) -> glue.build_point_inputs
            -> preprocess.stack_class_maps -> [point_features] -> glue.build_voxel_inputs
            -> [backbone] -> glue.build_proposal_inputs -> [proposal] -> glue.select_detections
+    (reconstruction bundles) kept detections' shape codes -> [shape_decoder] on the unit grid
+           -> meshing.mesh_from_logits -> meshing.place_mesh (see :meth:`Pipeline.meshes`)
 
 The learned stages run behind a :class:`StageRunner`: four callables taking the stage's
 named input arrays and returning its named output arrays (names as in the bundle manifest).
@@ -21,7 +23,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from runtime.bundle import Bundle, create_sessions, run_stage
+from runtime.bundle import SHAPE_CODE, Bundle, BundleError, create_sessions, run_stage
 from runtime.glue import (
     GlueParams,
     RawDetections,
@@ -31,6 +33,7 @@ from runtime.glue import (
     feature_boxes,
     select_detections,
 )
+from runtime.meshing import decode_grid, mesh_from_logits, place_mesh
 from runtime.preprocess import stack_class_maps
 from runtime.scene import scale_intrinsics
 
@@ -82,6 +85,9 @@ class StageDispatch:
     def proposal(self, **inputs: np.ndarray) -> Arrays:
         return self._run("proposal", inputs)
 
+    def shape_decoder(self, **inputs: np.ndarray) -> Arrays:
+        return self._run("shape_decoder", inputs)
+
 
 class OnnxStageRunner(StageDispatch):
     """The bundle's onnxruntime sessions as a :class:`StageRunner`; every call's inputs are
@@ -122,7 +128,9 @@ class PipelineResult:
     points: (P, 3) float32 scattered points, world, metres; point_frame: (P,) int32 source
     frame (-1 for grid points); surface_score: (P,) float32 in (0, 1); depth: (F, h, w)
     float32 metres, the image encoder's prediction at feature resolution; timings: wall-clock
-    milliseconds of every stage and glue step, in pipeline order, plus "total".
+    milliseconds of every stage and glue step, in pipeline order, plus "total";
+    shape_codes: (N, D) float32 shape code of each kept detection (reconstruction bundles),
+    else None.
     """
 
     detections: RawDetections
@@ -131,6 +139,7 @@ class PipelineResult:
     surface_score: np.ndarray
     depth: np.ndarray
     timings: dict[str, float]
+    shape_codes: np.ndarray | None = None
 
 
 def _empty_detections(num_classes: int) -> RawDetections:
@@ -153,14 +162,51 @@ class Pipeline:
         self.num_classes = bundle.num_classes
         self.runner: StageRunner = (OnnxStageRunner(bundle, runner)
                                     if isinstance(runner, Mapping) else runner)
+        self.shape_grid: int | None = bundle.shape_grid if bundle.has_reconstruction else None
 
     @classmethod
-    def with_params(cls, glue: GlueParams, num_classes: int, runner: StageRunner) -> Pipeline:
+    def with_params(cls, glue: GlueParams, num_classes: int, runner: StageRunner,
+                    shape_grid: int | None = None) -> Pipeline:
+        """shape_grid: marching-cubes cells per axis when ``runner`` has the reconstruction
+        branch (a ``shape_decoder`` stage and the proposal's ``shape_code``), else None."""
         self = cls.__new__(cls)
         self.glue = glue
         self.num_classes = int(num_classes)
         self.runner = runner
+        self.shape_grid = shape_grid
         return self
+
+    @property
+    def has_reconstruction(self) -> bool:
+        return self.shape_grid is not None
+
+    def meshes(self, codes: np.ndarray, boxes: np.ndarray) -> list[Any]:
+        """World-frame meshes of shape codes placed by their boxes.
+
+        codes: (N, D) float32 (``PipelineResult.shape_codes``); boxes: (N, 7) world
+        ``[x, y, z, dx, dy, dz, yaw]``. Returns N ``trimesh.Trimesh`` (metres), None where the
+        decoded occupancy has no surface. BundleError when the pipeline has no reconstruction.
+        """
+        if self.shape_grid is None:
+            raise BundleError("meshes are unavailable: this bundle has no reconstruction "
+                              "branch (no shape_decoder stage); export a checkpoint trained "
+                              "with the recon stage (`scatterdet train --steps recon=N`)")
+        c = np.asarray(codes, dtype=np.float32)
+        b = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
+        if c.ndim != 2 or len(c) != len(b):
+            raise ValueError(f"codes (N, D) and boxes (N, 7) must agree, got {c.shape} and "
+                             f"{b.shape}")
+        decoder = self.runner.shape_decoder  # type: ignore[attr-defined]
+
+        def run(code: np.ndarray, points: np.ndarray) -> np.ndarray:
+            return decoder(shape_code=code, points=points)["occupancy_logits"]
+
+        grids = decode_grid(run, c, self.shape_grid)
+        out: list[Any] = []
+        for grid, box in zip(grids, b):
+            verts, faces = mesh_from_logits(grid)
+            out.append(place_mesh(verts, faces, box) if len(faces) else None)
+        return out
 
     def _check(self, images: np.ndarray, K_net: np.ndarray, poses: np.ndarray,
                boxes: Sequence[np.ndarray | None] | None,
@@ -279,6 +325,8 @@ class Pipeline:
                      group_index=prin.group_index)
         det = timed("select_detections", select_detections, prop["center"], prop["size"],
                     prop["yaw"], prop["objectness"], prop["class_probs"], glue)
+        codes = prop.get(SHAPE_CODE)
         timings["total"] = (time.perf_counter() - t_start) * 1e3
         return PipelineResult(detections=det, points=pin.points, point_frame=pin.frame,
-                              surface_score=pf["surface_score"], depth=depth, timings=timings)
+                              surface_score=pf["surface_score"], depth=depth, timings=timings,
+                              shape_codes=None if codes is None else codes[det.proposal])

@@ -6,6 +6,9 @@
     for d in result.detections:
         print(d.label, d.score, d.center, d.size, d.yaw)
 
+With a bundle that has the reconstruction branch, ``detect(..., meshes=True)`` also decodes
+a complete mesh per detection (``result.meshes``: detection index -> trimesh, world frame).
+
 Torch-free: numpy, onnxruntime and the glue of ``runtime/``. Inputs are validated here with
 the scene contract's helpers; anything a caller can get wrong raises ``ValueError`` (a
 ``SceneError``) naming the frame and the field.
@@ -24,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from runtime.boxes import box_corners
-from runtime.bundle import Bundle, create_sessions, load_bundle
+from runtime.bundle import Bundle, BundleError, create_sessions, load_bundle
 from runtime.keyframes import select_keyframes
 from runtime.pipeline import Pipeline, StageRunner
 from runtime.preprocess import frame_to_network, resize_depth, scale_boxes
@@ -85,7 +88,11 @@ class DetectionResult:
     detections: kept objects, highest score first; points: (P, 3) float32 scattered points,
     world frame; surface_scores: (P,) float32 in (0, 1); keyframes: ids of the frames used;
     frames: those frames (for drawing); skipped: frames left out, with the reason;
-    timings: milliseconds per stage and glue step (and "total"), in pipeline order.
+    timings: milliseconds per stage and glue step (and "total"), in pipeline order;
+    meshes: with ``detect(..., meshes=True)``, detection index -> its reconstructed
+    ``trimesh.Trimesh`` (world frame, metres, placed by the box; an index is absent when the
+    decoded shape had no surface), else None; shape_codes: (N, D) float32 of the detections
+    when the bundle has the reconstruction branch, else None.
     """
 
     detections: tuple[Detection, ...]
@@ -97,6 +104,8 @@ class DetectionResult:
     timings: dict[str, float]
     model: dict[str, str]
     used_2d_boxes: bool
+    meshes: Mapping[int, Any] | None = None
+    shape_codes: np.ndarray | None = None
 
     @property
     def boxes(self) -> np.ndarray:
@@ -181,15 +190,24 @@ class Detector:
 
     @classmethod
     def from_runner(cls, runner: StageRunner, glue: Any, classes: Sequence[str],
-                    model_info: Mapping[str, str] | None = None) -> Detector:
-        """A Detector over any StageRunner (e.g. eager PyTorch for evaluation and benchmarks)."""
+                    model_info: Mapping[str, str] | None = None,
+                    shape_grid: int | None = None) -> Detector:
+        """A Detector over any StageRunner (e.g. eager PyTorch for evaluation and benchmarks);
+        shape_grid: marching-cubes cells per axis when the runner has the reconstruction
+        branch (see ``Pipeline.with_params``)."""
         self = cls.__new__(cls)
         self.bundle = None  # type: ignore[assignment]
-        self.pipeline = Pipeline.with_params(glue, len(classes), runner)
+        self.pipeline = Pipeline.with_params(glue, len(classes), runner, shape_grid)
         self.classes = tuple(classes)
         self.model_info = dict(model_info or {"name": "scatterdet", "version": "torch"})
         self.keyframes = DEFAULT_KEYFRAMES
         return self
+
+    @property
+    def has_reconstruction(self) -> bool:
+        """Whether ``detect(..., meshes=True)`` can decode meshes (the bundle has the
+        reconstruction branch: a ``shape_decoder`` stage and the proposals' shape codes)."""
+        return self.pipeline.has_reconstruction
 
     def detect(
         self,
@@ -200,6 +218,7 @@ class Detector:
         score_threshold: float | None = None,
         oracle_depth: bool = False,
         seed: int = 0,
+        meshes: bool = False,
     ) -> DetectionResult:
         """Detect objects.
 
@@ -210,7 +229,14 @@ class Detector:
         use_2d_boxes: scatter inside the frames' 2D boxes (when they have any); False
             scatters whole images. max_frames: keyframes used (default 50).
         oracle_depth: scatter from the frames' depth instead of the predicted depth.
+        meshes: also decode each detection's mesh (``result.meshes``); a BundleError (a
+            ValueError) when the bundle has no reconstruction branch.
         """
+        if meshes and not self.has_reconstruction:
+            raise BundleError("meshes=True needs a bundle with the reconstruction branch (a "
+                              "shape_decoder stage); this one has none: export a checkpoint "
+                              "trained with the recon stage (`scatterdet train --steps "
+                              "recon=N`)")
         t0 = time.perf_counter()
         skipped: list[str] = []
         if isinstance(scene, (str, Path)):
@@ -279,9 +305,18 @@ class Detector:
                       yaw=float(b[6]), corners=c)
             for b, lab, sc, c in zip(det.boxes, det.labels, det.scores, corners))
         timings = {"preprocess": prep_ms, **res.timings}
+        codes = res.shape_codes
+        mesh_map: dict[int, Any] | None = None
+        if meshes:
+            t_mesh = time.perf_counter()
+            if codes is None:  # no points were scattered: no detections either
+                codes = np.zeros((0, 1), np.float32)
+            placed = pipe.meshes(codes, det.boxes)
+            mesh_map = {i: m for i, m in enumerate(placed) if m is not None}
+            timings["meshes"] = (time.perf_counter() - t_mesh) * 1e3
         timings["total"] = (time.perf_counter() - t0) * 1e3
         return DetectionResult(
             detections=detections, points=res.points, surface_scores=res.surface_score,
             keyframes=tuple(int(f.frame_id) for f in chosen), frames=tuple(chosen),
             skipped=tuple(skipped), timings=timings, model=dict(self.model_info),
-            used_2d_boxes=bool(with_boxes))
+            used_2d_boxes=bool(with_boxes), meshes=mesh_map, shape_codes=codes)

@@ -211,7 +211,8 @@ def detection_scene(
     ``points``: a PointCloud coloured by surface score (when ``include_points`` and there are
     points); ``box_<i>_<label>``: detection i's beam wireframe with a PBR material of its class
     colour; ``mesh_<i>_<label>``: ``meshes[i]`` (a trimesh.Trimesh in the world frame, e.g. a
-    reconstruction) for each detection index i given, in its own colours when it has any,
+    reconstruction; ``meshes`` defaults to ``result.meshes``) for each detection index i given,
+    in its own colours when it has any,
     else in its class colour. Each box and mesh carries ``{"label", "score", "box"}`` in its
     metadata (GLB: the mesh's ``extras``). y_up: every node's transform is
     :data:`Z_UP_TO_Y_UP` (for glTF viewers); False: identity.
@@ -229,6 +230,8 @@ def detection_scene(
         beam.metadata.update(_meta(result, i))
         name = f"box_{i:03d}_{det.label}"
         scene.add_geometry(beam, geom_name=name, node_name=name, transform=node)
+    if meshes is None:
+        meshes = result.meshes
     for i, mesh in sorted((meshes or {}).items()):
         if not 0 <= int(i) < len(result.detections):
             raise ValueError(f"meshes: detection index {i} is out of range (the result has "

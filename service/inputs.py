@@ -64,6 +64,7 @@ class DetectOptions:
     return_points: bool = False
     use_2d_boxes: bool = True
     seed: int = 0
+    meshes: bool = False
 
 
 @dataclass(frozen=True)
@@ -238,6 +239,7 @@ def _options(form: FormData) -> DetectOptions:
         return_points=_bool_option(form, "return_points", False),
         use_2d_boxes=_bool_option(form, "use_2d_boxes", True),
         seed=0 if seed is None else seed,
+        meshes=_bool_option(form, "meshes", False),
     )
 
 

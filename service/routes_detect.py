@@ -21,6 +21,7 @@ from service.inputs import DetectRequest, build_scene, read_detect_request
 from service.problems import (
     PROBLEM_JSON,
     DeadlineExceeded,
+    InvalidInput,
     NotAcceptable,
     NotReady,
     Overloaded,
@@ -112,9 +113,10 @@ def serve_detection(detector: DetectorLike, req: DetectRequest, media_type: str,
     scene = build_scene(req)
     decode_ms = (time.perf_counter() - t0) * 1e3
     o = req.options
+    extra = {"meshes": True} if o.meshes else {}  # detectors without meshes need not know it
     try:
         result = detector.detect(scene, use_2d_boxes=o.use_2d_boxes, max_frames=o.max_frames,
-                                 score_threshold=o.score_threshold, seed=o.seed)
+                                 score_threshold=o.score_threshold, seed=o.seed, **extra)
     except SceneError as exc:  # the checks before should have caught it; still the caller's
         raise invalid_input_from_scene_error(exc) from None
     timings = {"parse": parse_ms, "queue": queue_ms, "decode": decode_ms, **result.timings}
@@ -146,7 +148,8 @@ def _server_timing(timings: dict[str, float]) -> str:
 async def detect(request: Request) -> Response:
     """Multipart form: ``frames`` (image files, JPEG or PNG, in order), ``cameras`` (JSON
     list, one ``{K, pose, boxes2d?}`` per image), optional ``score_threshold``,
-    ``max_frames``, ``return_points``, ``use_2d_boxes``, ``seed``."""
+    ``max_frames``, ``return_points``, ``use_2d_boxes``, ``seed``, ``meshes`` (GLB only:
+    a reconstructed mesh per detection, for bundles with the reconstruction branch)."""
     state = service_state(request)
     settings = state.settings
     deadline = time.monotonic() + settings.timeout
@@ -172,6 +175,13 @@ async def detect(request: Request) -> Response:
     if scope.cancelled_caught:
         raise DeadlineExceeded("request deadline passed while reading the request body")
     parse_ms = (time.perf_counter() - t0) * 1e3
+    if req.options.meshes:
+        if media_type != GLB:
+            raise InvalidInput("meshes=true needs the GLB response (Accept: model/gltf-binary); "
+                               "JSON carries no meshes", field="meshes")
+        if not getattr(state.detector, "has_reconstruction", False):
+            raise InvalidInput("meshes=true: the served model has no reconstruction branch "
+                               "(no shape_decoder stage in its bundle)", field="meshes")
 
     job = partial(serve_detection, state.detector, req, media_type, parse_ms,
                   time.perf_counter())

@@ -116,7 +116,7 @@ class ModelManifestSummary(BaseModel):
 
 
 DETECT_FORM_FIELDS = ("frames", "cameras", "score_threshold", "max_frames", "return_points",
-                      "use_2d_boxes", "seed")
+                      "use_2d_boxes", "seed", "meshes")
 
 
 def _inline_refs(schema: dict[str, Any]) -> dict[str, Any]:
@@ -168,6 +168,11 @@ def detect_request_body() -> dict[str, Any]:
                         "seed": {"type": "integer", "minimum": 0, "default": 0,
                                  "maximum": 2**32 - 1,
                                  "description": "seed of the point sampling"},
+                        "meshes": {"type": "boolean", "default": False,
+                                   "description": "add a reconstructed mesh per detection to "
+                                                  "the GLB response (Accept: "
+                                                  "model/gltf-binary; bundles with the "
+                                                  "reconstruction branch)"},
                     },
                 },
                 "encoding": {"frames": {"contentType": "image/jpeg, image/png"},

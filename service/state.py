@@ -25,7 +25,8 @@ class DetectorLike(Protocol):
     model_info: dict[str, str]
 
     def detect(self, scene: Any, *, use_2d_boxes: bool = True, max_frames: int | None = None,
-               score_threshold: float | None = None, seed: int = 0) -> DetectionResult: ...
+               score_threshold: float | None = None, seed: int = 0,
+               meshes: bool = False) -> DetectionResult: ...
 
 
 @dataclass(eq=False)
