@@ -401,8 +401,9 @@ class ShapeDecoderExport(StageExport):
         self.cfg = model.cfg
         self.decoder = model.shape_decoder
 
-    def forward(self, shape_code: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
-        return self.decoder(shape_code, points.unsqueeze(0))  # (B, Q)
+    def forward(self, shape_code: torch.Tensor, points: torch.Tensor
+                ) -> tuple[torch.Tensor]:
+        return (self.decoder(shape_code, points.unsqueeze(0)),)  # (B, Q)
 
     @staticmethod
     def input_specs(cfg: ModelConfig) -> tuple[TensorSpec, ...]:

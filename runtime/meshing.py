@@ -116,7 +116,8 @@ def mesh_from_logits(
     verts, faces, _, _ = marching_cubes(pad, level=level, spacing=(step, step, step))
     # padded index i is grid index i - 1, whose centre is -half + (i - 1 + 0.5) * step
     verts = verts - half - 0.5 * step
-    return verts.astype(np.float32), faces.astype(np.int64)
+    # skimage winds the triangles of a high-inside volume clockwise seen from outside
+    return verts.astype(np.float32), np.ascontiguousarray(faces[:, ::-1], dtype=np.int64)
 
 
 def place_mesh(vertices: NDArray[np.floating], faces: NDArray[np.integer],

@@ -291,7 +291,7 @@ class Detector:
         pipe = self.pipeline
         if score_threshold is not None:
             pipe = Pipeline.with_params(dataclasses.replace(glue, score_threshold=float(
-                score_threshold)), pipe.num_classes, pipe.runner)
+                score_threshold)), pipe.num_classes, pipe.runner, pipe.shape_grid)
         res = pipe.run(np.stack(images), np.stack(Ks), np.stack([f.pose for f in chosen]),
                        boxes if with_boxes else None, labels if with_boxes else None,
                        rng=np.random.default_rng(seed),

@@ -1,4 +1,5 @@
-"""`scatterdet eval MODEL`: the paper's Table 2 on a split of scene directories.
+"""`scatterdet eval MODEL`: the paper's Table 2 on a split of scene directories; with
+``--recon`` also its Table 4 (reconstruction, ``sdk.recon_eval``) for all nine classes.
 
 MODEL is a bundle directory (onnxruntime, torch-free) or a training checkpoint
 (``.safetensors`` with its run's ``config.json`` beside it; eager PyTorch).
@@ -22,7 +23,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--oracle-depth", action="store_true",
                    help="scatter from the scenes' depth frames (an upper bound)")
     p.add_argument("--threads", type=int, help="intra-op threads")
-    p.add_argument("--out", help="folder for metrics.json and metrics.md")
+    p.add_argument("--recon", action="store_true",
+                   help="also score the reconstructed meshes (paper Table 4; needs a model "
+                   "with the reconstruction branch and scenes with meshes/)")
+    p.add_argument("--out", help="folder for metrics.json and metrics.md (and recon.json, "
+                   "recon.md with --recon)")
     p.set_defaults(run=run)
 
 
@@ -47,11 +52,23 @@ def run(args: argparse.Namespace) -> int:
     from sdk.evaluate import evaluate, scene_dirs
 
     detector = load_detector(args.model, args.threads)
+    if args.recon and not detector.has_reconstruction:
+        raise ValueError(f"{args.model}: --recon needs a model with the reconstruction branch "
+                         "(train the recon stage and export it)")
     scenes = scene_dirs(Path(args.data), args.split, args.limit)
     ev = evaluate(detector, scenes, max_frames=args.frames, use_2d_boxes=not args.no_2d_boxes,
-                  oracle_depth=args.oracle_depth)
+                  oracle_depth=args.oracle_depth, meshes=args.recon)
     table = ev.report.to_markdown()
     print(table)
+    recon = None
+    if args.recon:
+        from runtime.scene import read_scene
+        from sdk.recon_eval import evaluate_reconstruction
+
+        recon = evaluate_reconstruction(ev.results, [read_scene(p) for p in scenes],
+                                        detector.classes)
+        print("\nreconstruction (paper Table 4; IoU > 0.25, 2048 points, d = 0.004 m^2):")
+        print(recon.to_markdown())
     timing = ", ".join(f"{k} {v:.0f}" for k, v in ev.stage_ms.items())
     print(f"\nmedian ms per scene: {timing}")
     if args.out:
@@ -64,4 +81,10 @@ def run(args: argparse.Namespace) -> int:
         (out / "metrics.json").write_text(json.dumps(record, indent=2))
         (out / "metrics.md").write_text(table + "\n")
         print(f"wrote {out / 'metrics.json'} and {out / 'metrics.md'}")
+        if recon is not None:
+            (out / "recon.json").write_text(json.dumps(
+                {"model": str(args.model), "data": str(args.data), "split": args.split,
+                 "scenes": len(scenes), "frames": args.frames, **recon.to_dict()}, indent=2))
+            (out / "recon.md").write_text(recon.to_markdown() + "\n")
+            print(f"wrote {out / 'recon.json'} and {out / 'recon.md'}")
     return 0

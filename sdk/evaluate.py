@@ -47,15 +47,17 @@ def evaluate(
     use_2d_boxes: bool = True,
     oracle_depth: bool = False,
     progress: bool = True,
+    meshes: bool = False,
 ) -> Evaluation:
-    """Run ``detector`` on every scene (which must have annotation.json) and score it."""
+    """Run ``detector`` on every scene (which must have annotation.json) and score it;
+    ``meshes`` also decodes every detection's mesh (for ``sdk.recon_eval``)."""
     preds, gts, results, ids = [], [], [], []
     for path in tqdm(scenes, desc="eval", unit="scene", disable=not progress):
         scene = read_scene(path)
         if scene.objects is None:
             raise ValueError(f"{path}: no annotation.json, nothing to evaluate against")
         res = detector.detect(scene, use_2d_boxes=use_2d_boxes, max_frames=max_frames,
-                              oracle_depth=oracle_depth)
+                              oracle_depth=oracle_depth, **({"meshes": True} if meshes else {}))
         boxes, labels = scene.gt_boxes()
         preds.append(SceneDetections(res.boxes, res.labels, res.scores))
         gts.append(SceneGroundTruth(boxes, labels))
