@@ -65,9 +65,8 @@ def test_decoder_round_trip_reproduces_a_training_shape(library):
     one = library.subset(chairs[:1])
     fitted = fit_codes(decoder, one, steps=150, points=1024, progress=False)  # encode
     gt = np.stack([unit_to_world(s, b) for s, b in zip(one.surface, one.boxes)])
-    for code in (codes[:1], fitted):
+    for code in (codes[chairs[:1]], fitted):  # the code training gave it, and the fitted one
         meshes = decode_meshes(decoder, code, 32)  # decode, mesh
         cd, fs = shape_scores(meshes, one.boxes, gt)
         assert len(meshes[0][1]) > 0
-        print("round trip", cd, fs)
         assert cd[0] < 0.003 and fs[0] > 90.0, (cd, fs)  # m^2; %, d = 0.004 m^2
