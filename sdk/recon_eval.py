@@ -8,6 +8,10 @@ sampled from the detection's reconstructed mesh (world frame, placed by the dete
 F-score of the contract (``runtime.metrics``: squared distances, F-score threshold
 d = 0.004 m^2) are averaged per class. A matched detection whose decoded shape has no surface
 counts as F-score 0 and is left out of the Chamfer mean (column ``empty``).
+
+A diagnostic beside it (``gt_box``): the same reconstructed shape moved from the detected box
+into its matched ground-truth box (unit box frame of one, world frame of the other), which
+leaves only the shape code's error.
 """
 
 from __future__ import annotations
@@ -20,7 +24,7 @@ import numpy as np
 import trimesh
 
 from runtime.boxes import box_iou_3d
-from runtime.meshing import sample_mesh_points
+from runtime.meshing import sample_mesh_points, unit_to_world, world_to_unit
 from runtime.metrics import chamfer_distance, f_score
 from runtime.scene import Scene
 from sdk.detector import DetectionResult
@@ -53,6 +57,8 @@ class ReconReport:
     per_class: dict[str, ClassRecon]
     overall: ClassRecon
     settings: dict[str, Any] = field(default_factory=dict)
+    gt_box: dict[str, ClassRecon] = field(default_factory=dict)
+    """The diagnostic: per class and "all", the shapes placed by the matched GT boxes."""
 
     def to_dict(self) -> dict[str, Any]:
         def row(r: ClassRecon) -> dict[str, Any]:
@@ -60,13 +66,14 @@ class ReconReport:
 
         return {"settings": dict(self.settings),
                 "classes": {c: row(self.per_class[c]) for c in self.classes},
-                "all": row(self.overall)}
+                "all": row(self.overall),
+                "shape_in_gt_box": {c: row(r) for c, r in self.gt_box.items()}}
 
     def to_markdown(self, paper: bool = True) -> str:
         """The Table-4-shaped table: category, CD, F-score (and the matched count), with the
         paper's figures beside ours where it has them."""
-        head = "| category | CD | F-score | matched (empty) |"
-        sep = "| --- | --- | --- | --- |"
+        head = "| category | CD | F-score | matched (empty) | CD, GT box | F-score, GT box |"
+        sep = "| --- | --- | --- | --- | --- | --- |"
         if paper:
             head += " paper CD | paper F-score |"
             sep += " --- | --- |"
@@ -74,7 +81,10 @@ class ReconReport:
         for name, r in (*((c, self.per_class[c]) for c in self.classes), ("all", self.overall)):
             cd = "-" if r.cd is None else f"{r.cd:.4f}"
             fs = "-" if r.f_score is None else f"{r.f_score:.2f}"
-            line = f"| {name} | {cd} | {fs} | {r.matched} ({r.empty}) |"
+            g = self.gt_box.get(name, ClassRecon())
+            gcd = "-" if g.cd is None else f"{g.cd:.4f}"
+            gfs = "-" if g.f_score is None else f"{g.f_score:.2f}"
+            line = f"| {name} | {cd} | {fs} | {r.matched} ({r.empty}) | {gcd} | {gfs} |"
             if paper:
                 p = PAPER_TABLE4.get(name)
                 line += (f" {p['cd']:.4f} | {p['f_score']:.2f} |" if p else " - | - |")
@@ -103,6 +113,8 @@ def evaluate_reconstruction(results: Sequence[DetectionResult], scenes: Sequence
     cds: dict[str, list[float]] = {c: [] for c in classes}
     fss: dict[str, list[float]] = {c: [] for c in classes}
     empty: dict[str, int] = {c: 0 for c in classes}
+    gcds: dict[str, list[float]] = {c: [] for c in classes}
+    gfss: dict[str, list[float]] = {c: [] for c in classes}
     gt_cache: dict[tuple[str, int], np.ndarray] = {}
     for res, scene in zip(results, scenes):
         if res.meshes is None:
@@ -124,6 +136,7 @@ def evaluate_reconstruction(results: Sequence[DetectionResult], scenes: Sequence
             if mesh is None or len(mesh.faces) == 0:
                 empty[name] += 1
                 fss[name].append(0.0)
+                gfss[name].append(0.0)
                 continue
             key = (scene.scene_id, obj.id)
             if key not in gt_cache:
@@ -136,11 +149,17 @@ def evaluate_reconstruction(results: Sequence[DetectionResult], scenes: Sequence
             pred = sample_mesh_points(mesh, points, seed=seed)
             cds[name].append(chamfer_distance(pred, gt_cache[key]))
             fss[name].append(f_score(pred, gt_cache[key], threshold))
+            moved = unit_to_world(world_to_unit(pred, res.detections[i].box), gt_boxes[j])
+            gcds[name].append(chamfer_distance(moved, gt_cache[key]))
+            gfss[name].append(f_score(moved, gt_cache[key], threshold))
     per_class = {c: _summary(cds[c], fss[c], empty[c]) for c in classes}
     overall = _summary([v for c in classes for v in cds[c]],
                        [v for c in classes for v in fss[c]], sum(empty.values()))
+    gt_box = {c: _summary(gcds[c], gfss[c], empty[c]) for c in classes}
+    gt_box["all"] = _summary([v for c in classes for v in gcds[c]],
+                             [v for c in classes for v in gfss[c]], sum(empty.values()))
     settings = {"iou_threshold": iou_threshold, "points": points,
                 "f_score_threshold": threshold, "seed": seed,
                 "frame": "world, metres; predicted mesh placed by the detected box"}
     return ReconReport(classes=tuple(classes), per_class=per_class, overall=overall,
-                       settings=settings)
+                       settings=settings, gt_box=gt_box)

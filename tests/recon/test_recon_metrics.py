@@ -81,7 +81,8 @@ def test_evaluation_of_the_exact_mesh_scores_0_and_100(chair_scene):
     assert (r.matched, r.empty) == (1, 0)
     assert r.cd < 1e-12 and r.f_score == 100.0  # 0 up to the PLY file's float32 vertices
     assert report.per_class["table"].matched == 0 and report.per_class["table"].cd is None
-    assert "| chair | 0.0000 | 100.00 | 1 (0) | 0.0100 | 74.33 |" in report.to_markdown()
+    assert "| chair | 0.0000 | 100.00 | 1 (0) | 0.0000 | 100.00 | 0.0100 | 74.33 |" in \
+        report.to_markdown()
 
 
 def test_evaluation_keeps_only_detections_over_iou_025_and_counts_empty_meshes(chair_scene):
@@ -98,6 +99,7 @@ def test_evaluation_keeps_only_detections_over_iou_025_and_counts_empty_meshes(c
     assert c.matched == 1 and 0.0 < c.cd <= 2 * 0.05**2 + 1e-12 and c.f_score == 100.0
     assert (t.matched, t.empty, t.cd, t.f_score) == (1, 1, None, 0.0)
     assert report.overall.matched == 2 and report.overall.f_score == 50.0
+    assert report.gt_box["chair"].cd == pytest.approx(c.cd)  # the detected box was exact
 
 
 def test_evaluation_needs_meshes(chair_scene):
