@@ -32,12 +32,12 @@ def _look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
 
 
 def render(meshes: list[tuple[trimesh.Trimesh, int]], eye: np.ndarray, target: np.ndarray,
-           floor_z: float) -> np.ndarray:
-    """(H, W, 3) uint8 RGB: the meshes (each with a class id) and a grey floor at floor_z."""
+           lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """(H, W, 3) uint8 RGB: the meshes (each with a class id) on a grey floor spanning the
+    (3,) bounds lo..hi at height lo[2]."""
     w, h = SIZE
     parts, colors = [], []
-    lo = np.min([m.bounds[0] for m, _ in meshes], axis=0) - 1.0
-    hi = np.max([m.bounds[1] for m, _ in meshes], axis=0) + 1.0
+    floor_z = float(lo[2])
     floor = trimesh.Trimesh([[lo[0], lo[1], floor_z], [hi[0], lo[1], floor_z],
                              [hi[0], hi[1], floor_z], [lo[0], hi[1], floor_z]],
                             [[0, 1, 2], [0, 2, 3]], process=False)
@@ -74,7 +74,7 @@ def main() -> int:
     p.add_argument("--scene", default="data/synth/val/synth_000300")
     p.add_argument("--out", default="docs/img/recon.png")
     p.add_argument("--frames", type=int, default=50)
-    p.add_argument("--min-score", type=float, default=0.2,
+    p.add_argument("--min-score", type=float, default=0.0,
                    help="draw reconstructions of detections scoring at least this")
     args = p.parse_args()
 
@@ -85,27 +85,37 @@ def main() -> int:
     gt_boxes, gt_labels = scene.gt_boxes()
     gt = [(trimesh.load(scene.mesh_paths[o.id], process=False, force="mesh"), int(c))
           for o, c in zip(scene.objects or (), gt_labels) if o.id in scene.mesh_paths]
-    # the reconstructions of detections that found an object (IoU > 0.25), as evaluated
+    # per ground-truth object, the reconstruction of its best-scoring detection among those
+    # that found it (IoU > 0.25, the evaluation's rule), in the detection's predicted class
     iou = box_iou_3d(res.boxes, gt_boxes) if len(res.boxes) else np.zeros((0, len(gt_boxes)))
-    rec = [(m, res.detections[i].class_id) for i, m in sorted((res.meshes or {}).items())
-           if iou.shape[1] and iou[i].max() > 0.25 and res.detections[i].score >= args.min_score]
+    best: dict[int, int] = {}
+    for i in sorted(res.meshes or {}):
+        if not iou.shape[1] or res.detections[i].score < args.min_score:
+            continue
+        j = int(iou[i].argmax())
+        if iou[i, j] > 0.25 and (j not in best or res.detections[i].score
+                                 > res.detections[best[j]].score):
+            best[j] = i
+    meshes = res.meshes or {}
+    rec = [(meshes[i], res.detections[i].class_id) for i in best.values()]
     if not rec:
         raise SystemExit(f"{args.scene}: no reconstructed detection with IoU > 0.25")
     allv = np.concatenate([np.asarray(m.vertices) for m, _ in gt])
     center = (allv.min(axis=0) + allv.max(axis=0)) / 2
     span = float(np.ptp(allv[:, :2], axis=0).max())
-    floor_z = float(allv[:, 2].min())
+    lo = allv.min(axis=0) - np.array([0.5, 0.5, 0.0])
+    hi = allv.max(axis=0) + np.array([0.5, 0.5, 0.0])
     tiles = []
     for az in (0.8, 2.6):
-        eye = center + np.array([np.cos(az) * span * 0.9, np.sin(az) * span * 0.9, span * 0.8])
-        tiles.append(_title(render(gt, eye, center, floor_z), "ground truth"))
-        tiles.append(_title(render(rec, eye, center, floor_z),
+        eye = center + np.array([np.cos(az) * span * 0.7, np.sin(az) * span * 0.7, span * 0.6])
+        tiles.append(_title(render(gt, eye, center, lo, hi), "ground truth"))
+        tiles.append(_title(render(rec, eye, center, lo, hi),
                             "reconstructed (predicted boxes + shape codes)"))
     grid = tile_grid(tiles, 2)
     out = np.concatenate([grid, legend_strip(grid.shape[1])])
     save_png(args.out, out)
-    print(f"wrote {args.out}: {len(gt)} ground-truth objects, {len(rec)} reconstructions "
-          f"(of {len(res.detections)} detections)")
+    print(f"wrote {args.out}: {len(gt)} ground-truth objects, {len(rec)} of them found and "
+          f"reconstructed (of {len(res.detections)} detections)")
     return 0
 
 
