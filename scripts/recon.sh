@@ -5,7 +5,7 @@
 #   3. the export (the bundle gains the shape_code output and the shape_decoder stage),
 #   4. the paper's Table 4 on the val split, and the picture.
 # Environment: DATA (default data/synth), CKPT (the detector to start from), OUT (runs/recon),
-# BUNDLE (out/scatterdet-synth-recon), STEPS (recon steps, 120), SCENES (val scenes, 20).
+# BUNDLE (out/scatterdet-synth-recon), STEPS (recon steps, 120), SCENES (val scenes, 60).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 S=${SCATTERDET:-.venv/bin/scatterdet}
@@ -15,7 +15,7 @@ CKPT=${CKPT:-models/scatterdet-synth-train/model.safetensors}
 OUT=${OUT:-runs/recon}
 BUNDLE=${BUNDLE:-out/scatterdet-synth-recon}
 STEPS=${STEPS:-120}
-SCENES=${SCENES:-20}
+SCENES=${SCENES:-60}
 
 # 1. decoder (about 10 minutes on 2 busy cores): runs/shape_decoder/{decoder.safetensors,
 #    codes.npz, metrics.md (held-out quality)}
