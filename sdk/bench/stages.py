@@ -140,14 +140,8 @@ def backends_section(ctx: BenchContext) -> Section:
 
     e2e = interleaved({k: _detect(d, scene, frames) for k, d in dets.items()}, ctx.repeats,
                       ctx.warmup)
-    e2e_s = {k: summarize(v) for k, v in e2e.items()}
-    row: dict[str, Any] = {"name": "end to end", "inputs": inputs_text(info)}
-    for k, s in e2e_s.items():
-        row[f"{k}_p50_ms"], row[f"{k}_p95_ms"] = s["p50"], s["p95"]
-    if "pytorch" in e2e_s:
-        row["ratio"] = e2e_s["pytorch"]["p50"] / e2e_s["onnxruntime"]["p50"]
-    if "int8" in e2e_s:
-        row["int8_ratio"] = e2e_s["onnxruntime"]["p50"] / e2e_s["int8"]["p50"]
+    row = _backend_row("end to end", inputs_text(info),
+                       {k: summarize(v) for k, v in e2e.items()})
     sec.rows.append(row)
 
     rec = record_stage_inputs(ort_det, scene, frames)
@@ -155,15 +149,7 @@ def backends_section(ctx: BenchContext) -> Section:
         inputs = rec.inputs[stage]
         fns = {k: _stage_call(r, stage, inputs) for k, r in runners.items()}
         st = {k: summarize(v) for k, v in interleaved(fns, ctx.repeats, ctx.warmup).items()}
-        srow: dict[str, Any] = {"name": stage,
-                                "inputs": f"{inputs_text(info)}: {_array_text(inputs)}"}
-        for k, s in st.items():
-            srow[f"{k}_p50_ms"], srow[f"{k}_p95_ms"] = s["p50"], s["p95"]
-        if "pytorch" in st:
-            srow["ratio"] = st["pytorch"]["p50"] / st["onnxruntime"]["p50"]
-        if "int8" in st:
-            srow["int8_ratio"] = st["onnxruntime"]["p50"] / st["int8"]["p50"]
-        sec.rows.append(srow)
+        sec.rows.append(_backend_row(stage, f"{inputs_text(info)}: {_array_text(inputs)}", st))
 
     fp32 = _metrics_of(ctx.bundle)
     sec.data = {"fp32_map25": fp32.get("mAP@0.25"), "fp32_map50": fp32.get("mAP@0.5"),
@@ -221,3 +207,16 @@ def _array_text(inputs: dict[str, np.ndarray], limit: int = 3) -> str:
     items: Sequence[tuple[str, np.ndarray]] = list(inputs.items())[:limit]
     return ", ".join(f"{k} {'x'.join(str(d) for d in v.shape)}" for k, v in items) + (
         ", …" if len(inputs) > limit else "")
+
+
+def _backend_row(name: str, inputs: str, summaries: dict[str, dict[str, float]]
+                 ) -> dict[str, Any]:
+    """One row of the backends table: p50 / p95 per backend and the speed ratios."""
+    row: dict[str, Any] = {"name": name, "inputs": inputs}
+    for k, s in summaries.items():
+        row[f"{k}_p50_ms"], row[f"{k}_p95_ms"] = s["p50"], s["p95"]
+    if "pytorch" in summaries:
+        row["ratio"] = summaries["pytorch"]["p50"] / summaries["onnxruntime"]["p50"]
+    if "int8" in summaries:
+        row["int8_ratio"] = summaries["onnxruntime"]["p50"] / summaries["int8"]["p50"]
+    return row
