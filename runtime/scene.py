@@ -406,10 +406,17 @@ def read_depth(path: Path) -> np.ndarray:
     return img.astype(np.float32) / 1000.0
 
 
+_EMPTY_PLY = (b"ply\nformat binary_little_endian 1.0\nelement vertex 0\nproperty float x\n"
+              b"property float y\nproperty float z\nend_header\n")
+
+
 def read_points(path: Path) -> np.ndarray:
     """Vertices of a PLY point cloud or mesh as (N, 3) float32."""
     import trimesh
 
+    with path.open("rb") as fh:
+        if fh.read(len(_EMPTY_PLY) + 1) == _EMPTY_PLY:
+            return np.zeros((0, 3), np.float32)
     try:
         geom = trimesh.load(path, process=False)
     except Exception as exc:  # trimesh raises many kinds
@@ -611,7 +618,10 @@ def write_scene(
         (root / "annotation.json").write_text(json.dumps(ann, indent=1))
     if scene_points is not None:
         pts = np.asarray(scene_points, dtype=np.float32).reshape(-1, 3)
-        trimesh.PointCloud(pts).export(root / "scene_points.ply")
+        if len(pts):
+            trimesh.PointCloud(pts).export(root / "scene_points.ply")
+        else:  # trimesh cannot export an empty cloud; an empty PLY still says "no points"
+            (root / "scene_points.ply").write_bytes(_EMPTY_PLY)
     if meshes:
         (root / "meshes").mkdir(exist_ok=True)
         for oid, mesh in meshes.items():

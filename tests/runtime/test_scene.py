@@ -300,3 +300,12 @@ def test_depth_intrinsics_scale_with_size_when_no_depth_file():
 def test_class_list_is_the_contracts():
     assert CLASSES == ("chair", "table", "monitor", "sofa", "bed", "trashbin", "bathtub",
                        "bookshelf", "cabinet")
+
+
+def test_a_scene_with_no_surface_points_writes_and_reads_back_empty(tmp_path):
+    frames = [Frame(frame_id=0, K=K, pose=_pose(0.0), image_size=(320, 240),
+                    image=np.zeros((240, 320, 3), np.uint8))]
+    root = write_scene(tmp_path / "empty", "synth_000002", frames, [],
+                       np.zeros((0, 3), np.float32))
+    points = read_scene(root).scene_points()
+    assert points is not None and points.shape == (0, 3) and points.dtype == np.float32
