@@ -309,7 +309,8 @@ def export_checkpoint(
 def glue_replay_parity(model: Any, bundle_dir: Path, scenes: list[Path], frames: int,
                        threads: int | None, progress: bool) -> dict[str, Any]:
     """The bundle's stages and the eager model on the ONNX run's own glue decisions, every
-    scene (``export.replay``)."""
+    scene (``export.replay``). The ONNX stages run again here rather than inside the
+    evaluation whose timings go into the manifest, which the PyTorch calls would inflate."""
     from export.replay import ReplayRunner, replay_parity
     from export.torch_runner import TorchStageRunner
     from runtime.bundle import load_bundle

@@ -116,11 +116,11 @@ def replay_parity(scenes: list[str], primary: list[Any], replayed: list[RawDetec
                         nms_iou=nms_iou)
         excused = m["excused_a"] + m["excused_b"]
         budget = max(EXCUSE_MIN, math.floor(EXCUSE_FRACTION * (m["a"] + m["b"])))
-        per_scene[sid] = {na: m["a"], nb: m["b"], "matched": m["matched"], "excused": excused,
-                          "unexcused": len(m["unexcused"])}
-        for k, v in ((na, m["a"]), (nb, m["b"]), ("matched", m["matched"]),
-                     ("excused", excused), ("unexcused", len(m["unexcused"]))):
-            totals[k] += v
+        rec = {na: m["a"], nb: m["b"], "matched": m["matched"], "excused": excused,
+               "unexcused": len(m["unexcused"])}
+        per_scene[sid] = rec
+        for k in totals:
+            totals[k] += rec[k]
         if m["unexcused"]:
             failures.append(f"scene {sid}: {len(m['unexcused'])} detection(s) unmatched on "
                             f"the same glue ({m['a']} {na} vs {m['b']} {nb}, "

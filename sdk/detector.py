@@ -214,12 +214,13 @@ class Detector:
 
     def __init__(self, bundle: str | Path | Bundle | None = None, *,
                  providers: Sequence[str] | None = None, threads: int | None = None) -> None:
-        if bundle is None and not default_bundle_path().is_dir():
-            raise BundleError(
-                f"no default bundle at {default_bundle_path()}: pass Detector(bundle_dir) or "
-                f"set {BUNDLE_ENV} to a bundle directory (`scatterdet export` writes one)")
-        self.bundle = bundle if isinstance(bundle, Bundle) else load_bundle(
-            bundle if bundle is not None else default_bundle_path())
+        if bundle is None:
+            bundle = default_bundle_path()
+            if not bundle.is_dir():
+                raise BundleError(
+                    f"no default bundle at {bundle}: pass Detector(bundle_dir) or set "
+                    f"{BUNDLE_ENV} to a bundle directory (`scatterdet export` writes one)")
+        self.bundle = bundle if isinstance(bundle, Bundle) else load_bundle(bundle)
         self.pipeline = Pipeline(self.bundle, create_sessions(self.bundle, providers, threads))
         self.classes = self.bundle.classes
         self.model_info = {"name": self.bundle.model_name, "version": self.bundle.model_version}

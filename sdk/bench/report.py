@@ -104,7 +104,7 @@ def evaluate_targets(sections: dict[str, Section]) -> list[Target]:
         "onnxruntime vs eager", "onnxruntime >= 1.5x faster than PyTorch eager end to end",
         speedup, 1.5, True,
         f"eager p50 / onnxruntime p50 = {_fmt(speedup)}x",
-        "; ".join(back.missing) if back and back.missing else "section 'backends' not run"))
+        _why_missing(back, "backends")))
 
     stages = sections.get("stages")
     share = stages.data.get("glue_share_p50") if stages else None
@@ -117,7 +117,7 @@ def evaluate_targets(sections: dict[str, Section]) -> list[Target]:
         f"{_fmt(None if share is None else 100.0 * share)}% of the total at {frames} frames"
         + (f"; the glue steps between the stages alone: {_fmt(100.0 * steps_share)}%"
            if steps_share is not None else "")
-        + ("" if frames == 50 else " (not 50 frames: a --quick or --frames run)"),
+        + _frames_caveat(frames),
         "section 'stages' not run"))
 
     dense = sections.get("dense")
@@ -152,7 +152,7 @@ def evaluate_targets(sections: dict[str, Section]) -> list[Target]:
         f"{_fmt(None if frac is None else 100.0 * frac)}% of the peak "
         f"({_fmt(roof.data.get('encoder_gflops') if roof else None)} of "
         f"{_fmt(roof.data.get('peak_gflops') if roof else None)} GFLOP/s)",
-        "; ".join(roof.missing) if roof and roof.missing else "section 'roofline' not run"))
+        _why_missing(roof, "roofline")))
 
     svc = sections.get("service")
     over = svc.data.get("overhead_fraction") if svc else None
@@ -162,9 +162,19 @@ def evaluate_targets(sections: dict[str, Section]) -> list[Target]:
         None if over is None else 100.0 * over, 10.0, False,
         f"POST /detect p50 is {_fmt(None if over is None else 100.0 * over)}% over "
         f"Detector.detect p50 at {sframes} frames"
-        + ("" if sframes == 50 else " (not 50 frames: a --quick or --frames run)"),
-        "; ".join(svc.missing) if svc and svc.missing else "section 'service' not run"))
+        + _frames_caveat(sframes),
+        _why_missing(svc, "service")))
     return out
+
+
+def _why_missing(sec: Any, key: str) -> str:
+    """What a target without a measurement says: its section's missing notes, or that the
+    section did not run."""
+    return "; ".join(sec.missing) if sec and sec.missing else f"section '{key}' not run"
+
+
+def _frames_caveat(frames: Any) -> str:
+    return "" if frames == 50 else " (not 50 frames: a --quick or --frames run)"
 
 
 def _clean(obj: Any) -> Any:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib
 import tempfile
 import time
 import traceback
@@ -23,29 +24,22 @@ TITLES = {"stages": "1. Stage breakdown of Detector.detect",
           "service": "7. Service overhead"}
 
 
+# section key -> (module, function); imported only when the section runs
+_SECTION_FNS = {"stages": ("sdk.bench.stages", "stages_section"),
+                "backends": ("sdk.bench.stages", "backends_section"),
+                "dense": ("sdk.bench.dense", "dense_section"),
+                "scaling": ("sdk.bench.scaling", "scaling_section"),
+                "kernels": ("sdk.bench.kernels", "kernels_section"),
+                "roofline": ("sdk.bench.roofline", "roofline_section"),
+                "service": ("sdk.bench.service", "service_section")}
+
+
 def _section_fn(key: str) -> Callable[[BenchContext], Section]:
-    if key == "stages":
-        from sdk.bench.stages import stages_section
-        return stages_section
-    if key == "backends":
-        from sdk.bench.stages import backends_section
-        return backends_section
-    if key == "dense":
-        from sdk.bench.dense import dense_section
-        return dense_section
-    if key == "scaling":
-        from sdk.bench.scaling import scaling_section
-        return scaling_section
-    if key == "kernels":
-        from sdk.bench.kernels import kernels_section
-        return kernels_section
-    if key == "roofline":
-        from sdk.bench.roofline import roofline_section
-        return roofline_section
-    if key == "service":
-        from sdk.bench.service import service_section
-        return service_section
-    raise ValueError(f"unknown section {key!r}; sections are {list(SECTIONS)}")
+    if key not in _SECTION_FNS:
+        raise ValueError(f"unknown section {key!r}; sections are {list(SECTIONS)}")
+    module, name = _SECTION_FNS[key]
+    fn: Callable[[BenchContext], Section] = getattr(importlib.import_module(module), name)
+    return fn
 
 
 def _is_scene(path: Path) -> bool:
