@@ -20,10 +20,12 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
 
+from runtime.boxes import move_boxes
 from runtime.glue import RawDetections, select_detections
 from runtime.pipeline import StageDispatch, StageRunner
 
@@ -70,7 +72,12 @@ class ReplayRunner(StageDispatch):
             self.results.append(_empty(self.num_classes))
         feed = dict(inputs)
         for name, (src, key) in CHAINED.get(stage, {}).items():
-            feed[name] = np.asarray(self._ref[src][key])
+            chained = np.asarray(self._ref[src][key])
+            own = np.asarray(inputs[name])
+            if chained.ndim == 2 and own.ndim == 2 and chained.shape[1] < own.shape[1]:
+                # the backbone's input is the point features, then the glue's point geometry
+                chained = np.concatenate([chained, own[:, chained.shape[1]:]], axis=1)
+            feed[name] = chained
         ref = {k: np.asarray(v) for k, v in getattr(self.reference, stage)(**feed).items()}
         self._ref[stage] = ref
         self._record(stage, out, ref)
@@ -112,6 +119,9 @@ def replay_parity(scenes: list[str], primary: list[Any], replayed: list[RawDetec
     totals = {na: 0, nb: 0, "matched": 0, "excused": 0, "unexcused": 0}
     failures: list[str] = []
     for sid, a, b in zip(scenes, primary, replayed):
+        motion = getattr(a, "frame_motion", None)
+        if motion is not None and len(b.boxes):  # the replayed boxes are in the 3D stages' frame
+            b = replace(b, boxes=move_boxes(b.boxes, np.linalg.inv(motion)))
         m = match_scene(a, b, score_threshold=score_threshold, max_detections=max_detections,
                         nms_iou=nms_iou)
         excused = m["excused_a"] + m["excused_b"]

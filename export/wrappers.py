@@ -277,7 +277,7 @@ class BackboneExport(StageExport):
     def input_specs(cfg: ModelConfig) -> tuple[TensorSpec, ...]:
         n = len(cfg.unet_channels)
         return (
-            TensorSpec("point_features", "float32", ("points", cfg.point_channels)),
+            TensorSpec("point_features", "float32", ("points", cfg.backbone_channels)),
             TensorSpec("point_to_voxel", "int64", ("points",)),
             TensorSpec("voxel_xyz", "float32", ("voxels_0", 3)),
             *(TensorSpec(f"neighbours_{l}", "int64", (f"voxels_{l}", 27)) for l in range(n)),
@@ -308,7 +308,7 @@ class BackboneExport(StageExport):
         pts = pts.astype(np.float32)
         vin = build_voxel_inputs(pts, _glue(cfg))
         return {
-            "point_features": rng.normal(size=(n, cfg.point_channels)).astype(np.float32),
+            "point_features": rng.normal(size=(n, cfg.backbone_channels)).astype(np.float32),
             "point_to_voxel": vin.point_to_voxel,
             "voxel_xyz": vin.voxel_xyz,
             **{f"neighbours_{l}": a for l, a in enumerate(vin.neighbours)},

@@ -21,7 +21,8 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["box_corners", "box_iou_3d", "box_iou_bev", "validate_boxes"]
+__all__ = ["box_corners", "box_iou_3d", "box_iou_bev", "move_boxes", "rotation_z",
+           "validate_boxes"]
 
 # Candidate pairs are processed in blocks of about this many (rows of ``a`` times ``len(b)``),
 # which bounds the temporary memory at a few tens of MiB whatever N and M are.
@@ -98,6 +99,26 @@ def box_corners(boxes: ArrayLike) -> NDArray[np.float64]:
     corners[..., 1] = sin * local[..., 0] + cos * local[..., 1] + array[:, 1:2]
     corners[..., 2] = local[..., 2] + array[:, 2:3]
     return corners
+
+
+def rotation_z(angle: float) -> NDArray[np.float64]:
+    """(4, 4) turn of the world about +z by ``angle`` radians, counter-clockwise from above."""
+    c, s = np.cos(angle), np.sin(angle)
+    M = np.eye(4)
+    M[:2, :2] = [[c, -s], [s, c]]
+    return M
+
+
+def move_boxes(boxes: ArrayLike, motion: ArrayLike) -> NDArray[np.float64]:
+    """Oriented boxes (N, 7) carried by a (4, 4) world motion that keeps z up (a turn about z,
+    a shift, maybe a mirror of a horizontal axis): the centre moves, the yaw follows the box's
+    +x axis (kept in [0, 2 pi)); sizes stay."""
+    M = np.asarray(motion, dtype=np.float64)
+    out = np.asarray(boxes, dtype=np.float64).reshape(-1, 7).copy()
+    out[:, :3] = out[:, :3] @ M[:3, :3].T + M[:3, 3]
+    axis = np.stack([np.cos(out[:, 6]), np.sin(out[:, 6])], axis=1) @ M[:2, :2].T
+    out[:, 6] = np.remainder(np.arctan2(axis[:, 1], axis[:, 0]), 2 * np.pi)
+    return out
 
 
 def box_iou_bev(a: ArrayLike, b: ArrayLike) -> NDArray[np.float64]:

@@ -25,7 +25,7 @@ import hashlib
 import json
 import warnings
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, fields
+from dataclasses import MISSING, dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -237,6 +237,13 @@ class Bundle:
         return None if k is None else int(k)
 
     @property
+    def default_score_threshold(self) -> float | None:
+        """The score a detection needs to be shown by default (manifest "decode", chosen on
+        the val split by best F1 at IoU 0.25), or None when the manifest does not say."""
+        t = self.manifest.get("decode", {}).get("default_score_threshold")
+        return None if t is None else float(t)
+
+    @property
     def has_reconstruction(self) -> bool:
         """True when the bundle has the reconstruction branch: the ``shape_decoder`` stage and
         the proposal stage's ``shape_code`` output."""
@@ -323,7 +330,9 @@ def _check_glue_section(section: Any, glue: GlueParams, where: Path) -> None:
         raise BundleError(f"{where}: 'glue' must be an object of the glue parameters")
     for f in fields(GlueParams):
         want = getattr(glue, f.name)
-        got = section.get(f.name)
+        # a field added after a bundle was written is absent from its glue section; the
+        # model_config then lacks it too and GlueParams took the field's default
+        got = section.get(f.name, f.default if f.default is not MISSING else None)
         if isinstance(want, tuple):
             got = tuple(got) if isinstance(got, list) else got
         if got != want:

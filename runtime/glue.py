@@ -9,11 +9,13 @@ parameters and returns a typed record of exactly the arrays the next learned sta
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, fields
+from dataclasses import MISSING, dataclass, fields, replace
 from typing import Any
 
 import numpy as np
 
+from runtime.boxes import move_boxes, rotation_z
+from runtime.geometry import canonical_yaw, point_geometry, rotate_geometry
 from runtime.grid import grid_points
 from runtime.nms import rotated_nms_3d
 from runtime.sampling import ball_query, farthest_point_sampling, knn_graph
@@ -45,6 +47,11 @@ class GlueParams:
     nms_iou: float
     score_threshold: float
     max_detections: int
+    # normals and viewing directions appended to the backbone's point features
+    # (runtime/geometry.py); bundles exported before it existed lack the key and mean False
+    point_geometry: bool = False
+    # run the 3D stages in the world turned by the scene's canonical yaw (needs the geometry)
+    canonical_yaw: bool = False
 
     @classmethod
     def from_config(cls, cfg: Mapping[str, Any]) -> GlueParams:
@@ -53,9 +60,12 @@ class GlueParams:
         vals = {k: v for k, v in cfg.items() if k in names}
         vals["unet_levels"] = len(cfg["unet_channels"])
         vals["image_size"] = tuple(cfg["image_size"])
-        missing = names - set(vals)
+        optional = {f.name for f in fields(cls) if f.default is not MISSING}
+        missing = names - set(vals) - optional
         if missing:
             raise ValueError(f"glue parameters missing from the config: {sorted(missing)}")
+        if vals.get("canonical_yaw") and not vals.get("point_geometry"):
+            raise ValueError("canonical_yaw needs point_geometry (the normals it is read from)")
         if vals["point_sampling"] not in ("scatter", "grid"):
             raise ValueError(f"point_sampling must be 'scatter' or 'grid', got "
                              f"{vals['point_sampling']!r}")
@@ -73,13 +83,33 @@ class PointInputs:
 
     points: (P, 3) float32 world, metres; frame: (P,) int32 source frame (-1 for grid points);
     knn: (P, K) int64 neighbour indices (self first) for the surface filter's EdgeConv;
-    view_mask: (P, F) float32 views each point may use, or None for all.
+    view_mask: (P, F) float32 views each point may use, or None for all;
+    geometry: (P, 6) float32 normals and viewing directions (``runtime.geometry``) that the
+    backbone takes after the point features, or None when the model has none.
     """
 
     points: np.ndarray
     frame: np.ndarray
     knn: np.ndarray
     view_mask: np.ndarray | None
+    geometry: np.ndarray | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class BackboneFrame:
+    """Where the 3D stages work: the world turned by the scene's canonical yaw (or the world
+    itself). motion: (4, 4) world -> this frame; points: (P, 3) float32 metres in it;
+    geometry: (P, 6) float32 normals and viewing directions in it, or None."""
+
+    motion: np.ndarray
+    points: np.ndarray
+    geometry: np.ndarray | None
+
+    def features(self, point_features: np.ndarray) -> np.ndarray:
+        """The backbone's input: the point stage's (P, D) features, then the geometry."""
+        if self.geometry is None:
+            return point_features
+        return np.concatenate([point_features, self.geometry], axis=1).astype(np.float32)
 
 
 @dataclass(frozen=True, eq=False)
@@ -153,21 +183,25 @@ def build_point_inputs(
         sp = scatter_points(depth, intrinsics, poses, boxes, params.min_spacing,
                             params.max_points, rng)
         pts, frame = sp.points, sp.frame
-    return point_index_inputs(pts, frame, depth.shape[0], params)
+    return point_index_inputs(pts, frame, poses, params)
 
 
 def point_index_inputs(
-    points: np.ndarray, frame: np.ndarray, num_frames: int, params: GlueParams
+    points: np.ndarray, frame: np.ndarray, poses: np.ndarray, params: GlueParams
 ) -> PointInputs:
     """The point stage's index inputs for given points: the KNN graph (zeros without the
-    surface filter) and, for the no-multi-view ablation, the one-view mask.
+    surface filter or point geometry), for the no-multi-view ablation the one-view mask, and
+    the point geometry when the model takes it.
 
     points: (P, 3) float world, metres; frame: (P,) int32 source frame, -1 for points that
-    come from no frame (grid points); num_frames: F.
+    come from no frame (grid points); poses: (F, 4, 4) camera-to-world.
     """
     pts = np.asarray(points)
-    knn = (knn_graph(pts, params.knn_k) if params.surface_filter and len(pts)
+    num_frames = len(poses)
+    need_knn = (params.surface_filter or params.point_geometry) and len(pts)
+    knn = (knn_graph(pts, params.knn_k) if need_knn
            else np.zeros((len(pts), params.knn_k), dtype=np.int64))
+    geometry = point_geometry(pts, frame, poses, knn) if params.point_geometry else None
     view_mask = None
     if not params.multiview:
         if (np.asarray(frame) < 0).any():
@@ -176,7 +210,29 @@ def point_index_inputs(
         view_mask = np.zeros((len(pts), num_frames), dtype=np.float32)
         view_mask[np.arange(len(pts)), frame] = 1.0
     return PointInputs(points=pts.astype(np.float32), frame=np.asarray(frame, np.int32),
-                       knn=knn, view_mask=view_mask)
+                       knn=knn, view_mask=view_mask, geometry=geometry)
+
+
+def backbone_frame(points: np.ndarray, geometry: np.ndarray | None,
+                   params: GlueParams) -> BackboneFrame:
+    """Points (P, 3) and their geometry (P, 6) or None, world frame, in the frame the 3D
+    stages work in: with ``canonical_yaw`` the world turned by minus the scene's dominant
+    horizontal direction (``runtime.geometry.canonical_yaw``), so that the same room gives the
+    same voxels and the same boxes whatever the yaw of its world frame; else the world."""
+    if not params.canonical_yaw or geometry is None:
+        return BackboneFrame(motion=np.eye(4), points=np.asarray(points, np.float32),
+                             geometry=geometry)
+    motion = rotation_z(-canonical_yaw(geometry))
+    pts = (np.asarray(points, np.float64) @ motion[:3, :3].T).astype(np.float32)
+    return BackboneFrame(motion=motion, points=pts,
+                         geometry=rotate_geometry(geometry, motion[:3, :3]))
+
+
+def detections_to_world(det: RawDetections, frame: BackboneFrame) -> RawDetections:
+    """Detections made in a :class:`BackboneFrame`, with their boxes back in the world."""
+    if np.array_equal(frame.motion, np.eye(4)):
+        return det
+    return replace(det, boxes=move_boxes(det.boxes, np.linalg.inv(frame.motion)))
 
 
 def build_voxel_inputs(points: np.ndarray, params: GlueParams) -> VoxelInputs:

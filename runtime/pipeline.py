@@ -20,7 +20,7 @@ import contextlib
 import time
 from collections.abc import Callable, Mapping, Sequence
 from contextlib import AbstractContextManager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
@@ -29,9 +29,11 @@ from runtime.bundle import SHAPE_CODE, Bundle, BundleError, create_sessions, run
 from runtime.glue import (
     GlueParams,
     RawDetections,
+    backbone_frame,
     build_point_inputs,
     build_proposal_inputs,
     build_voxel_inputs,
+    detections_to_world,
     feature_boxes,
     point_index_inputs,
     select_detections,
@@ -138,7 +140,8 @@ class PipelineResult:
     float32 metres, the image encoder's prediction at feature resolution; timings: wall-clock
     milliseconds of every stage and glue step, in pipeline order, plus "total";
     shape_codes: (N, D) float32 shape code of each kept detection (reconstruction bundles),
-    else None.
+    else None; frame_motion: (4, 4) world -> the frame the 3D stages worked in
+    (``runtime.glue.backbone_frame``; the identity without the canonical yaw).
     """
 
     detections: RawDetections
@@ -148,6 +151,7 @@ class PipelineResult:
     depth: np.ndarray
     timings: dict[str, float]
     shape_codes: np.ndarray | None = None
+    frame_motion: np.ndarray = field(default_factory=lambda: np.eye(4))
 
 
 def _empty_detections(num_classes: int) -> RawDetections:
@@ -307,7 +311,7 @@ class Pipeline:
             if given.ndim != 2 or given.shape[1] != 3:
                 raise ValueError(f"points must have shape (P, 3), got {given.shape}")
             pin = timed("build_point_inputs", point_index_inputs, given,
-                        np.full(len(given), -1, np.int32), f, glue)
+                        np.full(len(given), -1, np.int32), P, glue)
         map_boxes: Sequence[np.ndarray | None] = [None] * f if fboxes is None else fboxes
         map_labels: Sequence[np.ndarray | None] = [None] * f if labels is None else labels
         cmaps = timed("class_maps", stack_class_maps, map_boxes, map_labels, (fh, fw),
@@ -332,10 +336,12 @@ class Pipeline:
             pf_inputs["view_mask"] = pin.view_mask
         pf = timed("point_features", self.runner.point_features, **pf_inputs)
 
-        vin = timed("build_voxel_inputs", build_voxel_inputs, pin.points, glue)
+        frame = timed("backbone_frame", backbone_frame, pin.points, pin.geometry, glue)
+        vin = timed("build_voxel_inputs", build_voxel_inputs, frame.points, glue)
         bb = timed(
             "backbone", self.runner.backbone,
-            point_features=pf["point_features"], point_to_voxel=vin.point_to_voxel,
+            point_features=frame.features(pf["point_features"]),
+            point_to_voxel=vin.point_to_voxel,
             voxel_xyz=vin.voxel_xyz,
             **{f"neighbours_{i}": a for i, a in enumerate(vin.neighbours)},
             **{f"down_{i}": a for i, a in enumerate(vin.down)},
@@ -347,8 +353,10 @@ class Pipeline:
                      group_index=prin.group_index)
         det = timed("select_detections", select_detections, prop["center"], prop["size"],
                     prop["yaw"], prop["objectness"], prop["class_probs"], glue)
+        det = detections_to_world(det, frame)
         codes = prop.get(SHAPE_CODE)
         timings["total"] = (time.perf_counter() - t_start) * 1e3
         return PipelineResult(detections=det, points=pin.points, point_frame=pin.frame,
                               surface_score=pf["surface_score"], depth=depth, timings=timings,
-                              shape_codes=None if codes is None else codes[det.proposal])
+                              shape_codes=None if codes is None else codes[det.proposal],
+                              frame_motion=frame.motion)

@@ -17,7 +17,7 @@ from runtime.pipeline import OnnxStageRunner, Pipeline
 pytestmark = pytest.mark.slow  # exports a bundle (~15 s) unless another test module did
 
 TIMED = ("image_encoder", "build_point_inputs", "class_maps", "point_features",
-         "build_voxel_inputs", "backbone", "build_proposal_inputs", "proposal",
+         "backbone_frame", "build_voxel_inputs", "backbone", "build_proposal_inputs", "proposal",
          "select_detections", "total")
 
 

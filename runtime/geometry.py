@@ -1,0 +1,80 @@
+"""Point geometry glue: a surface normal and a viewing direction for every scattered point.
+
+The aggregated image features of a point (mean and variance over views) say what the point
+looks like, not which way its surface faces nor from where it was seen; under a world frame of
+arbitrary yaw (FORMAT.md) the backbone then has only the pattern of occupied voxels to tell a
+chair's back from its seat. These six channels give it that direction explicitly. Both are
+vectors in the world frame, so they turn with it: ``point_geometry(R p) = R point_geometry(p)``
+for a rotation about z (a test holds it), which is what lets training rotate cached points and
+their geometry instead of recomputing it. Torch-free.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["GEOMETRY_CHANNELS", "canonical_yaw", "point_geometry", "rotate_geometry"]
+
+GEOMETRY_CHANNELS = 6
+"""normal (3) then viewing direction (3), unit vectors, world frame."""
+
+
+def point_geometry(
+    points: np.ndarray, frame: np.ndarray, poses: np.ndarray, knn: np.ndarray
+) -> np.ndarray:
+    """Normals and viewing directions of scattered points.
+
+    points: (P, 3) float world, metres; frame: (P,) int source frame of each point, -1 for
+    points from no frame (grid points: they look from the mean camera centre); poses: (F, 4, 4)
+    camera-to-world; knn: (P, K) int64 neighbour indices (self first) from
+    ``runtime.sampling.knn_graph``.
+
+    Returns (P, 6) float32: the unit normal of the plane fitted to each point's K neighbours
+    (the covariance's least eigenvector), turned to face the camera, then the unit vector from
+    the point to that camera. A point whose neighbours are all one point gets normal (0, 0, 0).
+    """
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    n = len(pts)
+    if n == 0:
+        return np.zeros((0, GEOMETRY_CHANNELS), np.float32)
+    nbr = pts[np.asarray(knn, dtype=np.int64).reshape(n, -1)]  # (P, K, 3)
+    centred = nbr - nbr.mean(axis=1, keepdims=True)
+    cov = np.einsum("pki,pkj->pij", centred, centred)  # (P, 3, 3)
+    _, vecs = np.linalg.eigh(cov)
+    normal = vecs[:, :, 0]  # (P, 3) eigenvector of the least eigenvalue
+    degenerate = np.abs(cov).sum(axis=(1, 2)) < 1e-12
+    centres = np.asarray(poses, dtype=np.float64)[:, :3, 3]  # (F, 3)
+    fr = np.asarray(frame, dtype=np.int64).reshape(n)
+    cam = np.where((fr >= 0)[:, None], centres[np.clip(fr, 0, len(centres) - 1)],
+                   centres.mean(axis=0))  # (P, 3)
+    view = cam - pts
+    view /= np.maximum(np.linalg.norm(view, axis=1, keepdims=True), 1e-9)
+    normal *= np.where((normal * view).sum(axis=1, keepdims=True) < 0, -1.0, 1.0)
+    normal[degenerate] = 0.0
+    return np.concatenate([normal, view], axis=1).astype(np.float32)
+
+
+def rotate_geometry(geometry: np.ndarray, rotation: np.ndarray) -> np.ndarray:
+    """The geometry channels (P, 6) in a world turned by ``rotation`` (3, 3)."""
+    g = np.asarray(geometry, dtype=np.float32).reshape(-1, GEOMETRY_CHANNELS)
+    r = np.asarray(rotation, dtype=np.float32)
+    return np.concatenate([g[:, :3] @ r.T, g[:, 3:] @ r.T], axis=1)
+
+
+def canonical_yaw(geometry: np.ndarray) -> float:
+    """The scene's dominant horizontal direction, modulo a quarter turn, from point normals.
+
+    Walls and the faces of box-like furniture meet at right angles, so the horizontal parts of
+    the normals, z = nx + i ny, cluster at four directions a quarter turn apart; the fourth
+    power maps all four onto one, weighted by |z|^4 (vertical faces count, floors and seats
+    do not). Returns the angle in (-pi/4, pi/4] of sum(z^4) / 4, 0 when it is degenerate.
+    It turns with the world: for points turned by a about z the result is this one + a,
+    modulo pi/2. geometry: (P, 6) from :func:`point_geometry` (the normal is its first 3).
+    """
+    g = np.asarray(geometry, dtype=np.float64).reshape(-1, GEOMETRY_CHANNELS)
+    z = g[:, 0] + 1j * g[:, 1]
+    total = (z ** 4).sum()
+    if len(g) == 0 or abs(total) < 1e-6 * max(len(g), 1):
+        return 0.0
+    a = float(np.angle(total)) / 4.0
+    return a if a > -np.pi / 4 else a + np.pi / 2

@@ -1,0 +1,137 @@
+"""Point geometry glue: normals and viewing directions, the canonical yaw, the backbone frame."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from runtime.boxes import box_corners, move_boxes, rotation_z
+from runtime.geometry import canonical_yaw, point_geometry, rotate_geometry
+from runtime.glue import GlueParams, RawDetections, backbone_frame, detections_to_world
+from runtime.sampling import knn_graph
+
+
+def _params(**kw) -> GlueParams:
+    base = dict(image_size=(64, 48), feature_stride=4, point_sampling="scatter",
+                min_spacing=0.04, max_points=4000, grid_spacing=0.16, multiview=True,
+                surface_filter=True, knn_k=8, voxel_size=0.04, unet_levels=3,
+                num_proposals=16, vote_radius=0.3, vote_nsample=8, nms_iou=0.25,
+                score_threshold=0.05, max_detections=16, point_geometry=True,
+                canonical_yaw=True)
+    base.update(kw)
+    return GlueParams(**base)
+
+
+def _room(rng: np.random.Generator, yaw: float) -> tuple[np.ndarray, np.ndarray]:
+    """Points on two walls and a floor of a room turned by ``yaw``, seen from one camera."""
+    u = rng.uniform(0, 3, 600)
+    h = rng.uniform(0, 2.5, 600)
+    walls = np.concatenate([np.stack([u[:300], np.zeros(300), h[:300]], 1),
+                            np.stack([np.zeros(300), u[300:], h[300:]], 1)])
+    floor = np.stack([rng.uniform(0, 3, 400), rng.uniform(0, 3, 400), np.zeros(400)], 1)
+    pts = np.concatenate([walls, floor]) @ rotation_z(yaw)[:3, :3].T
+    pose = np.eye(4)
+    pose[:3, 3] = rotation_z(yaw)[:3, :3] @ np.array([2.0, 2.0, 1.5])
+    return pts.astype(np.float32), pose[None]
+
+
+def test_normals_of_a_plane_face_the_camera():
+    rng = np.random.default_rng(0)
+    pts = np.stack([rng.uniform(0, 1, 200), rng.uniform(0, 1, 200), np.zeros(200)], 1)
+    pose = np.eye(4)
+    pose[:3, 3] = [0.5, 0.5, 2.0]
+    g = point_geometry(pts, np.zeros(200, np.int32), pose[None], knn_graph(pts, 8))
+    np.testing.assert_allclose(g[:, :3], np.tile([0, 0, 1], (200, 1)), atol=1e-5)
+    np.testing.assert_allclose(np.linalg.norm(g[:, 3:], axis=1), 1.0, atol=1e-5)
+    assert (g[:, 5] > 0).all()  # the camera is above
+
+
+def test_geometry_turns_with_the_world():
+    rng = np.random.default_rng(1)
+    pts, pose = _room(rng, 0.0)
+    frame = np.zeros(len(pts), np.int32)
+    g0 = point_geometry(pts, frame, pose, knn_graph(pts, 8))
+    R = rotation_z(0.7)
+    g1 = point_geometry(pts @ R[:3, :3].T, frame, R @ pose, knn_graph(pts, 8))
+    np.testing.assert_allclose(g1, rotate_geometry(g0, R[:3, :3]), atol=1e-4)
+
+
+def test_geometry_of_no_points_and_of_duplicates():
+    assert point_geometry(np.zeros((0, 3)), np.zeros(0), np.eye(4)[None],
+                          np.zeros((0, 8), np.int64)).shape == (0, 6)
+    pts = np.zeros((5, 3))
+    g = point_geometry(pts, np.zeros(5, np.int32), np.eye(4)[None] + 0, knn_graph(pts, 4))
+    np.testing.assert_array_equal(g[:, :3], 0.0)  # no plane: no normal
+
+
+@pytest.mark.parametrize("yaw", [0.0, 0.3, -0.6, 1.2, 2.9, -3.0])
+def test_canonical_yaw_follows_the_room_modulo_a_quarter_turn(yaw):
+    rng = np.random.default_rng(2)
+    pts, pose = _room(rng, yaw)
+    g = point_geometry(pts, np.zeros(len(pts), np.int32), pose, knn_graph(pts, 8))
+    got = canonical_yaw(g)
+    assert -np.pi / 4 < got <= np.pi / 4
+    d = np.remainder(got - yaw + np.pi / 4, np.pi / 2) - np.pi / 4
+    assert abs(d) < 0.02, (yaw, got)
+
+
+def test_canonical_yaw_without_vertical_surfaces_is_zero():
+    g = np.zeros((10, 6), np.float32)
+    g[:, 2] = 1.0
+    assert canonical_yaw(g) == 0.0
+    assert canonical_yaw(np.zeros((0, 6))) == 0.0
+
+
+def test_the_same_room_turned_gives_the_same_backbone_points():
+    rng = np.random.default_rng(3)
+    pts, pose = _room(rng, 0.2)
+    frame = np.zeros(len(pts), np.int32)
+    knn = knn_graph(pts, 8)
+    a = backbone_frame(pts, point_geometry(pts, frame, pose, knn), _params())
+    R = rotation_z(1.1)
+    pts2 = (pts @ R[:3, :3].T).astype(np.float32)
+    b = backbone_frame(pts2, point_geometry(pts2, frame, R @ pose, knn), _params())
+    # equal up to a quarter turn: compare the sets of points turned by the nearest k pi/2
+    best = min(np.abs(a.points @ rotation_z(k * np.pi / 2)[:3, :3].T - b.points).max()
+               for k in range(4))
+    assert best < 1e-3
+
+
+def test_detections_come_back_to_the_world():
+    rng = np.random.default_rng(4)
+    pts, pose = _room(rng, 0.4)
+    g = point_geometry(pts, np.zeros(len(pts), np.int32), pose, knn_graph(pts, 8))
+    fr = backbone_frame(pts, g, _params())
+    world = np.array([[1.0, 2.0, 0.5, 1.0, 0.5, 1.0, 0.3]])
+    local = move_boxes(world, fr.motion)
+    det = RawDetections(boxes=local, labels=np.zeros(1, np.int64), scores=np.ones(1, np.float32),
+                        class_probs=np.ones((1, 1), np.float32), proposal=np.zeros(1, np.int64))
+    back = detections_to_world(det, fr).boxes
+    np.testing.assert_allclose(box_corners(back), box_corners(world), atol=1e-9)
+
+
+def test_no_canonical_frame_leaves_the_world_alone():
+    pts = np.random.default_rng(5).uniform(0, 1, (20, 3)).astype(np.float32)
+    fr = backbone_frame(pts, None, _params(canonical_yaw=False, point_geometry=False))
+    np.testing.assert_array_equal(fr.motion, np.eye(4))
+    np.testing.assert_array_equal(fr.points, pts)
+
+
+def test_canonical_yaw_needs_the_geometry():
+    cfg = {f: getattr(_params(), f) for f in _params().__dataclass_fields__}
+    cfg.update(unet_channels=(8, 8, 8), point_geometry=False)
+    cfg.pop("unet_levels")
+    with pytest.raises(ValueError, match="canonical_yaw needs point_geometry"):
+        GlueParams.from_config(cfg)
+
+
+def test_move_boxes_carries_corners_under_a_mirror():
+    boxes = np.array([[1.0, 0.5, 0.3, 0.8, 0.4, 0.6, 0.9], [-2.0, 1.0, 0.2, 1.0, 1.0, 0.4, 4.0]])
+    M = rotation_z(0.8)
+    M[:, 1] *= -1.0  # mirror y, then turn
+    M[:3, 3] = [0.2, -0.4, 0.0]
+    moved = box_corners(move_boxes(boxes, M))
+    want = box_corners(boxes) @ M[:3, :3].T + M[:3, 3]
+    for a, b in zip(moved, want):  # same corner sets (the order may differ under a mirror)
+        d = np.linalg.norm(a[:, None] - b[None], axis=2)
+        assert d.min(axis=1).max() < 1e-9
