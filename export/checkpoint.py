@@ -11,11 +11,13 @@ from train.model import ScatterDet
 
 
 def run_config(checkpoint: Path) -> TrainConfig:
-    """The TrainConfig saved beside a checkpoint (its run directory's config.json)."""
-    path = Path(checkpoint).parent / "config.json"
-    if not path.exists():
-        raise ValueError(f"{checkpoint}: no config.json beside it (is it a run directory?)")
-    return TrainConfig.load(path)
+    """The TrainConfig saved beside a checkpoint (its run directory's config.json; for a
+    snapshot in the run's ``snapshots/``, the one a folder up)."""
+    parent = Path(checkpoint).parent
+    for path in (parent / "config.json", parent.parent / "config.json"):
+        if path.exists():
+            return TrainConfig.load(path)
+    raise ValueError(f"{checkpoint}: no config.json beside it (is it a run directory?)")
 
 
 def load_model(checkpoint: str | Path, model_config: ModelConfig | None = None) -> ScatterDet:

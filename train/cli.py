@@ -27,6 +27,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--shape-library", help="stage recon: a `scatterdet shape-decoder` run "
                    "directory (the decoder and the training objects' shape codes)")
     p.add_argument("--image-size", help="network input WxH (default 160x120)")
+    p.add_argument("--oracle-depth", action="store_true",
+                   help="scatter from the scenes' rendered depth instead of the predicted one "
+                   "in every stage that scatters (the ablation's oracle-depth row)")
     p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
     p.add_argument("--no-resume", action="store_true", help="start over even if --out exists")
@@ -51,7 +54,8 @@ def build_config(args: argparse.Namespace):
                        for name in STAGE_NAMES if name in wanted)
     return dataclasses.replace(cfg, data=args.data, out=args.out, model=model, stages=stages,
                                init=args.init or cfg.init, threads=args.threads,
-                               shape_library=args.shape_library or cfg.shape_library)
+                               shape_library=args.shape_library or cfg.shape_library,
+                               oracle_depth=args.oracle_depth or cfg.oracle_depth)
 
 
 def run(args: argparse.Namespace) -> int:

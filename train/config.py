@@ -49,6 +49,11 @@ class ModelConfig:
     knn_k: int = 16
     edge_channels: tuple[int, ...] = (32, 32)
     surface_tau: float = 0.1  # a point is on the surface when nearer than tau to it
+    # normals and viewing directions (runtime/geometry.py) appended to the backbone's input
+    point_geometry: bool = False
+    # run the backbone and head in the world turned by the scene's canonical yaw
+    # (runtime.geometry.canonical_yaw; needs point_geometry)
+    canonical_yaw: bool = False
     # sparse U-Net and VoteNet head
     voxel_size: float = 0.04
     unet_channels: tuple[int, ...] = (32, 48, 64, 96)
@@ -87,6 +92,13 @@ class ModelConfig:
         maps, and the fraction of frames that see the point."""
         return 2 * (self.feature_channels + self.num_classes) + 1
 
+    @property
+    def backbone_channels(self) -> int:
+        """Channels the backbone takes per point: the point feature, then the geometry."""
+        from runtime.geometry import GEOMETRY_CHANNELS
+
+        return self.point_channels + (GEOMETRY_CHANNELS if self.point_geometry else 0)
+
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
@@ -123,8 +135,22 @@ class TrainConfig:
     box_drop: float = 0.1
     box_spurious: float = 0.05  # spurious boxes per frame (Poisson rate)
     train_max_points: int = 20000
+    # scatter from the scenes' rendered depth instead of the predicted one in the stages that
+    # scatter (the oracle-depth row of the ablation trains and evaluates this way)
+    oracle_depth: bool = False
+    # world augmentation of every scattered sample: a turn about z uniform in
+    # +-world_rotation radians (pi: any yaw, as raw scans have), a shift, and with
+    # probability 1/2 a mirror of the y axis
+    world_rotation: float = 3.141592653589793
+    world_flip: bool = True
+    # stage 3 with the image and point stages frozen: their outputs for ``cache_draws``
+    # keyframe / 2D-box draws per scene are computed once and reused (0: the paper's end-to-end
+    # stage 3); ``batch_scenes`` samples per optimiser step
+    cache_draws: int = 0
+    batch_scenes: int = 1
     log_every: int = 20
     checkpoint_every: int = 200
+    snapshot_every: int = 0  # keep the weights every N steps for the learning curve (0: never)
     threads: int = 0  # 0: torch's default
     init: str = ""  # weights to start from (e.g. another run's surface.safetensors)
     shape_library: str = ""  # stage "recon": a `scatterdet shape-decoder` run directory

@@ -9,12 +9,13 @@ import json
 import math
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
+from runtime.boxes import move_boxes
 from runtime.keyframes import select_keyframes
 from runtime.preprocess import images_to_tensor, resize_depth, resize_image, scale_boxes
 from runtime.scene import CLASSES, read_scene, scale_intrinsics
@@ -162,7 +163,8 @@ class Sample:
 
     images: (F, 3, h, w) float32 in [0, 1]; depth: (F, h/s, w/s) metres; K: (3, 3) network
     image; poses: (F, 4, 4); boxes/labels: per frame, network pixels, or None (no 2D boxes);
-    gt_boxes: (M, 7); gt_labels: (M,); surface: (S, 3).
+    gt_boxes: (M, 7); gt_labels: (M,); surface: (S, 3); frames: (F,) int64 indices of the
+    keyframes in the scene (empty for stage-1 batches).
     """
 
     images: np.ndarray
@@ -174,6 +176,7 @@ class Sample:
     gt_boxes: np.ndarray
     gt_labels: np.ndarray
     surface: np.ndarray
+    frames: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
 
 
 def augment_boxes(
@@ -207,22 +210,30 @@ def augment_boxes(
     return b[ok], lab[ok]
 
 
-def _rotate_world(T: np.ndarray, angle: float, shift: np.ndarray) -> np.ndarray:
-    """(4, 4) rigid motion: rotation about +z by angle, then translation by shift (3,)."""
-    c, s = math.cos(angle), math.sin(angle)
+def world_augmentation(rng: np.random.Generator, rotation: float, flip: bool) -> np.ndarray:
+    """A random (4, 4) motion of the world: a mirror of the y axis with probability 1/2 (when
+    ``flip``), a turn about +z uniform in +-``rotation`` radians, a horizontal shift of up to
+    1 m. Gravity stays along z; the mirror makes the matrix improper (det -1), which every
+    consumer handles (projection with mirrored poses gives the same pixels)."""
     M = np.eye(4)
-    M[:2, :2] = [[c, -s], [s, c]]
-    M[:3, 3] = shift
-    return M @ T if T.ndim == 2 else np.einsum("ij,njk->nik", M, T)
+    if flip and rng.random() < 0.5:
+        M[1, 1] = -1.0
+    angle = float(rng.uniform(-rotation, rotation)) if rotation > 0 else 0.0
+    c, s = math.cos(angle), math.sin(angle)
+    turn = np.eye(4)
+    turn[:2, :2] = [[c, -s], [s, c]]
+    turn[:2, 3] = rng.uniform(-1.0, 1.0, 2)
+    return turn @ M
 
 
 def make_sample(
     scene: CachedScene, num_frames: int, rng: np.random.Generator, *, cfg: ModelConfig,
     no_box_fraction: float = 0.0, jitter: float = 0.0, drop: float = 0.0,
-    spurious: float = 0.0, augment_world: bool = True,
+    spurious: float = 0.0, rotation: float = math.pi, flip: bool = True,
 ) -> Sample:
     """Draw keyframes by the paper's rule (frames with boxes, enough ego-motion) from a random
-    subset of the scene's frames, then augment boxes and (optionally) the world frame."""
+    subset of the scene's frames, then augment boxes and the world frame
+    (:func:`world_augmentation`; ``rotation=0, flip=False`` leaves the world as it is)."""
     n = scene.num_frames
     pool = np.sort(rng.choice(n, size=max(min(n, int(round(n * 0.8))), 1), replace=False))
     has_boxes = np.array([len(scene.boxes[i]) > 0 for i in pool])
@@ -230,13 +241,10 @@ def make_sample(
     poses = scene.poses[keys].astype(np.float64)
     gt_boxes = scene.gt_boxes.astype(np.float64).copy()
     surface = scene.surface
-    if augment_world:
-        angle = float(rng.uniform(-math.pi, math.pi))
-        shift = rng.uniform(-1.0, 1.0, 3) * np.array([1.0, 1.0, 0.0])
-        M = _rotate_world(np.eye(4), angle, shift)
+    if rotation > 0 or flip:
+        M = world_augmentation(rng, rotation, flip)
         poses = np.einsum("ij,njk->nik", M, poses)
-        gt_boxes[:, :3] = gt_boxes[:, :3] @ M[:3, :3].T + M[:3, 3]
-        gt_boxes[:, 6] = np.remainder(gt_boxes[:, 6] + angle, 2 * math.pi)
+        gt_boxes = move_boxes(gt_boxes, M)
         surface = (surface @ M[:3, :3].T + M[:3, 3]).astype(np.float32)
     size = (scene.images.shape[2], scene.images.shape[1])
     boxes: tuple[np.ndarray, ...] | None
@@ -251,4 +259,4 @@ def make_sample(
     images = images_to_tensor(scene.images[keys])
     return Sample(images=images, depth=scene.depth[keys], K=scene.K, poses=poses, boxes=boxes,
                   labels=labels, gt_boxes=gt_boxes, gt_labels=scene.gt_labels.copy(),
-                  surface=surface)
+                  surface=surface, frames=np.asarray(keys, np.int64))

@@ -16,8 +16,10 @@ import torch
 from scipy.spatial import cKDTree
 from torch import nn
 
+from runtime.boxes import move_boxes
 from runtime.glue import (
     GlueParams,
+    backbone_frame,
     build_point_inputs,
     build_proposal_inputs,
     build_voxel_inputs,
@@ -55,11 +57,14 @@ class ImageStage(nn.Module):
 
 class BackboneStage(nn.Module):
     """forward(point_feats (P, D), point_to_voxel (P,), voxel_xyz (V0, 3), neighbours, down,
-    up_index) -> seed_feats (V0, C0), vote_xyz (V0, 3), vote_feats (V0, C0)."""
+    up_index) -> seed_feats (V0, C0), vote_xyz (V0, 3), vote_feats (V0, C0).
+
+    D = cfg.backbone_channels: the point stage's features, then (with ``point_geometry``)
+    the glue's normals and viewing directions."""
 
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
-        self.unet = SparseUNet(cfg, cfg.point_channels)
+        self.unet = SparseUNet(cfg, cfg.backbone_channels)
         self.voting = VotingModule(cfg.unet_channels[0])
 
     def forward(
@@ -86,6 +91,7 @@ class ForwardOutput:
     proposals: Proposals | None = None
     points: np.ndarray | None = None  # (P, 3)
     surface_logit: torch.Tensor | None = None  # (P,)
+    frame_motion: np.ndarray | None = None  # (4, 4) world -> the proposals' frame
 
 
 STAGES = ("depth", "surface", "detect")
@@ -146,7 +152,8 @@ class ScatterDet(nn.Module):
             return ForwardOutput(loss=loss, parts=parts)
 
         intr, w2c, fboxes = self.frame_inputs(sample)
-        scatter_depth = sample.depth if oracle_depth else depth.detach().squeeze(1).cpu().numpy()
+        scatter_depth = (sample.depth if oracle_depth
+                         else depth.detach().squeeze(1).cpu().numpy())
         glue = self.glue
         if max_points is not None:
             from dataclasses import replace
@@ -173,18 +180,43 @@ class ScatterDet(nn.Module):
         if stage == "surface":
             return ForwardOutput(loss=loss, parts=parts, points=pin.points, surface_logit=slogit)
 
-        vin = build_voxel_inputs(pin.points, glue)
+        det, dparts, prop, motion = self.forward_points(pin.points, point_feats, pin.geometry,
+                                                        sample.gt_boxes, sample.gt_labels, glue)
+        parts.update(dparts)
+        return ForwardOutput(loss=loss + det, parts=parts, proposals=prop, points=pin.points,
+                             surface_logit=slogit, frame_motion=motion)
+
+    def forward_points(
+        self, points: np.ndarray, point_feats: torch.Tensor, geometry: np.ndarray | None,
+        gt_boxes: np.ndarray, gt_labels: np.ndarray, glue: GlueParams | None = None,
+    ) -> tuple[torch.Tensor, dict[str, float], Proposals, np.ndarray]:
+        """The 3D half of a training forward: the backbone's frame (canonical yaw), voxelise,
+        backbone, votes, proposals, VoteNet loss.
+
+        points: (P, 3) float32 world, metres; point_feats: (P, D) the point stage's output;
+        geometry: (P, 6) float32 normals and viewing directions (world), or None; gt_boxes:
+        (M, 7) world; gt_labels: (M,). Returns the loss, its parts, the proposals (in the
+        backbone's frame) and that frame's (4, 4) motion from the world. Shared
+        by the end-to-end stage 3 and the one on cached point features (``train.feature_bank``).
+        """
+        cfg = self.cfg
+        glue = self.glue if glue is None else glue
+        t = self._t
+        frame = backbone_frame(points, geometry, glue)
+        feats = point_feats
+        if frame.geometry is not None:
+            feats = torch.cat([point_feats, t(frame.geometry)], dim=1)  # (P, D + 6)
+        gt_boxes = move_boxes(gt_boxes, frame.motion)
+        vin = build_voxel_inputs(frame.points, glue)
         seeds, vote_xyz, vote_feats = self.backbone(
-            point_feats, t(vin.point_to_voxel), t(vin.voxel_xyz),
+            feats, t(vin.point_to_voxel), t(vin.voxel_xyz),
             [t(a) for a in vin.neighbours], [t(a) for a in vin.down], [t(a) for a in vin.up_index],
         )
         prin = build_proposal_inputs(vote_xyz.detach().cpu().numpy(), glue)
         prop = self.proposal(vote_xyz, vote_feats, t(prin.center_index), t(prin.group_index))
-        det, dparts = detection_loss(
-            t(vin.voxel_xyz), vote_xyz, prop, t(sample.gt_boxes), t(sample.gt_labels),
+        det, parts = detection_loss(
+            t(vin.voxel_xyz), vote_xyz, prop, t(gt_boxes), t(gt_labels),
             self.proposal.mean_sizes, cfg.heading_bins, cfg.heading_cls_weight, cfg.sem_weight,
         )
-        parts.update(dparts)
         parts["voxels"] = float(len(vin.voxel_xyz))
-        return ForwardOutput(loss=loss + det, parts=parts, proposals=prop, points=pin.points,
-                             surface_logit=slogit)
+        return det, parts, prop, frame.motion

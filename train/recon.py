@@ -123,7 +123,9 @@ def recon_forward(model: ScatterDet, sample: Sample, targets: SceneTargets,
     zero = torch.zeros((), device=dev)
     if prop is None or prop.features is None or len(sample.gt_boxes) == 0:
         return ForwardOutput(loss=zero, parts=parts)
-    gt_centers = torch.as_tensor(sample.gt_boxes[:, :3], dtype=torch.float32, device=dev)
+    motion = np.eye(4) if det.frame_motion is None else det.frame_motion
+    gt = sample.gt_boxes[:, :3] @ motion[:3, :3].T + motion[:3, 3]  # in the proposals' frame
+    gt_centers = torch.as_tensor(gt, dtype=torch.float32, device=dev)
     dmin, assign = torch.cdist(prop.base_xyz, gt_centers).min(dim=1)  # (K,)
     has = torch.as_tensor(targets.has, device=dev)
     positive = (dmin < NEAR) & has[assign]

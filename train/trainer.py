@@ -11,6 +11,9 @@ Run directory::
     log.jsonl              one line per logged step: stage, step, losses, seconds
     last.safetensors       weights + optimiser state of the latest checkpoint
     state.json             which stage and step last.safetensors holds
+    snapshots/<stage>_<step>.safetensors  weights every ``snapshot_every`` steps, with the
+                           run's training hours in their metadata (the learning curve,
+                           ``scripts/learning_curve.py``)
     <stage>.safetensors    the weights at the end of each stage
     model.safetensors      the final weights (= detect.safetensors)
 """
@@ -86,13 +89,13 @@ def _load_optimizer(opt: torch.optim.Optimizer, tensors: dict[str, torch.Tensor]
     opt.load_state_dict(sd)
 
 
-def save_checkpoint(path: Path, model: ScatterDet, opt: torch.optim.Optimizer | None = None
-                    ) -> None:
+def save_checkpoint(path: Path, model: ScatterDet, opt: torch.optim.Optimizer | None = None,
+                    metadata: dict[str, str] | None = None) -> None:
     tensors = {f"model.{k}": v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
     if opt is not None:
         tensors.update(_optimizer_tensors(opt))
     tmp = path.with_suffix(".tmp")
-    save_file(tensors, str(tmp), metadata={"format": "scatterdet-checkpoint/1"})
+    save_file(tensors, str(tmp), metadata={"format": "scatterdet-checkpoint/1", **(metadata or {})})
     tmp.replace(path)
 
 
@@ -178,23 +181,38 @@ def train(cfg: TrainConfig, device: str = "auto", resume: bool = True,
 def _run_stage(model: ScatterDet, cfg: TrainConfig, stage: StageConfig,
                scenes: list[CachedScene], out: Path, state: dict, log, progress: bool) -> None:
     recon = stage.name == "recon"  # the fourth stage: shape-code head, detector frozen
+    cached = stage.name == "detect" and cfg.cache_draws > 0  # frozen image and point stages
     params: list[torch.nn.Parameter] = []
     targets: dict = {}
     if recon:
         from train.recon import recon_forward, recon_setup
 
         params, targets = recon_setup(model, cfg, scenes)
-    opt = torch.optim.Adam(params if recon else model.parameters(), lr=stage.lr)
+    elif cached:
+        params = [*model.backbone.parameters(), *model.proposal.parameters()]
+    else:
+        params = list(model.parameters())
+    opt = torch.optim.Adam(params, lr=stage.lr)
     start = 0
     if state.get("stage") == stage.name and (out / "last.safetensors").exists():
         load_weights(model, out / "last.safetensors", opt)
         start = int(state["step"])
+    bank = None
+    if cached:
+        from train.feature_bank import bank_step, build_bank
+
+        # the bank is a function of the weights stage 3 starts from: a resumed run has them
+        # back from last.safetensors (frozen parts unchanged), and reads the bank it wrote
+        bank = build_bank(model, scenes, cfg, out / "bank", progress=progress)
     # crc32, not hash(): str hashes change between processes, and a resumed run must draw
     # the same samples
     rng = np.random.default_rng([cfg.seed, zlib.crc32(stage.name.encode()), start])
-    model.train(not recon)
+    model.train(not (recon or cached))
     if recon:
         model.shape_head.train()
+    if cached:
+        model.backbone.train()
+        model.proposal.train()
     if stage.name != "depth" and cfg.freeze_image_bn:
         for m in model.image.modules():
             if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
@@ -203,28 +221,50 @@ def _run_stage(model: ScatterDet, cfg: TrainConfig, stage: StageConfig,
                desc=f"{stage.name:>7}", disable=not progress, dynamic_ncols=True)
     avg: dict[str, float] = {}
     t0 = time.perf_counter()
+    # training seconds of this stage before this process (a resumed run goes on counting)
+    before = float(state.get("seconds", 0.0)) if state.get("stage") == stage.name else 0.0
+    batch = 1 if stage.name == "depth" else max(1, cfg.batch_scenes)
     for step in bar:
         for g in opt.param_groups:
             g["lr"] = _lr_at(stage, step)
-        if stage.name == "depth":
-            sample = depth_batch(scenes, cfg.depth_batch, rng)
-        else:
-            scene = scenes[int(rng.integers(len(scenes)))]
-            sample = make_sample(scene, cfg.keyframes, rng, cfg=cfg.model,
-                                 no_box_fraction=cfg.no_box_fraction, jitter=cfg.box_jitter,
-                                 drop=cfg.box_drop, spurious=cfg.box_spurious)
-        if recon:
-            outp = recon_forward(model, sample, targets[scene.scene_id], rng,
-                                 max_points=cfg.train_max_points)
-        else:
-            outp = model.forward_sample(sample, stage.name, rng,
-                                        max_points=cfg.train_max_points)
+        losses: list[torch.Tensor] = []
+        step_parts: list[dict[str, float]] = []
+        for _ in range(batch):
+            scene_index = int(rng.integers(len(scenes)))
+            if bank is not None:
+                draws = bank[scene_index]
+                loss, p = bank_step(model, draws[int(rng.integers(len(draws)))], cfg, rng)
+                losses.append(loss)
+                step_parts.append(p)
+                continue
+            if stage.name == "depth":
+                sample = depth_batch(scenes, cfg.depth_batch, rng)
+            else:
+                scene = scenes[scene_index]
+                sample = make_sample(scene, cfg.keyframes, rng, cfg=cfg.model,
+                                     no_box_fraction=cfg.no_box_fraction, jitter=cfg.box_jitter,
+                                     drop=cfg.box_drop, spurious=cfg.box_spurious,
+                                     rotation=cfg.world_rotation, flip=cfg.world_flip)
+            if recon:
+                o = recon_forward(model, sample, targets[scene.scene_id], rng,
+                                  max_points=cfg.train_max_points)
+            else:
+                o = model.forward_sample(sample, stage.name, rng, oracle_depth=cfg.oracle_depth,
+                                         max_points=cfg.train_max_points)
+            losses.append(o.loss)
+            step_parts.append(o.parts)
+        total = torch.stack(losses).mean()
         opt.zero_grad(set_to_none=True)
-        if outp.loss.requires_grad:
-            outp.loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+        if total.requires_grad:
+            total.backward()
+            torch.nn.utils.clip_grad_norm_(params, 10.0)
             opt.step()
-        parts = {"loss": float(outp.loss.detach()), **outp.parts}
+        merged: dict[str, list[float]] = {}
+        for p in step_parts:
+            for k, v in p.items():
+                merged.setdefault(k, []).append(v)
+        parts = {"loss": float(total.detach()),
+                 **{k: float(np.mean(v)) for k, v in merged.items()}}
         for k, v in parts.items():
             avg[k] = v if k not in avg else 0.9 * avg[k] + 0.1 * v
         shown = ("loss", "depth_l1", "surface", "vote", "objectness", "center", "code", "occ")
@@ -232,10 +272,19 @@ def _run_stage(model: ScatterDet, cfg: TrainConfig, stage: StageConfig,
         if (step + 1) % cfg.log_every == 0 or step + 1 == stage.steps:
             rec = {"stage": stage.name, "step": step + 1, "lr": _lr_at(stage, step),
                    "seconds": round(time.perf_counter() - t0, 2),
+                   "stage_seconds": round(before + time.perf_counter() - t0, 2),
                    **{k: round(v, 5) for k, v in avg.items()}}
             log.write(json.dumps(rec) + "\n")
             log.flush()
         if (step + 1) % cfg.checkpoint_every == 0 and step + 1 < stage.steps:
             save_checkpoint(out / "last.safetensors", model, opt)
-            (out / "state.json").write_text(json.dumps({"stage": stage.name, "step": step + 1}))
+            (out / "state.json").write_text(json.dumps(
+                {"stage": stage.name, "step": step + 1,
+                 "seconds": round(before + time.perf_counter() - t0, 2)}))
+        if cfg.snapshot_every and (step + 1) % cfg.snapshot_every == 0:
+            snap = out / "snapshots"
+            snap.mkdir(exist_ok=True)
+            save_checkpoint(snap / f"{stage.name}_{step + 1:06d}.safetensors", model,
+                            metadata={"stage": stage.name, "step": str(step + 1),
+                                      "stage_seconds": f"{before + time.perf_counter() - t0:.1f}"})
     bar.close()

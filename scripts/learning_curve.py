@@ -1,0 +1,101 @@
+"""The learning curve of a training run: every snapshot in RUN/snapshots/ (written every
+``snapshot_every`` steps, ``train.config.TrainConfig``) evaluated on the val split, against
+the run's training hours.
+
+    .venv/bin/python scripts/learning_curve.py RUN [--data data/synth --limit N --frames 50
+        --threads 1 --plot docs/img/learning_curve.png --table docs/learning_curve.json]
+
+Evaluations are appended to RUN/curve.jsonl as they finish, so the script can run beside the
+training (at low priority) and be re-run to pick up new snapshots; each row holds the stage,
+step, stage hours, mAP@0.25 and @0.5 (ground-truth 2D boxes), and chair AP.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from safetensors import safe_open
+
+
+def _meta(path: Path) -> dict[str, str]:
+    with safe_open(str(path), framework="numpy") as f:
+        return dict(f.metadata() or {})
+
+
+def evaluate_snapshots(run: Path, data: Path, limit: int | None, frames: int,
+                       threads: int) -> list[dict]:
+    from sdk.eval_cli import load_detector
+    from sdk.evaluate import evaluate, scene_dirs
+
+    curve_path = run / "curve.jsonl"
+    done = {}
+    if curve_path.exists():
+        for line in curve_path.read_text().splitlines():
+            rec = json.loads(line)
+            done[rec["snapshot"]] = rec
+    scenes = scene_dirs(data, "val", limit)
+    for snap in sorted((run / "snapshots").glob("*.safetensors")):
+        if snap.name in done:
+            continue
+        meta = _meta(snap)
+        det = load_detector(str(snap), threads)
+        ev = evaluate(det, scenes, max_frames=frames, progress=False)
+        rep = ev.report.to_dict()
+        rec = {"snapshot": snap.name, "stage": meta.get("stage"), "step": int(meta["step"]),
+               "stage_hours": float(meta["stage_seconds"]) / 3600.0, "scenes": len(scenes),
+               "map25": rep["mean"]["ap@0.25"], "map50": rep["mean"]["ap@0.5"],
+               "chair_ap25": rep["classes"]["chair"]["ap@0.25"],
+               "chair_ap50": rep["classes"]["chair"]["ap@0.5"]}
+        with curve_path.open("a") as f:
+            f.write(json.dumps(rec) + "\n")
+        print(json.dumps(rec), flush=True)
+        done[snap.name] = rec
+    return sorted(done.values(), key=lambda r: (r["stage"] or "", r["step"]))
+
+
+def plot(rows: list[dict], out: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.6), dpi=110)
+    hours = [r["stage_hours"] for r in rows]
+    ax.plot(hours, [r["map25"] for r in rows], "o-", label="mAP@0.25")
+    ax.plot(hours, [r["map50"] for r in rows], "s-", label="mAP@0.5")
+    ax.plot(hours, [r["chair_ap50"] for r in rows], "^--", label="chair AP@0.5", alpha=0.7)
+    ax.set_xlabel("detection-stage training hours (this machine)")
+    ax.set_ylabel("val AP")
+    ax.set_ylim(0, 1)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper left")
+    ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("run", type=Path)
+    ap.add_argument("--data", type=Path, default=Path("data/synth"))
+    ap.add_argument("--limit", type=int)
+    ap.add_argument("--frames", type=int, default=50)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--plot", type=Path)
+    ap.add_argument("--table", type=Path, help="write the rows as JSON here")
+    args = ap.parse_args()
+    rows = evaluate_snapshots(args.run, args.data, args.limit, args.frames, args.threads)
+    if args.table:
+        args.table.parent.mkdir(parents=True, exist_ok=True)
+        args.table.write_text(json.dumps({"run": str(args.run), "rows": rows}, indent=2))
+    if args.plot and rows:
+        plot(rows, args.plot, f"{args.run.name}: val ({rows[-1]['scenes']} scenes, "
+             f"{args.frames} keyframes, GT 2D boxes)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

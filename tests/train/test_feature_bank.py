@@ -1,0 +1,86 @@
+"""Stage 3 on cached point features: the bank, its reload, and a step that trains only the
+backbone and the head."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from train.config import ModelConfig, StageConfig, TrainConfig
+from train.feature_bank import bank_step, build_bank
+from train.model import ScatterDet
+
+from .test_overfit import SIZE, _tiny_scene
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    return _tiny_scene()
+
+
+def _cfg() -> TrainConfig:
+    model = ModelConfig(image_size=SIZE, num_proposals=64, encoder_channels=(16, 24, 32, 48),
+                        unet_channels=(16, 24, 32), max_points=4000, point_geometry=True,
+                        canonical_yaw=True)
+    return TrainConfig(keyframes=6, cache_draws=3, no_box_fraction=0.34, train_max_points=3000,
+                       stages=(StageConfig("detect", 1),), model=model)
+
+
+def test_bank_draws_reload_equal_and_keep_no_box_draws(tiny, tmp_path):
+    torch.manual_seed(0)
+    cfg = _cfg()
+    model = ScatterDet(cfg.model)
+    bank = build_bank(model, [tiny], cfg, tmp_path, progress=False)
+    draws = bank[0]
+    assert [d.boxes for d in draws] == [True, True, False]
+    for d in draws:
+        assert len(d.points) > 0
+        assert d.features.shape == (len(d.points), cfg.model.point_channels)
+        assert d.geometry is not None and d.geometry.shape == (len(d.points), 6)
+    again = build_bank(ScatterDet(cfg.model), [tiny], cfg, tmp_path, progress=False)[0]
+    for a, b in zip(draws, again):  # read back from disk, not recomputed by the other model
+        np.testing.assert_array_equal(a.points, b.points)
+        np.testing.assert_array_equal(a.features, b.features)
+        np.testing.assert_array_equal(a.gt_boxes, b.gt_boxes)
+
+
+def test_bank_step_trains_only_the_backbone_and_head(tiny, tmp_path):
+    torch.manual_seed(0)
+    cfg = _cfg()
+    model = ScatterDet(cfg.model)
+    draw = build_bank(model, [tiny], cfg, tmp_path, progress=False)[0][0]
+    model.train()
+    loss, parts = bank_step(model, draw, cfg, np.random.default_rng(0))
+    assert torch.isfinite(loss) and parts["positives"] > 0
+    loss.backward()
+    assert all(p.grad is None for p in model.image.parameters())
+    assert all(p.grad is None for p in model.points.parameters())
+    assert any(p.grad is not None and p.grad.abs().sum() > 0
+               for p in model.backbone.parameters())
+
+
+@pytest.mark.slow
+def test_heading_learns_under_any_world_yaw(tiny, tmp_path):
+    """The small overfit case of the shipped recipe: cached features, every step in a world of
+    random yaw (and mirror), the 3D stages in the canonical frame. The heading classifier must
+    leave chance (ln 12 = 2.48) on its own scene; before the canonical frame and the point
+    geometry it stayed there under this augmentation."""
+    torch.manual_seed(0)
+    cfg = _cfg()
+    model = ScatterDet(cfg.model)
+    draws = build_bank(model, [tiny], cfg, tmp_path, progress=False)[0]
+    model.train()
+    params = [*model.backbone.parameters(), *model.proposal.parameters()]
+    opt = torch.optim.Adam(params, lr=2e-3)
+    rng = np.random.default_rng(0)
+    heading = []
+    for step in range(120):
+        loss, parts = bank_step(model, draws[step % 2], cfg, rng)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if "heading" in parts:
+            heading.append(parts["heading"])
+    first, last = np.mean(heading[:10]), np.mean(heading[-10:])
+    assert last < 0.85 * first, (first, last)

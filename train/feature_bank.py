@@ -1,0 +1,167 @@
+"""Stage 3 on frozen image and point stages: their outputs computed once, reused every step.
+
+After stages 1-2 the image stage (depth, features, surface-filter convolutions) and the point
+stage (multi-view aggregation, surface filter) can be frozen; stage 3 then trains only the
+sparse U-Net and the VoteNet head, and everything before the backbone is the same function of
+(scene, keyframe draw, 2D-box draw). The bank holds, per training scene, ``draws`` such
+samples: the scattered points, their aggregated, surface-weighted features, their geometry and
+the scene's ground truth, all in the scene's own frame. A training step takes a few of them,
+moves each into a random world (:func:`train.data.world_augmentation`: the aggregated image
+features do not depend on the world frame, the points, the geometry vectors and the boxes
+turn with it) and runs :meth:`train.model.ScatterDet.forward_points`. That turns a stage-3 step
+from an image encoder, a point stage and their backward over 32 frames into a backbone and a
+head (measured in the README).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from runtime.boxes import move_boxes
+from runtime.geometry import rotate_geometry
+from runtime.glue import build_point_inputs
+from runtime.preprocess import images_to_tensor, stack_class_maps
+from train.config import TrainConfig
+from train.data import CachedScene, make_sample, world_augmentation
+from train.model import ScatterDet
+
+BANK_VERSION = 1
+
+
+@dataclass(frozen=True, eq=False)
+class BankDraw:
+    """One cached draw of a scene, in the scene's own world frame.
+
+    points: (P, 3) float32 metres; features: (P, D) float16, the point stage's output
+    (surface-weighted); geometry: (P, 6) float16 or None; gt_boxes: (M, 7) float64;
+    gt_labels: (M,) int64; boxes: whether the draw was scattered inside 2D boxes.
+    """
+
+    points: np.ndarray
+    features: np.ndarray
+    geometry: np.ndarray | None
+    gt_boxes: np.ndarray
+    gt_labels: np.ndarray
+    boxes: bool
+
+
+@torch.no_grad()
+def compute_draws(model: ScatterDet, scene: CachedScene, cfg: TrainConfig,
+                  rng: np.random.Generator, with_boxes: Sequence[bool]) -> list[BankDraw]:
+    """Keyframe and 2D-box draws of ``scene`` through the frozen image and point stages, with
+    the trainer's box augmentation (or no 2D boxes, where ``with_boxes`` says False) and no
+    world motion. The image stage runs once over all of the scene's frames; each draw takes
+    its keyframes' maps from that."""
+    t = model._t
+    maps = [a.cpu() for a in model.image(t(images_to_tensor(scene.images)))]
+    depth_all, _, feats_all, sfeats_all = maps  # (N, 1, h, w), ..., (N, C, h, w), (N, Cs, h, w)
+    glue = replace(model.glue, max_points=cfg.train_max_points)
+    out = []
+    for use_boxes in with_boxes:
+        sample = make_sample(scene, cfg.keyframes, rng, cfg=cfg.model,
+                             no_box_fraction=0.0 if use_boxes else 1.0, jitter=cfg.box_jitter,
+                             drop=cfg.box_drop, spurious=cfg.box_spurious, rotation=0.0,
+                             flip=False)
+        keys = torch.from_numpy(sample.frames)
+        intr, w2c, fboxes = model.frame_inputs(sample)
+        scatter = (sample.depth if cfg.oracle_depth
+                   else depth_all[keys].squeeze(1).numpy())
+        pin = build_point_inputs(scatter, intr, sample.poses, fboxes, glue, rng)
+        fh, fw = sample.depth.shape[1:]
+        cmaps = stack_class_maps(fboxes or [None] * len(intr),
+                                 sample.labels or [None] * len(intr), (fh, fw),
+                                 model.cfg.num_classes)
+        if len(pin.points):
+            pf, _ = model.points(t(pin.points), t(feats_all[keys]), t(cmaps),
+                                 t(sfeats_all[keys]), t(intr), t(w2c), t(pin.knn),
+                                 None if pin.view_mask is None else t(pin.view_mask))
+            pf_np = pf.cpu().numpy().astype(np.float16)
+        else:
+            pf_np = np.zeros((0, model.cfg.point_channels), np.float16)
+        geom = None if pin.geometry is None else pin.geometry.astype(np.float16)
+        out.append(BankDraw(points=pin.points, features=pf_np, geometry=geom,
+                            gt_boxes=sample.gt_boxes, gt_labels=sample.gt_labels,
+                            boxes=sample.boxes is not None))
+    return out
+
+
+def _save(path: Path, draws: Sequence[BankDraw]) -> None:
+    arrays: dict[str, np.ndarray] = {"version": np.array(BANK_VERSION)}
+    for i, d in enumerate(draws):
+        arrays[f"{i}_points"] = d.points
+        arrays[f"{i}_features"] = d.features
+        if d.geometry is not None:
+            arrays[f"{i}_geometry"] = d.geometry
+        arrays[f"{i}_gt_boxes"] = d.gt_boxes
+        arrays[f"{i}_gt_labels"] = d.gt_labels
+        arrays[f"{i}_boxes"] = np.array(d.boxes)
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez(tmp, **arrays)
+    tmp.replace(path)
+
+
+def _load(path: Path, with_boxes: Sequence[bool]) -> list[BankDraw] | None:
+    """The draws stored at ``path`` when they are the ones asked for (their count and which
+    of them scatter inside 2D boxes), else None."""
+    draws = len(with_boxes)
+    try:
+        z = np.load(path)
+    except (OSError, ValueError):
+        return None
+    if int(z["version"]) != BANK_VERSION or f"{draws - 1}_points" not in z:
+        return None
+    if [bool(z[f"{i}_boxes"]) for i in range(draws)] != list(with_boxes):
+        return None
+    out = []
+    for i in range(draws):
+        out.append(BankDraw(
+            points=z[f"{i}_points"], features=z[f"{i}_features"],
+            geometry=z[f"{i}_geometry"] if f"{i}_geometry" in z else None,
+            gt_boxes=z[f"{i}_gt_boxes"], gt_labels=z[f"{i}_gt_labels"],
+            boxes=bool(z[f"{i}_boxes"])))
+    return out
+
+
+def build_bank(model: ScatterDet, scenes: Sequence[CachedScene], cfg: TrainConfig,
+               folder: Path, progress: bool = True) -> list[list[BankDraw]]:
+    """``cfg.cache_draws`` draws per scene, computed with ``model``'s frozen stages or read
+    back from ``folder`` (one .npz per scene; a run directory's ``bank/``, valid for the
+    weights the run's stage 3 starts from). The last ``round(draws * no_box_fraction)`` draws
+    of every scene scatter whole images (no 2D boxes), the others use the augmented boxes."""
+    n_boxes = cfg.cache_draws - int(round(cfg.cache_draws * cfg.no_box_fraction))
+    with_boxes = [k < n_boxes for k in range(cfg.cache_draws)]
+    folder.mkdir(parents=True, exist_ok=True)
+    was_training = model.training
+    model.eval()
+    bank: list[list[BankDraw]] = []
+    try:
+        for i, scene in enumerate(tqdm(scenes, desc="feature bank", unit="scene",
+                                       disable=not progress)):
+            path = folder / f"{scene.scene_id}.npz"
+            draws = _load(path, with_boxes) if path.exists() else None
+            if draws is None:
+                rng = np.random.default_rng([cfg.seed, 7, i])
+                draws = compute_draws(model, scene, cfg, rng, with_boxes)
+                _save(path, draws)
+            bank.append(draws)
+    finally:
+        model.train(was_training)
+    return bank
+
+
+def bank_step(model: ScatterDet, draw: BankDraw, cfg: TrainConfig,
+              rng: np.random.Generator) -> tuple[torch.Tensor, dict[str, float]]:
+    """The stage-3 loss of one cached draw moved into a random world."""
+    M = world_augmentation(rng, cfg.world_rotation, cfg.world_flip)
+    points = (draw.points.astype(np.float64) @ M[:3, :3].T + M[:3, 3]).astype(np.float32)
+    geom = None if draw.geometry is None else rotate_geometry(draw.geometry, M[:3, :3])
+    loss, parts, _, _ = model.forward_points(points, model._t(draw.features.astype(np.float32)),
+                                             geom, move_boxes(draw.gt_boxes, M), draw.gt_labels)
+    parts["points"] = float(len(points))
+    return loss, parts
