@@ -39,6 +39,8 @@ __all__ = [
     "SceneDetections",
     "SceneGroundTruth",
     "ThresholdResult",
+    "DepthErrors",
+    "best_f1_threshold",
     "chamfer_distance",
     "evaluate_detections",
     "f_score",
@@ -261,32 +263,8 @@ def evaluate_detections(
                     f"{num_classes} classes"
                 )
 
-    # For every detection: its best IoU with a GT box of its class in its scene, and that box as
-    # a global GT index (-1 when the scene has none of its class). Independent of the threshold.
-    det_label, det_score, det_best_iou, det_best_gt = [], [], [], []
-    gt_labels = []
-    gt_offset = 0
-    for pred, gt in zip(predictions, ground_truth, strict=True):
-        iou = box_iou_3d(pred.boxes, gt.boxes)  # (N, M)
-        iou[pred.labels[:, None] != gt.labels[None, :]] = -np.inf  # other classes never match
-        if gt.labels.size:
-            best = np.argmax(iou, axis=1)  # (N,) first best on ties
-            best_iou = iou[np.arange(len(best)), best]  # (N,)
-            best_gt = np.where(np.isfinite(best_iou), best + gt_offset, -1)
-        else:
-            best_iou = np.full(len(pred.labels), -np.inf)
-            best_gt = np.full(len(pred.labels), -1, dtype=np.int64)
-        det_label.append(pred.labels)
-        det_score.append(pred.scores)
-        det_best_iou.append(best_iou)
-        det_best_gt.append(best_gt)
-        gt_labels.append(gt.labels)
-        gt_offset += len(gt.labels)
-    labels_all = np.concatenate([np.zeros(0, np.int64), *det_label])  # (D,) scene order
-    scores_all = np.concatenate([np.zeros(0), *det_score])  # (D,)
-    best_iou_all = np.concatenate([np.zeros(0), *det_best_iou])  # (D,)
-    best_gt_all = np.concatenate([np.zeros(0, np.int64), *det_best_gt])  # (D,)
-    gt_labels_all = np.concatenate([np.zeros(0, np.int64), *gt_labels])  # (G,)
+    labels_all, scores_all, best_iou_all, best_gt_all, gt_labels_all = _best_matches(
+        predictions, ground_truth)
     num_gt = np.bincount(gt_labels_all, minlength=num_classes)  # (C,)
     num_det = np.bincount(labels_all, minlength=num_classes)  # (C,)
 
@@ -321,6 +299,79 @@ def evaluate_detections(
         num_detections=tuple(int(n) for n in num_det),
         results=results,
     )
+
+
+def _best_matches(
+    predictions: Sequence[SceneDetections], ground_truth: Sequence[SceneGroundTruth]
+) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64], NDArray[np.int64],
+           NDArray[np.int64]]:
+    """Every detection's label (D,), score (D,), best IoU with a GT box of its class in its scene
+    (D,) and that box's global index (D,) (-1 when none), in scene order; and the GT labels
+    (G,)."""
+    # For every detection: its best IoU with a GT box of its class in its scene, and that box as
+    # a global GT index (-1 when the scene has none of its class). Independent of the threshold.
+    det_label, det_score, det_best_iou, det_best_gt = [], [], [], []
+    gt_labels = []
+    gt_offset = 0
+    for pred, gt in zip(predictions, ground_truth, strict=True):
+        iou = box_iou_3d(pred.boxes, gt.boxes)  # (N, M)
+        iou[pred.labels[:, None] != gt.labels[None, :]] = -np.inf  # other classes never match
+        if gt.labels.size:
+            best = np.argmax(iou, axis=1)  # (N,) first best on ties
+            best_iou = iou[np.arange(len(best)), best]  # (N,)
+            best_gt = np.where(np.isfinite(best_iou), best + gt_offset, -1)
+        else:
+            best_iou = np.full(len(pred.labels), -np.inf)
+            best_gt = np.full(len(pred.labels), -1, dtype=np.int64)
+        det_label.append(pred.labels)
+        det_score.append(pred.scores)
+        det_best_iou.append(best_iou)
+        det_best_gt.append(best_gt)
+        gt_labels.append(gt.labels)
+        gt_offset += len(gt.labels)
+    labels_all = np.concatenate([np.zeros(0, np.int64), *det_label])  # (D,) scene order
+    scores_all = np.concatenate([np.zeros(0), *det_score])  # (D,)
+    best_iou_all = np.concatenate([np.zeros(0), *det_best_iou])  # (D,)
+    best_gt_all = np.concatenate([np.zeros(0, np.int64), *det_best_gt])  # (D,)
+    gt_labels_all = np.concatenate([np.zeros(0, np.int64), *gt_labels])  # (G,)
+    return labels_all, scores_all, best_iou_all, best_gt_all, gt_labels_all
+
+
+def best_f1_threshold(
+    predictions: Sequence[SceneDetections],
+    ground_truth: Sequence[SceneGroundTruth],
+    iou_threshold: float = 0.25,
+) -> dict[str, float]:
+    """The score threshold that maximises F1 over all classes at one IoU threshold.
+
+    True positives follow :func:`evaluate_detections`' rule (per class, descending score, each
+    GT box matched once); a cut at score s keeps the detections scoring at least s, and since
+    matching is greedy in score order their flags do not depend on the cut. Returns
+    ``{"threshold", "f1", "precision", "recall", "detections"}`` (detections kept per scene on
+    average); threshold 0 with F1 0 when nothing matches.
+    """
+    labels, scores, best_iou, best_gt, gt_labels = _best_matches(predictions, ground_truth)
+    tp = np.zeros(len(labels), dtype=bool)
+    for c in np.unique(labels):
+        members = np.flatnonzero(labels == c)
+        members = members[np.argsort(-scores[members], kind="stable")]
+        tp[members] = _match(best_iou[members], best_gt[members], iou_threshold)
+    order = np.argsort(-scores, kind="stable")
+    cum_tp = np.cumsum(tp[order], dtype=np.float64)
+    kept = np.arange(1, len(order) + 1, dtype=np.float64)
+    # only cut between distinct scores: every detection tied with the last kept one stays
+    last = np.r_[scores[order][1:] != scores[order][:-1], True] if len(order) else np.zeros(0, bool)
+    precision = cum_tp / kept
+    recall = cum_tp / max(len(gt_labels), 1)
+    f1 = np.where(cum_tp > 0, 2 * precision * recall / np.maximum(precision + recall, 1e-12), 0.0)
+    f1 = np.where(last, f1, -1.0)
+    if not len(order) or f1.max() <= 0:
+        return {"threshold": 0.0, "f1": 0.0, "precision": 0.0, "recall": 0.0,
+                "detections": float(len(order)) / max(len(predictions), 1)}
+    i = int(np.argmax(f1))
+    return {"threshold": float(scores[order][i]), "f1": float(f1[i]),
+            "precision": float(precision[i]), "recall": float(recall[i]),
+            "detections": float(i + 1) / max(len(predictions), 1)}
 
 
 def _match(
@@ -439,3 +490,40 @@ def f_score(pred: ArrayLike, gt: ArrayLike, threshold: float) -> float:
     if precision + recall == 0.0:
         return 0.0
     return 100.0 * 2.0 * precision * recall / (precision + recall)
+
+
+@dataclass
+class DepthErrors:
+    """Monocular depth errors accumulated over frames, on the pixels with ground truth.
+
+    Call :meth:`add` with each predicted / ground-truth pair ((F, h, w) float metres, ground
+    truth 0 = no measurement); :meth:`summary` gives AbsRel = mean |d - d*| / d*, RMSE
+    (metres), mean absolute error (metres) and the fraction with max(d / d*, d* / d) < 1.25.
+    """
+
+    pixels: int = 0
+    abs_rel: float = 0.0
+    squared: float = 0.0
+    absolute: float = 0.0
+    within: int = 0
+
+    def add(self, predicted: ArrayLike, ground_truth: ArrayLike) -> None:
+        pred = np.asarray(predicted, dtype=np.float64)
+        gt = np.asarray(ground_truth, dtype=np.float64)
+        if pred.shape != gt.shape:
+            raise ValueError(f"predicted depth has shape {pred.shape}, ground truth {gt.shape}")
+        valid = (gt > 0) & np.isfinite(gt) & np.isfinite(pred)
+        p, g = np.maximum(pred[valid], 1e-6), gt[valid]
+        err = np.abs(p - g)
+        self.pixels += int(valid.sum())
+        self.abs_rel += float((err / g).sum())
+        self.squared += float((err ** 2).sum())
+        self.absolute += float(err.sum())
+        self.within += int((np.maximum(p / g, g / p) < 1.25).sum())
+
+    def summary(self) -> dict[str, float | int | None]:
+        n = self.pixels
+        if n == 0:
+            return {"pixels": 0, "abs_rel": None, "rmse": None, "mae": None, "delta1": None}
+        return {"pixels": n, "abs_rel": self.abs_rel / n, "rmse": float(np.sqrt(self.squared / n)),
+                "mae": self.absolute / n, "delta1": self.within / n}

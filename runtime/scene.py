@@ -14,6 +14,7 @@ holds NaN or inf is skipped with a :class:`SceneWarning`, as ScanNet requires.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import re
@@ -185,6 +186,30 @@ class Scene:
         boxes = np.array([o.box for o in objects], dtype=np.float64).reshape(-1, 7)
         labels = np.array([o.class_id for o in objects], dtype=np.int64)
         return boxes, labels
+
+
+def turn_scene(scene: Scene, yaw: float, shift: Sequence[float] | np.ndarray = (0.0, 0.0, 0.0)
+               ) -> Scene:
+    """The same scene in a world frame turned by ``yaw`` radians about +z and then shifted by
+    ``shift`` (3,) metres: every pose and ground-truth box moves, the images and camera-frame
+    depth stay. Raw scans come in such frames (FORMAT.md: only gravity is fixed); a detector
+    must give the same boxes, turned. The turned scene has no ``root``, so world-frame files
+    (scene points, meshes) of the original are not mixed in."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    M = np.eye(4)
+    M[:2, :2] = [[c, -s], [s, c]]
+    M[:3, 3] = np.asarray(shift, dtype=np.float64).reshape(3)
+    frames = tuple(dataclasses.replace(f, pose=M @ f.pose) for f in scene.frames)
+    objects = None
+    if scene.objects is not None:
+        moved = []
+        for o in scene.objects:
+            x, y, z = (float(v) for v in M[:3, :3] @ np.asarray(o.center) + M[:3, 3])
+            moved.append(dataclasses.replace(o, center=(x, y, z),
+                                             yaw=float(math.remainder(o.yaw + yaw, 2 * math.pi))))
+        objects = tuple(moved)
+    return Scene(scene_id=scene.scene_id, frames=frames, objects=objects, root=None,
+                 skipped=scene.skipped)
 
 
 # --------------------------------------------------------------------------------------------

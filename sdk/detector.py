@@ -102,7 +102,9 @@ class DetectionResult:
     meshes: with ``detect(..., meshes=True)``, detection index -> its reconstructed
     ``trimesh.Trimesh`` (world frame, metres, placed by the box; an index is absent when the
     decoded shape had no surface), else None; shape_codes: (N, D) float32 of the detections
-    when the bundle has the reconstruction branch, else None.
+    when the bundle has the reconstruction branch, else None; depth: (F, h, w) float32 metres,
+    the predicted depth of each keyframe at the network's feature resolution; frame_motion:
+    (4, 4) world -> the frame the 3D stages worked in (the scene's canonical yaw, or identity).
     """
 
     detections: tuple[Detection, ...]
@@ -116,6 +118,8 @@ class DetectionResult:
     used_2d_boxes: bool
     meshes: Mapping[int, Any] | None = None
     shape_codes: np.ndarray | None = None
+    depth: np.ndarray | None = None
+    frame_motion: np.ndarray | None = None
 
     @property
     def boxes(self) -> np.ndarray:
@@ -225,6 +229,7 @@ class Detector:
         self.classes = self.bundle.classes
         self.model_info = {"name": self.bundle.model_name, "version": self.bundle.model_version}
         self.keyframes = self.bundle.keyframes or DEFAULT_KEYFRAMES
+        self.default_score_threshold = self.bundle.default_score_threshold
 
     @classmethod
     def from_runner(cls, runner: StageRunner, glue: Any, classes: Sequence[str],
@@ -239,7 +244,14 @@ class Detector:
         self.classes = tuple(classes)
         self.model_info = dict(model_info or {"name": "scatterdet", "version": "torch"})
         self.keyframes = DEFAULT_KEYFRAMES
+        self.default_score_threshold = None
         return self
+
+    @property
+    def candidate_threshold(self) -> float:
+        """The lowest score the pipeline keeps before NMS (the bundle's glue); evaluation
+        scores every such candidate, which AP needs."""
+        return float(self.pipeline.glue.score_threshold)
 
     @property
     def has_reconstruction(self) -> bool:
@@ -331,6 +343,8 @@ class Detector:
             {"label", "bbox", "score"}) and ``depth``).
         use_2d_boxes: scatter inside the frames' 2D boxes (when they have any); False
             scatters whole images. max_frames: keyframes used (default 50).
+        score_threshold: keep detections scoring at least this; default: the bundle's
+            ``default_score_threshold`` (chosen on val), else its candidate threshold.
         oracle_depth: scatter from the frames' depth instead of the predicted depth.
         meshes: also decode each detection's mesh (``result.meshes``); a BundleError (a
             ValueError) when the bundle has no reconstruction branch.
@@ -345,6 +359,8 @@ class Detector:
                            oracle_depth=oracle_depth)
         prep_ms = (time.perf_counter() - t0) * 1e3
         pipe = self.pipeline
+        if score_threshold is None:
+            score_threshold = self.default_score_threshold
         if score_threshold is not None:
             pipe = Pipeline.with_params(dataclasses.replace(pipe.glue, score_threshold=float(
                 score_threshold)), pipe.num_classes, pipe.runner, pipe.shape_grid)
@@ -373,4 +389,5 @@ class Detector:
             detections=detections, points=res.points, surface_scores=res.surface_score,
             keyframes=tuple(int(f.frame_id) for f in net.frames), frames=net.frames,
             skipped=net.skipped, timings=timings, model=dict(self.model_info),
-            used_2d_boxes=net.used_2d_boxes, meshes=mesh_map, shape_codes=codes)
+            used_2d_boxes=net.used_2d_boxes, meshes=mesh_map, shape_codes=codes, depth=res.depth,
+            frame_motion=res.frame_motion)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from pathlib import Path
 
 
@@ -23,6 +24,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--oracle-depth", action="store_true",
                    help="scatter from the scenes' depth frames (an upper bound)")
     p.add_argument("--threads", type=int, help="intra-op threads")
+    p.add_argument("--turn-world", type=float, metavar="DEGREES",
+                   help="evaluate every scene in a world frame turned by this yaw about z "
+                   "(and shifted), ground truth turned with it")
     p.add_argument("--recon", action="store_true",
                    help="also score the reconstructed meshes (paper Table 4; needs a model "
                    "with the reconstruction branch and scenes with meshes/)")
@@ -57,8 +61,14 @@ def run(args: argparse.Namespace) -> int:
                          "(train the recon stage and export it)")
     scenes = scene_dirs(Path(args.data), args.split, args.limit)
     ev = evaluate(detector, scenes, max_frames=args.frames, use_2d_boxes=not args.no_2d_boxes,
-                  oracle_depth=args.oracle_depth, meshes=args.recon)
+                  oracle_depth=args.oracle_depth, meshes=args.recon,
+                  world_yaw=None if args.turn_world is None else math.radians(args.turn_world))
     table = ev.report.to_markdown()
+    if ev.depth["pixels"]:
+        d = ev.depth
+        table += (f"\n\ndepth on the keyframes ({d['pixels']} pixels at feature resolution): "
+                  f"AbsRel {d['abs_rel']:.3f}, RMSE {d['rmse']:.3f} m, MAE {d['mae']:.3f} m, "
+                  f"delta<1.25 {d['delta1']:.3f}")
     print(table)
     recon = None
     if args.recon:
@@ -77,7 +87,9 @@ def run(args: argparse.Namespace) -> int:
         record = {"model": str(args.model), "data": str(args.data), "split": args.split,
                   "scenes": len(scenes), "frames": args.frames,
                   "use_2d_boxes": not args.no_2d_boxes, "oracle_depth": args.oracle_depth,
-                  "metrics": ev.report.to_dict(), "median_stage_ms": ev.stage_ms}
+                  "turn_world_degrees": args.turn_world,
+                  "metrics": ev.report.to_dict(), "depth": ev.depth,
+                  "median_stage_ms": ev.stage_ms}
         (out / "metrics.json").write_text(json.dumps(record, indent=2))
         (out / "metrics.md").write_text(table + "\n")
         print(f"wrote {out / 'metrics.json'} and {out / 'metrics.md'}")

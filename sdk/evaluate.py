@@ -11,24 +11,32 @@ import numpy as np
 from tqdm import tqdm
 
 from runtime.metrics import (
+    DepthErrors,
     DetectionReport,
     SceneDetections,
     SceneGroundTruth,
+    best_f1_threshold,
     evaluate_detections,
 )
-from runtime.scene import read_scene
+from runtime.preprocess import resize_depth
+from runtime.scene import read_scene, turn_scene
 from sdk.detector import DetectionResult, Detector
 
 
 @dataclass(frozen=True)
 class Evaluation:
     """report: the metrics; results: one DetectionResult per scene, in order; scenes: ids;
-    stage_ms: the median milliseconds of each pipeline step over the scenes."""
+    stage_ms: the median milliseconds of each pipeline step over the scenes; depth: the
+    predicted depth's errors on the keyframes' depth frames (``DepthErrors.summary``), pixels 0
+    when the scenes have no depth; best_f1: the score threshold of the best F1 at IoU 0.25
+    over these scenes (``runtime.metrics.best_f1_threshold``)."""
 
     report: DetectionReport
     results: tuple[DetectionResult, ...]
     scenes: tuple[str, ...]
     stage_ms: dict[str, float]
+    depth: dict[str, float | int | None]
+    best_f1: dict[str, float] | None = None
 
 
 def scene_dirs(data: Path, split: str = "val", limit: int | None = None) -> list[Path]:
@@ -48,23 +56,49 @@ def evaluate(
     oracle_depth: bool = False,
     progress: bool = True,
     meshes: bool = False,
+    world_yaw: float | None = None,
 ) -> Evaluation:
     """Run ``detector`` on every scene (which must have annotation.json) and score it;
-    ``meshes`` also decodes every detection's mesh (for ``sdk.recon_eval``)."""
-    preds, gts, results, ids = [], [], [], []
+    ``meshes`` also decodes every detection's mesh (for ``sdk.recon_eval``); ``world_yaw``
+    (radians) evaluates every scene in a world frame turned by that angle about z (and shifted
+    by a scene-dependent offset of up to 2 m), ground truth turned with it
+    (``runtime.scene.turn_scene``)."""
+    preds: list[SceneDetections] = []
+    gts: list[SceneGroundTruth] = []
+    results: list[DetectionResult] = []
+    ids: list[str] = []
+    depth = DepthErrors()
     for path in tqdm(scenes, desc="eval", unit="scene", disable=not progress):
         scene = read_scene(path)
         if scene.objects is None:
             raise ValueError(f"{path}: no annotation.json, nothing to evaluate against")
+        if world_yaw is not None:
+            shift = np.random.default_rng(len(ids)).uniform(-2.0, 2.0, 3) * [1.0, 1.0, 0.0]
+            scene = turn_scene(scene, world_yaw, shift)
         res = detector.detect(scene, use_2d_boxes=use_2d_boxes, max_frames=max_frames,
+                              score_threshold=detector.candidate_threshold,
                               oracle_depth=oracle_depth, **({"meshes": True} if meshes else {}))
         boxes, labels = scene.gt_boxes()
         preds.append(SceneDetections(res.boxes, res.labels, res.scores))
         gts.append(SceneGroundTruth(boxes, labels))
         results.append(res)
         ids.append(scene.scene_id)
+        _add_depth(depth, res)
     report = evaluate_detections(preds, gts, detector.classes)
+    best_f1 = best_f1_threshold(preds, gts, 0.25) if preds else None
     keys = list(results[0].timings) if results else []
     stage_ms = {k: float(np.median([r.timings.get(k, 0.0) for r in results])) for k in keys}
     return Evaluation(report=report, results=tuple(results), scenes=tuple(ids),
-                      stage_ms=stage_ms)
+                      stage_ms=stage_ms, depth=depth.summary(), best_f1=best_f1)
+
+
+def _add_depth(errors: DepthErrors, result: DetectionResult) -> None:
+    """Add a result's predicted keyframe depth against the frames' depth (where they have it),
+    both at the network's feature resolution."""
+    if result.depth is None:
+        return
+    size = (result.depth.shape[2], result.depth.shape[1])
+    for pred, frame in zip(result.depth, result.frames):
+        gt = frame.depth_m()
+        if gt is not None:
+            errors.add(pred, resize_depth(gt, size))

@@ -333,3 +333,53 @@ def test_reconstruction_metrics_reject_bad_point_sets(pred, gt, message):
 def test_f_score_rejects_non_positive_threshold(threshold):
     with pytest.raises(ValueError, match="threshold"):
         f_score(np.zeros((1, 3)), np.zeros((1, 3)), threshold)
+
+
+def test_depth_errors_on_known_values():
+    from runtime.metrics import DepthErrors
+
+    errors = DepthErrors()
+    pred = np.array([[1.0, 2.0], [3.0, 9.0]])
+    gt = np.array([[1.0, 2.5], [0.0, 6.0]])  # one pixel has no measurement
+    errors.add(pred, gt)
+    s = errors.summary()
+    assert s["pixels"] == 3
+    np.testing.assert_allclose(s["abs_rel"], (0 + 0.5 / 2.5 + 3 / 6) / 3, rtol=1e-12)
+    np.testing.assert_allclose(s["rmse"], np.sqrt((0 + 0.25 + 9) / 3), rtol=1e-12)
+    np.testing.assert_allclose(s["mae"], (0 + 0.5 + 3) / 3, rtol=1e-12)
+    # ratios 1, 1.25 (not < 1.25) and 1.5: one of three within
+    np.testing.assert_allclose(s["delta1"], 1 / 3, rtol=1e-12)
+
+
+def test_depth_errors_refuse_mismatched_shapes_and_report_nothing_when_empty():
+    from runtime.metrics import DepthErrors
+
+    errors = DepthErrors()
+    assert errors.summary()["abs_rel"] is None
+    with pytest.raises(ValueError, match="shape"):
+        errors.add(np.zeros((2, 2)), np.zeros((2, 3)))
+
+
+def test_best_f1_threshold_cuts_below_the_last_true_positive():
+    from runtime.metrics import SceneDetections, SceneGroundTruth, best_f1_threshold
+
+    gt = np.array([[0, 0, 0.5, 1, 1, 1, 0], [3, 0, 0.5, 1, 1, 1, 0]], dtype=np.float64)
+    far = np.array([10, 10, 0.5, 1, 1, 1, 0], dtype=np.float64)
+    # scores 0.9 (TP), 0.8 (FP), 0.7 (TP), 0.2 (FP), 0.1 (FP): best F1 keeps the first three
+    boxes = np.stack([gt[0], far, gt[1], far + 1, far + 2])
+    pred = SceneDetections(boxes, np.zeros(5, np.int64), np.array([0.9, 0.8, 0.7, 0.2, 0.1]))
+    best = best_f1_threshold([pred], [SceneGroundTruth(gt, np.zeros(2, np.int64))])
+    assert best["threshold"] == pytest.approx(0.7)
+    assert best["precision"] == pytest.approx(2 / 3)
+    assert best["recall"] == pytest.approx(1.0)
+    assert best["f1"] == pytest.approx(0.8)
+    assert best["detections"] == pytest.approx(3.0)
+
+
+def test_best_f1_threshold_without_any_match_is_zero():
+    from runtime.metrics import SceneDetections, SceneGroundTruth, best_f1_threshold
+
+    gt = np.array([[0, 0, 0.5, 1, 1, 1, 0]], dtype=np.float64)
+    pred = SceneDetections(gt + [5, 0, 0, 0, 0, 0, 0], np.zeros(1, np.int64), np.array([0.5]))
+    best = best_f1_threshold([pred], [SceneGroundTruth(gt, np.zeros(1, np.int64))])
+    assert best["threshold"] == 0.0 and best["f1"] == 0.0

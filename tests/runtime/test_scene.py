@@ -309,3 +309,19 @@ def test_a_scene_with_no_surface_points_writes_and_reads_back_empty(tmp_path):
                        np.zeros((0, 3), np.float32))
     points = read_scene(root).scene_points()
     assert points is not None and points.shape == (0, 3) and points.dtype == np.float32
+
+
+def test_turn_scene_moves_poses_and_boxes_together(tmp_path):
+    from runtime.boxes import box_corners
+    from runtime.scene import turn_scene
+
+    scene = read_scene(_scene(tmp_path))
+    turned = turn_scene(scene, 0.9, (0.5, -1.0, 0.0))
+    c, s = np.cos(0.9), np.sin(0.9)
+    M = np.array([[c, -s, 0, 0.5], [s, c, 0, -1.0], [0, 0, 1, 0], [0, 0, 0, 1]])
+    for a, b in zip(scene.frames, turned.frames):
+        np.testing.assert_allclose(b.pose, M @ a.pose, atol=1e-12)
+        assert b.color_path == a.color_path and b.boxes2d == a.boxes2d
+    want = box_corners(scene.gt_boxes()[0]) @ M[:3, :3].T + M[:3, 3]
+    np.testing.assert_allclose(box_corners(turned.gt_boxes()[0]), want, atol=1e-9)
+    assert turned.root is None  # world-frame files of the original are not mixed in
