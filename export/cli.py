@@ -280,6 +280,11 @@ def export_checkpoint(
         replay = glue_replay_parity(model, staging, scenes, frames, threads, progress)
         manifest["parity"]["glue_replay"] = replay
         manifest["metrics"] = _metrics_section(ev_onnx, settings, run_metrics, "onnx fp32 bundle")
+        if ev_onnx.best_f1 is not None:  # what Detector.detect shows by default
+            manifest["decode"]["default_score_threshold"] = round(ev_onnx.best_f1["threshold"], 4)
+            manifest["decode"]["default_score_threshold_choice"] = {
+                "rule": "best F1 at 3D IoU 0.25 over all classes", "split": split,
+                "scenes": len(scenes), **ev_onnx.best_f1}
         failures = e2e["failures"] + replay["failures"]
         if failures:
             failed = _fail(staging, out, manifest)
