@@ -2,8 +2,8 @@
 
     python scripts/ablation_table.py RUNS_ROOT [--out docs]
 
-Reads RUNS_ROOT/<variant>/eval/metrics.json (written by `scatterdet eval --out`) and, for the
-oracle-depth upper bound, RUNS_ROOT/ps/eval_oracle/metrics.json.
+Reads RUNS_ROOT/<variant>/eval/metrics.json (written by `scatterdet eval --out`); the
+oracle-depth row is the variant ps-oracle (trained and evaluated on rendered depth).
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ def collect(root: Path) -> dict:
             if cfg.exists():
                 stages = json.loads(cfg.read_text())["stages"]
                 steps = {s["name"]: s["steps"] for s in stages}.get("detect", steps)
-    oracle = root / "ps" / "eval_oracle" / "metrics.json"
+    oracle = root / "ps-oracle" / "eval" / "metrics.json"
     if oracle.exists():
         rows["ps-oracle-depth"] = json.loads(oracle.read_text())
     return {"detect_steps": steps, "rows": rows}

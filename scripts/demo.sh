@@ -9,6 +9,7 @@ OUT=${OUT:-out/demo}
 .venv/bin/scatterdet synth --out "$OUT/data" --scenes 1 --seed 7 --val-fraction 0
 SCENE=$(ls -d "$OUT"/data/train/*/ | head -n 1)
 .venv/bin/scatterdet show "$SCENE" --out "$OUT/sheet.png"
-.venv/bin/scatterdet detect "$SCENE" --out "$OUT/detect" --score-threshold 0.2
+# no --score-threshold: the bundle's default, chosen on val (best F1 at IoU 0.25)
+.venv/bin/scatterdet detect "$SCENE" --out "$OUT/detect"
 echo "contact sheet: $OUT/sheet.png"
 echo "detections:    $OUT/detect/overview.png, $OUT/detect/detections.json, $OUT/detect/scene.glb"

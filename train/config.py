@@ -148,6 +148,8 @@ class TrainConfig:
     # stage 3); ``batch_scenes`` samples per optimiser step
     cache_draws: int = 0
     batch_scenes: int = 1
+    bank_dir: str = ""  # where the cached draws live (default: the run's bank/; the recon
+    # stage of another run directory may reuse its detector run's bank)
     log_every: int = 20
     checkpoint_every: int = 200
     snapshot_every: int = 0  # keep the weights every N steps for the learning curve (0: never)

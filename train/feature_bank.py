@@ -155,13 +155,21 @@ def build_bank(model: ScatterDet, scenes: Sequence[CachedScene], cfg: TrainConfi
     return bank
 
 
-def bank_step(model: ScatterDet, draw: BankDraw, cfg: TrainConfig,
-              rng: np.random.Generator) -> tuple[torch.Tensor, dict[str, float]]:
-    """The stage-3 loss of one cached draw moved into a random world."""
+def moved_draw(model: ScatterDet, draw: BankDraw, cfg: TrainConfig, rng: np.random.Generator
+               ) -> tuple[np.ndarray, torch.Tensor, np.ndarray | None, np.ndarray]:
+    """A cached draw moved into a random world (:func:`train.data.world_augmentation`):
+    points (P, 3) float32, features (P, D) tensor, geometry (P, 6) or None, gt boxes (M, 7)."""
     M = world_augmentation(rng, cfg.world_rotation, cfg.world_flip)
     points = (draw.points.astype(np.float64) @ M[:3, :3].T + M[:3, 3]).astype(np.float32)
     geom = None if draw.geometry is None else rotate_geometry(draw.geometry, M[:3, :3])
-    loss, parts, _, _ = model.forward_points(points, model._t(draw.features.astype(np.float32)),
-                                             geom, move_boxes(draw.gt_boxes, M), draw.gt_labels)
+    return (points, model._t(draw.features.astype(np.float32)), geom,
+            move_boxes(draw.gt_boxes, M))
+
+
+def bank_step(model: ScatterDet, draw: BankDraw, cfg: TrainConfig,
+              rng: np.random.Generator) -> tuple[torch.Tensor, dict[str, float]]:
+    """The stage-3 loss of one cached draw moved into a random world."""
+    points, feats, geom, gt_boxes = moved_draw(model, draw, cfg, rng)
+    loss, parts, _, _ = model.forward_points(points, feats, geom, gt_boxes, draw.gt_labels)
     parts["points"] = float(len(points))
     return loss, parts

@@ -33,9 +33,11 @@ import torch.nn.functional as Fn
 
 from train.config import TrainConfig
 from train.data import CachedScene, Sample
+from train.feature_bank import BankDraw, moved_draw
 from train.losses import NEAR
 from train.model import ForwardOutput, ScatterDet
 from train.shape_fit import ShapeRun, load_decoder_weights, load_shape_run, shape_fields
+from train.vote_head import Proposals
 
 W_CODE = 1.0
 W_OCC = 1.0
@@ -114,18 +116,41 @@ def freeze_for_recon(model: ScatterDet) -> list[torch.nn.Parameter]:
 
 def recon_forward(model: ScatterDet, sample: Sample, targets: SceneTargets,
                   rng: np.random.Generator, max_points: int | None = None) -> ForwardOutput:
-    """One stage-recon step's loss on ``sample`` (its ground truth in ``targets``' row order)."""
+    """One stage-recon step's loss on ``sample`` (its ground truth in ``targets``' row order),
+    the detector run end to end."""
     with torch.no_grad():
         det = model.forward_sample(sample, "detect", rng, max_points=max_points)
-    parts: dict[str, float] = {}
-    prop = det.proposals
-    dev = model.device
-    zero = torch.zeros((), device=dev)
-    if prop is None or prop.features is None or len(sample.gt_boxes) == 0:
-        return ForwardOutput(loss=zero, parts=parts)
+    if det.proposals is None or len(sample.gt_boxes) == 0:
+        return ForwardOutput(loss=torch.zeros((), device=model.device), parts={})
     motion = np.eye(4) if det.frame_motion is None else det.frame_motion
     gt = sample.gt_boxes[:, :3] @ motion[:3, :3].T + motion[:3, 3]  # in the proposals' frame
-    gt_centers = torch.as_tensor(gt, dtype=torch.float32, device=dev)
+    return recon_loss(model, det.proposals, gt, targets, rng)
+
+
+def recon_bank_forward(model: ScatterDet, draw: BankDraw, cfg: TrainConfig,
+                       targets: SceneTargets, rng: np.random.Generator) -> ForwardOutput:
+    """One stage-recon step's loss on a cached draw (``train.feature_bank``) moved into a
+    random world, the frozen backbone and head run on it."""
+    points, feats, geometry, gt_boxes = moved_draw(model, draw, cfg, rng)
+    if len(gt_boxes) == 0 or len(points) < 8:
+        return ForwardOutput(loss=torch.zeros((), device=model.device), parts={})
+    with torch.no_grad():
+        _, _, prop, motion = model.forward_points(points, feats, geometry, gt_boxes,
+                                                  draw.gt_labels)
+    gt = gt_boxes[:, :3] @ motion[:3, :3].T + motion[:3, 3]
+    return recon_loss(model, prop, gt, targets, rng)
+
+
+def recon_loss(model: ScatterDet, prop: Proposals, gt_centers_np: np.ndarray,
+               targets: SceneTargets, rng: np.random.Generator) -> ForwardOutput:
+    """The shape head's loss on the positive proposals: ``gt_centers_np`` (M, 3) are the
+    ground-truth centres in the proposals' frame, rows as in ``targets``."""
+    parts: dict[str, float] = {}
+    dev = model.device
+    zero = torch.zeros((), device=dev)
+    if prop.features is None or len(gt_centers_np) == 0:
+        return ForwardOutput(loss=zero, parts=parts)
+    gt_centers = torch.as_tensor(gt_centers_np, dtype=torch.float32, device=dev)
     dmin, assign = torch.cdist(prop.base_xyz, gt_centers).min(dim=1)  # (K,)
     has = torch.as_tensor(targets.has, device=dev)
     positive = (dmin < NEAR) & has[assign]

@@ -181,14 +181,15 @@ def train(cfg: TrainConfig, device: str = "auto", resume: bool = True,
 def _run_stage(model: ScatterDet, cfg: TrainConfig, stage: StageConfig,
                scenes: list[CachedScene], out: Path, state: dict, log, progress: bool) -> None:
     recon = stage.name == "recon"  # the fourth stage: shape-code head, detector frozen
-    cached = stage.name == "detect" and cfg.cache_draws > 0  # frozen image and point stages
+    # stage 3 (and recon) on the frozen image and point stages' cached outputs
+    cached = stage.name in ("detect", "recon") and cfg.cache_draws > 0
     params: list[torch.nn.Parameter] = []
     targets: dict = {}
     if recon:
-        from train.recon import recon_forward, recon_setup
+        from train.recon import recon_bank_forward, recon_forward, recon_setup
 
         params, targets = recon_setup(model, cfg, scenes)
-    elif cached:
+    elif cached:  # stage 3: the backbone and the head train
         params = [*model.backbone.parameters(), *model.proposal.parameters()]
     else:
         params = list(model.parameters())
@@ -203,14 +204,15 @@ def _run_stage(model: ScatterDet, cfg: TrainConfig, stage: StageConfig,
 
         # the bank is a function of the weights stage 3 starts from: a resumed run has them
         # back from last.safetensors (frozen parts unchanged), and reads the bank it wrote
-        bank = build_bank(model, scenes, cfg, out / "bank", progress=progress)
+        bank = build_bank(model, scenes, cfg, Path(cfg.bank_dir) if cfg.bank_dir else out / "bank",
+                          progress=progress)
     # crc32, not hash(): str hashes change between processes, and a resumed run must draw
     # the same samples
     rng = np.random.default_rng([cfg.seed, zlib.crc32(stage.name.encode()), start])
     model.train(not (recon or cached))
     if recon:
         model.shape_head.train()
-    if cached:
+    elif cached:
         model.backbone.train()
         model.proposal.train()
     if stage.name != "depth" and cfg.freeze_image_bn:
@@ -233,7 +235,14 @@ def _run_stage(model: ScatterDet, cfg: TrainConfig, stage: StageConfig,
             scene_index = int(rng.integers(len(scenes)))
             if bank is not None:
                 draws = bank[scene_index]
-                loss, p = bank_step(model, draws[int(rng.integers(len(draws)))], cfg, rng)
+                draw = draws[int(rng.integers(len(draws)))]
+                if recon:
+                    o = recon_bank_forward(model, draw, cfg, targets[scenes[scene_index].scene_id],
+                                           rng)
+                    losses.append(o.loss)
+                    step_parts.append(o.parts)
+                    continue
+                loss, p = bank_step(model, draw, cfg, rng)
                 losses.append(loss)
                 step_parts.append(p)
                 continue

@@ -21,6 +21,9 @@ SMALL = ModelConfig(
     voxel_size=0.08,
     num_proposals=32,
     vote_nsample=8,
+    # the shipped recipe: normals and viewing directions into the backbone, canonical frame
+    point_geometry=True,
+    canonical_yaw=True,
 )
 CONFIGS = {
     "default": SMALL,
