@@ -12,3 +12,4 @@ SCENE=$(ls -d "$OUT"/data/train/*/ | head -n 1)
 .venv/bin/scatterdet detect "$SCENE" --out "$OUT/detect" --score-threshold 0.2
 echo "contact sheet: $OUT/sheet.png"
 echo "detections:    $OUT/detect/overview.png, $OUT/detect/detections.json, $OUT/detect/scene.glb"
+echo "in 3D:         $OUT/detect/viewer.html (open it in a browser)"

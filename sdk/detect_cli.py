@@ -1,5 +1,6 @@
 """`scatterdet detect SCENE_DIR --out OUT_DIR`: detect the objects of a scene directory and
-write detections.json, points.ply, scene.glb, overview.png and frames/<id>.png.
+write detections.json, points.ply, scene.glb, overview.png, frames/<id>.png and viewer.html
+(the result in 3D in any browser, offline: :mod:`sdk.viewer`).
 
 Torch-free (onnxruntime); heavy imports happen in :func:`run` only.
 """
@@ -25,6 +26,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--frames", type=int, help="keyframes to use (default: the bundle's)")
     p.add_argument("--score-threshold", type=float,
                    help="keep detections scoring at least this (default: the bundle's)")
+    p.add_argument("--meshes", action="store_true",
+                   help="also reconstruct a mesh per detection (bundles with the reconstruction "
+                        "branch); they go into scene.glb and viewer.html")
     p.add_argument("--threads", type=int, help="intra-op threads per session")
     p.add_argument("--providers", help="onnxruntime providers in order, e.g. cpu or cuda,cpu")
     p.set_defaults(run=run)
@@ -36,6 +40,7 @@ def run(args: argparse.Namespace) -> int:
 
     from sdk.detector import Detector, default_bundle_path, load_scene
     from sdk.io import save_outputs
+    from sdk.viewer import ViewerNotBuilt, save_viewer
 
     if args.score_threshold is not None and not 0.0 <= args.score_threshold <= 1.0:
         raise ValueError(f"--score-threshold must lie in [0, 1], got {args.score_threshold}")
@@ -51,10 +56,16 @@ def run(args: argparse.Namespace) -> int:
     scene = load_scene(args.scene)  # a bad scene fails before the sessions are built
     detector = Detector(bundle, providers=providers, threads=args.threads)
     result = detector.detect(scene, use_2d_boxes=not args.no_2d_boxes, max_frames=args.frames,
-                             score_threshold=args.score_threshold)
+                             score_threshold=args.score_threshold, meshes=args.meshes)
     gt_boxes, gt_labels = scene.gt_boxes() if scene.objects is not None else (None, None)
     t0 = time.perf_counter()
     paths = save_outputs(result, out, gt_boxes=gt_boxes, gt_labels=gt_labels)
+    try:
+        title = f"{scene.scene_id}, {result.model.get('name')} {result.model.get('version')}"
+        paths["viewer"] = save_viewer(result, out / "viewer.html", detector.classes,
+                                      title=title)
+    except ViewerNotBuilt as exc:  # the other files are written; say why this one is not
+        print(f"warning: viewer.html not written: {exc}")
     write_ms = (time.perf_counter() - t0) * 1e3
 
     for reason in result.skipped:

@@ -34,7 +34,7 @@ def class_color(label: int) -> tuple[int, int, int]:
     return CLASS_COLORS[int(label) % len(CLASS_COLORS)]
 
 
-def _box_edges() -> np.ndarray:
+def box_edges() -> np.ndarray:
     """(12, 2) corner indices of the box edges, derived from the corner order itself."""
     unit = box_corners(np.array([[0, 0, 0, 2, 2, 2, 0]], dtype=np.float64))[0]  # (8, 3) ±1
     edges = [(i, j) for i in range(8) for j in range(i + 1, 8)
@@ -84,7 +84,7 @@ def draw_boxes3d(
     out = np.ascontiguousarray(image.copy())
     if len(boxes) == 0:
         return out
-    edges = _box_edges()
+    edges = box_edges()
     corners = box_corners(np.asarray(boxes, dtype=np.float64))  # (N, 8, 3)
     h, w = out.shape[:2]
     for n in range(len(boxes)):

@@ -25,7 +25,7 @@ import anyio
 from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 
-from service import routes_detect, routes_health
+from service import routes_detect, routes_health, routes_viewer
 from service.inference import InferenceLimiter, warmup_frames
 from service.inputs import ModelReach, warmup_classes
 from service.limits import BodySizeLimitMiddleware, ServiceSettings
@@ -96,7 +96,7 @@ def _problem_content(schema: dict[str, Any]) -> None:
 def create_app(detector: DetectorLike, settings: ServiceSettings | None = None) -> FastAPI:
     """The FastAPI app serving ``detector`` (loaded once, by the caller) under ``settings``
     (default :class:`ServiceSettings`): ``POST /detect``, ``GET /healthz``, ``/readyz``,
-    ``/v1/model``, ``/metrics`` (and ``/openapi.json``)."""
+    ``/v1/model``, ``/metrics``, the browser viewer ``GET /viewer`` (and ``/openapi.json``)."""
     from runtime.bundle import Bundle
 
     settings = settings or ServiceSettings()
@@ -133,6 +133,7 @@ def create_app(detector: DetectorLike, settings: ServiceSettings | None = None) 
     app.state.service = state
     app.include_router(routes_detect.router)
     app.include_router(routes_health.router)
+    app.include_router(routes_viewer.router)
     install_problem_handlers(app)
     app.add_middleware(BodySizeLimitMiddleware, max_body_bytes=settings.max_body_bytes)
     app.add_middleware(MetricsMiddleware, metrics=metrics,

@@ -6,6 +6,7 @@ onnxruntime alone."""
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
@@ -71,3 +72,96 @@ def tiny_scene_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("tiny_scene") / "synth_test"
     generate_scene(3, frames=6, size=SCENE_SIZE).write(root, "synth_test")
     return root
+
+
+# --------------------------------------------------------------------------------------------
+# A real browser for the viewer's tests: Debian's chromium driven by Playwright.
+
+CHROMIUM = Path("/usr/bin/chromium")
+CHROMIUM_ARGS = [
+    "--headless", "--no-sandbox", "--disable-gpu",
+    "--use-angle=swiftshader", "--enable-unsafe-swiftshader",  # WebGL on the CPU
+    "--disable-quic", "--no-first-run", "--disable-background-networking",
+    "--disable-component-update", "--disable-sync",
+]
+VIEWPORT = {"width": 1280, "height": 760}
+SCREENSHOTS_ENV = "SCATTERDET_SCREENSHOTS"
+"""When set, a folder the browser tests save their screenshots in (the README's pictures:
+``SCATTERDET_SCREENSHOTS=docs/img pytest tests -k browser``)."""
+
+
+def _no_browser(reason: str):
+    # CI must run the browser tests (scripts/setup.sh installs both); elsewhere they may skip
+    if os.environ.get("CI"):
+        pytest.fail(f"browser tests cannot run in CI: {reason}")
+    pytest.skip(reason)
+
+
+@pytest.fixture(scope="session")
+def chromium(tmp_path_factory: pytest.TempPathFactory):
+    """A headless chromium (a Playwright BrowserContext on a fresh profile) with WebGL on
+    SwiftShader. Skipped where chromium or the playwright package is missing (failed in CI)."""
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError:
+        _no_browser("the python package playwright is not installed (scripts/setup.sh)")
+    if not CHROMIUM.exists():
+        _no_browser(f"{CHROMIUM} is missing (apt-get install chromium; scripts/setup.sh)")
+    profile = tmp_path_factory.mktemp("chromium-profile")
+    with sync_playwright() as pw:
+        context = pw.chromium.launch_persistent_context(
+            str(profile), executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS,
+            viewport=VIEWPORT)
+        try:
+            yield context
+        finally:
+            context.close()
+
+
+class BrowserPage:
+    """A page of the chromium fixture with every console error and uncaught exception kept
+    (``errors``) and the page's canvases readable as pixels."""
+
+    def __init__(self, context) -> None:
+        self.page = context.new_page()
+        self.errors: list[str] = []
+        self.page.on("console", lambda m: self.errors.append(f"console.{m.type}: {m.text}")
+                     if m.type == "error" else None)
+        self.page.on("pageerror", lambda e: self.errors.append(f"uncaught: {e}"))
+
+    def canvas_pixels(self, selector: str):
+        """(H, W, 3) uint8 RGB of a canvas element as drawn (its toDataURL)."""
+        import base64
+
+        import cv2
+        import numpy as np
+
+        url = self.page.eval_on_selector(selector, "c => c.toDataURL('image/png')")
+        data = base64.b64decode(url.split(",", 1)[1])
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+        return img[:, :, ::-1]
+
+    def save_screenshot(self, name: str, width: int = 960) -> None:
+        """The page's screenshot as ``$SCATTERDET_SCREENSHOTS/<name>`` (``width`` pixels
+        wide, a small PNG), when that variable is set."""
+        folder = os.environ.get(SCREENSHOTS_ENV)
+        if not folder:
+            return
+        import cv2
+        import numpy as np
+
+        png = self.page.screenshot(type="png")
+        img = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
+        h = round(img.shape[0] * width / img.shape[1])
+        small = cv2.resize(img, (width, h), interpolation=cv2.INTER_AREA)
+        Path(folder).mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(Path(folder) / name), small, [cv2.IMWRITE_PNG_COMPRESSION, 9])
+
+    def close(self) -> None:
+        self.page.close()
+
+
+@pytest.fixture(scope="session")
+def new_browser_page(chromium):
+    """new_browser_page(): a fresh BrowserPage of the chromium fixture (close it after)."""
+    return lambda: BrowserPage(chromium)
