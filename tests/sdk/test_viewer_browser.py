@@ -171,3 +171,42 @@ def test_detect_viewer_table_sorts_and_selects(viewer, detected):
     assert page.locator("#table tbody tr.selected").count() == 1
     page.click(f"#table tbody tr[data-detection='{row['index']}']")  # again: deselects
     assert page.get_attribute("body", "data-selected") == ""
+
+
+def test_detect_viewer_click_in_a_frame_or_in_3d_selects_the_box(viewer, detected):
+    from sdk.visualize import box_edges, project_segments
+
+    page = viewer.page
+    detections = detections_of(detected)
+    best = detections[0]
+    set_threshold(page, np.floor(best["score"] * 100) / 100)  # the best box, maybe a tie
+    shown = {i for i, d in enumerate(detections) if d["score"] >= best["score"] - 0.01}
+    # a frame that sees it: click the middle of its longest projected edge, found with the
+    # Python projection (so the page's projection is held to sdk.visualize's)
+    doc = json.loads(page.text_content("#scatterdet-data"))
+    corners = np.asarray(best["corners"])
+    edges = box_edges()
+    for k, frame in enumerate(doc["result"]["frames"]):
+        segs = project_segments(corners[edges[:, 0]], corners[edges[:, 1]],
+                                np.asarray(frame["K"]), np.asarray(frame["pose"]))
+        inside = [(a, b) for a, b in segs if all(0 <= p[0] < frame["width"] and
+                                                 0 <= p[1] < frame["height"] for p in (a, b))]
+        if inside:
+            break
+    else:
+        pytest.skip("no keyframe sees the best box whole")
+    a, b = max(inside, key=lambda s: np.linalg.norm(s[1] - s[0]))
+    canvas = page.locator("#frames canvas").nth(k)
+    canvas.scroll_into_view_if_needed()
+    box = canvas.bounding_box()
+    mid = (a + b) / 2 * np.array([box["width"] / frame["width"], box["height"] / frame["height"]])
+    canvas.click(position={"x": float(mid[0]), "y": float(mid[1])})
+    assert int(page.get_attribute("body", "data-selected")) in shown
+    page.click("#reset-view")
+    page.evaluate("() => window.scatterdetViewer.state.set({selected: null})")
+
+    x, y = page.evaluate("() => window.scatterdetViewer.view.screenPosition(0)")
+    page.locator("#view3d canvas").click(position={"x": x, "y": y})
+    assert int(page.get_attribute("body", "data-selected")) in shown
+    page.locator("#view3d canvas").click(position={"x": 3, "y": 3})  # nothing there
+    assert page.get_attribute("body", "data-selected") == ""

@@ -65,6 +65,7 @@ function start() {
   $("top-view").addEventListener("click", () => view && view.topView());
   $("reset-view").addEventListener("click", () => view && view.resetView());
 
+  window.scatterdetViewer = { state, view, strip, table }; // for tests and the console
   let result = null;
   state.subscribe((s) => {
     sliderText.value = s.threshold.toFixed(2);

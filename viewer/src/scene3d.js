@@ -75,7 +75,7 @@ export class SceneView {
                                     -((e.clientY - rect.top) / rect.height) * 2 + 1);
       const ray = new THREE.Raycaster();
       ray.setFromCamera(ndc, this.camera);
-      const shown = this.boxes.filter((b) => b.lines.visible).map((b) => b.fill);
+      const shown = this.boxes.filter((b) => b.group.visible).map((b) => b.fill);
       const hit = ray.intersectObjects(shown, false)[0];
       this.onPick(hit ? hit.object.userData.detection : null);
     });
@@ -232,6 +232,15 @@ export class SceneView {
     this.controls.target.copy(center);
     this.controls.update();
     this.render();
+  }
+
+  /** Where a detection's centre is drawn: [x, y] CSS pixels from the canvas's top left. */
+  screenPosition(index) {
+    const b = this.boxes.find((x) => x.det.index === index);
+    if (!b) return null;
+    const p = new THREE.Vector3(...b.det.center).project(this.camera);
+    const rect = this.renderer.domElement.getBoundingClientRect();
+    return [((p.x + 1) / 2) * rect.width, ((1 - p.y) / 2) * rect.height];
   }
 
   /** Applies the filter, the selection and the toggles of the view state. */
