@@ -210,3 +210,30 @@ def test_detect_viewer_click_in_a_frame_or_in_3d_selects_the_box(viewer, detecte
     assert int(page.get_attribute("body", "data-selected")) in shown
     page.locator("#view3d canvas").click(position={"x": 3, "y": 3})  # nothing there
     assert page.get_attribute("body", "data-selected") == ""
+
+
+def test_viewer_of_an_empty_result_and_a_broken_page_say_so(new_browser_page, tmp_path):
+    from sdk.detector import DetectionResult
+    from sdk.viewer import DATA_SLOT, save_viewer, viewer_template_path
+
+    empty = DetectionResult(detections=(), points=np.zeros((0, 3), np.float32),
+                            surface_scores=np.zeros(0, np.float32), keyframes=(), frames=(),
+                            skipped=(), timings={}, model={}, used_2d_boxes=False)
+    save_viewer(empty, tmp_path / "empty.html")
+    broken = viewer_template_path().read_text().replace(DATA_SLOT, '{"format": "nonsense"')
+    (tmp_path / "broken.html").write_text(broken)
+
+    viewer = new_browser_page()
+    try:
+        page = viewer.page
+        page.goto((tmp_path / "empty.html").as_uri())
+        page.wait_for_selector("body[data-ready='true']", timeout=30_000)
+        assert page.get_attribute("#view3d", "data-drawn-boxes") == "0"
+        assert page.locator("#empty").is_visible()
+        page.click("#top-view")
+        page.goto((tmp_path / "broken.html").as_uri())
+        page.wait_for_selector("#problem:not([hidden])", timeout=30_000)
+        assert "cannot be shown" in page.text_content("#problem")
+        assert viewer.errors == []
+    finally:
+        viewer.close()
