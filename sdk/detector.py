@@ -53,14 +53,23 @@ BUNDLE_ENV = "SCATTERDET_BUNDLE"
 """Environment variable naming the default bundle directory (overrides the shipped one)."""
 
 
+SHIPPED_BUNDLE = "scatterdet-synth"
+"""Name of the shipped bundle: ``models/<name>`` in the repository, ``sdk/bundles/<name>`` in
+an installed wheel (setup.py copies the files its manifest names there)."""
+
+
 def default_bundle_path() -> Path:
-    """The default bundle: ``$SCATTERDET_BUNDLE`` when set, else the one shipped in the
-    repository (``models/scatterdet-synth`` beside the packages; a wheel install does not carry
-    it, so point the variable, or ``Detector(path)``, at a bundle directory)."""
+    """The default bundle: ``$SCATTERDET_BUNDLE`` when set, else the shipped one: the package
+    data of an installed wheel (``sdk/bundles/scatterdet-synth``) or, in a checkout or an
+    editable install, ``models/scatterdet-synth`` beside the packages."""
     env = os.environ.get(BUNDLE_ENV)
     if env:
         return Path(env).expanduser()
-    return Path(__file__).resolve().parent.parent / "models" / "scatterdet-synth"
+    here = Path(__file__).resolve().parent
+    packaged = here / "bundles" / SHIPPED_BUNDLE
+    if packaged.is_dir():
+        return packaged
+    return here.parent / "models" / SHIPPED_BUNDLE
 
 
 @dataclass(frozen=True)
