@@ -5,7 +5,7 @@
     result = Detector().detect("scans/scene0000_00")
     save_outputs(result, "out/scene0000_00")   # detections.json points.ply scene.glb ...
 
-- ``save_json``: ``DetectionResult.to_dict()`` as strict JSON.
+- ``result_json`` / ``save_json``: ``DetectionResult.to_dict()`` as strict JSON.
 - ``save_points_ply``: the scattered points coloured by their surface score (viridis:
   dark purple = 0, yellow = 1).
 - ``boxes_mesh`` / ``save_boxes_ply``: the box wireframes as one triangle mesh of thin square
@@ -45,6 +45,7 @@ __all__ = [
     "Z_UP_TO_Y_UP",
     "boxes_mesh",
     "detection_scene",
+    "result_json",
     "save_boxes_ply",
     "save_frame_overlays",
     "save_json",
@@ -71,18 +72,24 @@ Z_UP_TO_Y_UP = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, -1.0,
 # JSON
 
 
-def save_json(result: DetectionResult, path: str | Path, include_points: bool = False) -> Path:
-    """Write ``result.to_dict(include_points)`` as strict JSON (no NaN); returns the path.
-
-    Indented for reading when the points are left out, compact when they are included.
-    """
+def result_json(result: DetectionResult, include_points: bool = False,
+                where: str | Path = "result") -> str:
+    """``result.to_dict(include_points)`` as strict JSON text (no NaN), newline-terminated:
+    what :func:`save_json` writes. Indented for reading when the points are left out, compact
+    when they are included. ``where`` names the result in the error of a non-finite number."""
     data = result.to_dict(include_points=include_points)
     try:
         text = json.dumps(data, indent=None if include_points else 2, allow_nan=False)
     except ValueError as exc:
-        raise ValueError(f"{path}: the result holds a non-finite number ({exc})") from None
+        raise ValueError(f"{where}: the result holds a non-finite number ({exc})") from None
+    return text + "\n"
+
+
+def save_json(result: DetectionResult, path: str | Path, include_points: bool = False) -> Path:
+    """Write :func:`result_json` to ``path``; returns the path."""
+    text = result_json(result, include_points, where=path)
     out = _parent_made(path)
-    out.write_text(text + "\n", encoding="utf-8")
+    out.write_text(text, encoding="utf-8")
     return out
 
 
