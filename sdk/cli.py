@@ -20,6 +20,7 @@ _COMMANDS: tuple[tuple[str, str], ...] = (
     ("train.shape_cli", "shape-decoder"),
     ("sdk.eval_cli", "eval"),
     ("sdk.detect_cli", "detect"),
+    ("sdk.batch_cli", "batch"),
     ("export.cli", "export"),
     ("service.cli", "serve"),
     ("sdk.bench_cli", "bench"),
