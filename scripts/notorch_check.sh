@@ -1,27 +1,42 @@
 #!/usr/bin/env bash
-# The deployment path without torch: installs ScatterDet's base dependencies only (no train
-# extra) into a throwaway venv, checks that torch cannot be imported there, generates a scene
-# and runs `scatterdet detect` on it with the bundle given.
+# The deployment path without torch, from a built wheel: builds ScatterDet's wheel, checks that
+# it carries the shipped bundle (the files its manifest names), installs it with the base
+# dependencies only (no extra: no torch, no Ray) into a throwaway venv, checks that torch
+# cannot be imported there, and then, from a folder outside the source tree with no bundle flag:
+# `Detector()` detects in Python, `scatterdet detect` writes its files, `scatterdet serve`
+# becomes ready, and `scatterdet batch` (local engine) detects a folder of scenes.
 #
-#   scripts/notorch_check.sh BUNDLE_DIR
+#   scripts/notorch_check.sh [BUNDLE_DIR]
 #
-# Env: PYTHON (python3), FRAMES (12) and SIZE (320x240) of the generated scene, SRC (the
-# working tree to install; default this repository, tracked and untracked-but-not-ignored
-# files), KEEP=1 keeps the work folder. Exits non-zero when any step fails.
+# BUNDLE_DIR (optional): `scatterdet detect` and `scatterdet batch` also run with
+# --bundle BUNDLE_DIR (e.g. an INT8 bundle). Env: PYTHON (python3), FRAMES (12) and SIZE
+# (320x240) of the generated scenes, SRC (the working tree to build; default this repository,
+# tracked and untracked-but-not-ignored files), KEEP=1 keeps the work folder. Exits non-zero
+# when any step fails.
 set -euo pipefail
 ROOT="$(cd "$(dirname "$0")/.." && pwd)"
-if [ $# -ne 1 ]; then
-  echo "usage: $0 BUNDLE_DIR" >&2
+if [ $# -gt 1 ]; then
+  echo "usage: $0 [BUNDLE_DIR]" >&2
   exit 2
 fi
-BUNDLE="$(cd "$1" 2>/dev/null && pwd)" || { echo "notorch_check: no bundle directory $1" >&2; exit 2; }
-[ -f "$BUNDLE/manifest.json" ] || { echo "notorch_check: $BUNDLE has no manifest.json" >&2; exit 2; }
+BUNDLE_FLAG=()
+if [ $# -eq 1 ]; then
+  BUNDLE="$(cd "$1" 2>/dev/null && pwd)" || { echo "notorch_check: no bundle directory $1" >&2; exit 2; }
+  [ -f "$BUNDLE/manifest.json" ] || { echo "notorch_check: $BUNDLE has no manifest.json" >&2; exit 2; }
+  BUNDLE_FLAG=(--bundle "$BUNDLE")
+fi
 PY=${PYTHON:-python3}
 SRC=${SRC:-$ROOT}
 WORK="$(mktemp -d "${TMPDIR:-/tmp}/notorch_check.XXXXXX")"
-if [ "${KEEP:-0}" != 1 ]; then trap 'rm -rf "$WORK"' EXIT; fi
+SERVER_PID=
+cleanup() {
+  if [ -n "$SERVER_PID" ]; then kill "$SERVER_PID" 2>/dev/null || true; fi
+  if [ "${KEEP:-0}" != 1 ]; then rm -rf "$WORK"; fi
+}
+trap cleanup EXIT
 start=$SECONDS
 step() { echo "[notorch_check +$((SECONDS - start))s] $*"; }
+fail() { echo "notorch_check: FAIL: $*" >&2; exit 1; }
 
 step "copying the working tree of $SRC into $WORK/src"
 mkdir -p "$WORK/src"
@@ -32,34 +47,89 @@ else
   cp -a "$SRC/." "$WORK/src/"
 fi
 
-step "creating a venv with the base install only (pip install -c constraints.txt .)"
+step "creating a venv for the base install"
 "$PY" -m venv "$WORK/venv"
 VPY="$WORK/venv/bin/python"
-(cd "$WORK/src" && "$VPY" -m pip install -q -c constraints.txt .)
+SD="$WORK/venv/bin/scatterdet"
 
-step "checking that torch is not installed"
-if "$VPY" -c "import torch" 2>/dev/null; then
-  echo "notorch_check: FAIL: torch is importable in the base install" >&2
-  exit 1
-fi
+step "building the wheel (pip wheel --no-deps)"
+"$VPY" -m pip wheel -q --no-deps -w "$WORK/dist" "$WORK/src" 2>"$WORK/wheel.log" \
+  || { cat "$WORK/wheel.log" >&2; fail "the wheel did not build"; }
+WHEEL="$(ls "$WORK"/dist/scatterdet-*.whl)"
+"$PY" - "$WHEEL" "$WORK/src/models/scatterdet-synth/manifest.json" <<'EOF'
+import json, sys, zipfile
+names = set(zipfile.ZipFile(sys.argv[1]).namelist())
+stages = json.load(open(sys.argv[2]))["stages"]
+want = ["manifest.json", *(s["file"] for s in stages.values())]
+missing = [f for f in want if f"sdk/bundles/scatterdet-synth/{f}" not in names]
+if missing:
+    sys.exit(f"notorch_check: FAIL: the wheel lacks sdk/bundles/scatterdet-synth/{missing}")
+print(f"the wheel carries the shipped bundle: {', '.join(want)}")
+EOF
 
-step "generating a scene (FRAMES=${FRAMES:-12}, SIZE=${SIZE:-320x240})"
+step "installing the wheel with the base dependencies only (no extras)"
+"$VPY" -m pip install -q -c "$WORK/src/constraints.txt" "$WHEEL"
+
+step "checking that torch and ray are not installed"
+if "$VPY" -c "import torch" 2>/dev/null; then fail "torch is importable in the base install"; fi
+if "$VPY" -c "import ray" 2>/dev/null; then fail "ray is importable in the base install"; fi
+
+step "generating two scenes (FRAMES=${FRAMES:-12}, SIZE=${SIZE:-320x240})"
 cd "$WORK"  # run away from the source tree so that only the installed package is imported
-"$WORK/venv/bin/scatterdet" synth --out "$WORK/data" --scenes 1 --seed 11 \
-  --frames "${FRAMES:-12}" --size "${SIZE:-320x240}" --val-fraction 0 --workers 1 --no-progress
+"$SD" synth --out "$WORK/data" --scenes 2 --seed 11 --frames "${FRAMES:-12}" \
+  --size "${SIZE:-320x240}" --val-fraction 0 --workers 1 --no-progress
 SCENE="$(ls -d "$WORK"/data/train/*/ | head -n 1)"
 
-step "scatterdet detect $SCENE --bundle $BUNDLE"
-"$WORK/venv/bin/scatterdet" detect "$SCENE" --out "$WORK/out" --bundle "$BUNDLE"
+step "Detector() with the installed default bundle"
+"$VPY" - "$SCENE" <<'EOF'
+import sys, sysconfig
+from pathlib import Path
+from sdk import Detector, default_bundle_path
+site = Path(sysconfig.get_paths()["purelib"]).resolve()
+bundle = default_bundle_path().resolve()
+assert site in bundle.parents, f"the default bundle {bundle} is not the installed package's"
+result = Detector().detect(sys.argv[1])
+assert "torch" not in sys.modules
+print(f"Detector(): {len(result.detections)} detections with {bundle}")
+EOF
+
+step "scatterdet detect $SCENE ${BUNDLE_FLAG[*]}"
+"$SD" detect "$SCENE" --out "$WORK/out" "${BUNDLE_FLAG[@]}"
 for f in detections.json points.ply scene.glb overview.png; do
-  [ -s "$WORK/out/$f" ] || { echo "notorch_check: FAIL: $f was not written" >&2; exit 1; }
+  [ -s "$WORK/out/$f" ] || fail "$f was not written"
 done
 "$VPY" - "$WORK/out/detections.json" <<'EOF'
 import json, sys
 data = json.load(open(sys.argv[1]))
 assert data["keyframes"], "no keyframes in detections.json"
-assert "torch" not in sys.modules
 print(f"detections.json: {len(data['detections'])} detections on {len(data['keyframes'])} "
       "keyframes")
 EOF
-step "OK: the base install detects without torch"
+
+step "scatterdet serve (default bundle) until /readyz answers 200"
+PORT="$("$VPY" -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')"
+"$SD" serve --port "$PORT" --no-access-log >"$WORK/serve.log" 2>&1 &
+SERVER_PID=$!
+"$VPY" - "$PORT" <<'EOF' || { cat "$WORK/serve.log" >&2; fail "scatterdet serve did not become ready"; }
+import sys, time, urllib.request
+url = f"http://127.0.0.1:{sys.argv[1]}/readyz"
+deadline = time.monotonic() + 120
+while True:
+    try:
+        with urllib.request.urlopen(url, timeout=5) as r:
+            print(f"GET /readyz: {r.status}")
+            break
+    except OSError:
+        if time.monotonic() > deadline:
+            sys.exit(1)
+        time.sleep(1)
+EOF
+kill "$SERVER_PID"
+wait "$SERVER_PID" 2>/dev/null || true
+SERVER_PID=
+
+step "scatterdet batch $WORK/data/train (local engine, no Ray) ${BUNDLE_FLAG[*]}"
+"$SD" batch "$WORK/data/train" --out "$WORK/batch" --no-progress "${BUNDLE_FLAG[@]}"
+n="$(ls "$WORK"/batch/scenes/*/detections.json | wc -l)"
+[ "$n" -eq 2 ] || fail "scatterdet batch wrote $n results for 2 scenes"
+step "OK: the installed wheel detects without torch, with its own bundle"

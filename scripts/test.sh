@@ -6,5 +6,5 @@ bash scripts/setup.sh
 .venv/bin/ruff check .
 .venv/bin/mypy
 .venv/bin/python -m pytest -q "$@"
-# the deployment path in a fresh venv without torch, on the shipped bundle
-bash scripts/notorch_check.sh models/scatterdet-synth
+# the deployment path: the built wheel in a fresh venv without torch, with the bundle it carries
+bash scripts/notorch_check.sh
