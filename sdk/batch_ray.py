@@ -124,10 +124,14 @@ def ray_engine(bundle: str | Path, options: BatchOptions, *, workers: int | None
         except ImportError:
             raise ValueError(f"--engine ray needs Ray ({FLEET_HINT})") from None
         if not ray.is_initialized():
-            if address:
-                ray.init(address=address, log_to_driver=False)
-            else:
-                ray.init(include_dashboard=False, log_to_driver=False)
+            try:
+                if address:
+                    ray.init(address=address, log_to_driver=False)
+                else:
+                    ray.init(include_dashboard=False, log_to_driver=False)
+            except ConnectionError as exc:  # no cluster there, or it refused us
+                raise ValueError(f"--address {address}: cannot join the Ray cluster ({exc})"
+                                 ) from None
         size = workers or max(1, int(ray.cluster_resources().get("CPU", 1) // threads))
         files_ref = ray.put(files)  # held here while the job runs
         driver: Any = ray.remote(num_cpus=0)(PipelineDriver).remote(  # an ActorHandle
