@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# Creates .venv (once) and installs ScatterDet with its train, dev and bench extras. torch is
-# pinned to the CPU wheel on these machines' disk through constraints.txt. Then builds the
-# browser viewer (npm) and makes sure chromium is there for its tests. Safe to run repeatedly.
+# Creates .venv (once) and installs ScatterDet with its train, dev, bench and fleet extras.
+# torch is pinned to the CPU wheel on these machines' disk through constraints.txt. Then builds
+# the browser viewer (npm) and makes sure chromium is there for its tests. Safe to run
+# repeatedly.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
@@ -9,7 +10,7 @@ if [ ! -x .venv/bin/python ]; then
   "$PY" -m venv .venv
 fi
 .venv/bin/python -m pip install -q --upgrade pip >/dev/null 2>&1 || true
-.venv/bin/python -m pip install -q -c constraints.txt -e '.[train,dev,bench]'
+.venv/bin/python -m pip install -q -c constraints.txt -e '.[train,dev,bench,fleet]'
 
 # The browser viewer (viewer/): three.js and esbuild from the npm registry, pinned by
 # viewer/package-lock.json, bundled into viewer/dist/viewer.html, which sdk/viewer.py fills in.

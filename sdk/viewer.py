@@ -64,7 +64,11 @@ class ViewerNotBuilt(ValueError):
 
 
 def viewer_template_path() -> Path:
-    """The built page template, ``viewer/dist/viewer.html`` beside the packages."""
+    """The built page template: the copy an installed wheel carries (``sdk/viewer_page/``,
+    put there by setup.py), else ``viewer/dist/viewer.html`` of the checkout."""
+    packaged = Path(__file__).resolve().parent / "viewer_page" / "viewer.html"
+    if packaged.is_file():
+        return packaged
     return _ROOT / "viewer" / "dist" / "viewer.html"
 
 
