@@ -57,7 +57,7 @@ def main() -> int:
     def end_to_end(i: int) -> None:
         sample = make_sample(scenes[i % len(scenes)], e2e_cfg.keyframes, rng, cfg=cfg.model,
                              jitter=cfg.box_jitter, drop=cfg.box_drop, spurious=cfg.box_spurious,
-                             rotation=cfg.world_rotation, flip=cfg.world_flip)
+                             rotation=cfg.world_rotation)
         out = model.forward_sample(sample, "detect", rng, max_points=cfg.train_max_points)
         full_opt.zero_grad(set_to_none=True)
         out.loss.backward()

@@ -140,7 +140,8 @@ class TrainConfig:
     oracle_depth: bool = False
     # world augmentation of every scattered sample: a turn about z uniform in
     # +-world_rotation radians (pi: any yaw, as raw scans have), a shift, and with
-    # probability 1/2 a mirror of the y axis
+    # probability 1/2 a mirror of the y axis (cached draws only: a mirrored camera pose is not
+    # rigid, so samples scattered from images are turned, not mirrored)
     world_rotation: float = 3.141592653589793
     world_flip: bool = True
     # stage 3 with the image and point stages frozen: their outputs for ``cache_draws``

@@ -229,11 +229,12 @@ def world_augmentation(rng: np.random.Generator, rotation: float, flip: bool) ->
 def make_sample(
     scene: CachedScene, num_frames: int, rng: np.random.Generator, *, cfg: ModelConfig,
     no_box_fraction: float = 0.0, jitter: float = 0.0, drop: float = 0.0,
-    spurious: float = 0.0, rotation: float = math.pi, flip: bool = True,
+    spurious: float = 0.0, rotation: float = math.pi,
 ) -> Sample:
     """Draw keyframes by the paper's rule (frames with boxes, enough ego-motion) from a random
-    subset of the scene's frames, then augment boxes and the world frame
-    (:func:`world_augmentation`; ``rotation=0, flip=False`` leaves the world as it is)."""
+    subset of the scene's frames, then augment boxes and turn the world frame
+    (:func:`world_augmentation` without its mirror, which would leave no rigid camera pose;
+    ``rotation=0`` leaves the world as it is)."""
     n = scene.num_frames
     pool = np.sort(rng.choice(n, size=max(min(n, int(round(n * 0.8))), 1), replace=False))
     has_boxes = np.array([len(scene.boxes[i]) > 0 for i in pool])
@@ -241,8 +242,8 @@ def make_sample(
     poses = scene.poses[keys].astype(np.float64)
     gt_boxes = scene.gt_boxes.astype(np.float64).copy()
     surface = scene.surface
-    if rotation > 0 or flip:
-        M = world_augmentation(rng, rotation, flip)
+    if rotation > 0:
+        M = world_augmentation(rng, rotation, False)
         poses = np.einsum("ij,njk->nik", M, poses)
         gt_boxes = move_boxes(gt_boxes, M)
         surface = (surface @ M[:3, :3].T + M[:3, 3]).astype(np.float32)

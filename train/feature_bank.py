@@ -66,8 +66,7 @@ def compute_draws(model: ScatterDet, scene: CachedScene, cfg: TrainConfig,
     for use_boxes in with_boxes:
         sample = make_sample(scene, cfg.keyframes, rng, cfg=cfg.model,
                              no_box_fraction=0.0 if use_boxes else 1.0, jitter=cfg.box_jitter,
-                             drop=cfg.box_drop, spurious=cfg.box_spurious, rotation=0.0,
-                             flip=False)
+                             drop=cfg.box_drop, spurious=cfg.box_spurious, rotation=0.0)
         keys = torch.from_numpy(sample.frames)
         intr, w2c, fboxes = model.frame_inputs(sample)
         scatter = (sample.depth if cfg.oracle_depth

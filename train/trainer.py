@@ -253,7 +253,9 @@ def _run_stage(model: ScatterDet, cfg: TrainConfig, stage: StageConfig,
                 sample = make_sample(scene, cfg.keyframes, rng, cfg=cfg.model,
                                      no_box_fraction=cfg.no_box_fraction, jitter=cfg.box_jitter,
                                      drop=cfg.box_drop, spurious=cfg.box_spurious,
-                                     rotation=cfg.world_rotation, flip=cfg.world_flip)
+                                     rotation=cfg.world_rotation)
+                # no mirror here: a mirrored pose is no rigid camera (the scattering refuses
+                # it); cached draws (train.feature_bank) are mirrored as points instead
             if recon:
                 o = recon_forward(model, sample, targets[scene.scene_id], rng,
                                   max_points=cfg.train_max_points)

@@ -84,3 +84,20 @@ def test_heading_learns_under_any_world_yaw(tiny, tmp_path):
             heading.append(parts["heading"])
     first, last = np.mean(heading[:10]), np.mean(heading[-10:])
     assert last < 0.85 * first, (first, last)
+
+
+def test_turned_samples_keep_rigid_poses_and_scatter(tiny):
+    """The world augmentation of image samples turns, never mirrors: the scattering refuses a
+    mirrored (improper) camera pose."""
+    from runtime.glue import build_point_inputs
+    from train.data import make_sample
+
+    cfg = _cfg()
+    model = ScatterDet(cfg.model)
+    rng = np.random.default_rng(3)
+    for _ in range(6):
+        sample = make_sample(tiny, 6, rng, cfg=cfg.model, rotation=np.pi)
+        np.testing.assert_allclose(np.linalg.det(sample.poses[:, :3, :3]), 1.0, atol=1e-9)
+        intr, _, fboxes = model.frame_inputs(sample)
+        pin = build_point_inputs(sample.depth, intr, sample.poses, fboxes, model.glue, rng)
+        assert len(pin.points) > 0

@@ -63,7 +63,7 @@ def test_every_loss_decreases_on_a_tiny_overfit_case(tiny):
     cfg = ModelConfig(image_size=SIZE, num_proposals=256, encoder_channels=(16, 24, 32, 48),
                       unet_channels=(16, 24, 32), max_points=4000)
     model = ScatterDet(cfg)
-    sample = make_sample(tiny, 8, np.random.default_rng(0), cfg=cfg, rotation=0.0, flip=False)
+    sample = make_sample(tiny, 8, np.random.default_rng(0), cfg=cfg, rotation=0.0)
     first, last = _fit(model, sample, "depth", 30)
     for key in ("ordinal", "depth_l1"):
         assert last[key] < first[key], (key, first[key], last[key])
