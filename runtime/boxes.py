@@ -14,6 +14,11 @@ runs vectorised in numpy over all candidate pairs at once (no Python loop over p
 live in fixed-width vertex buffers with a per-pair vertex count. Pairs whose bird's-eye
 circumscribed circles (or, in 3D, z intervals) do not overlap are known to have zero
 intersection and are never clipped, which makes sparse scenes cheap.
+
+:func:`box_iou_3d_pairs` computes the IoU of given pairs only (the NMS's), by default through a
+second exact method that is several times cheaper per pair: the footprints' intersection as an
+integral of vertical slices in one box's frame (:func:`_slice_areas`), which agrees with the
+clip to about 1e-15 m^2.
 """
 
 from __future__ import annotations
@@ -21,11 +26,13 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["box_corners", "box_iou_3d", "box_iou_bev", "validate_boxes"]
+__all__ = ["box_corners", "box_iou_3d", "box_iou_3d_pairs", "box_iou_bev", "validate_boxes"]
 
 # Candidate pairs are processed in blocks of about this many (rows of ``a`` times ``len(b)``),
 # which bounds the temporary memory at a few tens of MiB whatever N and M are.
 _PAIR_BLOCK = 1 << 16
+
+_HALF_PI = 0.5 * np.pi
 
 # Bird's-eye corner signs of a box in its own frame, counter-clockwise seen from above.
 _BEV_SIGNS = np.array([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]])  # (4, 2)
@@ -142,6 +149,108 @@ def box_iou_3d(a: ArrayLike, b: ArrayLike) -> NDArray[np.float64]:
     volume_a = boxes_a[:, 3] * boxes_a[:, 4] * boxes_a[:, 5]
     volume_b = boxes_b[:, 3] * boxes_b[:, 4] * boxes_b[:, 5]
     return _ratio(inter, volume_a, volume_b)
+
+
+def box_iou_3d_pairs(a: ArrayLike, b: ArrayLike, *, clip: bool = False) -> NDArray[np.float64]:
+    """3D IoU of matching rows, ``a[p]`` with ``b[p]``: the diagonal of :func:`box_iou_3d`, for
+    callers that know which few pairs they need (the NMS after its bird's-eye pre-check).
+
+    By default the footprints' intersection is integrated over vertical slices in the frame of
+    each pair's ``b`` box (:func:`_slice_areas`: exact in exact arithmetic, within about 1e-15
+    m^2 of the polygon clip, several times faster per pair). ``clip=True`` uses the very
+    Sutherland-Hodgman arithmetic of :func:`box_iou_3d` instead, for a comparison that must come
+    out as :func:`box_iou_3d`'s would (the NMS decides near-ties of its threshold with it).
+
+    Args:
+        a: (P, 7) boxes ``[x, y, z, dx, dy, dz, yaw]``, world frame, metres and radians.
+        b: (P, 7) boxes, same format.
+        clip: polygon clipping instead of slice integration.
+
+    Returns:
+        (P,) float64 in [0, 1]; empty when P is 0.
+
+    Raises:
+        ValueError: ``a`` or ``b`` fails :func:`validate_boxes`, or their lengths differ.
+    """
+    boxes_a, boxes_b = validate_boxes(a, "a"), validate_boxes(b, "b")
+    if len(boxes_a) != len(boxes_b):
+        raise ValueError(f"a and b must hold as many boxes, got {len(boxes_a)} and "
+                         f"{len(boxes_b)}")
+    top_a, bottom_a = boxes_a[:, 2] + 0.5 * boxes_a[:, 5], boxes_a[:, 2] - 0.5 * boxes_a[:, 5]
+    top_b, bottom_b = boxes_b[:, 2] + 0.5 * boxes_b[:, 5], boxes_b[:, 2] - 0.5 * boxes_b[:, 5]
+    z_overlap = np.minimum(top_a, top_b) - np.maximum(bottom_a, bottom_b)  # (P,) metres
+    inter = np.zeros(len(boxes_a), dtype=np.float64)  # (P,) m^3
+    live = np.flatnonzero(z_overlap > 0)  # (Q,) pairs whose z intervals overlap
+    if live.size:
+        la, lb = boxes_a[live], boxes_b[live]
+        if clip:
+            subject = (la[:, 0:2] - lb[:, 0:2])[:, None, :] + _bev_offsets(la)  # (Q, 4, 2)
+            area = _clipped_area(subject, _bev_offsets(lb))  # (Q,) m^2
+        else:
+            area = _slice_areas(la, lb)
+        inter[live] = area * z_overlap[live]
+    volume_a = boxes_a[:, 3] * boxes_a[:, 4] * boxes_a[:, 5]
+    volume_b = boxes_b[:, 3] * boxes_b[:, 4] * boxes_b[:, 5]
+    return np.clip(inter / (volume_a + volume_b - inter), 0.0, 1.0)
+
+
+def _slice_areas(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(P,) bird's-eye intersection areas (m^2) of the footprints of boxes ``a[p]`` and
+    ``b[p]`` ((P, 7) each), integrated over vertical slices in the frame of ``b[p]``.
+
+    In that frame ``b`` is the axis-aligned ``[-hx, hx] x [-hy, hy]`` and ``a`` a rectangle
+    turned by ``phi``, brought into [-pi/4, pi/4] by quarter turns (which swap its extents)
+    and made ``>= 0`` by mirroring y (``b`` is symmetric). The length of the slice ``x = const``
+    of the intersection is ``g(x) = max(0, min(top_a(x), hy) - max(bot_a(x), -hy))``, where
+    ``top_a`` / ``bot_a`` bound ``a``'s slice by its two pairs of parallel edges. ``g`` is
+    piecewise linear, with kinks (and, for edges parallel to y, jumps) only at ``a``'s corners
+    and where ``a``'s edges cross ``y = +-hy``; those 12 abscissae, clamped to the common x
+    range and sorted, split it into linear pieces, and the midpoint rule is exact on each.
+    Fixed-width arrays and no per-pair branching: several times cheaper than clipping.
+    A slope of zero is replaced by 1e-300, which turns the edges parallel to y into bounds of
+    +-1e300 times a non-zero number inside every piece of positive width (their corners are
+    breakpoints), so no case is special.
+    """
+    yaw_b = b[:, 6]
+    cos_b, sin_b = np.cos(yaw_b), np.sin(yaw_b)
+    d_x, d_y = a[:, 0] - b[:, 0], a[:, 1] - b[:, 1]
+    cx = cos_b * d_x + sin_b * d_y  # (P,) a's centre in b's frame, metres
+    cy = cos_b * d_y - sin_b * d_x
+    turn = a[:, 6] - yaw_b
+    quarters = np.round(turn / _HALF_PI)
+    phi = turn - quarters * _HALF_PI  # (P,) in [-pi/4, pi/4]
+    odd = (quarters % 2) != 0  # a quarter turn swaps a's extents
+    ea = 0.5 * np.where(odd, a[:, 4], a[:, 3])  # (P,) a's half extent along its own u axis
+    eb = 0.5 * np.where(odd, a[:, 3], a[:, 4])  # along v
+    hx, hy = 0.5 * b[:, 3], 0.5 * b[:, 4]
+    cos, sin = np.cos(phi), np.sin(phi)  # cos >= 0.707
+    cy = np.where(sin < 0, -cy, cy)  # mirror y so that phi >= 0
+    sin = np.maximum(np.abs(sin), 1e-300)
+    reach_u, reach_v = cos * ea, sin * eb  # x offsets of the corners from a's centre
+    left = np.maximum(cx - reach_u - reach_v, -hx)  # (P,) the common x range
+    right = np.maximum(np.minimum(cx + reach_u + reach_v, hx), left)
+    tan, cot = sin / cos, cos / sin
+    xs = np.empty((len(a), 12))  # (P, 12) breakpoints
+    xs[:, 0], xs[:, 1] = cx + reach_u - reach_v, cx + reach_u + reach_v  # corners
+    xs[:, 2], xs[:, 3] = cx - reach_u - reach_v, cx - reach_u + reach_v
+    for k, (u, y) in enumerate(((1.0, 1.0), (1.0, -1.0), (-1.0, 1.0), (-1.0, -1.0))):
+        # edge u = +-ea meets y = +-hy at v = (y hy - cy - sin u ea) / cos
+        xs[:, 4 + k] = cx + u * reach_u - tan * (y * hy - cy - u * sin * ea)
+        # edge v = +-eb meets y = +-hy at u = (y hy - cy - cos v eb) / sin
+        xs[:, 8 + k] = cx + cot * (y * hy - cy - u * cos * eb) - u * reach_v
+    np.clip(xs, left[:, None], right[:, None], out=xs)
+    xs.sort(axis=1)
+    width = xs[:, 1:] - xs[:, :-1]  # (P, 11) metres
+    dx = 0.5 * (xs[:, 1:] + xs[:, :-1]) - cx[:, None]  # (P, 11) midpoints from a's centre
+    # a's slice at dx: |cos dx + sin dy| <= ea and |-sin dx + cos dy| <= eb, dy = y - cy
+    along_v, half_v = tan[:, None] * dx, (eb / cos)[:, None]
+    along_u, half_u = cot[:, None] * dx, (ea / sin)[:, None]
+    top = np.minimum(np.minimum(along_v + half_v, half_u - along_u) + cy[:, None], hy[:, None])
+    bottom = np.maximum(np.maximum(along_v - half_v, -half_u - along_u) + cy[:, None],
+                        -hy[:, None])
+    length = np.maximum(top - bottom, 0.0)  # (P, 11) metres
+    area: NDArray[np.float64] = (length * width).sum(axis=1)
+    return area
 
 
 def _ratio(

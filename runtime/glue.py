@@ -209,7 +209,8 @@ def select_detections(
     params: GlueParams,
     score_threshold: float | None = None,
 ) -> RawDetections:
-    """Score, threshold and class-aware rotated 3D NMS of the decoded proposals.
+    """Score, threshold and class-aware rotated 3D NMS of the decoded proposals, keeping at
+    most ``max_detections`` (the NMS stops there: nothing after it could be kept).
 
     center, size: (K, 3); yaw: (K,); objectness: (K,); class_probs: (K, C).
     score = objectness x the probability of the best class.
@@ -220,7 +221,7 @@ def select_detections(
     boxes = np.concatenate([center, size, yaw[:, None]], axis=1).astype(np.float64)
     keep = np.flatnonzero(scores >= thr)
     order = keep[np.argsort(-scores[keep], kind="stable")]
-    kept = order[rotated_nms_3d(boxes[order], scores[order], labels[order], params.nms_iou)]
-    kept = kept[: params.max_detections]
+    kept = order[rotated_nms_3d(boxes[order], scores[order], labels[order], params.nms_iou,
+                                max_keep=params.max_detections)]
     return RawDetections(boxes=boxes[kept], labels=labels[kept], scores=scores[kept],
                          class_probs=class_probs[kept], proposal=kept.astype(np.int64))

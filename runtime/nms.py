@@ -2,32 +2,60 @@
 
 Boxes follow ``shared/FORMAT.md`` "Oriented 3D boxes" (see :mod:`runtime.boxes`).
 
-Algorithm: boxes are split by label (one group for all when no labels are given, so boxes of
-different labels never suppress each other) and each group is sorted by descending score. The
-greedy pass walks a group in blocks of 64 boxes: the boxes of a block that are still alive when
-the block starts get their IoU rows against all later boxes of the group in one vectorised
-:func:`runtime.boxes.box_iou_3d` call, thresholded to booleans, and the pass then applies the
-row of each box it keeps. Why: one call per kept box (the textbook top-versus-rest loop) pays
-Python and validation overhead hundreds of times, while the full matrix computes rows of boxes
-that end up suppressed and both halves of a symmetric matrix; the block scheme computes only
-rows of boxes alive at their block's start and only against later boxes (about half the pairs,
-fewer when much is suppressed), with 64 x n bytes of booleans at a time. ``box_iou_3d`` itself
-skips pairs whose footprints or z ranges cannot touch, so sparse scenes are cheap.
+Algorithm: one greedy pass over all boxes in descending score, in which boxes of different
+labels never suppress each other (the per-label greedy NMS, interleaved by score). It stops as
+soon as ``max_keep`` boxes are kept: whatever comes after could only be kept below the cut. The
+pass walks the boxes in blocks of ``_ROW_BLOCK`` positions, two steps per block:
+
+1. the block's boxes still alive are resolved among themselves: their suppression matrix
+   within the block, then the greedy walk over it keeps some of them;
+2. the boxes kept in the block suppress the alive boxes after it.
+
+Each step asks :func:`_suppressing` for a suppression matrix, which computes the exact IoU only
+where a cheap bound cannot rule it out: same label, axis-aligned rectangles around the two
+rotated footprints (grown by :data:`_SLACK`) and z ranges that overlap, and an IoU bound
+(rectangle overlap, at most the smaller footprint, times the z overlap, over the union it
+implies) that reaches the threshold less :data:`_SLACK`. The pairs left get their IoU from
+:func:`runtime.boxes.box_iou_3d_pairs` (slice integration) in one vectorised call; a pair
+within :data:`_TIE` of the threshold is decided by the polygon clip of
+:func:`runtime.boxes.box_iou_3d` itself.
+
+Why (issue 13): proposals crowd on objects. The previous scheme, kept as
+:func:`runtime.reference.nms_blocked_reference`, clipped every alive row of a 64-box block
+against every later box of its label whose circumscribed circle reached it: tens of thousands
+of polygon clips for a 1024-proposal scene, 60-100 ms. Here the bound leaves a few thousand
+pairs, resolving a block internally first spares the rows of boxes that their own block
+suppresses, and slice integration is several times cheaper per pair than clipping. The bound
+only skips pairs whose exact IoU cannot exceed the threshold and near-ties get the clip's own
+arithmetic, so the kept set is the previous one; the tests hold it equal to both references
+on random and adversarial inputs (duplicates, identical boxes, ties, IoU on the threshold).
 """
 
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from runtime.boxes import box_iou_3d, validate_boxes
+from runtime.boxes import box_iou_3d_pairs, validate_boxes
 
 __all__ = ["rotated_nms_3d"]
 
-# Boxes whose IoU rows are computed together (one box_iou_3d call per block).
-_ROW_BLOCK = 64
+# Positions per block of the greedy pass (128 measured fastest among 48-384 on the proposals of
+# 12 generated scenes, 1024 each: fewer blocks mean fewer calls, larger ones more pairs).
+_ROW_BLOCK = 128
+
+# Margin of the pre-check: footprint rectangles grow by this (metres) and the IoU bound must
+# reach the threshold less this, so that rounding in the bound or in the exact clip (about
+# 1e-15 here) can never skip a pair the exact IoU would suppress.
+_SLACK = 1e-9
+
+# Pairs whose slice-integrated IoU is this close to the threshold are decided by the polygon
+# clip of runtime.boxes.box_iou_3d instead (the two agree to about 1e-15), so that a box on
+# the threshold is kept or suppressed exactly as box_iou_3d says.
+_TIE = 1e-9
 
 
 def rotated_nms_3d(
@@ -35,6 +63,7 @@ def rotated_nms_3d(
     scores: ArrayLike,
     labels: ArrayLike | None,
     iou_threshold: float,
+    max_keep: int | None = None,
 ) -> NDArray[np.int64]:
     """Greedy NMS in descending score, class-aware when labels are given.
 
@@ -47,6 +76,8 @@ def rotated_nms_3d(
         scores: (N,) finite float confidences; higher is better.
         labels: (N,) integer class ids, or None for class-agnostic suppression.
         iou_threshold: in [0, 1]; 0 suppresses any box that overlaps a kept one at all.
+        max_keep: keep at most this many (the first ``max_keep`` of the full result, which
+            the pass stops at); None keeps all.
 
     Returns:
         keep: (K,) int64 indices into ``boxes`` of the kept boxes, in descending score.
@@ -54,7 +85,7 @@ def rotated_nms_3d(
     Raises:
         ValueError: ``boxes`` fails :func:`runtime.boxes.validate_boxes`, ``scores`` or
             ``labels`` do not have shape (N,), scores are not finite, labels are not integers,
-            or ``iou_threshold`` is outside [0, 1].
+            ``iou_threshold`` is outside [0, 1], or ``max_keep`` is negative.
     """
     box_array = validate_boxes(boxes)
     n = len(box_array)
@@ -76,30 +107,101 @@ def rotated_nms_3d(
     threshold = float(iou_threshold)
     if not (math.isfinite(threshold) and 0.0 <= threshold <= 1.0):
         raise ValueError(f"iou_threshold must be in [0, 1], got {iou_threshold}")
+    limit = n if max_keep is None else int(max_keep)
+    if limit < 0:
+        raise ValueError(f"max_keep must be >= 0 or None, got {max_keep}")
 
     order = np.argsort(-score_array, kind="stable")  # (N,) descending score, ties by index
-    keep_mask = np.zeros(n, dtype=bool)
-    for label in np.unique(label_array):
-        group = order[label_array[order] == label]  # (n_g,) this label, descending score
-        keep_mask[group[_greedy_keep(box_array[group], threshold)]] = True
-    return order[keep_mask[order]].astype(np.int64)
+    kept = _greedy_keep(box_array[order], label_array[order], threshold, limit)
+    return order[kept].astype(np.int64)
 
 
-def _greedy_keep(boxes: NDArray[np.float64], threshold: float) -> NDArray[np.int64]:
-    """Greedy NMS of (n, 7) boxes already sorted by descending score; returns kept positions.
+class _Bounds(NamedTuple):
+    """What the pre-check needs per box, for (n, 7) boxes: footprint rectangles' and z
+    ranges' (n,) ends, metres; (n,) footprint areas, m^2; (n,) volumes, m^3."""
 
-    Walks the boxes in blocks of ``_ROW_BLOCK``: the boxes of a block still alive when it starts
-    get their IoU rows against every later box in one call, then the greedy pass over the
-    block applies the rows of the boxes it keeps.
-    """
+    lo_x: NDArray[np.float64]
+    hi_x: NDArray[np.float64]
+    lo_y: NDArray[np.float64]
+    hi_y: NDArray[np.float64]
+    lo_z: NDArray[np.float64]
+    hi_z: NDArray[np.float64]
+    area: NDArray[np.float64]
+    volume: NDArray[np.float64]
+
+    @classmethod
+    def of(cls, boxes: NDArray[np.float64]) -> _Bounds:
+        cos, sin = np.abs(np.cos(boxes[:, 6])), np.abs(np.sin(boxes[:, 6]))
+        half_x = 0.5 * (boxes[:, 3] * cos + boxes[:, 4] * sin) + _SLACK  # (n,) metres
+        half_y = 0.5 * (boxes[:, 3] * sin + boxes[:, 4] * cos) + _SLACK
+        area = boxes[:, 3] * boxes[:, 4]
+        return cls(lo_x=boxes[:, 0] - half_x, hi_x=boxes[:, 0] + half_x,
+                   lo_y=boxes[:, 1] - half_y, hi_y=boxes[:, 1] + half_y,
+                   lo_z=boxes[:, 2] - 0.5 * boxes[:, 5], hi_z=boxes[:, 2] + 0.5 * boxes[:, 5],
+                   area=area, volume=area * boxes[:, 5])
+
+
+def _suppressing(boxes: NDArray[np.float64], labels: NDArray[np.integer], bounds: _Bounds,
+                 threshold: float, rows: NDArray[np.int64], cols: NDArray[np.int64],
+                 later_only: bool) -> NDArray[np.bool_]:
+    """(r, c) bool: box ``rows[k]`` would suppress box ``cols[m]`` (same label, exact 3D IoU
+    greater than ``threshold``; with ``later_only`` also ``cols[m] > rows[k]``). Exact IoUs
+    are computed only for the pairs the bound leaves (see the module doc)."""
+    b = bounds
+    same = labels[rows][:, None] == labels[cols][None, :]  # (r, c)
+    if later_only:
+        same &= cols[None, :] > rows[:, None]
+    pr, pc = np.nonzero(same)  # (Q,) each
+    i, j = rows[pr], cols[pc]
+    overlap_x = np.minimum(b.hi_x[i], b.hi_x[j]) - np.maximum(b.lo_x[i], b.lo_x[j])  # (Q,) m
+    overlap_y = np.minimum(b.hi_y[i], b.hi_y[j]) - np.maximum(b.lo_y[i], b.lo_y[j])
+    overlap_z = np.minimum(b.hi_z[i], b.hi_z[j]) - np.maximum(b.lo_z[i], b.lo_z[j])
+    meet = np.flatnonzero((overlap_x > 0) & (overlap_y > 0) & (overlap_z > 0))
+    im, jm = i[meet], j[meet]
+    bound = np.minimum(overlap_x[meet] * overlap_y[meet],
+                       np.minimum(b.area[im], b.area[jm])) * overlap_z[meet]  # (Q,) m^3
+    # IoU bound = bound / (volume_i + volume_j - bound) >= threshold - slack, divided out
+    reach = meet[bound >= (threshold - _SLACK) * (b.volume[im] + b.volume[jm] - bound)]
+    pr, pc, i, j = pr[reach], pc[reach], i[reach], j[reach]  # (Q',) need the exact IoU
+    out = np.zeros((rows.size, cols.size), dtype=bool)
+    if pr.size:
+        iou = box_iou_3d_pairs(boxes[i], boxes[j])  # (Q',) by slice integration
+        tie = np.flatnonzero(np.abs(iou - threshold) <= _TIE)
+        if tie.size:
+            iou[tie] = box_iou_3d_pairs(boxes[i[tie]], boxes[j[tie]], clip=True)
+        hit = iou > threshold
+        out[pr[hit], pc[hit]] = True
+    return out
+
+
+def _greedy_keep(
+    boxes: NDArray[np.float64], labels: NDArray[np.integer], threshold: float, limit: int
+) -> NDArray[np.int64]:
+    """Greedy NMS of (n, 7) boxes already sorted by descending score, at most ``limit`` kept;
+    returns the kept positions in order (see the module doc)."""
     n = len(boxes)
+    kept: list[int] = []
+    if n == 0 or limit == 0:
+        return np.zeros(0, dtype=np.int64)
+    bounds = _Bounds.of(boxes)
     alive = np.ones(n, dtype=bool)
     for start in range(0, n, _ROW_BLOCK):
-        rows = start + np.flatnonzero(alive[start : start + _ROW_BLOCK])  # (r,) still alive
+        stop = min(n, start + _ROW_BLOCK)
+        rows = start + np.flatnonzero(alive[start:stop])  # (r,) alive in the block
         if rows.size == 0:
             continue
-        suppresses = box_iou_3d(boxes[rows], boxes[start:]) > threshold  # (r, n - start)
-        for k, i in enumerate(rows):
-            if alive[i]:  # kept: no earlier kept box suppressed it
-                alive[i + 1 :] &= ~suppresses[k, i + 1 - start :]
-    return np.flatnonzero(alive).astype(np.int64)
+        inner = _suppressing(boxes, labels, bounds, threshold, rows, rows, True)  # (r, r)
+        block_kept = []
+        for k, row in enumerate(rows.tolist()):
+            if alive[row]:  # kept: no earlier kept box suppressed it
+                block_kept.append(row)
+                kept.append(row)
+                if len(kept) == limit:
+                    return np.array(kept, dtype=np.int64)
+                alive[rows[inner[k]]] = False
+        cols = stop + np.flatnonzero(alive[stop:])  # (c,) alive after the block
+        if cols.size:
+            outer = _suppressing(boxes, labels, bounds, threshold,
+                                 np.array(block_kept, dtype=np.int64), cols, False)  # (k, c)
+            alive[cols[outer.any(axis=0)]] = False
+    return np.array(kept, dtype=np.int64)

@@ -9,6 +9,9 @@ runtime's fast paths equal to, and that ``scatterdet bench`` times them against.
 - :func:`fps_reference`: farthest point sampling in plain numpy (it lives beside the compiled
   path in :mod:`runtime.sampling`).
 - :func:`nms_reference`: textbook greedy rotated 3D NMS, one box at a time.
+- :func:`nms_blocked_reference`: the blocked NMS that :func:`runtime.nms.rotated_nms_3d` was
+  before its bird's-eye pre-check and early stop (issue 13): the tests hold the runtime's kept
+  set equal to it, and the benchmark times the runtime against it.
 
 None of these is used at inference. Torch-free.
 """
@@ -29,6 +32,7 @@ __all__ = [
     "VoxelMapsReference",
     "dedup_reference",
     "fps_reference",
+    "nms_blocked_reference",
     "nms_reference",
     "voxel_maps_reference",
 ]
@@ -142,3 +146,35 @@ def nms_reference(
         if all(not (iou[i, k] > threshold and lab[i] == lab[k]) for k in keep):
             keep.append(i)
     return np.array(keep, dtype=np.int64)
+
+
+_NMS_ROW_BLOCK = 64  # rows per box_iou_3d call of nms_blocked_reference
+
+
+def nms_blocked_reference(
+    boxes: np.ndarray, scores: np.ndarray, labels: np.ndarray | None, threshold: float
+) -> np.ndarray:
+    """Greedy NMS as the runtime did it before issue 13: per label, in descending score (ties:
+    lower index first), in blocks of 64 boxes; the boxes of a block still alive when it starts
+    get their exact IoU rows against every later box of the label in one
+    :func:`runtime.boxes.box_iou_3d` call, and the pass applies the rows of the boxes it keeps.
+    boxes: (N, 7); scores, labels: (N,). Returns kept (K,) int64 in descending score."""
+    n = len(boxes)
+    box_array = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
+    lab = np.zeros(n, dtype=np.int64) if labels is None else np.asarray(labels)
+    order = np.argsort(-np.asarray(scores, dtype=np.float64), kind="stable")
+    keep_mask = np.zeros(n, dtype=bool)
+    for label in np.unique(lab):
+        group = order[lab[order] == label]  # (n_g,) this label, descending score
+        g = box_array[group]
+        alive = np.ones(len(group), dtype=bool)
+        for start in range(0, len(group), _NMS_ROW_BLOCK):
+            rows = start + np.flatnonzero(alive[start : start + _NMS_ROW_BLOCK])
+            if rows.size == 0:
+                continue
+            suppresses = box_iou_3d(g[rows], g[start:]) > threshold  # (r, n_g - start)
+            for k, i in enumerate(rows):
+                if alive[i]:
+                    alive[i + 1 :] &= ~suppresses[k, i + 1 - start :]
+        keep_mask[group[alive]] = True
+    return order[keep_mask[order]].astype(np.int64)

@@ -10,9 +10,15 @@ import fpsample
 import numpy as np
 from scipy.spatial import cKDTree
 
-from runtime.glue import feature_boxes
+from runtime.glue import feature_boxes, select_detections
 from runtime.nms import rotated_nms_3d
-from runtime.reference import dedup_reference, fps_reference, nms_reference, voxel_maps_reference
+from runtime.reference import (
+    dedup_reference,
+    fps_reference,
+    nms_blocked_reference,
+    nms_reference,
+    voxel_maps_reference,
+)
 from runtime.sampling import farthest_point_sampling
 from runtime.scatter import scatter_points
 from runtime.scene import scale_intrinsics
@@ -79,6 +85,20 @@ def _row(name: str, inputs: str, fns: dict[str, Callable[[], Any]], repeats: int
             row[f"{k}_ms"] = v
             row[f"{k}_ratio"] = v / s["runtime"]
     return row
+
+
+def _previous_selection(outs: tuple[np.ndarray, ...], glue: Any) -> np.ndarray:
+    """select_detections as it was before issue 13 on the proposal outputs (center, size, yaw,
+    objectness, class_probs): threshold, sort, the whole blocked NMS, then the first
+    max_detections. Returns the kept proposals' indices."""
+    center, size, yaw, objectness, class_probs = outs
+    labels = class_probs.argmax(axis=1)
+    scores = (objectness * class_probs.max(axis=1)).astype(np.float32)
+    boxes = np.concatenate([center, size, yaw[:, None]], axis=1).astype(np.float64)
+    keep = np.flatnonzero(scores >= glue.score_threshold)
+    order = keep[np.argsort(-scores[keep], kind="stable")]
+    kept = order[nms_blocked_reference(boxes[order], scores[order], labels[order], glue.nms_iou)]
+    return np.asarray(kept[: glue.max_detections])
 
 
 def kernels_section(ctx: BenchContext) -> Section:
@@ -164,14 +184,31 @@ def kernels_section(ctx: BenchContext) -> Section:
     scores = (prop["objectness"] * prop["class_probs"].max(1)).astype(np.float64)
     labels = prop["class_probs"].argmax(1).astype(np.int64)
     thr = glue.nms_iou
+    nms_rt = rotated_nms_3d(boxes, scores, labels, thr)
     sec.rows.append(_row(
-        "rotated 3D NMS", f"{len(boxes):,} proposals, 9 classes, IoU > {thr}", {
+        "rotated 3D NMS", f"{len(boxes):,} proposals, 9 classes, IoU > {thr}, no cut", {
             "runtime": lambda: rotated_nms_3d(boxes, scores, labels, thr),
-            "reference": lambda: nms_reference(boxes, scores, labels, thr)},
+            "reference": lambda: nms_reference(boxes, scores, labels, thr),
+            "previous": lambda: nms_blocked_reference(boxes, scores, labels, thr)},
         ctx.repeats, ctx.warmup, bool(np.array_equal(
-            rotated_nms_3d(boxes, scores, labels, thr),
-            nms_reference(boxes, scores, labels, thr)))))
+            nms_rt, nms_reference(boxes, scores, labels, thr)))))
     sec.rows[-1]["library_name"] = "none installed"
+    sec.rows[-1]["previous_same"] = bool(np.array_equal(
+        nms_rt, nms_blocked_reference(boxes, scores, labels, thr)))
+
+    # select_detections as the pipeline runs it: threshold, NMS, the max_detections cut
+    outs = (prop["center"], prop["size"], prop["yaw"], prop["objectness"], prop["class_probs"])
+    selected = select_detections(*outs, glue).proposal
+    over = int((outs[3] * outs[4].max(1) >= glue.score_threshold).sum())
+    sec.rows.append(_row(
+        "select_detections", f"{len(boxes):,} proposals, {over:,} over score "
+        f"{glue.score_threshold}, IoU > {thr}, {len(selected)} of at most "
+        f"{glue.max_detections} kept", {
+            "runtime": lambda: select_detections(*outs, glue),
+            "previous": lambda: _previous_selection(outs, glue)},
+        ctx.repeats, ctx.warmup, None))
+    sec.rows[-1]["previous_same"] = bool(np.array_equal(selected,
+                                                        _previous_selection(outs, glue)))
     sec.missing.append("rotated 3D NMS: no CPU library for oriented 3D box NMS is installed "
                        "(mmcv / pytorch3d are GPU- or torch-bound): reference only")
     sec.columns = [("name", "kernel"), ("runtime_ms", "runtime p50 ms"),
@@ -179,22 +216,29 @@ def kernels_section(ctx: BenchContext) -> Section:
                    ("library_name", "library"), ("library_ms", "library ms"),
                    ("library_ratio", "library / runtime"), ("library2_name", "library 2"),
                    ("library2_ms", "library 2 ms"), ("library2_ratio", "library 2 / runtime"),
+                   ("previous_ms", "previous ms"), ("previous_ratio", "previous / runtime"),
                    ("same_output", "runtime = reference"),
-                   ("library_same", "runtime = library"), ("inputs", "inputs")]
+                   ("library_same", "runtime = library"),
+                   ("previous_same", "runtime = previous"), ("inputs", "inputs")]
     sec.method = (
         f"One scene ({ctx.scenes[0].name}, {frames} keyframes): the dedup and the voxel maps "
         "on its rendered depth at feature resolution inside its 2D boxes, FPS and NMS on the "
         "votes and proposals of one onnxruntime run. Runtime and library variants run "
         f"interleaved, {ctx.repeats} rounds after {ctx.warmup} warm-up round(s); the slow "
         "references up to 3 rounds. Ratios > 1: the runtime is that many times faster. The "
-        "references are `runtime/reference.py`, the ones the tests hold the runtime equal to.")
+        "references are `runtime/reference.py`, the ones the tests hold the runtime equal to; "
+        "'previous' is the NMS the runtime had before issue 13 (`nms_blocked_reference`), and "
+        "select_detections' rows run the pipeline's thresholding and max_detections cut "
+        "around each NMS.")
     for row in sec.rows:
-        sec.findings.append(f"{row['name']}: the runtime is {row['reference_ratio']:.1f}x as "
-                            "fast as the reference"
-                            + (f", {row['library_ratio']:.2f}x the {row['library_name']}"
-                               if "library_ratio" in row else "")
-                            + (f", {row['library2_ratio']:.2f}x the {row['library2_name']}"
-                               if "library2_ratio" in row else "") + ".")
+        versus = [f"{row[f'{k}_ratio']:.{digits}f}x {name}" for k, name, digits in (
+            ("reference", "the reference", 1), ("library", f"the {row.get('library_name')}", 2),
+            ("library2", f"the {row.get('library2_name')}", 2),
+            ("previous", "the previous runtime", 1)) if f"{k}_ratio" in row]
+        if versus:
+            first, _, name = versus[0].partition(" ")
+            sec.findings.append(f"{row['name']}: the runtime is {first} as fast as "
+                                + ", ".join([name, *versus[1:]]) + ".")
     try:
         sec.plots.append(bar_chart(
             ctx.out / "kernels.png", [r["name"] for r in sec.rows],

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from runtime.boxes import box_corners, box_iou_3d, box_iou_bev, validate_boxes
+from runtime.boxes import box_corners, box_iou_3d, box_iou_3d_pairs, box_iou_bev, validate_boxes
 
 # Exact cases are computed in float64 from a handful of products; 1e-12 leaves rounding room.
 EXACT = {"rtol": 0.0, "atol": 1e-12}
@@ -256,3 +256,62 @@ def test_validate_boxes_rejects_bad_input_naming_the_problem(boxes, message):
 def test_box_functions_reject_non_positive_sizes(function):
     with pytest.raises(ValueError, match="positive sizes"):
         function(np.array([[0, 0, 0, 1, 1, 0, 0]], dtype=np.float64))
+
+
+def adversarial_pairs(rng, n=400):
+    """Pairs the slice integration must get right: identical boxes, shifts along a box's own
+    axis (parallel, partly collinear edges), quarter turns with swapped extents, axis-aligned
+    and 45-degree turns, yaws a hair apart, containment and boxes that only touch."""
+    base = random_boxes(rng, n)
+    cases = [(base, base.copy())]
+    shifted = base.copy()
+    shifted[:, 0] += 0.3 * np.cos(base[:, 6])
+    shifted[:, 1] += 0.3 * np.sin(base[:, 6])
+    cases.append((base, shifted))
+    quarter = base.copy()
+    quarter[:, 6] += np.pi / 2
+    quarter[:, [3, 4]] = base[:, [4, 3]]
+    cases.append((base, quarter))
+    aligned = base.copy()
+    aligned[:, 6] = np.pi / 2 * rng.integers(-4, 5, n)
+    cases.append((aligned, random_boxes(rng, n) * [1, 1, 1, 1, 1, 1, 0]))
+    cases.append((base, base + [0, 0, 0, 0, 0, 0, np.pi / 4]))
+    cases.append((base, base + [0, 0, 0, 0, 0, 0, 1e-13]))
+    inside = base.copy()
+    inside[:, 3:6] *= 0.5
+    cases.append((base, inside))
+    touching = base * [0, 0, 0, 1, 1, 1, 0]
+    neighbour = touching.copy()
+    neighbour[:, 0] = touching[:, 3]  # shares the face x = dx / 2
+    cases.append((touching, neighbour))
+    return cases
+
+
+def test_iou_of_pairs_is_the_diagonal_of_the_matrix_on_random_boxes():
+    rng = np.random.default_rng(8)
+    a, b = random_boxes(rng, 600), random_boxes(rng, 600)
+    expected = np.diagonal(box_iou_3d(a, b))
+    assert (expected > 0).sum() > 150, "the random pairs should often overlap"
+    np.testing.assert_allclose(box_iou_3d_pairs(a, b), expected, **EXACT)
+    np.testing.assert_allclose(box_iou_3d_pairs(a, b, clip=True), expected, **EXACT)
+
+
+def test_iou_of_pairs_by_slices_agrees_with_the_clip_on_adversarial_pairs():
+    rng = np.random.default_rng(9)
+    for a, b in adversarial_pairs(rng):
+        np.testing.assert_allclose(box_iou_3d_pairs(a, b), box_iou_3d_pairs(a, b, clip=True),
+                                   **EXACT)
+        np.testing.assert_allclose(box_iou_3d_pairs(a, b), box_iou_3d_pairs(b, a), **EXACT)
+
+
+def test_iou_of_pairs_of_exact_cases():
+    a = np.concatenate([unit_box(), unit_box(), unit_box(), unit_box(dx=2.0, dy=2.0)])
+    b = np.concatenate([unit_box(), unit_box(x=0.5), unit_box(x=1.0),
+                        unit_box(dx=1.0, dy=1.0, yaw=math.pi / 4)])
+    np.testing.assert_allclose(box_iou_3d_pairs(a, b), [1.0, 1 / 3, 0.0, 0.25], **EXACT)
+
+
+def test_iou_of_no_pairs_is_empty_and_mismatched_pairs_are_refused():
+    assert box_iou_3d_pairs(np.zeros((0, 7)), np.zeros((0, 7))).shape == (0,)
+    with pytest.raises(ValueError, match="as many boxes"):
+        box_iou_3d_pairs(unit_box(), np.concatenate([unit_box(), unit_box()]))

@@ -1,10 +1,11 @@
-"""Tests of runtime.nms.rotated_nms_3d: greedy, class-aware NMS by exact 3D IoU."""
+"""Tests of runtime.nms.rotated_nms_3d: greedy, class-aware NMS by exact 3D IoU, held equal to
+the textbook reference and to the blocked NMS it replaced (runtime.reference)."""
 
 import numpy as np
 import pytest
 
 from runtime.nms import rotated_nms_3d
-from runtime.reference import nms_reference
+from runtime.reference import nms_blocked_reference, nms_reference
 
 
 def boxes_at(xs, yaw=0.0):
@@ -114,6 +115,87 @@ def test_nms_rejects_bad_input_naming_the_problem(scores, labels, threshold, mes
         rotated_nms_3d(boxes_at([0.0, 3.0]), scores, labels, threshold)
 
 
+def test_nms_rejects_negative_max_keep():
+    with pytest.raises(ValueError, match="max_keep"):
+        rotated_nms_3d(boxes_at([0.0]), np.array([0.5]), None, 0.25, max_keep=-1)
+
+
 def test_nms_rejects_invalid_boxes():
     with pytest.raises(ValueError, match="shape"):
         rotated_nms_3d(np.zeros((2, 6)), np.zeros(2), None, 0.25)
+
+
+def crowded_proposals(rng, n, objects=12, labels=4):
+    """Proposals the way a vote head makes them: a cloud of jittered boxes around each of a
+    few objects (so most pairs of a cloud overlap), a random label per proposal, scores with
+    ties, and some exact duplicates."""
+    centre = np.concatenate([rng.uniform(-3, 3, (objects, 2)), rng.uniform(0, 1, (objects, 1)),
+                             rng.uniform(0.3, 2.0, (objects, 3)),
+                             rng.uniform(-np.pi, np.pi, (objects, 1))], axis=1)
+    owner = rng.integers(0, objects, n)
+    boxes = centre[owner].copy()
+    boxes[:, :3] += rng.normal(0, 0.1, (n, 3))
+    boxes[:, 3:6] *= rng.uniform(0.8, 1.25, (n, 3))
+    boxes[:, 6] += rng.normal(0, 0.2, n)
+    dup = rng.choice(n, n // 10, replace=False)
+    boxes[dup] = boxes[rng.choice(n, n // 10)]
+    scores = np.round(rng.uniform(0, 1, n), 2)  # many equal scores
+    return boxes, scores, rng.integers(0, labels, n)
+
+
+@pytest.mark.parametrize("threshold", [0.0, 0.1, 0.25, 0.5, 0.9, 1.0])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_nms_keeps_what_the_blocked_nms_it_replaced_kept_on_crowded_proposals(seed, threshold):
+    rng = np.random.default_rng(seed)
+    boxes, scores, labels = crowded_proposals(rng, 700)
+    expected = nms_blocked_reference(boxes, scores, labels, threshold)
+    np.testing.assert_array_equal(rotated_nms_3d(boxes, scores, labels, threshold), expected)
+    for limit in (0, 1, 17, 128, 10_000):
+        np.testing.assert_array_equal(
+            rotated_nms_3d(boxes, scores, labels, threshold, max_keep=limit), expected[:limit])
+    np.testing.assert_array_equal(rotated_nms_3d(boxes, scores, None, threshold),
+                                  nms_blocked_reference(boxes, scores, None, threshold))
+
+
+@pytest.mark.parametrize("threshold", [0.0, 0.25, 0.7])
+def test_nms_matches_one_at_a_time_reference_on_crowded_proposals(threshold):
+    rng = np.random.default_rng(3)
+    boxes, scores, labels = crowded_proposals(rng, 300, objects=5, labels=2)
+    np.testing.assert_array_equal(rotated_nms_3d(boxes, scores, labels, threshold),
+                                  nms_reference(boxes, scores, labels, threshold))
+
+
+@pytest.mark.parametrize("threshold", [0.0, 0.5, 1.0])
+def test_nms_of_identical_boxes_keeps_the_first_of_each_label(threshold):
+    boxes = np.repeat(np.array([[0.3, -0.2, 0.5, 0.6, 1.2, 0.9, 0.4]]), 9, axis=0)
+    scores = np.full(9, 0.5)
+    labels = np.array([0, 1, 0, 1, 2, 0, 2, 1, 0])
+    keep = rotated_nms_3d(boxes, scores, labels, threshold)
+    # IoU 1 is not greater than a threshold of 1: nothing is suppressed then
+    expected = np.arange(9) if threshold == 1.0 else np.array([0, 1, 4])
+    np.testing.assert_array_equal(keep, expected)
+    np.testing.assert_array_equal(keep, nms_blocked_reference(boxes, scores, labels, threshold))
+
+
+def test_nms_of_a_single_box_keeps_it():
+    keep = rotated_nms_3d(boxes_at([2.0]), np.array([0.1]), np.array([3]), 0.25)
+    np.testing.assert_array_equal(keep, [0])
+    np.testing.assert_array_equal(rotated_nms_3d(boxes_at([2.0]), [0.1], None, 0.25, 0), [])
+
+
+def test_nms_decides_an_iou_on_the_threshold_as_the_exact_iou_does():
+    # Unit cubes 0.6 apart have IoU 0.4 / 1.6 = 0.25 up to rounding, and 0.5 apart 1/3:
+    # whatever box_iou_3d makes of them decides, as it did before.
+    for gap, threshold in ((0.6, 0.25), (0.5, 1 / 3), (0.75, 0.25 / 1.75)):
+        boxes = boxes_at([0.0, gap])
+        scores = np.array([0.9, 0.8])
+        np.testing.assert_array_equal(rotated_nms_3d(boxes, scores, None, threshold),
+                                      nms_reference(boxes, scores, None, threshold))
+
+
+def test_nms_with_more_boxes_than_a_block_suppresses_across_blocks():
+    # 400 copies of one box with falling scores and one far away: block 1's first box
+    # suppresses every copy in the later blocks.
+    boxes = np.concatenate([boxes_at([0.0] * 400), boxes_at([9.0])])
+    scores = np.linspace(1.0, 0.1, 401)
+    np.testing.assert_array_equal(rotated_nms_3d(boxes, scores, None, 0.5), [0, 400])
