@@ -1,6 +1,6 @@
 """Glue-replay parity: the PyTorch stages run on the ONNX run's own glue decisions.
 
-The free-running end-to-end check (``export.cli.end_to_end_parity``) runs the ONNX and the
+The free-running end-to-end check (``export.parity.end_to_end_parity``) runs the ONNX and the
 PyTorch detector side by side, each with its own glue. The glue holds discontinuous steps: the
 KNN dedup keeps or drops a point at distance r, farthest point sampling picks the farthest of
 near-equal distances, NMS suppresses at an IoU threshold. A 1e-6 difference in a depth or a vote
@@ -12,7 +12,7 @@ stage on the very same discrete glue outputs (scattered points, KNN graph, voxel
 FPS centres and ball-query groups), feeding each PyTorch stage the continuous outputs of the
 previous PyTorch stage, so the PyTorch chain differs from the ONNX one only by the graphs'
 arithmetic. Its final proposals go through the same ``select_detections`` and the boxes of both
-chains must match one to one (``export.cli.match_scene``'s rule, near-ties excused and
+chains must match one to one (``export.parity.match_scene``'s rule, near-ties excused and
 budgeted) on every scene. Per-stage errors over every scene are recorded as well.
 """
 
@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from export.parity import EXCUSE_FRACTION, EXCUSE_MIN, MATCH_IOU, SCORE_TIE, match_scene
 from runtime.glue import RawDetections, select_detections
 from runtime.pipeline import StageDispatch, StageRunner
 
@@ -102,8 +103,6 @@ def replay_parity(scenes: list[str], primary: list[Any], replayed: list[RawDetec
     """Match ``primary`` (the ONNX run's per-scene detections) against ``replayed`` (the
     reference chain's, on the same glue) scene by scene; passed only when every detection is
     matched or excused within each scene's budget."""
-    from export.cli import EXCUSE_FRACTION, EXCUSE_MIN, MATCH_IOU, SCORE_TIE, match_scene
-
     if not (len(scenes) == len(primary) == len(replayed)):
         raise ValueError(f"replay parity: {len(scenes)} scenes, {len(primary)} primary and "
                          f"{len(replayed)} replayed results")

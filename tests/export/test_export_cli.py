@@ -18,16 +18,10 @@ import pytest
 
 import export.bundle
 from export import cli
-from export.cli import (
-    MIN_SPEEDUP,
-    ExportParityError,
-    end_to_end_parity,
-    export_checkpoint,
-    gemm_as_matmul,
-    match_scene,
-    quantize_bundle,
-)
+from export.checkpoint_export import export_checkpoint
 from export.onnx_export import ParityError, ort_session
+from export.parity import ExportParityError, end_to_end_parity, match_scene
+from export.quantize import MIN_SPEEDUP, gemm_as_matmul, quantize_bundle
 from runtime.bundle import STAGES, BundleError, file_sha256, load_bundle
 from runtime.pipeline import OnnxStageRunner, RecordingRunner
 from sdk.detector import Detector
