@@ -3,16 +3,52 @@
 The network sees every frame at one fixed size (the bundle's ``image_size``); intrinsics and
 2D boxes are scaled with it. Depth, features and the PointPainting class maps live at
 ``1 / feature_stride`` of that size.
+
+:func:`map_frames` runs per-frame work (decoding, resizing, colour conversion) on a shared pool
+of threads: OpenCV's decoders and resizers and numpy's casts release the GIL, so the frames of a
+request are prepared on every core instead of one.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import os
+import threading
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from typing import TypeVar
 
 import cv2
 import numpy as np
 
 from runtime.scene import scale_intrinsics
+
+T = TypeVar("T")
+R = TypeVar("R")
+
+MAX_FRAME_WORKERS = 4
+"""Threads of the shared frame pool at most (one per core up to this)."""
+
+_pool: ThreadPoolExecutor | None = None
+_pool_lock = threading.Lock()
+
+
+def _frame_pool() -> ThreadPoolExecutor:
+    global _pool
+    with _pool_lock:
+        if _pool is None:
+            _pool = ThreadPoolExecutor(max_workers=max(1, min(MAX_FRAME_WORKERS,
+                                                              os.cpu_count() or 1)),
+                                       thread_name_prefix="scatterdet-frames")
+        return _pool
+
+
+def map_frames(fn: Callable[[T], R], items: Sequence[T]) -> list[R]:
+    """``[fn(item) for item in items]``, in order, on the shared frame pool (inline for fewer
+    than two items). An exception is raised as the plain loop would raise it: that of the
+    first failing item."""
+    if len(items) < 2:
+        return [fn(item) for item in items]
+    return list(_frame_pool().map(fn, items))
 
 
 def resize_image(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
@@ -64,7 +100,9 @@ def frame_to_network(
 
 def images_to_tensor(images: np.ndarray) -> np.ndarray:
     """(F, h, w, 3) uint8 RGB at network size -> (F, 3, h, w) float32 in [0, 1]."""
-    return np.ascontiguousarray(images.transpose(0, 3, 1, 2), dtype=np.float32) / 255.0
+    out = np.ascontiguousarray(images.transpose(0, 3, 1, 2), dtype=np.float32)
+    np.divide(out, 255.0, out=out)  # in place: the same values as out / 255.0
+    return out
 
 
 def scale_boxes(boxes: np.ndarray, sx: float, sy: float) -> np.ndarray:

@@ -31,7 +31,7 @@ from runtime.boxes import box_corners
 from runtime.bundle import Bundle, BundleError, create_sessions, load_bundle
 from runtime.keyframes import select_keyframes
 from runtime.pipeline import Pipeline, StageRunner
-from runtime.preprocess import frame_to_network, resize_depth, scale_boxes
+from runtime.preprocess import frame_to_network, map_frames, resize_depth, scale_boxes
 from runtime.scene import (
     Frame,
     Scene,
@@ -290,22 +290,28 @@ class Detector:
 
         glue = self.pipeline.glue
         size = glue.image_size
-        images, Ks, boxes, labels, depths = [], [], [], [], []
-        for f in chosen:
+
+        def to_network(f: Frame) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+            """One keyframe decoded (when read from a file), resized and normalised."""
             chw, Kn = frame_to_network(f.color(), f.K, size)
-            images.append(chw)
-            Ks.append(Kn)
-            if with_boxes:
-                sx, sy = size[0] / f.image_size[0], size[1] / f.image_size[1]
-                b2 = f.boxes2d or ()
-                boxes.append(scale_boxes(np.array([b.bbox for b in b2]).reshape(-1, 4), sx, sy))
-                labels.append(np.array([b.class_id for b in b2], dtype=np.int64))
-            if oracle_depth:
-                d = f.depth_m()
-                if d is None:
-                    raise SceneError(f"frame {f.frame_id}: oracle depth asked for but the frame "
-                                     "has no depth")
-                depths.append(resize_depth(d, glue.feature_size))
+            if not oracle_depth:
+                return chw, Kn, None
+            d = f.depth_m()
+            if d is None:
+                raise SceneError(f"frame {f.frame_id}: oracle depth asked for but the frame "
+                                 "has no depth")
+            return chw, Kn, resize_depth(d, glue.feature_size)
+
+        prepared = map_frames(to_network, chosen)  # on every core: cv2 releases the GIL
+        images = [p[0] for p in prepared]
+        Ks = [p[1] for p in prepared]
+        depths = [p[2] for p in prepared if p[2] is not None]
+        boxes, labels = [], []
+        for f in chosen if with_boxes else ():
+            sx, sy = size[0] / f.image_size[0], size[1] / f.image_size[1]
+            b2 = f.boxes2d or ()
+            boxes.append(scale_boxes(np.array([b.bbox for b in b2]).reshape(-1, 4), sx, sy))
+            labels.append(np.array([b.class_id for b in b2], dtype=np.int64))
         return NetworkInputs(
             images=np.stack(images), K_net=np.stack(Ks), poses=np.stack([f.pose for f in chosen]),
             boxes=boxes if with_boxes else None, labels=labels if with_boxes else None,

@@ -27,6 +27,7 @@ from starlette.datastructures import FormData, UploadFile
 from starlette.formparsers import MultiPartException, MultiPartParser
 from starlette.requests import Request
 
+from runtime.preprocess import map_frames
 from runtime.scene import (
     CLASSES,
     Frame,
@@ -454,6 +455,13 @@ def decode_image(part: ImagePart) -> np.ndarray:
     return np.ascontiguousarray(img[:, :, ::-1])
 
 
+def _decoded_or_error(part: ImagePart) -> np.ndarray | InvalidInput:
+    try:
+        return decode_image(part)
+    except InvalidInput as exc:
+        return exc
+
+
 def build_scene(req: DetectRequest) -> Scene:
     """The frames of a checked request as a :class:`~runtime.scene.Scene` for
     ``Detector.detect``: images decoded, every field through the scene validators (in the
@@ -465,10 +473,13 @@ def build_scene(req: DetectRequest) -> Scene:
     """
     frames: list[Frame] = []
     skipped: list[SkippedFrame] = []
-    for part, cam in zip(req.images, req.cameras):
+    decoded = map_frames(_decoded_or_error, req.images)  # on every core: cv2 frees the GIL
+    for part, cam, pixels in zip(req.images, req.cameras, decoded):
         i, where = part.index, f"frame {part.index}"
+        if isinstance(pixels, InvalidInput):  # raised here, in the order of the checks
+            raise pixels
         try:
-            image = validate_image(decode_image(part), f"{where}.image")
+            image = validate_image(pixels, f"{where}.image")
         except SceneError as exc:
             raise invalid_input_from_scene_error(exc) from None
         K = _validated(validate_intrinsics, cam["K"], f"{where}.K", i, "K")
