@@ -30,8 +30,8 @@ import torch
 from export.onnx_export import OPSET, PARITY_RTOL, export_stage
 from export.torch_runner import TorchStageRunner
 from export.wrappers import model_stages
-from runtime.bundle import FORMAT_VERSION, MANIFEST_NAME, config_sha256
-from runtime.meshing import GRID_MARGIN
+from runtime.bundle import FORMAT_VERSION, MANIFEST_NAME, SessionSettings, config_sha256
+from runtime.meshing import DEFAULT_MESH_GRID, GRID_MARGIN
 from runtime.pipeline import Pipeline, RecordingRunner
 from train.model import ScatterDet
 
@@ -177,7 +177,9 @@ def export_bundle(
                   "discretisation": "linear"},
         "head": {"num_classes": cfg.num_classes, "mean_sizes": _jsonable(cfg.mean_sizes),
                  "heading_bins": cfg.heading_bins},
-        "inference": {"keyframes": int(keyframes)},
+        "inference": {"keyframes": int(keyframes), "session": SessionSettings().to_dict(),
+                      **({"mesh_grid": min(cfg.shape_grid, DEFAULT_MESH_GRID)}
+                         if cfg.shape_code_dim else {})},
         "decode": {"nms_iou": glue.nms_iou, "score_threshold": glue.score_threshold,
                    "max_detections": glue.max_detections},
         "reconstruction": None if not cfg.shape_code_dim else {

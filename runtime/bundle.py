@@ -21,6 +21,7 @@ not match its checksum, with a :class:`BundleError` saying which.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import warnings
@@ -40,6 +41,7 @@ __all__ = [
     "STAGES",
     "Bundle",
     "BundleError",
+    "SessionSettings",
     "StageSpec",
     "TensorSpec",
     "check_stage_inputs",
@@ -48,6 +50,7 @@ __all__ = [
     "file_sha256",
     "load_bundle",
     "run_stage",
+    "stage_run_options",
 ]
 
 FORMAT_VERSION = "scatterdet-bundle/1"
@@ -190,6 +193,57 @@ class StageSpec:
         )
 
 
+@dataclass(frozen=True)
+class SessionSettings:
+    """How onnxruntime runs a bundle's sessions: the manifest's ``inference.session`` object,
+    chosen by measurement when the bundle is exported; a manifest without it (or without a
+    key) gets the defaults here. ``to_dict`` is what the export writes.
+
+    cpu_mem_arena: onnxruntime's CPU arena allocator (``SessionOptions.enable_cpu_mem_arena``);
+    mem_pattern: planning each run's memory from the shapes of the previous runs
+    (``enable_mem_pattern``); arena_shrinkage: hand the arena's free chunks back after every
+    run (run option ``memory.enable_memory_arena_shrinkage``; only with the arena on).
+
+    The defaults were chosen by measurement (issue 13): a fresh ``scatterdet serve`` of the
+    shipped bundle under 6 bursts of 4 clients x 4 requests of 30 frames (different scenes and
+    offsets) held 253 MiB after its warm-up, 756 after the first burst and 771 after the sixth
+    with onnxruntime's defaults (the arena keeps every size it ever needed), 228 / 480 / 485
+    with the shrinkage. Over 3 bursts of 4 x 2: defaults 254 -> 665 -> 767 MiB, shrinkage
+    230 -> 403 -> 405, without the arena
+    216 -> 470 -> 512 (and without memory patterns too 218 -> 362 -> 398, 460 at its
+    highest). On the same inputs, interleaved in one process (12 rounds, two cores shared
+    with other jobs), ``Pipeline.run`` took 1.07x the default's time with the shrinkage,
+    1.09x without the arena and memory patterns, 1.11x with the shrinkage and no patterns.
+    """
+
+    cpu_mem_arena: bool = True
+    mem_pattern: bool = True
+    arena_shrinkage: bool = True
+
+    @classmethod
+    def from_manifest(cls, section: Any, where: str = "manifest") -> SessionSettings:
+        """From the manifest's ``inference.session`` object (None: all defaults); a
+        BundleError names an unknown key or a value that is not a bool."""
+        if section is None:
+            return cls()
+        if not isinstance(section, Mapping):
+            raise BundleError(f"{where}: 'inference.session' must be an object, got "
+                              f"{type(section).__name__}")
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(section) - known)
+        if unknown:
+            raise BundleError(f"{where}: unknown session setting(s) {unknown}; known: "
+                              f"{sorted(known)}")
+        for key, value in section.items():
+            if not isinstance(value, bool):
+                raise BundleError(f"{where}: session setting {key!r} must be true or false, "
+                                  f"got {value!r}")
+        return cls(**section)
+
+    def to_dict(self) -> dict[str, bool]:
+        return {f.name: bool(getattr(self, f.name)) for f in fields(self)}
+
+
 @dataclass(frozen=True, eq=False)
 class Bundle:
     """A verified bundle.
@@ -237,6 +291,12 @@ class Bundle:
         return None if k is None else int(k)
 
     @property
+    def session_settings(self) -> SessionSettings:
+        """How to run the sessions (manifest ``inference.session``; defaults where absent)."""
+        return SessionSettings.from_manifest(self.manifest.get("inference", {}).get("session"),
+                                             str(self.root / MANIFEST_NAME))
+
+    @property
     def has_reconstruction(self) -> bool:
         """True when the bundle has the reconstruction branch: the ``shape_decoder`` stage and
         the proposal stage's ``shape_code`` output."""
@@ -245,8 +305,21 @@ class Bundle:
 
     @property
     def shape_grid(self) -> int:
-        """Marching-cubes cells per axis of the unit box (model config ``shape_grid``)."""
+        """The model's marching-cubes cells per axis of the unit box (model config
+        ``shape_grid``)."""
         return int(self.manifest["model_config"].get("shape_grid", 32))
+
+    @property
+    def mesh_grid(self) -> int:
+        """Marching-cubes cells per axis the runtime meshes with: the manifest's
+        ``inference.mesh_grid``, else ``runtime.meshing.DEFAULT_MESH_GRID`` (at most
+        :attr:`shape_grid`)."""
+        from runtime.meshing import DEFAULT_MESH_GRID
+
+        value = self.manifest.get("inference", {}).get("mesh_grid")
+        if value is None:
+            return min(self.shape_grid, DEFAULT_MESH_GRID)
+        return int(value)
 
     def stage_path(self, stage: str) -> Path:
         return self.root / self.stages[stage].file
@@ -310,6 +383,15 @@ def load_bundle(path: str | Path) -> Bundle:
     except (KeyError, TypeError, ValueError) as e:
         raise BundleError(f"{mpath}: model_config does not give the glue parameters: {e}") from e
     _check_glue_section(manifest.get("glue"), glue, mpath)
+    inference = manifest.get("inference", {})
+    if not isinstance(inference, Mapping):
+        raise BundleError(f"{mpath}: 'inference' must be an object")
+    SessionSettings.from_manifest(inference.get("session"), str(mpath))
+    mesh_grid = inference.get("mesh_grid")
+    if mesh_grid is not None and (isinstance(mesh_grid, bool) or not isinstance(mesh_grid, int)
+                                  or mesh_grid < 2):
+        raise BundleError(f"{mpath}: 'inference.mesh_grid' must be an int >= 2, got "
+                          f"{mesh_grid!r}")
     classes = cfg.get("classes")
     if not isinstance(classes, list) or not classes or not all(isinstance(c, str)
                                                                for c in classes):
@@ -371,7 +453,8 @@ def create_sessions(
     threads: int | None = None,
     *,
     fallback: bool = False,
-    cpu_mem_arena: bool = True,
+    cpu_mem_arena: bool | None = None,
+    settings: SessionSettings | None = None,
 ) -> dict[str, Any]:
     """One onnxruntime InferenceSession per stage, built once; keys are :data:`STAGES`, then
     the optional stages the bundle has.
@@ -380,8 +463,10 @@ def create_sessions(
     with CPU last; an unavailable one raises unless ``fallback``). threads: intra-op threads
     per session (None: onnxruntime's default, one per physical core). Graph optimisation is
     ORT_ENABLE_ALL. Each graph's ``config_sha256`` metadata must match the manifest's.
-    cpu_mem_arena=False turns off onnxruntime's CPU memory arena, so that memory a stage frees
-    goes back to the allocator (the benchmark's peak-memory runs; the default keeps it on).
+    settings: the memory settings (default the bundle's :attr:`Bundle.session_settings`);
+    cpu_mem_arena overrides theirs, e.g. False so that memory a stage frees goes back to the
+    allocator (the benchmark's peak-memory runs). Run the sessions with
+    :func:`stage_run_options` for the arena shrinkage.
     """
     import onnxruntime as ort
 
@@ -389,13 +474,17 @@ def create_sessions(
                                 or threads < 1):
         raise BundleError(f"threads must be an int >= 1 or None, got {threads!r}")
     chosen = resolve_providers(providers, fallback=fallback)
+    base = bundle.session_settings if settings is None else settings
+    if cpu_mem_arena is not None:
+        base = dataclasses.replace(base, cpu_mem_arena=bool(cpu_mem_arena))
     sessions: dict[str, Any] = {}
     for stage in bundle.stages:
         opts = ort.SessionOptions()
         opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         if threads is not None:
             opts.intra_op_num_threads = threads
-        opts.enable_cpu_mem_arena = bool(cpu_mem_arena)
+        opts.enable_cpu_mem_arena = base.cpu_mem_arena
+        opts.enable_mem_pattern = base.mem_pattern
         sess = ort.InferenceSession(str(bundle.stage_path(stage)), sess_options=opts,
                                     providers=chosen)
         meta = sess.get_modelmeta().custom_metadata_map
@@ -409,6 +498,19 @@ def create_sessions(
                               f"manifest's {list(bundle.stages[stage].input_names)}")
         sessions[stage] = sess
     return sessions
+
+
+def stage_run_options(session: Any, settings: SessionSettings) -> Any:
+    """The onnxruntime RunOptions to run ``session`` with under ``settings``: with
+    ``arena_shrinkage`` (and the session's CPU arena on), the arena hands its free chunks back
+    at the end of every run; else None (onnxruntime's defaults)."""
+    if not settings.arena_shrinkage or not session.get_session_options().enable_cpu_mem_arena:
+        return None
+    import onnxruntime as ort
+
+    options = ort.RunOptions()
+    options.add_run_config_entry("memory.enable_memory_arena_shrinkage", "cpu:0")
+    return options
 
 
 def check_stage_inputs(spec: StageSpec, arrays: Mapping[str, Any]) -> dict[str, np.ndarray]:
@@ -443,8 +545,10 @@ def check_stage_inputs(spec: StageSpec, arrays: Mapping[str, Any]) -> dict[str, 
     return out
 
 
-def run_stage(session: Any, spec: StageSpec, **arrays: Any) -> dict[str, np.ndarray]:
-    """Run one stage's session on checked inputs; returns {output name: array} in spec order."""
+def run_stage(session: Any, spec: StageSpec, run_options: Any = None,
+              **arrays: Any) -> dict[str, np.ndarray]:
+    """Run one stage's session on checked inputs (with ``run_options``, an onnxruntime
+    RunOptions or None); returns {output name: array} in spec order."""
     feed = check_stage_inputs(spec, arrays)
-    outs = session.run(list(spec.output_names), feed)
+    outs = session.run(list(spec.output_names), feed, run_options)
     return dict(zip(spec.output_names, outs))

@@ -22,6 +22,7 @@ import trimesh
 from numpy.typing import NDArray
 
 __all__ = [
+    "DEFAULT_MESH_GRID",
     "GRID_MARGIN",
     "decode_grid",
     "mesh_from_logits",
@@ -34,6 +35,13 @@ __all__ = [
 
 GRID_MARGIN = 0.05
 """Extra extent of the meshing grid beyond the unit box on every side (unit-frame units)."""
+
+DEFAULT_MESH_GRID = 24
+"""Marching-cubes cells per axis when the bundle's manifest does not say (``inference.mesh_grid``;
+never more than the model's ``shape_grid``). Measured on the shipped bundle (issue 13): on the
+75 detections of 12 generated val scenes that Table 4 scores, 24^3 instead of 32^3 moves the
+F-score from 33.61 to 33.17 (CD 0.0602 -> 0.0608) with 2.4x fewer decoder evaluations; 20^3
+loses 1.14 points, 16^3 2.0."""
 
 
 def _box(box: NDArray[np.floating]) -> tuple[NDArray[np.float64], NDArray[np.float64], float]:

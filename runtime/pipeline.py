@@ -25,7 +25,14 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from runtime.bundle import SHAPE_CODE, Bundle, BundleError, create_sessions, run_stage
+from runtime.bundle import (
+    SHAPE_CODE,
+    Bundle,
+    BundleError,
+    create_sessions,
+    run_stage,
+    stage_run_options,
+)
 from runtime.glue import (
     GlueParams,
     RawDetections,
@@ -106,9 +113,13 @@ class OnnxStageRunner(StageDispatch):
         self.bundle = bundle
         self.sessions = dict(sessions) if sessions is not None else create_sessions(
             bundle, providers, threads)
+        settings = bundle.session_settings
+        self.run_options = {stage: stage_run_options(sess, settings)
+                            for stage, sess in self.sessions.items()}
 
     def _run(self, stage: str, inputs: Mapping[str, np.ndarray]) -> Arrays:
-        return run_stage(self.sessions[stage], self.bundle.stages[stage], **inputs)
+        return run_stage(self.sessions[stage], self.bundle.stages[stage],
+                         self.run_options[stage], **inputs)
 
 
 class RecordingRunner(StageDispatch):
@@ -170,7 +181,7 @@ class Pipeline:
         self.num_classes = bundle.num_classes
         self.runner: StageRunner = (OnnxStageRunner(bundle, runner)
                                     if isinstance(runner, Mapping) else runner)
-        self.shape_grid: int | None = bundle.shape_grid if bundle.has_reconstruction else None
+        self.shape_grid: int | None = bundle.mesh_grid if bundle.has_reconstruction else None
 
     @classmethod
     def with_params(cls, glue: GlueParams, num_classes: int, runner: StageRunner,

@@ -15,14 +15,17 @@ from runtime.bundle import (
     FORMAT_VERSION,
     STAGES,
     BundleError,
+    SessionSettings,
     config_sha256,
     create_sessions,
     file_sha256,
     load_bundle,
     resolve_providers,
     run_stage,
+    stage_run_options,
 )
 from runtime.glue import GlueParams
+from runtime.pipeline import OnnxStageRunner
 from train.config import ModelConfig
 
 onnx = pytest.importorskip("onnx")
@@ -176,6 +179,47 @@ def test_create_sessions_refuses_a_graph_of_another_config(bundle_dir, tmp_path)
     with pytest.raises(BundleError, match="stage 'backbone': 'backbone.onnx' was exported "
                                           "with config '0000"):
         create_sessions(load_bundle(bundle_dir))
+
+
+def test_session_settings_come_from_the_manifest_with_defaults(bundle_dir):
+    assert load_bundle(bundle_dir).session_settings == SessionSettings()
+    _edit_manifest(bundle_dir, lambda m: m.update(inference={
+        "session": {"mem_pattern": False, "arena_shrinkage": True}}))
+    b = load_bundle(bundle_dir)
+    assert b.session_settings == SessionSettings(cpu_mem_arena=True, mem_pattern=False,
+                                                 arena_shrinkage=True)
+    assert not create_sessions(b)["backbone"].get_session_options().enable_mem_pattern
+    sessions = create_sessions(b, threads=1)
+    assert stage_run_options(sessions["backbone"], b.session_settings) is not None
+    runner = OnnxStageRunner(b, sessions)  # the shrinkage option reaches every run
+    out = runner.backbone(x=np.ones((4, 3), np.float32), idx=np.zeros(4, np.int64))
+    np.testing.assert_allclose(out["y"], 3.0, rtol=0, atol=0)
+    no_arena = create_sessions(b, threads=1, cpu_mem_arena=False)
+    assert not no_arena["backbone"].get_session_options().enable_cpu_mem_arena
+    assert stage_run_options(no_arena["backbone"], b.session_settings) is None
+
+
+@pytest.mark.parametrize(("session", "message"), [
+    ({"cpu_mem_arena": "no"}, "must be true or false"),
+    ({"arena_size": 4}, "unknown session setting"),
+    ([True], "must be an object"),
+])
+def test_bundle_with_bad_session_settings_is_refused(bundle_dir, session, message):
+    _edit_manifest(bundle_dir, lambda m: m.update(inference={"session": session}))
+    with pytest.raises(BundleError, match=message):
+        load_bundle(bundle_dir)
+
+
+def test_mesh_grid_is_the_manifests_or_the_default_within_the_models(bundle_dir):
+    from runtime.meshing import DEFAULT_MESH_GRID
+
+    b = load_bundle(bundle_dir)
+    assert b.mesh_grid == min(b.shape_grid, DEFAULT_MESH_GRID)
+    _edit_manifest(bundle_dir, lambda m: m.update(inference={"mesh_grid": 12}))
+    assert load_bundle(bundle_dir).mesh_grid == 12
+    _edit_manifest(bundle_dir, lambda m: m.update(inference={"mesh_grid": 1}))
+    with pytest.raises(BundleError, match="mesh_grid"):
+        load_bundle(bundle_dir)
 
 
 def test_unavailable_provider_raises_or_falls_back():
