@@ -25,7 +25,8 @@ class Sizes:
     counts; grid_crops: points of the dense-grid crops measured for GS at 0.04 m (the whole
     grid does not fit); gemm_n: square GEMM size of the peak measurement; concurrency: client
     concurrency levels of the service; requests: requests per concurrency level (at least
-    the level); scenes: 50-frame scenes to generate when none are given.
+    the level); scenes: 50-frame scenes to generate when none are given; load: the service's
+    memory load run, (bursts, clients, requests per client, frames per request).
     """
 
     frames: int
@@ -36,12 +37,14 @@ class Sizes:
     requests: int
     scenes: int
     scene_size: tuple[int, int]
+    load: tuple[int, int, int, int] = (6, 4, 4, 30)
 
 
 FULL = Sizes(frames=50, frames_list=(10, 25, 50, 100, 200), grid_crops=(20_000, 40_000, 80_000),
              gemm_n=2048, concurrency=(1, 2, 4), requests=8, scenes=3, scene_size=(320, 240))
 QUICK = Sizes(frames=6, frames_list=(3, 6), grid_crops=(1_500, 3_000), gemm_n=384,
-              concurrency=(1, 2, 4), requests=1, scenes=1, scene_size=(160, 120))
+              concurrency=(1, 2, 4), requests=1, scenes=1, scene_size=(160, 120),
+              load=(2, 2, 1, 6))
 
 
 def sizes_for(quick: bool, frames: int | None = None,
@@ -49,7 +52,8 @@ def sizes_for(quick: bool, frames: int | None = None,
     base = QUICK if quick else FULL
     return Sizes(frames=frames or base.frames, frames_list=frames_list or base.frames_list,
                  grid_crops=base.grid_crops, gemm_n=base.gemm_n, concurrency=base.concurrency,
-                 requests=base.requests, scenes=base.scenes, scene_size=base.scene_size)
+                 requests=base.requests, scenes=base.scenes, scene_size=base.scene_size,
+                 load=base.load)
 
 
 @dataclass(frozen=True)

@@ -88,7 +88,7 @@ def _row_value(sections: dict[str, Section], key: str, name: str, col: str) -> A
 
 
 def evaluate_targets(sections: dict[str, Section]) -> list[Target]:
-    """The five targets of issue 7 from the measured sections."""
+    """The five targets of issue 7 and those of issue 13 that the sections measure."""
     out: list[Target] = []
 
     def ratio_target(name: str, goal: str, value: float | None, threshold: float,
@@ -164,6 +164,32 @@ def evaluate_targets(sections: dict[str, Section]) -> list[Target]:
         f"Detector.detect p50 at {sframes} frames"
         + _frames_caveat(sframes),
         _why_missing(svc, "service")))
+
+    # issue 13's targets of the glue, the meshes and the service's memory
+    nms_ms = _row_value(sections, "stages", "select_detections", "p50_ms")
+    out.append(ratio_target(
+        "select_detections", "select_detections (scores, NMS) <= 15 ms p50 at 50 frames",
+        nms_ms, 15.0, False, f"select_detections p50 = {_fmt(nms_ms)} ms"
+        + _frames_caveat(frames), "section 'stages' not run"))
+    mesh_ms = _row_value(sections, "stages", "meshes", "p50_ms")
+    mesh = stages.data.get("meshes", {}) if stages else {}
+    out.append(ratio_target(
+        "meshes", "meshes of all detections of a scene <= 1.5 s (F-score within 1 point: "
+        "`scatterdet eval --recon`, not measured here)",
+        None if mesh_ms is None else mesh_ms / 1e3, 1.5, False,
+        f"{_fmt(None if mesh_ms is None else mesh_ms / 1e3)} s p50 for "
+        f"{(mesh.get('detections') or ['?'])[0]} detections on a {mesh.get('grid')}^3 grid"
+        + (" (--quick: only detections scoring >= 0.3)" if mesh.get("score_threshold") else ""),
+        "; ".join(m for m in stages.missing if m.startswith("meshes")) if stages
+        else "section 'stages' not run"))
+    load = svc.data.get("memory_load") if svc else None
+    goal = "resident memory of `scatterdet serve` under load <= 600 MiB and flat across bursts"
+    if not load or load.get("met") is None:
+        out.append(Target("service memory", goal, "not measured",
+                          load["measured"] if load else _why_missing(svc, "service")))
+    else:
+        out.append(Target("service memory", goal, "met" if load["met"] else "not met",
+                          load["measured"], max(load["after_burst_mib"]), 600.0))
     return out
 
 

@@ -9,6 +9,7 @@ httpx is imported lazily (the ``bench`` and ``dev`` extras install it).
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import os
 import socket
@@ -31,8 +32,9 @@ from sdk.bench.plots import PLOTS_MISSING, bar_chart
 from sdk.bench.report import Section
 from sdk.detector import Detector
 
-__all__ = ["SceneRequest", "measure_latency", "measure_throughput", "running_server",
-           "scene_request", "service_section"]
+__all__ = ["SceneRequest", "load_requests", "measure_latency", "measure_memory_under_load",
+           "measure_throughput", "memory_verdict", "resident_mib", "running_server",
+           "running_server_process", "scene_request", "service_section"]
 
 _ROOT = Path(__file__).resolve().parents[2]
 
@@ -82,6 +84,16 @@ def running_server(bundle: str | Path, threads: int | None = None,
                    ) -> Iterator[str]:
     """``scatterdet serve`` on a free loopback port, ready (GET /readyz 200); yields its base
     URL and stops it on exit."""
+    with running_server_process(bundle, threads, extra_args, ready_timeout) as (base, _):
+        yield base
+
+
+@contextlib.contextmanager
+def running_server_process(bundle: str | Path, threads: int | None = None,
+                           extra_args: tuple[str, ...] = (), ready_timeout: float = 300.0
+                           ) -> Iterator[tuple[str, subprocess.Popen[bytes]]]:
+    """:func:`running_server`, yielding (base URL, the server's process) so that its memory
+    can be read."""
     import httpx
 
     port = _free_port()
@@ -110,7 +122,7 @@ def running_server(bundle: str | Path, threads: int | None = None,
                 if time.monotonic() > deadline:
                     raise RuntimeError(f"the server was not ready after {ready_timeout:.0f} s")
                 time.sleep(0.2)
-            yield base
+            yield base, proc
         finally:
             if proc.poll() is None:
                 proc.terminate()
@@ -152,23 +164,25 @@ def measure_latency(base: str, detector: Detector, req: SceneRequest,
             "http_over_sdk": h["p50"] / s["p50"], "overhead_fraction": h["p50"] / s["p50"] - 1}
 
 
-def measure_throughput(base: str, req: SceneRequest, concurrency: int,
-                       requests: int) -> dict[str, Any]:
-    """``requests`` POST /detect calls from ``concurrency`` client threads (each its own
-    connection); completed requests per second and their latency."""
+def _run_clients(base: str, concurrency: int, requests: list[SceneRequest]
+                 ) -> tuple[list[float], list[str], float]:
+    """POST ``requests`` from ``concurrency`` client threads (httpx, a connection each), each
+    taking the next request when its previous one is answered; the latencies (ms) of the
+    answered ones, the errors and the wall time (s)."""
     import httpx
 
     lat: list[float] = []
     errors: list[str] = []
     lock = threading.Lock()
-    todo = iter(range(requests))
+    todo = iter(requests)
 
     def worker() -> None:
         with httpx.Client(timeout=600.0) as client:
             while True:
                 with lock:
-                    if next(todo, None) is None:
-                        return
+                    req = next(todo, None)
+                if req is None:
+                    return
                 t0 = time.perf_counter()
                 try:
                     _post(client, base, req)
@@ -185,13 +199,131 @@ def measure_throughput(base: str, req: SceneRequest, concurrency: int,
         t.start()
     for t in threads:
         t.join()
-    wall = time.perf_counter() - t0
+    return lat, errors, time.perf_counter() - t0
+
+
+def measure_throughput(base: str, req: SceneRequest, concurrency: int,
+                       requests: int) -> dict[str, Any]:
+    """``requests`` POST /detect calls from ``concurrency`` client threads (each its own
+    connection); completed requests per second and their latency."""
+    lat, errors, wall = _run_clients(base, concurrency, [req] * requests)
     out: dict[str, Any] = {"concurrency": concurrency, "requests": requests, "ok": len(lat),
                            "errors": errors[:3], "wall_s": wall,
                            "requests_per_s": len(lat) / wall}
     if lat:
         out["latency_ms"] = summarize(lat)
     return out
+
+
+def resident_mib(pid: int) -> float | None:
+    """Resident memory (VmRSS) of a process in MiB, or None where /proc does not tell."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
+def load_requests(scenes: list[Path], frames: int, count: int) -> list[SceneRequest]:
+    """``count`` different requests of ``frames`` frames: each scene's frames from offsets 0,
+    10, 20, ... (as far as the scene reaches), cycling over the scenes, so that consecutive
+    requests scatter different points (different tensor sizes in every stage); repeated
+    when the scenes hold fewer."""
+    parsed = [read_scene(s) for s in scenes]
+    out: list[SceneRequest] = []
+    offset = 0
+    while len(out) < count:
+        fresh = [sc for sc in parsed if sc.frames and (offset == 0
+                                                       or offset + frames <= len(sc.frames))]
+        if not fresh:
+            break
+        for sc in fresh[: count - len(out)]:
+            out.append(SceneRequest(dataclasses.replace(sc, frames=sc.frames[offset:]), frames))
+        offset += 10
+    return [out[i % len(out)] for i in range(count)] if out else []
+
+
+def measure_memory_under_load(base: str, pid: int, requests: list[SceneRequest], *,
+                              bursts: int, clients: int, per_client: int) -> dict[str, Any]:
+    """The server's resident memory before a load and after each of ``bursts`` bursts: in a
+    burst ``clients`` client threads send ``clients x per_client`` POST /detect, each thread
+    its next request when the previous is answered, the requests taken in turn from
+    ``requests``. MiB, with the latencies."""
+    per_burst = clients * per_client
+    start = resident_mib(pid)
+    after: list[float | None] = []
+    lat: list[float] = []
+    errors: list[str] = []
+    t0 = time.perf_counter()
+    for b in range(bursts):
+        batch = [requests[(b * per_burst + i) % len(requests)] for i in range(per_burst)]
+        burst_lat, burst_errors, _ = _run_clients(base, clients, batch)
+        lat += burst_lat
+        errors += burst_errors
+        after.append(resident_mib(pid))
+    out: dict[str, Any] = {"bursts": bursts, "clients": clients, "per_client": per_client,
+                           "frames": requests[0].frames if requests else 0,
+                           "distinct_requests": len({id(r) for r in requests}),
+                           "start_mib": start, "after_burst_mib": after, "ok": len(lat),
+                           "errors": errors[:3], "wall_s": time.perf_counter() - t0}
+    if lat:
+        out["latency_ms"] = summarize(lat)
+    return out
+
+
+def memory_verdict(load: dict[str, Any], limit_mib: float = 600.0,
+                   flat_fraction: float = 0.1) -> tuple[bool | None, str]:
+    """Whether a load run met the memory target: every reading after a burst at most
+    ``limit_mib`` and the last within ``flat_fraction`` of the first (flat across bursts);
+    None when the memory could not be read. Also the measurement in words."""
+    after = load.get("after_burst_mib") or []
+    if not after or any(a is None for a in after) or load.get("start_mib") is None:
+        return None, "the server's resident memory could not be read (/proc/<pid>/status)"
+    first, last, top = after[0], after[-1], max(after)
+    flat = last <= first * (1.0 + flat_fraction)
+    text = (f"{load['start_mib']:.0f} MiB at start, {first:.0f} after the first burst, "
+            f"{last:.0f} after burst {len(after)} (highest {top:.0f}); {load['bursts']} bursts "
+            f"of {load['clients']} clients x {load['per_client']} requests of "
+            f"{load['frames']} frames")
+    return bool(top <= limit_mib and flat), text
+
+
+def _memory_rows(ctx: BenchContext, sec: Section) -> dict[str, Any] | None:
+    """The memory load run against a fresh server: one row per reading, the verdict in the
+    findings; None (and a missing note) when it could not run."""
+    bursts, clients, per_client, frames = ctx.sizes.load
+    requests = load_requests(list(ctx.scenes), frames, 12)
+    if not requests:
+        sec.missing.append("memory under load: no scene to send")
+        return None
+    try:
+        with running_server_process(ctx.bundle, ctx.threads,
+                                    ("--queue", "16", "--timeout", "600")) as (base, proc):
+            load = measure_memory_under_load(base, proc.pid, requests, bursts=bursts,
+                                             clients=clients, per_client=per_client)
+    except RuntimeError as e:
+        sec.missing.append(f"memory under load: the service could not be measured: {e}")
+        return None
+    if load["errors"]:
+        sec.missing.append(f"memory under load: {len(load['errors'])} or more requests failed, "
+                           f"e.g. {load['errors'][0]}")
+    inputs = (f"{bursts} bursts of {clients} clients x {per_client} requests of {frames} "
+              f"frames, {load['distinct_requests']} different requests")
+    lat = load.get("latency_ms", {})
+    sec.rows.append({"name": "memory: after warm-up", "rss_mib": load["start_mib"],
+                     "inputs": inputs})
+    for k, mib in enumerate(load["after_burst_mib"]):
+        sec.rows.append({"name": f"memory: after burst {k + 1}", "rss_mib": mib,
+                         "inputs": inputs, **({"p50_ms": lat["p50"], "p95_ms": lat["p95"],
+                                               "requests": load["ok"]}
+                                              if k == len(load["after_burst_mib"]) - 1 and lat
+                                              else {})})
+    met, text = memory_verdict(load)
+    load["met"], load["measured"] = met, text
+    sec.findings.append(f"Resident memory of the server under load: {text}.")
+    return load
 
 
 def service_section(ctx: BenchContext) -> Section:
@@ -232,11 +364,12 @@ def service_section(ctx: BenchContext) -> Section:
         sec.rows.append({"name": f"concurrency {t['concurrency']}", "inputs": inputs,
                          "p50_ms": t["latency_ms"]["p50"], "p95_ms": t["latency_ms"]["p95"],
                          "requests": t["ok"], "requests_per_s": t["requests_per_s"]})
+    load = _memory_rows(ctx, sec)
     sec.columns = [("name", "what"), ("p50_ms", "p50 ms"), ("p95_ms", "p95 ms"),
                    ("requests", "requests"), ("requests_per_s", "requests/s"),
-                   ("inputs", "inputs")]
+                   ("rss_mib", "server resident MiB"), ("inputs", "inputs")]
     sec.data = {"latency": lat, "throughput": tput, "frames": req.frames,
-                "overhead_fraction": lat["overhead_fraction"]}
+                "overhead_fraction": lat["overhead_fraction"], "memory_load": load}
     sec.method = (
         f"`scatterdet serve` (one uvicorn process on 127.0.0.1, {ctx.threads} onnxruntime "
         f"threads, default limits, inference pool of 1, queue {queue}) and a `Detector` in "
@@ -244,7 +377,11 @@ def service_section(ctx: BenchContext) -> Section:
         f"alternating, {ctx.repeats} rounds after a warm-up. Throughput: "
         f"{max(levels[0], ctx.sizes.requests)}+ requests from 1, 2 and 4 client threads (httpx, "
         "one connection each); requests/s = completed / wall time. The client shares the "
-        "machine's cores with the server.")
+        "machine's cores with the server. Memory under load: a fresh `scatterdet serve` (its "
+        "bundle's session settings, queue 16), resident memory (VmRSS) after the warm-up and "
+        f"after each of {ctx.sizes.load[0]} bursts of {ctx.sizes.load[1]} clients x "
+        f"{ctx.sizes.load[2]} requests of {ctx.sizes.load[3]} frames, the requests cycling "
+        "over the scenes and frame offsets 0, 10, 20, ... (different points every time).")
     sec.findings.append(
         f"POST /detect takes {lat['http_over_sdk']:.2f}x Detector.detect on the same "
         f"{req.frames} frames ({100 * lat['overhead_fraction']:.0f}% overhead: multipart "

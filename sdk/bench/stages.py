@@ -60,7 +60,9 @@ def stages_section(ctx: BenchContext) -> Section:
     inputs = "; ".join(f"{s.name}: {inputs_text(i)}" for s, i in zip(ctx.scenes, infos))
     sec.method = (f"`Detector.detect` (onnxruntime, {ctx.threads} threads) on {len(ctx.scenes)} "
                   f"scene(s) x {ctx.repeats} repeats after one warm-up each, {frames} keyframes, "
-                  f"2D boxes on; the pipeline's own timings of every step. Inputs: {inputs}.")
+                  f"2D boxes on; the pipeline's own timings of every step. Inputs: {inputs}. "
+                  "The meshes row is `detect(..., meshes=True)`'s mesh decoding of every kept "
+                  "detection of the first scene (not in the total).")
     for s in steps:
         summ = summarize([r[s] for r in runs])
         sec.rows.append({"name": s, "kind": "onnx" if s in ONNX_STAGES else "glue",
@@ -82,7 +84,9 @@ def stages_section(ctx: BenchContext) -> Section:
     sec.data = {"frames": frames, "glue_share_p50": share["p50"], "glue_share_p95": share["p95"],
                 "glue_steps_share_p50": steps_share["p50"],
                 "runs": runs, "inputs": infos}
-    top = max((r for r in sec.rows[:-2]), key=lambda r: r["p50_ms"])
+    _mesh_row(ctx, det, sec)
+    top = max((r for r in sec.rows if r["kind"] in ("onnx", "glue") and r["name"] in steps),
+              key=lambda r: r["p50_ms"])
     sec.findings.append(f"The largest step is {top['name']} ({top['share']:.0f}% of the total "
                         f"p50); the glue takes {100 * share['p50']:.0f}% (p50 over runs), of "
                         f"which the glue steps between the stages (preprocessing left out) "
@@ -95,6 +99,31 @@ def stages_section(ctx: BenchContext) -> Section:
     except ImportError:
         sec.missing.append(PLOTS_MISSING)
     return sec
+
+
+def _mesh_row(ctx: BenchContext, det: Detector, sec: Section) -> None:
+    """``detect(..., meshes=True)``'s mesh decoding (every kept detection) on the first scene,
+    outside the total above; --quick only decodes detections scoring at least 0.3."""
+    if not det.has_reconstruction:
+        sec.missing.append("meshes: the bundle has no reconstruction branch")
+        return
+    scene, frames = ctx.scenes[0], ctx.sizes.frames
+    threshold = 0.3 if ctx.quick else None
+    det.detect(scene, max_frames=frames, meshes=True, score_threshold=threshold)  # warm-up
+    ms, counts = [], []
+    for _ in range(max(1, ctx.repeats if not ctx.quick else 1)):
+        res = det.detect(scene, max_frames=frames, meshes=True, score_threshold=threshold)
+        ms.append(res.timings["meshes"])
+        counts.append(len(res.detections))
+    s = summarize(ms)
+    grid = det.pipeline.shape_grid
+    sec.rows.append({"name": "meshes", "kind": "reconstruction", "p50_ms": s["p50"],
+                     "p95_ms": s["p95"],
+                     "inputs": f"{scene.name}: {counts[0]} detections"
+                               + (" scoring >= 0.3" if threshold else "")
+                               + f", {grid}^3 grid each"})
+    sec.data["meshes"] = {"ms": ms, "detections": counts, "grid": grid,
+                          "score_threshold": threshold}
 
 
 def _metrics_of(bundle: Path) -> dict[str, Any]:
