@@ -92,13 +92,15 @@ def test_local_batch_detects_records_the_bad_scene_writes_the_table_and_resumes(
     assert table.column_names == [name for name, _ in TABLE_COLUMNS]
     rows = table.to_pylist()
     assert len(rows) == sum(len(batch_reference[s]) for s in GOOD) > 0
-    assert {r["scene_id"] for r in rows} == set(GOOD)
+    # one row per detection: a scene with none above the bundle's threshold has no rows
+    assert {r["scene_id"] for r in rows} == {s for s in GOOD if len(batch_reference[s])}
     assert {(r["bundle_name"], r["bundle_version"], r["bundle_sha256"]) for r in rows} == {
         (info.name, info.version, info.sha256)}
-    first = [r for r in rows if r["scene_id"] == GOOD[0]]
+    first_id = next(s for s in GOOD if len(batch_reference[s]))
+    first = [r for r in rows if r["scene_id"] == first_id]
     same_detections([{"label": r["label"], "score": r["score"], "center": [r["x"], r["y"], r["z"]],
                       "size": [r["dx"], r["dy"], r["dz"]], "yaw": r["yaw"]} for r in first],
-                    batch_reference[GOOD[0]])
+                    batch_reference[first_id])
     assert [r["detection"] for r in first] == list(range(len(first)))
     assert all(info.classes[r["class_id"]] == r["label"] for r in rows)
     summary = json.loads((out / "summary.json").read_text())

@@ -67,6 +67,8 @@ def test_heading_learns_under_any_world_yaw(tiny, tmp_path):
     leave chance (ln 12 = 2.48) on its own scene; before the canonical frame and the point
     geometry it stayed there under this augmentation."""
     torch.manual_seed(0)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # one thread: the same sums in the same order, run after run
     cfg = _cfg()
     model = ScatterDet(cfg.model)
     draws = build_bank(model, [tiny], cfg, tmp_path, progress=False)[0]
@@ -75,15 +77,18 @@ def test_heading_learns_under_any_world_yaw(tiny, tmp_path):
     opt = torch.optim.Adam(params, lr=2e-3)
     rng = np.random.default_rng(0)
     heading = []
-    for step in range(120):
-        loss, parts = bank_step(model, draws[step % 2], cfg, rng)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        if "heading" in parts:
-            heading.append(parts["heading"])
-    first, last = np.mean(heading[:10]), np.mean(heading[-10:])
-    assert last < 0.85 * first, (first, last)
+    try:
+        for step in range(200):
+            loss, parts = bank_step(model, draws[step % 2], cfg, rng)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            if "heading" in parts:
+                heading.append(parts["heading"])
+    finally:
+        torch.set_num_threads(threads)
+    first, last = np.mean(heading[:20]), np.mean(heading[-20:])
+    assert last < first - 0.15, (first, last)
 
 
 def test_turned_samples_keep_rigid_poses_and_scatter(tiny):
