@@ -26,6 +26,8 @@ from typing import Any
 
 import numpy as np
 
+from runtime.boxes import rotation_z
+
 CLASSES: tuple[str, ...] = (
     "chair",
     "table",
@@ -195,9 +197,7 @@ def turn_scene(scene: Scene, yaw: float, shift: Sequence[float] | np.ndarray = (
     depth stay. Raw scans come in such frames (FORMAT.md: only gravity is fixed); a detector
     must give the same boxes, turned. The turned scene has no ``root``, so world-frame files
     (scene points, meshes) of the original are not mixed in."""
-    c, s = math.cos(yaw), math.sin(yaw)
-    M = np.eye(4)
-    M[:2, :2] = [[c, -s], [s, c]]
+    M = rotation_z(yaw)
     M[:3, 3] = np.asarray(shift, dtype=np.float64).reshape(3)
     frames = tuple(dataclasses.replace(f, pose=M @ f.pose) for f in scene.frames)
     objects = None

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from runtime.boxes import move_boxes
+from runtime.boxes import move_boxes, rotation_z
 from runtime.keyframes import select_keyframes
 from runtime.preprocess import images_to_tensor, resize_depth, resize_image, scale_boxes
 from runtime.scene import CLASSES, read_scene, scale_intrinsics
@@ -213,15 +213,14 @@ def augment_boxes(
 def world_augmentation(rng: np.random.Generator, rotation: float, flip: bool) -> np.ndarray:
     """A random (4, 4) motion of the world: a mirror of the y axis with probability 1/2 (when
     ``flip``), a turn about +z uniform in +-``rotation`` radians, a horizontal shift of up to
-    1 m. Gravity stays along z; the mirror makes the matrix improper (det -1), which every
-    consumer handles (projection with mirrored poses gives the same pixels)."""
+    1 m. Gravity stays along z. The mirror makes the matrix improper (det -1): points,
+    geometry vectors and boxes move under it alike (``train.feature_bank``), camera poses do
+    not stay rigid, so :func:`make_sample` asks for no mirror."""
     M = np.eye(4)
     if flip and rng.random() < 0.5:
         M[1, 1] = -1.0
     angle = float(rng.uniform(-rotation, rotation)) if rotation > 0 else 0.0
-    c, s = math.cos(angle), math.sin(angle)
-    turn = np.eye(4)
-    turn[:2, :2] = [[c, -s], [s, c]]
+    turn = rotation_z(angle)
     turn[:2, 3] = rng.uniform(-1.0, 1.0, 2)
     return turn @ M
 

@@ -25,8 +25,7 @@ from tqdm import tqdm
 
 from runtime.boxes import move_boxes
 from runtime.geometry import rotate_geometry
-from runtime.glue import build_point_inputs
-from runtime.preprocess import images_to_tensor, stack_class_maps
+from runtime.preprocess import images_to_tensor
 from train.config import TrainConfig
 from train.data import CachedScene, make_sample, world_augmentation
 from train.model import ScatterDet
@@ -68,21 +67,12 @@ def compute_draws(model: ScatterDet, scene: CachedScene, cfg: TrainConfig,
                              no_box_fraction=0.0 if use_boxes else 1.0, jitter=cfg.box_jitter,
                              drop=cfg.box_drop, spurious=cfg.box_spurious, rotation=0.0)
         keys = torch.from_numpy(sample.frames)
-        intr, w2c, fboxes = model.frame_inputs(sample)
         scatter = (sample.depth if cfg.oracle_depth
                    else depth_all[keys].squeeze(1).numpy())
-        pin = build_point_inputs(scatter, intr, sample.poses, fboxes, glue, rng)
-        fh, fw = sample.depth.shape[1:]
-        cmaps = stack_class_maps(fboxes or [None] * len(intr),
-                                 sample.labels or [None] * len(intr), (fh, fw),
-                                 model.cfg.num_classes)
-        if len(pin.points):
-            pf, _ = model.points(t(pin.points), t(feats_all[keys]), t(cmaps),
-                                 t(sfeats_all[keys]), t(intr), t(w2c), t(pin.knn),
-                                 None if pin.view_mask is None else t(pin.view_mask))
-            pf_np = pf.cpu().numpy().astype(np.float16)
-        else:
-            pf_np = np.zeros((0, model.cfg.point_channels), np.float16)
+        pin, pf, _ = model.point_stage(sample, scatter, feats_all[keys].to(model.device),
+                                       sfeats_all[keys].to(model.device), rng, glue)
+        pf_np = (np.zeros((0, model.cfg.point_channels), np.float16) if pf is None
+                 else pf.cpu().numpy().astype(np.float16))
         geom = None if pin.geometry is None else pin.geometry.astype(np.float16)
         out.append(BankDraw(points=pin.points, features=pf_np, geometry=geom,
                             gt_boxes=sample.gt_boxes, gt_labels=sample.gt_labels,

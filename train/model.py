@@ -19,6 +19,7 @@ from torch import nn
 from runtime.boxes import move_boxes
 from runtime.glue import (
     GlueParams,
+    PointInputs,
     backbone_frame,
     build_point_inputs,
     build_proposal_inputs,
@@ -151,7 +152,6 @@ class ScatterDet(nn.Module):
         if stage == "depth":
             return ForwardOutput(loss=loss, parts=parts)
 
-        intr, w2c, fboxes = self.frame_inputs(sample)
         scatter_depth = (sample.depth if oracle_depth
                          else depth.detach().squeeze(1).cpu().numpy())
         glue = self.glue
@@ -159,17 +159,11 @@ class ScatterDet(nn.Module):
             from dataclasses import replace
 
             glue = replace(glue, max_points=max_points)
-        pin = build_point_inputs(scatter_depth, intr, sample.poses, fboxes, glue, rng)
+        pin, point_feats, slogit = self.point_stage(sample, scatter_depth, feats, sfeats, rng,
+                                                    glue, min_points=8)
         parts["points"] = float(len(pin.points))
-        if len(pin.points) < 8:
+        if point_feats is None or slogit is None:
             return ForwardOutput(loss=loss, parts=parts)
-        fh, fw = sample.depth.shape[1:]
-        cmaps = stack_class_maps(fboxes or [None] * len(intr), sample.labels or [None] * len(intr),
-                                 (fh, fw), cfg.num_classes)
-        point_feats, slogit = self.points(
-            t(pin.points), feats, t(cmaps), sfeats, t(intr), t(w2c), t(pin.knn),
-            None if pin.view_mask is None else t(pin.view_mask),
-        )
         if cfg.surface_filter and len(sample.surface):
             dist, _ = cKDTree(sample.surface).query(pin.points, k=1)
             positive = t(dist < cfg.surface_tau)
@@ -185,6 +179,28 @@ class ScatterDet(nn.Module):
         parts.update(dparts)
         return ForwardOutput(loss=loss + det, parts=parts, proposals=prop, points=pin.points,
                              surface_logit=slogit, frame_motion=motion)
+
+    def point_stage(
+        self, sample: Sample, depth: np.ndarray, feats: torch.Tensor, sfeats: torch.Tensor,
+        rng: np.random.Generator, glue: GlueParams, min_points: int = 1,
+    ) -> tuple[PointInputs, torch.Tensor | None, torch.Tensor | None]:
+        """Scatter ``sample``'s keyframes from ``depth`` (F, h, w) metres and aggregate the image
+        maps at the points: the point inputs, the point features (P, D) and the surface logit
+        (P,); the last two None when fewer than ``min_points`` points were scattered. Shared by
+        the training forward and the feature bank (``train.feature_bank``)."""
+        intr, w2c, fboxes = self.frame_inputs(sample)
+        pin = build_point_inputs(depth, intr, sample.poses, fboxes, glue, rng)
+        if len(pin.points) < min_points:
+            return pin, None, None
+        t = self._t
+        fh, fw = sample.depth.shape[1:]
+        cmaps = stack_class_maps(fboxes or [None] * len(intr), sample.labels or [None] * len(intr),
+                                 (fh, fw), self.cfg.num_classes)
+        point_feats, slogit = self.points(
+            t(pin.points), feats, t(cmaps), sfeats, t(intr), t(w2c), t(pin.knn),
+            None if pin.view_mask is None else t(pin.view_mask),
+        )
+        return pin, point_feats, slogit
 
     def forward_points(
         self, points: np.ndarray, point_feats: torch.Tensor, geometry: np.ndarray | None,

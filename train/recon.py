@@ -123,8 +123,7 @@ def recon_forward(model: ScatterDet, sample: Sample, targets: SceneTargets,
     if det.proposals is None or len(sample.gt_boxes) == 0:
         return ForwardOutput(loss=torch.zeros((), device=model.device), parts={})
     motion = np.eye(4) if det.frame_motion is None else det.frame_motion
-    gt = sample.gt_boxes[:, :3] @ motion[:3, :3].T + motion[:3, 3]  # in the proposals' frame
-    return recon_loss(model, det.proposals, gt, targets, rng)
+    return recon_loss(model, det.proposals, sample.gt_boxes, motion, targets, rng)
 
 
 def recon_bank_forward(model: ScatterDet, draw: BankDraw, cfg: TrainConfig,
@@ -137,20 +136,20 @@ def recon_bank_forward(model: ScatterDet, draw: BankDraw, cfg: TrainConfig,
     with torch.no_grad():
         _, _, prop, motion = model.forward_points(points, feats, geometry, gt_boxes,
                                                   draw.gt_labels)
-    gt = gt_boxes[:, :3] @ motion[:3, :3].T + motion[:3, 3]
-    return recon_loss(model, prop, gt, targets, rng)
+    return recon_loss(model, prop, gt_boxes, motion, targets, rng)
 
 
-def recon_loss(model: ScatterDet, prop: Proposals, gt_centers_np: np.ndarray,
+def recon_loss(model: ScatterDet, prop: Proposals, gt_boxes: np.ndarray, motion: np.ndarray,
                targets: SceneTargets, rng: np.random.Generator) -> ForwardOutput:
-    """The shape head's loss on the positive proposals: ``gt_centers_np`` (M, 3) are the
-    ground-truth centres in the proposals' frame, rows as in ``targets``."""
+    """The shape head's loss on the positive proposals: ``gt_boxes`` (M, 7) world, rows as in
+    ``targets``; ``motion`` (4, 4) takes the world to the proposals' frame."""
     parts: dict[str, float] = {}
     dev = model.device
     zero = torch.zeros((), device=dev)
-    if prop.features is None or len(gt_centers_np) == 0:
+    if prop.features is None or len(gt_boxes) == 0:
         return ForwardOutput(loss=zero, parts=parts)
-    gt_centers = torch.as_tensor(gt_centers_np, dtype=torch.float32, device=dev)
+    centers = gt_boxes[:, :3] @ motion[:3, :3].T + motion[:3, 3]  # (M, 3) in the proposals' frame
+    gt_centers = torch.as_tensor(centers, dtype=torch.float32, device=dev)
     dmin, assign = torch.cdist(prop.base_xyz, gt_centers).min(dim=1)  # (K,)
     has = torch.as_tensor(targets.has, device=dev)
     positive = (dmin < NEAR) & has[assign]

@@ -27,6 +27,7 @@ import time
 import zlib
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -35,7 +36,7 @@ from tqdm import tqdm
 
 from train.config import StageConfig, TrainConfig
 from train.data import CachedScene, Sample, build_cache, class_mean_sizes, load_split, make_sample
-from train.model import ScatterDet
+from train.model import ForwardOutput, ScatterDet
 
 
 def pick_device(name: str = "auto") -> torch.device:
@@ -178,6 +179,22 @@ def train(cfg: TrainConfig, device: str = "auto", resume: bool = True,
     return final
 
 
+def _as_pair(out: ForwardOutput) -> tuple[torch.Tensor, dict[str, float]]:
+    return out.loss, out.parts
+
+
+def _sample_loss(model: ScatterDet, cfg: TrainConfig, stage: StageConfig, sample: Sample,
+                 targets: Any, rng: np.random.Generator) -> tuple[torch.Tensor, dict[str, float]]:
+    """The loss of one sample of images: the recon head's (``targets`` given) or the stage's."""
+    if targets is not None:
+        from train.recon import recon_forward
+
+        return _as_pair(recon_forward(model, sample, targets, rng,
+                                      max_points=cfg.train_max_points))
+    return _as_pair(model.forward_sample(sample, stage.name, rng, oracle_depth=cfg.oracle_depth,
+                                         max_points=cfg.train_max_points))
+
+
 def _run_stage(model: ScatterDet, cfg: TrainConfig, stage: StageConfig,
                scenes: list[CachedScene], out: Path, state: dict, log, progress: bool) -> None:
     recon = stage.name == "recon"  # the fourth stage: shape-code head, detector frozen
@@ -186,7 +203,7 @@ def _run_stage(model: ScatterDet, cfg: TrainConfig, stage: StageConfig,
     params: list[torch.nn.Parameter] = []
     targets: dict = {}
     if recon:
-        from train.recon import recon_bank_forward, recon_forward, recon_setup
+        from train.recon import recon_bank_forward, recon_setup
 
         params, targets = recon_setup(model, cfg, scenes)
     elif cached:  # stage 3: the backbone and the head train
@@ -232,38 +249,28 @@ def _run_stage(model: ScatterDet, cfg: TrainConfig, stage: StageConfig,
         losses: list[torch.Tensor] = []
         step_parts: list[dict[str, float]] = []
         for _ in range(batch):
-            scene_index = int(rng.integers(len(scenes)))
-            if bank is not None:
-                draws = bank[scene_index]
-                draw = draws[int(rng.integers(len(draws)))]
-                if recon:
-                    o = recon_bank_forward(model, draw, cfg, targets[scenes[scene_index].scene_id],
-                                           rng)
-                    losses.append(o.loss)
-                    step_parts.append(o.parts)
-                    continue
-                loss, p = bank_step(model, draw, cfg, rng)
-                losses.append(loss)
-                step_parts.append(p)
-                continue
             if stage.name == "depth":
-                sample = depth_batch(scenes, cfg.depth_batch, rng)
+                loss, p = _sample_loss(model, cfg, stage, depth_batch(scenes, cfg.depth_batch, rng),
+                                       None, rng)
             else:
+                scene_index = int(rng.integers(len(scenes)))
                 scene = scenes[scene_index]
-                sample = make_sample(scene, cfg.keyframes, rng, cfg=cfg.model,
-                                     no_box_fraction=cfg.no_box_fraction, jitter=cfg.box_jitter,
-                                     drop=cfg.box_drop, spurious=cfg.box_spurious,
-                                     rotation=cfg.world_rotation)
-                # no mirror here: a mirrored pose is no rigid camera (the scattering refuses
-                # it); cached draws (train.feature_bank) are mirrored as points instead
-            if recon:
-                o = recon_forward(model, sample, targets[scene.scene_id], rng,
-                                  max_points=cfg.train_max_points)
-            else:
-                o = model.forward_sample(sample, stage.name, rng, oracle_depth=cfg.oracle_depth,
-                                         max_points=cfg.train_max_points)
-            losses.append(o.loss)
-            step_parts.append(o.parts)
+                tgt = targets[scene.scene_id] if recon else None
+                if bank is not None:
+                    draws = bank[scene_index]
+                    draw = draws[int(rng.integers(len(draws)))]
+                    loss, p = (_as_pair(recon_bank_forward(model, draw, cfg, tgt, rng)) if recon
+                               else bank_step(model, draw, cfg, rng))
+                else:
+                    # no mirror here: a mirrored pose is no rigid camera (the scattering refuses
+                    # it); cached draws (train.feature_bank) are mirrored as points instead
+                    sample = make_sample(scene, cfg.keyframes, rng, cfg=cfg.model,
+                                         no_box_fraction=cfg.no_box_fraction,
+                                         jitter=cfg.box_jitter, drop=cfg.box_drop,
+                                         spurious=cfg.box_spurious, rotation=cfg.world_rotation)
+                    loss, p = _sample_loss(model, cfg, stage, sample, tgt, rng)
+            losses.append(loss)
+            step_parts.append(p)
         total = torch.stack(losses).mean()
         opt.zero_grad(set_to_none=True)
         if total.requires_grad:
