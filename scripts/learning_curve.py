@@ -8,6 +8,10 @@ the run's training hours.
 Evaluations are appended to RUN/curve.jsonl as they finish, so the script can run beside the
 training (at low priority) and be re-run to pick up new snapshots; each row holds the stage,
 step, stage hours, mAP@0.25 and @0.5 (ground-truth 2D boxes), and chair AP.
+
+A run started (``init``) from another run's final weights continues that run's curve:
+``--continues TABLE`` (the earlier run's ``--table`` output) puts its rows first and shifts this
+run's hours and steps by the earlier run's last row, so the curve is one line of total hours.
 """
 
 from __future__ import annotations
@@ -55,6 +59,15 @@ def evaluate_snapshots(run: Path, data: Path, limit: int | None, frames: int,
     return sorted(done.values(), key=lambda r: (r["stage"] or "", r["step"]))
 
 
+def continued(rows: list[dict], table: Path) -> list[dict]:
+    """The earlier run's rows, then ``rows`` shifted by its last row's hours and steps."""
+    prev = json.loads(table.read_text())
+    before = [dict(r, run=prev["run"]) for r in prev["rows"]]
+    last = before[-1]
+    return before + [dict(r, step=r["step"] + last["step"],
+                          stage_hours=r["stage_hours"] + last["stage_hours"]) for r in rows]
+
+
 def plot(rows: list[dict], out: Path, title: str) -> None:
     import matplotlib
 
@@ -66,6 +79,10 @@ def plot(rows: list[dict], out: Path, title: str) -> None:
     ax.plot(hours, [r["map25"] for r in rows], "o-", label="mAP@0.25")
     ax.plot(hours, [r["map50"] for r in rows], "s-", label="mAP@0.5")
     ax.plot(hours, [r["chair_ap50"] for r in rows], "^--", label="chair AP@0.5", alpha=0.7)
+    for a, b in zip(rows, rows[1:]):  # where a continued run takes over
+        if a.get("run") != b.get("run"):
+            ax.axvline(a["stage_hours"], color="grey", ls="--", lw=1)
+            ax.annotate(f" {b['run']}", (a["stage_hours"], 0.95), fontsize=7, color="grey")
     ax.axhline(0.50, color="C0", ls=":", lw=1, label="floor mAP@0.25 (0.50)")
     ax.axhline(0.25, color="C1", ls=":", lw=1, label="floor mAP@0.5 (0.25)")
     ax.set_xlabel("detection-stage training hours (this machine)")
@@ -88,8 +105,13 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--plot", type=Path)
     ap.add_argument("--table", type=Path, help="write the rows as JSON here")
+    ap.add_argument("--continues", type=Path, metavar="TABLE",
+                    help="the --table of the run this one started from")
     args = ap.parse_args()
     rows = evaluate_snapshots(args.run, args.data, args.limit, args.frames, args.threads)
+    if args.continues:
+        rows = [dict(r, run=str(args.run)) for r in rows]
+        rows = continued(rows, args.continues)
     if args.table:
         args.table.parent.mkdir(parents=True, exist_ok=True)
         args.table.write_text(json.dumps({"run": str(args.run), "rows": rows}, indent=2))

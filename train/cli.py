@@ -18,7 +18,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--data", default="data/synth", help="dataset with train/ and val/ splits")
     p.add_argument("--out", default="runs/default", help="run directory (resumed if present)")
     p.add_argument("--config", help="TrainConfig JSON to start from")
-    p.add_argument("--steps", help="steps per stage, e.g. depth=1500,surface=400,detect=2000; "
+    p.add_argument("--steps", help="steps per stage, e.g. depth=1500,surface=400,detect=2000 "
+                   "(a stage the --config names keeps its learning rate); "
                    "a stage left out is skipped; recon=N adds the fourth stage (the "
                    "reconstruction head on the frozen detector, needs --shape-library)")
     p.add_argument("--ablation", choices=sorted(ABLATIONS), default="ps",
@@ -50,7 +51,10 @@ def build_config(args: argparse.Namespace):
         unknown = set(wanted) - set(STAGE_NAMES)
         if unknown:
             raise ValueError(f"--steps: unknown stage(s) {sorted(unknown)}")
-        stages = tuple(StageConfig(name, int(wanted[name]))
+        # a stage the config names keeps its learning rate; --steps sets only the length
+        rates = {s.name: s.lr for s in cfg.stages}
+        stages = tuple(StageConfig(name, int(wanted[name]),
+                                   **({"lr": rates[name]} if name in rates else {}))
                        for name in STAGE_NAMES if name in wanted)
     return dataclasses.replace(cfg, data=args.data, out=args.out, model=model, stages=stages,
                                init=args.init or cfg.init, threads=args.threads,

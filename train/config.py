@@ -134,6 +134,10 @@ class TrainConfig:
     box_jitter: float = 0.1  # fraction of the box size
     box_drop: float = 0.1
     box_spurious: float = 0.05  # spurious boxes per frame (Poisson rate)
+    # stage 1: give every frame a random look (brightness, contrast, saturation, white
+    # balance, blur, noise; train.data.photometric) so that depth does not hang on one
+    # generator's lights and materials
+    photometric: bool = False
     train_max_points: int = 20000
     # scatter from the scenes' rendered depth instead of the predicted one in the stages that
     # scatter (the oracle-depth row of the ablation trains and evaluates this way)

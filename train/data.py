@@ -260,3 +260,25 @@ def make_sample(
     return Sample(images=images, depth=scene.depth[keys], K=scene.K, poses=poses, boxes=boxes,
                   labels=labels, gt_boxes=gt_boxes, gt_labels=scene.gt_labels.copy(),
                   surface=surface, frames=np.asarray(keys, np.int64))
+
+
+def photometric(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """A random change of look that leaves the geometry alone, for the image stage's training:
+    brightness, contrast, saturation and per-channel gain (lights and materials), then with
+    probability 1/3 each a Gaussian blur (focus, motion) and sensor noise.
+
+    image: (H, W, 3) uint8 RGB -> (H, W, 3) uint8.
+    """
+    import cv2
+
+    x = image.astype(np.float32)
+    mean = x.mean()
+    x = (x - mean) * rng.uniform(0.7, 1.3) + mean * rng.uniform(0.7, 1.3)  # contrast, brightness
+    grey = x.mean(axis=2, keepdims=True)
+    x = grey + (x - grey) * rng.uniform(0.6, 1.4)  # saturation
+    x = x * rng.uniform(0.9, 1.1, size=3).astype(np.float32)  # white balance
+    if rng.random() < 1 / 3:
+        x = cv2.GaussianBlur(x, (0, 0), sigmaX=float(rng.uniform(0.4, 1.2)))
+    if rng.random() < 1 / 3:
+        x = x + rng.normal(0.0, rng.uniform(2.0, 8.0), size=x.shape).astype(np.float32)
+    return np.clip(x, 0, 255).astype(np.uint8)

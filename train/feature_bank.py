@@ -118,11 +118,14 @@ def _load(path: Path, with_boxes: Sequence[bool]) -> list[BankDraw] | None:
 
 
 def build_bank(model: ScatterDet, scenes: Sequence[CachedScene], cfg: TrainConfig,
-               folder: Path, progress: bool = True) -> list[list[BankDraw]]:
+               folder: Path, progress: bool = True, shard: tuple[int, int] = (0, 1)
+               ) -> list[list[BankDraw]]:
     """``cfg.cache_draws`` draws per scene, computed with ``model``'s frozen stages or read
     back from ``folder`` (one .npz per scene; a run directory's ``bank/``, valid for the
     weights the run's stage 3 starts from). The last ``round(draws * no_box_fraction)`` draws
-    of every scene scatter whole images (no 2D boxes), the others use the augmented boxes."""
+    of every scene scatter whole images (no 2D boxes), the others use the augmented boxes.
+    ``shard=(k, n)`` computes only scenes ``i % n == k`` (the others are left out of the
+    answer): n processes fill one folder side by side, each file the same as one run's."""
     n_boxes = cfg.cache_draws - int(round(cfg.cache_draws * cfg.no_box_fraction))
     with_boxes = [k < n_boxes for k in range(cfg.cache_draws)]
     folder.mkdir(parents=True, exist_ok=True)
@@ -132,6 +135,8 @@ def build_bank(model: ScatterDet, scenes: Sequence[CachedScene], cfg: TrainConfi
     try:
         for i, scene in enumerate(tqdm(scenes, desc="feature bank", unit="scene",
                                        disable=not progress)):
+            if i % shard[1] != shard[0]:
+                continue
             path = folder / f"{scene.scene_id}.npz"
             draws = _load(path, with_boxes) if path.exists() else None
             if draws is None:

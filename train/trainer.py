@@ -35,7 +35,15 @@ from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
 from train.config import StageConfig, TrainConfig
-from train.data import CachedScene, Sample, build_cache, class_mean_sizes, load_split, make_sample
+from train.data import (
+    CachedScene,
+    Sample,
+    build_cache,
+    class_mean_sizes,
+    load_split,
+    make_sample,
+    photometric,
+)
 from train.model import ForwardOutput, ScatterDet
 
 
@@ -47,8 +55,11 @@ def pick_device(name: str = "auto") -> torch.device:
     return torch.device(name)
 
 
-def depth_batch(scenes: Sequence[CachedScene], n: int, rng: np.random.Generator) -> Sample:
-    """A stage-1 batch: ``n`` random frames from random scenes (poses are not used)."""
+def depth_batch(scenes: Sequence[CachedScene], n: int, rng: np.random.Generator,
+                jitter: bool = False) -> Sample:
+    """A stage-1 batch: ``n`` random frames from random scenes (poses are not used), each
+    mirrored with probability 1/2 and, with ``jitter``, given a random look
+    (:func:`train.data.photometric`)."""
     picks = [(int(rng.integers(len(scenes))), 0) for _ in range(n)]
     imgs, deps = [], []
     for si, _ in picks:
@@ -61,6 +72,8 @@ def depth_batch(scenes: Sequence[CachedScene], n: int, rng: np.random.Generator)
             dep = dep[:, ::-1]
         imgs.append(img)
         deps.append(dep)
+    if jitter:  # after the frames are drawn: the same rng state picks the same frames
+        imgs = [photometric(np.ascontiguousarray(img), rng) for img in imgs]
     from runtime.preprocess import images_to_tensor
 
     images = images_to_tensor(np.stack(imgs))
@@ -250,8 +263,8 @@ def _run_stage(model: ScatterDet, cfg: TrainConfig, stage: StageConfig,
         step_parts: list[dict[str, float]] = []
         for _ in range(batch):
             if stage.name == "depth":
-                loss, p = _sample_loss(model, cfg, stage, depth_batch(scenes, cfg.depth_batch, rng),
-                                       None, rng)
+                frames = depth_batch(scenes, cfg.depth_batch, rng, cfg.photometric)
+                loss, p = _sample_loss(model, cfg, stage, frames, None, rng)
             else:
                 scene_index = int(rng.integers(len(scenes)))
                 scene = scenes[scene_index]

@@ -45,6 +45,28 @@ def test_bank_draws_reload_equal_and_keep_no_box_draws(tiny, tmp_path):
         np.testing.assert_array_equal(a.gt_boxes, b.gt_boxes)
 
 
+def test_sharded_bank_equals_one_pass(tiny, tmp_path):
+    """n processes each computing every n-th scene (scripts/build_bank.py) write the files one
+    pass writes: each scene's draws come from its own seeded rng."""
+    import dataclasses
+
+    torch.manual_seed(0)
+    cfg = _cfg()
+    model = ScatterDet(cfg.model)
+    scenes = [tiny, dataclasses.replace(tiny, scene_id="second")]
+    one = build_bank(model, scenes, cfg, tmp_path / "one", progress=False)
+    first = build_bank(model, scenes, cfg, tmp_path / "shards", progress=False, shard=(0, 2))
+    assert len(first) == 1 and sorted(p.name for p in (tmp_path / "shards").iterdir()) == [
+        f"{tiny.scene_id}.npz"]
+    build_bank(model, scenes, cfg, tmp_path / "shards", progress=False, shard=(1, 2))
+    both = build_bank(ScatterDet(cfg.model), scenes, cfg, tmp_path / "shards", progress=False)
+    assert len(both) == 2
+    for a_scene, b_scene in zip(one, both):
+        for a, b in zip(a_scene, b_scene):
+            np.testing.assert_array_equal(a.points, b.points)
+            np.testing.assert_array_equal(a.features, b.features)
+
+
 def test_bank_step_trains_only_the_backbone_and_head(tiny, tmp_path):
     torch.manual_seed(0)
     cfg = _cfg()
