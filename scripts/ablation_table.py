@@ -25,42 +25,68 @@ def _mark(flag: bool) -> str:
     return "yes" if flag else "no"
 
 
+def _budget(run: Path) -> dict:
+    """What one row trained on: detection steps, scenes, cached draws, wall minutes."""
+    out: dict = {}
+    cfg_path = run / "config.json"
+    if cfg_path.exists():
+        cfg = json.loads(cfg_path.read_text())
+        out["detect_steps"] = {s["name"]: s["steps"] for s in cfg["stages"]}.get("detect")
+        out["cache_draws"] = cfg.get("cache_draws")
+        train = Path(cfg["data"]) / "train"
+        if train.is_dir():
+            out["train_scenes"] = sum(1 for p in train.iterdir() if p.is_dir())
+    log = run / "log.jsonl"
+    if log.exists():
+        lines = log.read_text().splitlines()
+        if lines:
+            out["detect_minutes"] = round(json.loads(lines[-1])["seconds"] / 60.0, 1)
+    return out
+
+
 def collect(root: Path) -> dict:
     rows: dict[str, dict] = {}
-    steps = None
+    budgets: dict[str, dict] = {}
     for variant, *_ in ROWS:
         path = root / variant / "eval" / "metrics.json"
         if path.exists():
             rows[variant] = json.loads(path.read_text())
-            cfg = root / variant / "config.json"
-            if cfg.exists():
-                stages = json.loads(cfg.read_text())["stages"]
-                steps = {s["name"]: s["steps"] for s in stages}.get("detect", steps)
+            budgets[variant] = _budget(root / variant)
     oracle = root / "ps-oracle" / "eval" / "metrics.json"
     if oracle.exists():
         rows["ps-oracle-depth"] = json.loads(oracle.read_text())
-    return {"detect_steps": steps, "rows": rows}
+        budgets["ps-oracle-depth"] = _budget(root / "ps-oracle")
+    steps = next((b.get("detect_steps") for b in budgets.values()), None)
+    return {"detect_steps": steps, "budgets": budgets, "rows": rows}
 
 
-def _cells(record: dict) -> str:
+def _cells(record: dict, budget: dict) -> str:
     m = record["metrics"]
     chair, mean = m["classes"]["chair"], m["mean"]
     return (f"{chair['ap@0.5']:.3f} | {chair['ap@0.25']:.3f} | {mean['ap@0.25']:.3f} | "
-            f"{mean['ap@0.5']:.3f}")
+            f"{mean['ap@0.5']:.3f} | {budget.get('detect_minutes', '—')}")
 
 
 def to_markdown(table: dict) -> str:
     lines = [
         "| point sampling | multi-view feature | surface filter | paper chair AP@0.5 "
-        "| chair AP@0.5 | chair AP@0.25 | mAP@0.25 | mAP@0.5 |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| chair AP@0.5 | chair AP@0.25 | mAP@0.25 | mAP@0.5 | detect-stage minutes |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
-    rows = table["rows"]
+    rows, budgets = table["rows"], table.get("budgets", {})
     for variant, sampling, mv, sf, paper in ROWS:
-        cells = _cells(rows[variant]) if variant in rows else "not run | | |"
+        cells = (_cells(rows[variant], budgets.get(variant, {})) if variant in rows
+                 else "not run | | | |")
         lines.append(f"| {sampling} | {_mark(mv)} | {_mark(sf)} | {paper:.2f} | {cells} |")
     if "ps-oracle-depth" in rows:
-        lines.append(f"| PS, oracle depth | yes | yes | — | {_cells(rows['ps-oracle-depth'])} |")
+        cells = _cells(rows["ps-oracle-depth"], budgets.get("ps-oracle-depth", {}))
+        lines.append(f"| PS, oracle depth | yes | yes | — | {cells} |")
+    first = next(iter(rows.values()))
+    b = next(iter(budgets.values()), {})
+    lines += ["", f"Budget per row: {b.get('detect_steps')} detection steps on "
+              f"{b.get('train_scenes', '?')} training scenes ({b.get('cache_draws')} cached "
+              f"draws each); evaluated on {first['scenes']} val scenes, {first['frames']} "
+              "keyframes, ground-truth 2D boxes."]
     return "\n".join(lines)
 
 
