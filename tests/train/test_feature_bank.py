@@ -87,7 +87,10 @@ def test_heading_learns_under_any_world_yaw(tiny, tmp_path):
     """The small overfit case of the shipped recipe: cached features, every step in a world of
     random yaw (and mirror), the 3D stages in the canonical frame. The heading classifier must
     leave chance (ln 12 = 2.48) on its own scene; before the canonical frame and the point
-    geometry it stayed there under this augmentation."""
+    geometry it stayed there under this augmentation. The curve is noisy (one scene, a new
+    world every step) and its sums differ between CPUs, so the test runs 400 steps and
+    compares the first 20 logged values with the last 60 (on this project's machines: 2.56
+    -> about 2.1; at 200 steps one CPU type happened to sit on a bump at 2.51)."""
     torch.manual_seed(0)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # one thread: the same sums in the same order, run after run
@@ -100,7 +103,7 @@ def test_heading_learns_under_any_world_yaw(tiny, tmp_path):
     rng = np.random.default_rng(0)
     heading = []
     try:
-        for step in range(200):
+        for step in range(400):
             loss, parts = bank_step(model, draws[step % 2], cfg, rng)
             opt.zero_grad()
             loss.backward()
@@ -109,8 +112,8 @@ def test_heading_learns_under_any_world_yaw(tiny, tmp_path):
                 heading.append(parts["heading"])
     finally:
         torch.set_num_threads(threads)
-    first, last = np.mean(heading[:20]), np.mean(heading[-20:])
-    assert last < first - 0.15, (first, last)
+    first, last = np.mean(heading[:20]), np.mean(heading[-60:])
+    assert last < first - 0.2, (first, last)
 
 
 def test_turned_samples_keep_rigid_poses_and_scatter(tiny):
