@@ -29,7 +29,7 @@ def _meta(path: Path) -> dict[str, str]:
 
 
 def evaluate_snapshots(run: Path, data: Path, limit: int | None, frames: int,
-                       threads: int) -> list[dict]:
+                       threads: int, stage: str | None = None) -> list[dict]:
     from sdk.eval_cli import load_detector
     from sdk.evaluate import evaluate, scene_dirs
 
@@ -40,7 +40,8 @@ def evaluate_snapshots(run: Path, data: Path, limit: int | None, frames: int,
             rec = json.loads(line)
             done[rec["snapshot"]] = rec
     scenes = scene_dirs(data, "val", limit)
-    for snap in sorted((run / "snapshots").glob("*.safetensors")):
+    pattern = f"{stage}_*.safetensors" if stage else "*.safetensors"
+    for snap in sorted((run / "snapshots").glob(pattern)):
         if snap.name in done:
             continue
         meta = _meta(snap)
@@ -56,7 +57,8 @@ def evaluate_snapshots(run: Path, data: Path, limit: int | None, frames: int,
             f.write(json.dumps(rec) + "\n")
         print(json.dumps(rec), flush=True)
         done[snap.name] = rec
-    return sorted(done.values(), key=lambda r: (r["stage"] or "", r["step"]))
+    rows = [r for r in done.values() if stage is None or r["stage"] == stage]
+    return sorted(rows, key=lambda r: (r["stage"] or "", r["step"]))
 
 
 def continued(rows: list[dict], table: Path) -> list[dict]:
@@ -82,7 +84,8 @@ def plot(rows: list[dict], out: Path, title: str) -> None:
     for a, b in zip(rows, rows[1:]):  # where a continued run takes over
         if a.get("run") != b.get("run"):
             ax.axvline(a["stage_hours"], color="grey", ls="--", lw=1)
-            ax.annotate(f" {b['run']}", (a["stage_hours"], 0.95), fontsize=7, color="grey")
+            ax.annotate(f" {b.get('label') or b['run']}", (a["stage_hours"], 0.95), fontsize=7,
+                        color="grey")
     ax.axhline(0.50, color="C0", ls=":", lw=1, label="floor mAP@0.25 (0.50)")
     ax.axhline(0.25, color="C1", ls=":", lw=1, label="floor mAP@0.5 (0.25)")
     ax.set_xlabel("detection-stage training hours (this machine)")
@@ -105,12 +108,15 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--plot", type=Path)
     ap.add_argument("--table", type=Path, help="write the rows as JSON here")
+    ap.add_argument("--label", help="the continued run's note in the picture (default its path)")
+    ap.add_argument("--stage", help="only this stage's snapshots (e.g. detect)")
     ap.add_argument("--continues", type=Path, metavar="TABLE",
                     help="the --table of the run this one started from")
     args = ap.parse_args()
-    rows = evaluate_snapshots(args.run, args.data, args.limit, args.frames, args.threads)
+    rows = evaluate_snapshots(args.run, args.data, args.limit, args.frames, args.threads,
+                              args.stage)
     if args.continues:
-        rows = [dict(r, run=str(args.run)) for r in rows]
+        rows = [dict(r, run=str(args.run), label=args.label) for r in rows]
         rows = continued(rows, args.continues)
     if args.table:
         args.table.parent.mkdir(parents=True, exist_ok=True)
