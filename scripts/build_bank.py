@@ -21,7 +21,7 @@ def build_shard(config: Path, k: int, n: int, weights: Path | None = None) -> No
 
     from train.config import TrainConfig
     from train.data import build_cache, load_split
-    from train.feature_bank import build_bank
+    from train.feature_bank import bank_folder, build_bank
     from train.model import ScatterDet
     from train.trainer import load_weights
 
@@ -34,9 +34,9 @@ def build_shard(config: Path, k: int, n: int, weights: Path | None = None) -> No
     scenes = load_split(build_cache(Path(cfg.data), "train", cfg.model))
     model = ScatterDet(cfg.model)
     load_weights(model, weights, strict=False)
-    folder = Path(cfg.bank_dir) if cfg.bank_dir else Path(cfg.out) / "bank"
     with torch.no_grad():
-        build_bank(model, scenes, cfg, folder, progress=k == 0, shard=(k, n))
+        build_bank(model, scenes, cfg, bank_folder(cfg, Path(cfg.out)), progress=k == 0,
+                   shard=(k, n))
 
 
 def main() -> None:

@@ -21,14 +21,6 @@ import numpy as np
 RADII = (0.2, 0.4, 0.8, 1.2)
 
 
-def _draws(path: Path):
-    from train.feature_bank import _load
-
-    z = np.load(path)
-    n = sum(1 for k in z.files if k.endswith("_points"))
-    return _load(path, [bool(z[f"{i}_boxes"]) for i in range(n)]) or []
-
-
 def centroid_offsets(points: np.ndarray) -> np.ndarray:
     """(P, len(RADII), 2): horizontal offset from each point to its neighbours' mean."""
     from scipy.spatial import cKDTree
@@ -65,8 +57,8 @@ def main() -> int:
     import torch
 
     from runtime.boxes import move_boxes
-    from runtime.glue import backbone_frame, build_voxel_inputs
     from train.config import TrainConfig
+    from train.feature_bank import read_draws
     from train.losses import points_in_boxes
     from train.model import ScatterDet
     from train.trainer import load_weights
@@ -85,21 +77,15 @@ def main() -> int:
         raise SystemExit(f"{args.bank}: no bank files")
     with torch.no_grad():
         for f in files:
-            d = _draws(f)[0]  # the first draw (with 2D boxes)
-            frame = backbone_frame(d.points, d.geometry, model.glue)
-            feats = t(d.features.astype(np.float32))
-            if frame.geometry is not None:
-                feats = torch.cat([feats, t(frame.geometry)], dim=1)
+            d = read_draws(f)[0]  # the first draw (with 2D boxes)
+            v = model.votes(d.points, t(d.features.astype(np.float32)), d.geometry)
+            frame = v.frame
             gt = move_boxes(d.gt_boxes, frame.motion)
-            vin = build_voxel_inputs(frame.points, model.glue)
-            _, vote, _ = model.backbone(
-                feats, t(vin.point_to_voxel), t(vin.voxel_xyz), [t(a) for a in vin.neighbours],
-                [t(a) for a in vin.down], [t(a) for a in vin.up_index])
-            owner = points_in_boxes(t(vin.voxel_xyz), t(gt)).numpy()
+            owner = points_in_boxes(t(v.seed_xyz), t(gt)).numpy()
             on = owner >= 0
             centre = gt[owner[on], :3]
-            before = vin.voxel_xyz[on] - centre
-            after = vote.numpy()[on] - centre
+            before = v.seed_xyz[on] - centre
+            after = v.vote_xyz.numpy()[on] - centre
             labels = d.gt_labels[owner[on]]
             for li in np.unique(labels):
                 s = labels == li

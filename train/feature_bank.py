@@ -117,6 +117,20 @@ def _load(path: Path, with_boxes: Sequence[bool]) -> list[BankDraw] | None:
     return out
 
 
+def bank_folder(cfg: TrainConfig, run: Path) -> Path:
+    """Where a run's cached draws live: ``cfg.bank_dir``, else the run directory's bank/."""
+    return Path(cfg.bank_dir) if cfg.bank_dir else run / "bank"
+
+
+def read_draws(path: Path) -> list[BankDraw]:
+    """Every draw of one bank file, whatever its draw layout (for inspection tools; the
+    trainer's :func:`build_bank` checks the layout against its config instead)."""
+    with np.load(path) as z:
+        n = sum(1 for k in z.files if k.endswith("_points"))
+        with_boxes = [bool(z[f"{i}_boxes"]) for i in range(n)]
+    return _load(path, with_boxes) or []
+
+
 def build_bank(model: ScatterDet, scenes: Sequence[CachedScene], cfg: TrainConfig,
                folder: Path, progress: bool = True, shard: tuple[int, int] = (0, 1)
                ) -> list[list[BankDraw]]:

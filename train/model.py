@@ -10,6 +10,7 @@ training-time forward that chains them through the runtime's glue (``runtime.glu
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -18,6 +19,7 @@ from torch import nn
 
 from runtime.boxes import move_boxes
 from runtime.glue import (
+    BackboneFrame,
     GlueParams,
     PointInputs,
     backbone_frame,
@@ -96,6 +98,16 @@ class ForwardOutput:
 
 
 STAGES = ("depth", "surface", "detect")
+
+
+class BackboneVotes(NamedTuple):
+    """:meth:`ScatterDet.votes`: the backbone's frame, the seeds (voxel centres, V0 x 3 numpy)
+    and their votes (V0 x 3) and vote features (V0 x C), all in that frame."""
+
+    frame: BackboneFrame
+    seed_xyz: np.ndarray
+    vote_xyz: torch.Tensor
+    vote_feats: torch.Tensor
 
 
 class ScatterDet(nn.Module):
@@ -202,37 +214,49 @@ class ScatterDet(nn.Module):
         )
         return pin, point_feats, slogit
 
-    def forward_points(
+    def votes(
         self, points: np.ndarray, point_feats: torch.Tensor, geometry: np.ndarray | None,
-        gt_boxes: np.ndarray, gt_labels: np.ndarray, glue: GlueParams | None = None,
-    ) -> tuple[torch.Tensor, dict[str, float], Proposals, np.ndarray]:
-        """The 3D half of a training forward: the backbone's frame (canonical yaw), voxelise,
-        backbone, votes, proposals, VoteNet loss.
-
-        points: (P, 3) float32 world, metres; point_feats: (P, D) the point stage's output;
-        geometry: (P, 6) float32 normals and viewing directions (world), or None; gt_boxes:
-        (M, 7) world; gt_labels: (M,). Returns the loss, its parts, the proposals (in the
-        backbone's frame) and that frame's (4, 4) motion from the world. Shared
-        by the end-to-end stage 3 and the one on cached point features (``train.feature_bank``).
-        """
-        cfg = self.cfg
+        glue: GlueParams | None = None,
+    ) -> BackboneVotes:
+        """The backbone half of the 3D stages: the backbone's frame (canonical yaw), voxelise,
+        backbone, votes. points: (P, 3) float32 world, metres; point_feats: (P, D) the point
+        stage's output; geometry: (P, 6) float32 normals and viewing directions (world), or
+        None. Everything returned is in the backbone's frame."""
         glue = self.glue if glue is None else glue
         t = self._t
         frame = backbone_frame(points, geometry, glue)
         feats = point_feats
         if frame.geometry is not None:
             feats = torch.cat([point_feats, t(frame.geometry)], dim=1)  # (P, D + 6)
-        gt_boxes = move_boxes(gt_boxes, frame.motion)
         vin = build_voxel_inputs(frame.points, glue)
-        seeds, vote_xyz, vote_feats = self.backbone(
+        _, vote_xyz, vote_feats = self.backbone(
             feats, t(vin.point_to_voxel), t(vin.voxel_xyz),
             [t(a) for a in vin.neighbours], [t(a) for a in vin.down], [t(a) for a in vin.up_index],
         )
-        prin = build_proposal_inputs(vote_xyz.detach().cpu().numpy(), glue)
-        prop = self.proposal(vote_xyz, vote_feats, t(prin.center_index), t(prin.group_index))
+        return BackboneVotes(frame, vin.voxel_xyz, vote_xyz, vote_feats)
+
+    def forward_points(
+        self, points: np.ndarray, point_feats: torch.Tensor, geometry: np.ndarray | None,
+        gt_boxes: np.ndarray, gt_labels: np.ndarray, glue: GlueParams | None = None,
+    ) -> tuple[torch.Tensor, dict[str, float], Proposals, np.ndarray]:
+        """The 3D half of a training forward: :meth:`votes`, proposals, VoteNet loss.
+
+        points, point_feats, geometry: as :meth:`votes`; gt_boxes: (M, 7) world; gt_labels:
+        (M,). Returns the loss, its parts, the proposals (in the backbone's frame) and that
+        frame's (4, 4) motion from the world. Shared by the end-to-end stage 3 and the one on
+        cached point features (``train.feature_bank``).
+        """
+        cfg = self.cfg
+        glue = self.glue if glue is None else glue
+        t = self._t
+        v = self.votes(points, point_feats, geometry, glue)
+        gt_boxes = move_boxes(gt_boxes, v.frame.motion)
+        prin = build_proposal_inputs(v.vote_xyz.detach().cpu().numpy(), glue)
+        prop = self.proposal(v.vote_xyz, v.vote_feats, t(prin.center_index),
+                             t(prin.group_index))
         det, parts = detection_loss(
-            t(vin.voxel_xyz), vote_xyz, prop, t(gt_boxes), t(gt_labels),
+            t(v.seed_xyz), v.vote_xyz, prop, t(gt_boxes), t(gt_labels),
             self.proposal.mean_sizes, cfg.heading_bins, cfg.heading_cls_weight, cfg.sem_weight,
         )
-        parts["voxels"] = float(len(vin.voxel_xyz))
-        return det, parts, prop, frame.motion
+        parts["voxels"] = float(len(v.seed_xyz))
+        return det, parts, prop, v.frame.motion

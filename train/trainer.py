@@ -230,12 +230,11 @@ def _run_stage(model: ScatterDet, cfg: TrainConfig, stage: StageConfig,
         start = int(state["step"])
     bank = None
     if cached:
-        from train.feature_bank import bank_step, build_bank
+        from train.feature_bank import bank_folder, bank_step, build_bank
 
         # the bank is a function of the weights stage 3 starts from: a resumed run has them
         # back from last.safetensors (frozen parts unchanged), and reads the bank it wrote
-        bank = build_bank(model, scenes, cfg, Path(cfg.bank_dir) if cfg.bank_dir else out / "bank",
-                          progress=progress)
+        bank = build_bank(model, scenes, cfg, bank_folder(cfg, out), progress=progress)
     # crc32, not hash(): str hashes change between processes, and a resumed run must draw
     # the same samples
     rng = np.random.default_rng([cfg.seed, zlib.crc32(stage.name.encode()), start])
