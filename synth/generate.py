@@ -16,13 +16,13 @@ import os
 import shutil
 import time
 from collections import Counter
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 import trimesh
 
+from runtime.parallel import process_map
 from runtime.scene import Box2D, Frame, Object3D, write_scene
 from synth.camera import (
     HFOV_RANGE_DEG,
@@ -368,24 +368,10 @@ def generate_dataset(
 
     start = time.perf_counter()
     done: list[_Done] = []
-    if workers == 1:
-        with tqdm(total=len(jobs), unit="scene", desc="synth", disable=not progress) as bar:
-            for job in jobs:
-                done.append(_run_job(job))
-                bar.update(1)
-    else:
-        with ProcessPoolExecutor(max_workers=min(workers, len(jobs))) as pool:
-            # Workers start on the first submit, before tqdm starts its monitor thread.
-            futures = [pool.submit(_run_job, job) for job in jobs]
-            try:
-                with tqdm(total=len(jobs), unit="scene", desc="synth", disable=not progress) as bar:
-                    for fut in as_completed(futures):
-                        done.append(fut.result())
-                        bar.update(1)
-            except BaseException:
-                for fut in futures:
-                    fut.cancel()
-                raise
+    with tqdm(total=len(jobs), unit="scene", desc="synth", disable=not progress) as bar:
+        for d in process_map(_run_job, jobs, workers, ordered=False):
+            done.append(d)
+            bar.update(1)
     seconds = time.perf_counter() - start
     train = tuple(j.scene_id for j in jobs if j.split == "train")
     val = tuple(j.scene_id for j in jobs if j.split == "val")

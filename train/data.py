@@ -8,7 +8,6 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -17,6 +16,7 @@ from tqdm import tqdm
 
 from runtime.boxes import move_boxes, rotation_z
 from runtime.keyframes import select_keyframes
+from runtime.parallel import process_map
 from runtime.preprocess import images_to_tensor, resize_depth, resize_image, scale_boxes
 from runtime.scene import CLASSES, read_scene, scale_intrinsics
 from train.config import ModelConfig
@@ -108,10 +108,9 @@ def build_cache(data: Path, split: str, cfg: ModelConfig, workers: int = 2) -> P
     todo = [(str(p), str(dst / f"{p.name}.npz"), cfg.image_size, cfg.feature_stride)
             for p in scenes if not (dst / f"{p.name}.npz").exists()]
     if todo:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
-            for _ in tqdm(pool.map(_cache_one, todo), total=len(todo), desc=f"cache {split}",
-                          unit="scene"):
-                pass
+        for _ in tqdm(process_map(_cache_one, todo, workers), total=len(todo),
+                      desc=f"cache {split}", unit="scene"):
+            pass
     (dst / "cache.json").write_text(json.dumps({"version": CACHE_VERSION,
                                                 "scenes": [p.name for p in scenes]}))
     return dst

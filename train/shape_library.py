@@ -23,7 +23,6 @@ surface samples (drawn in the world frame, so ``unit_to_world`` gives world samp
 from __future__ import annotations
 
 import json
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -34,6 +33,7 @@ from scipy.sparse.csgraph import connected_components
 from tqdm import tqdm
 
 from runtime.meshing import sample_mesh_points, world_to_unit
+from runtime.parallel import process_map
 from runtime.scene import CLASSES
 
 LIBRARY_VERSION = 1
@@ -213,11 +213,10 @@ def build_library(data: Path, split: str, out: Path, workers: int = 2, seed: int
         raise ValueError(f"{src}: no scene with annotation.json")
     jobs = [(str(p), seed * 100003 + k) for k, p in enumerate(scenes)]
     rows: dict[str, list] = {k: [] for k in (*_FIELDS, "skipped")}
-    with ProcessPoolExecutor(max_workers=workers) as pool:
-        for r in tqdm(pool.map(_scene_shapes, jobs, chunksize=4), total=len(jobs),
-                      desc=f"shapes {split}", unit="scene", disable=not progress):
-            for k in rows:
-                rows[k].extend(r[k])
+    for r in tqdm(process_map(_scene_shapes, jobs, workers), total=len(jobs),
+                  desc=f"shapes {split}", unit="scene", disable=not progress):
+        for k in rows:
+            rows[k].extend(r[k])
     if not rows["labels"]:
         raise ValueError(f"{src}: no object has a mesh (meshes/<id>.ply)")
     lib = ShapeLibrary(

@@ -1,0 +1,40 @@
+"""Map a function over jobs in worker processes, for the data tools (synth, caches, shapes).
+
+Workers are *spawned*, never forked: the callers run in processes that already hold thread
+pools (torch's intra-op pool, onnxruntime's, tqdm's monitor), and a fork taken while another
+thread holds a lock leaves the child waiting on that lock for ever. With one worker the jobs
+run in this process and nothing is started.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from typing import TypeVar
+
+J = TypeVar("J")
+R = TypeVar("R")
+
+
+def process_map(fn: Callable[[J], R], jobs: Sequence[J], workers: int,
+                ordered: bool = True) -> Iterator[R]:
+    """Yield ``fn(job)`` for every job, in the jobs' order (``ordered``) or as each finishes.
+
+    ``fn`` must be a module-level function and the jobs picklable (spawned workers import
+    ``fn`` by name). ``workers`` <= 1 runs the jobs here, one after another. An exception in
+    a job is raised here and the jobs not yet started are cancelled.
+    """
+    if workers <= 1 or len(jobs) <= 1:
+        for job in jobs:
+            yield fn(job)
+        return
+    context = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=context) as pool:
+        futures = [pool.submit(fn, job) for job in jobs]
+        try:
+            for fut in (futures if ordered else as_completed(futures)):
+                yield fut.result()
+        finally:
+            for fut in futures:
+                fut.cancel()
