@@ -118,7 +118,12 @@ def _roofline_task(task: dict[str, Any]) -> dict[str, Any]:
     import onnxruntime as ort
 
     from runtime.bundle import load_bundle
-    from sdk.bench.flops import count_flops, matmul_model, measure_gemm_peak
+    from sdk.bench.flops import (
+        count_flops,
+        matmul_model,
+        measure_copy_bandwidth,
+        measure_gemm_peak,
+    )
     from sdk.bench.measure import interleaved, summarize
 
     threads, n, repeats = int(task["threads"]), int(task["gemm_n"]), int(task["repeats"])
@@ -153,7 +158,43 @@ def _roofline_task(task: dict[str, Any]) -> dict[str, Any]:
                                "uncounted": flops.uncounted})
     except ImportError:
         out["encoder"]["error"] = "onnx not installed (needed to count the graph's FLOPs)"
+    out["bandwidth"] = measure_copy_bandwidth(int(task.get("copy_mib", 256)) << 20, repeats)
+    if task.get("scene"):
+        out["point_features"] = _point_features_work(task, opts, repeats)
     return out
+
+
+def _point_features_work(task: dict[str, Any], opts: Any, repeats: int) -> dict[str, Any]:
+    """point_features on the real inputs of one scene (recorded from a run of the pipeline):
+    its p50 time alone and its FLOPs and tensor traffic counted from its graph."""
+    import onnxruntime as ort
+
+    from runtime.pipeline import RecordingRunner
+    from sdk.bench.flops import count_work
+    from sdk.bench.measure import interleaved, summarize
+    from sdk.detector import Detector
+
+    det = Detector(task["bundle"], threads=int(task["threads"]))
+    recorder = RecordingRunner(det.pipeline.runner)
+    det.pipeline.runner = recorder
+    det.detect(task["scene"], max_frames=int(task["frames"]))
+    inputs = recorder.inputs["point_features"]
+    path = det.bundle.stage_path("point_features")
+    sess = ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
+    names = {i.name for i in sess.get_inputs()}
+    feed = {k: v for k, v in inputs.items() if k in names}
+    ms = interleaved({"pf": lambda: sess.run(None, feed)}, repeats)["pf"]
+    frames, points = int(feed["features"].shape[0]), int(feed["points"].shape[0])
+    res: dict[str, Any] = {"frames": frames, "points": points, "ms": summarize(ms),
+                           "best_ms": float(min(ms))}
+    try:
+        work = count_work(path, {k: v.shape for k, v in feed.items()})
+    except ImportError:
+        res["error"] = "onnx not installed (needed to count the graph's work)"
+        return res
+    res.update({"gflop": work.flops / 1e9, "gbytes": work.bytes / 1e9, "by_op": work.by_op,
+                "uncounted": work.uncounted})
+    return res
 
 
 _TASKS = {"pipeline": _pipeline_task, "roofline": _roofline_task}

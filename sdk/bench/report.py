@@ -154,6 +154,21 @@ def evaluate_targets(sections: dict[str, Section]) -> list[Target]:
         f"{_fmt(roof.data.get('peak_gflops') if roof else None)} GFLOP/s)",
         _why_missing(roof, "roofline")))
 
+    pf_share = roof.data.get("point_features_fraction_of_limit") if roof else None
+    goal = ("point_features on the roofline: FLOPs and bytes per point-view sample and its "
+            "share of the machine's limit in the report")
+    if pf_share is None:
+        out.append(Target("point_features roofline", goal, "not measured",
+                          _why_missing(roof, "roofline")))
+    else:
+        assert roof is not None  # for the type checker
+        out.append(Target(
+            "point_features roofline", goal, "met",
+            f"{_fmt(roof.data['point_features_flop_per_sample'])} FLOP and "
+            f"{_fmt(roof.data['point_features_bytes_per_sample'])} bytes per sample, "
+            f"{roof.data['point_features_bound']}-bound, p50 at {_fmt(100.0 * pf_share)}% "
+            "of the limit", 100.0 * pf_share, None))
+
     svc = sections.get("service")
     over = svc.data.get("overhead_fraction") if svc else None
     sframes = svc.data.get("frames") if svc else None

@@ -11,13 +11,20 @@ import pytest
 
 from sdk.bench.context import SECTIONS
 from sdk.bench.dense import extrapolate, linear_fit
-from sdk.bench.flops import count_flops, gemm_gflops, measure_gemm_peak
+from sdk.bench.flops import (
+    count_flops,
+    count_work,
+    gemm_gflops,
+    measure_copy_bandwidth,
+    measure_gemm_peak,
+)
 from sdk.bench.scaling import classify_growth, loglog_slope
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 STATUSES = {"met", "not met", "not measured"}
 TARGETS = {"onnxruntime vs eager", "glue share", "points vs grid", "encoder vs GEMM peak",
-           "HTTP overhead", "select_detections", "meshes", "service memory"}
+           "HTTP overhead", "select_detections", "meshes", "service memory",
+           "point_features roofline"}
 
 
 def _numbers(obj, path=""):
@@ -73,7 +80,7 @@ def test_bench_quick_writes_every_section_with_well_formed_numbers(tmp_path, tin
     # where no ablation table exists
     assert targets["onnxruntime vs eager"]["status"] != "not measured"
     assert targets["HTTP overhead"]["status"] != "not measured"
-    for name in ("select_detections", "meshes", "service memory"):
+    for name in ("select_detections", "meshes", "service memory", "point_features roofline"):
         assert targets[name]["status"] != "not measured", targets[name]
     memory = report["sections"]["service"]["data"]["memory_load"]
     assert len(memory["after_burst_mib"]) == memory["bursts"] and memory["ok"] > 0
@@ -94,6 +101,46 @@ def _conv_model(group: int = 1):
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
     onnx.checker.check_model(model)
     return model
+
+
+def _sampling_model():
+    """GridSample of (F, 6, 10, 12) maps at (F, 1, P, 2) grid points, then a ReduceSum over
+    the frames and a Gather of 5 rows: every count of count_work's rules by hand."""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    maps = helper.make_tensor_value_info("maps", TensorProto.FLOAT, ["F", 6, 10, 12])
+    grid = helper.make_tensor_value_info("grid", TensorProto.FLOAT, ["F", 1, "P", 2])
+    y = helper.make_tensor_value_info("y", TensorProto.FLOAT, [5, 6])
+    rows = numpy_helper.from_array(np.arange(5, dtype=np.int64), "rows")
+    axes = numpy_helper.from_array(np.array([0, 2], dtype=np.int64), "axes")
+    nodes = [helper.make_node("GridSample", ["maps", "grid"], ["s"]),  # (F, 6, 1, P)
+             helper.make_node("ReduceSum", ["s", "axes"], ["r"], keepdims=0),  # (6, P)
+             helper.make_node("Transpose", ["r"], ["t"], perm=[1, 0]),  # (P, 6)
+             helper.make_node("Gather", ["t", "rows"], ["y"], axis=0)]  # (5, 6)
+    graph = helper.make_graph(nodes, "g", [maps, grid], [y], initializer=[rows, axes])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
+    onnx.checker.check_model(model)
+    return model
+
+
+def test_count_work_follows_its_rules_for_sampling_reduction_and_gather():
+    f, p = 3, 7
+    w = count_work(_sampling_model(), {"maps": (f, 6, 10, 12), "grid": (f, 1, p, 2)})
+    sampled = f * 6 * p  # GridSample output elements
+    assert w.uncounted == []
+    assert w.by_op["GridSample"] == [7 * sampled, 4 * (f * p * 2) + 5 * 4 * sampled]
+    assert w.by_op["ReduceSum"] == [sampled, 4 * sampled + 8 * 2 + 4 * 6 * p]
+    assert w.by_op["Transpose"] == [0, 2 * 4 * 6 * p]
+    assert w.by_op["Gather"] == [0, 8 * 5 + 2 * 4 * 5 * 6]
+    assert w.flops == 8 * sampled and w.bytes == sum(b for _, b in w.by_op.values())
+
+
+def test_copy_bandwidth_counts_a_read_and_a_write_per_copy():
+    ticks = iter(range(100))
+    r = measure_copy_bandwidth(4 << 20, repeats=3, clock=lambda: float(next(ticks)))
+    assert r["bytes"] == 4 << 20
+    assert r["best_gbps"] == pytest.approx(2 * (4 << 20) / 1.0 / 1e9)  # one tick per copy
 
 
 def test_count_flops_of_one_conv_at_the_given_batch():
