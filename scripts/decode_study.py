@@ -1,7 +1,9 @@
-"""How the NMS overlap threshold changes mAP, from one pass of the network per scene.
+"""What the decoding costs: mAP against the NMS overlap threshold, and mAP with parts of each
+box taken from the ground truth (which part of a box keeps it under IoU 0.5), from one pass
+of the network per scene.
 
-    .venv/bin/python scripts/nms_sweep.py BUNDLE [--data data/synth --split val --limit N
-        --frames 50 --threads 2 --iou 0.05 0.1 0.15 0.25 0.35 --out runs/nms_sweep.json]
+    .venv/bin/python scripts/decode_study.py BUNDLE [--data data/synth --split val --limit N
+        --frames 50 --threads 2 --iou 0.05 0.1 0.15 0.25 0.35 --out runs/decode_study.json]
 
 Every val scene runs once through the bundle with its stage outputs recorded
 (``runtime.pipeline.RecordingRunner``); the proposal stage's decoded boxes are then put through
@@ -9,6 +11,10 @@ Every val scene runs once through the bundle with its stage outputs recorded
 threshold and ``max_detections`` kept), moved back to the world and scored as ``scatterdet
 eval`` scores them. The model's ``nms_iou`` (``train.config.ModelConfig``) is what an export
 writes into the bundle; choose it on val only.
+
+The oracle rows keep the bundle's own detections and replace the heading, the size, both, or
+the centre of each one by those of the nearest ground-truth box of its class (centres within
+1 m; a detection with none keeps its box): an upper bound of what a better part would give.
 """
 
 from __future__ import annotations
@@ -33,6 +39,34 @@ def main() -> None:
     ap.add_argument("--iou", type=float, nargs="+", default=[0.05, 0.1, 0.15, 0.25, 0.35])
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
+    study(args)
+
+
+ORACLE_PARTS = {"as detected": (), "ground-truth yaw": (6,), "ground-truth size": (3, 4, 5),
+                "ground-truth size and yaw": (3, 4, 5, 6), "ground-truth centre": (0, 1, 2)}
+"""Oracle rows: the box columns ``[x, y, z, dx, dy, dz, yaw]`` taken from the ground truth."""
+
+
+def with_ground_truth(boxes: np.ndarray, labels: np.ndarray, gt_boxes: np.ndarray,
+                      gt_labels: np.ndarray, columns: tuple[int, ...],
+                      reach: float = 1.0) -> np.ndarray:
+    """(N, 7) boxes with ``columns`` copied from the nearest ground-truth box of the same label
+    whose centre is within ``reach`` metres; the others unchanged."""
+    out = np.array(boxes, dtype=np.float64, copy=True)
+    if not columns or not len(gt_boxes):
+        return out
+    for i, (box, label) in enumerate(zip(boxes, labels)):
+        same = np.flatnonzero(gt_labels == label)
+        if not len(same):
+            continue
+        dist = np.linalg.norm(gt_boxes[same, :3] - box[:3], axis=1)
+        j = int(np.argmin(dist))
+        if dist[j] <= reach:
+            out[i, list(columns)] = gt_boxes[same[j], list(columns)]
+    return out
+
+
+def study(args: argparse.Namespace) -> None:
 
     from runtime.boxes import move_boxes
     from runtime.glue import select_detections
@@ -54,6 +88,12 @@ def main() -> None:
         recorded.append((dict(recorder.outputs["proposal"]), np.linalg.inv(motion)))
         gts.append(SceneGroundTruth(*scene.gt_boxes()))
 
+    def score(preds: list) -> dict:
+        report = evaluate_detections(preds, gts, det.classes)
+        return {"map25": report.at(0.25).mean_ap, "map50": report.at(0.5).mean_ap,
+                "recall25": report.at(0.25).mean_recall,
+                "detections_per_scene": float(np.mean([len(p.boxes) for p in preds]))}
+
     rows = []
     for iou in args.iou:
         params = replace(glue, nms_iou=float(iou))
@@ -62,16 +102,24 @@ def main() -> None:
             d = select_detections(prop["center"], prop["size"], prop["yaw"], prop["objectness"],
                                   prop["class_probs"], params)
             preds.append(SceneDetections(move_boxes(d.boxes, back), d.labels, d.scores))
-        report = evaluate_detections(preds, gts, det.classes)
-        rows.append({"nms_iou": iou, "map25": report.at(0.25).mean_ap,
-                     "map50": report.at(0.5).mean_ap, "recall25": report.at(0.25).mean_recall,
-                     "detections_per_scene": float(np.mean([len(p.boxes) for p in preds]))})
+        rows.append({"nms_iou": iou, **score(preds)})
         print(json.dumps(rows[-1]))
+    own = []
+    for prop, back in recorded:
+        d = select_detections(prop["center"], prop["size"], prop["yaw"], prop["objectness"],
+                              prop["class_probs"], glue)
+        own.append(SceneDetections(move_boxes(d.boxes, back), d.labels, d.scores))
+    oracle = []
+    for name, columns in ORACLE_PARTS.items():
+        preds = [SceneDetections(with_ground_truth(p.boxes, p.labels, g.boxes, g.labels, columns),
+                                 p.labels, p.scores) for p, g in zip(own, gts)]
+        oracle.append({"boxes": name, **score(preds)})
+        print(json.dumps(oracle[-1]))
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps({"bundle": str(args.bundle), "split": args.split,
                                         "scenes": len(recorded), "bundle_nms_iou": glue.nms_iou,
-                                        "rows": rows}, indent=2))
+                                        "rows": rows, "oracle": oracle}, indent=2))
 
 
 if __name__ == "__main__":
