@@ -33,6 +33,7 @@ from typing import Any
 from export.parity import (
     IOU_THRESHOLDS,
     MAP_KEYS,
+    MAP_TOLERANCE,
     brief,
     end_to_end_parity,
     metrics_section,
@@ -58,6 +59,7 @@ def export_checkpoint(
     timing_repeats: int = 7,
     scene_stage_parity: bool = True,
     min_matched_fraction: float = 1.0,
+    map_tolerance: float = MAP_TOLERANCE,
     progress: bool = True,
 ) -> dict[str, Any]:
     """Export ``checkpoint`` to the bundle ``out`` (and ``<out>-int8`` with ``quantize``),
@@ -71,6 +73,8 @@ def export_checkpoint(
     from export.checkpoint import load_model, run_config
     from sdk.evaluate import scene_dirs
 
+    if not 0.0 <= map_tolerance < 1.0:
+        raise ValueError(f"--map-tolerance must be in [0, 1), got {map_tolerance}")
     ckpt = Path(checkpoint)
     if ckpt.is_dir():
         ckpt = ckpt / "model.safetensors"
@@ -121,7 +125,8 @@ def export_checkpoint(
         e2e = end_to_end_parity(ev_onnx, ev_torch, score_threshold=glue.score_threshold,
                                 max_detections=glue.max_detections, nms_iou=glue.nms_iou,
                                 names=("onnx", "torch"),
-                                min_matched_fraction=min_matched_fraction)
+                                min_matched_fraction=min_matched_fraction,
+                                map_tolerance=map_tolerance)
         e2e["torch_median_stage_ms"] = dict(ev_torch.stage_ms)
         manifest["parity"]["end_to_end"] = e2e
         replay = glue_replay_parity(model, staging, scenes, frames, threads, progress)

@@ -16,6 +16,7 @@ import argparse
 import json
 from pathlib import Path
 
+from export.parity import MAP_TOLERANCE
 from export.quantize import INT8_MAP_TOLERANCE
 
 
@@ -47,6 +48,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                         "in any scene; below 1 the per-scene divergences are reported and the "
                         "share of all detections matched must reach this value (mAPs are "
                         "gated either way)")
+    p.add_argument("--map-tolerance", type=float, default=MAP_TOLERANCE,
+                   help=f"largest end-to-end mAP@0.25 / @0.5 difference of ONNX and PyTorch "
+                   f"(default {MAP_TOLERANCE}); free-running runs diverge where a depth "
+                   "threshold flips, and the glue replay stays exact either way")
     p.add_argument("--model-version", help="version recorded in the bundle (default: the "
                    "code's version)")
     p.add_argument("--threads", type=int, help="intra-op threads (onnxruntime and torch)")
@@ -73,7 +78,7 @@ def run(args: argparse.Namespace) -> int:
             model_version=args.model_version, threads=args.threads,
             timing_repeats=args.timing_repeats,
             scene_stage_parity=not args.no_scene_stage_parity,
-            min_matched_fraction=args.min_matched_fraction)
+            min_matched_fraction=args.min_matched_fraction, map_tolerance=args.map_tolerance)
     except ExportParityError as e:
         print(f"scatterdet export: FAILED: {e}", file=sys.stderr)
         return 1

@@ -192,6 +192,9 @@ def test_export_refuses_an_output_that_is_not_a_bundle(tmp_path):
     with pytest.raises(ValueError, match="not a bundle directory"):
         export_checkpoint(ckpt, out)
     assert (out / "readme.txt").read_text() == "keep me"
+    for bad in (-0.01, 1.0, float("nan")):
+        with pytest.raises(ValueError, match=r"--map-tolerance must be in \[0, 1\)"):
+            export_checkpoint(ckpt, tmp_path / "b", map_tolerance=bad)
 
 
 # --------------------------------------------------------------------------------------------
