@@ -64,7 +64,7 @@ def evaluate_snapshots(run: Path, data: Path, limit: int | None, frames: int,
 def continued(rows: list[dict], table: Path) -> list[dict]:
     """The earlier run's rows, then ``rows`` shifted by its last row's hours and steps."""
     prev = json.loads(table.read_text())
-    before = [dict(r, run=prev["run"]) for r in prev["rows"]]
+    before = [dict(r, run=r.get("run", prev["run"])) for r in prev["rows"]]  # nested runs kept
     last = before[-1]
     return before + [dict(r, step=r["step"] + last["step"],
                           stage_hours=r["stage_hours"] + last["stage_hours"]) for r in rows]
@@ -81,18 +81,19 @@ def plot(rows: list[dict], out: Path, title: str) -> None:
     ax.plot(hours, [r["map25"] for r in rows], "o-", label="mAP@0.25")
     ax.plot(hours, [r["map50"] for r in rows], "s-", label="mAP@0.5")
     ax.plot(hours, [r["chair_ap50"] for r in rows], "^--", label="chair AP@0.5", alpha=0.7)
-    for a, b in zip(rows, rows[1:]):  # where a continued run takes over
-        if a.get("run") != b.get("run"):
-            ax.axvline(a["stage_hours"], color="grey", ls="--", lw=1)
-            ax.annotate(f" {b.get('label') or b['run']}", (a["stage_hours"], 0.95), fontsize=7,
-                        color="grey")
+    turns = [(a, b) for a, b in zip(rows, rows[1:]) if a.get("run") != b.get("run")]
+    for k, (a, b) in enumerate(turns):  # where a continued run takes over, labels staggered
+        ax.axvline(a["stage_hours"], color="grey", ls="--", lw=1)
+        ax.annotate(f" {b.get('label') or b['run']}", (a["stage_hours"], 0.95 - 0.06 * k),
+                    fontsize=7, color="grey")
     ax.axhline(0.50, color="C0", ls=":", lw=1, label="floor mAP@0.25 (0.50)")
     ax.axhline(0.25, color="C1", ls=":", lw=1, label="floor mAP@0.5 (0.25)")
     ax.set_xlabel("detection-stage training hours (this machine)")
     ax.set_ylabel("val AP")
     ax.set_ylim(0, 1)
     ax.grid(alpha=0.3)
-    ax.legend(loc="upper left", fontsize=7, ncol=2)
+    ax.legend(loc="upper left", bbox_to_anchor=(0.0, 0.93 - 0.06 * len(turns)),
+              fontsize=7, ncol=2)  # below the labels
     ax.set_title(title, fontsize=9)
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
