@@ -67,7 +67,6 @@ def with_ground_truth(boxes: np.ndarray, labels: np.ndarray, gt_boxes: np.ndarra
 
 
 def study(args: argparse.Namespace) -> None:
-
     from runtime.boxes import move_boxes
     from runtime.glue import select_detections
     from runtime.metrics import SceneDetections, SceneGroundTruth, evaluate_detections
@@ -94,21 +93,20 @@ def study(args: argparse.Namespace) -> None:
                 "recall25": report.at(0.25).mean_recall,
                 "detections_per_scene": float(np.mean([len(p.boxes) for p in preds]))}
 
-    rows = []
-    for iou in args.iou:
-        params = replace(glue, nms_iou=float(iou))
+    def decode(params) -> list:
+        """Every recorded scene's proposals through select_detections, boxes in the world."""
         preds = []
         for prop, back in recorded:
             d = select_detections(prop["center"], prop["size"], prop["yaw"], prop["objectness"],
                                   prop["class_probs"], params)
             preds.append(SceneDetections(move_boxes(d.boxes, back), d.labels, d.scores))
-        rows.append({"nms_iou": iou, **score(preds)})
+        return preds
+
+    rows = []
+    for iou in args.iou:
+        rows.append({"nms_iou": iou, **score(decode(replace(glue, nms_iou=float(iou))))})
         print(json.dumps(rows[-1]))
-    own = []
-    for prop, back in recorded:
-        d = select_detections(prop["center"], prop["size"], prop["yaw"], prop["objectness"],
-                              prop["class_probs"], glue)
-        own.append(SceneDetections(move_boxes(d.boxes, back), d.labels, d.scores))
+    own = decode(glue)  # the bundle's own detections
     oracle = []
     for name, columns in ORACLE_PARTS.items():
         preds = [SceneDetections(with_ground_truth(p.boxes, p.labels, g.boxes, g.labels, columns),

@@ -160,26 +160,24 @@ def _roofline_task(task: dict[str, Any]) -> dict[str, Any]:
         out["encoder"]["error"] = "onnx not installed (needed to count the graph's FLOPs)"
     out["bandwidth"] = measure_copy_bandwidth(int(task.get("copy_mib", 256)) << 20, repeats)
     if task.get("scene"):
-        out["point_features"] = _point_features_work(task, opts, repeats)
+        out["point_features"] = _point_features_work(task, bundle, opts, repeats)
     return out
 
 
-def _point_features_work(task: dict[str, Any], opts: Any, repeats: int) -> dict[str, Any]:
+def _point_features_work(task: dict[str, Any], bundle: Any, opts: Any,
+                         repeats: int) -> dict[str, Any]:
     """point_features on the real inputs of one scene (recorded from a run of the pipeline):
     its p50 time alone and its FLOPs and tensor traffic counted from its graph."""
     import onnxruntime as ort
 
-    from runtime.pipeline import RecordingRunner
     from sdk.bench.flops import count_work
     from sdk.bench.measure import interleaved, summarize
+    from sdk.bench.stages import record_stage_inputs
     from sdk.detector import Detector
 
-    det = Detector(task["bundle"], threads=int(task["threads"]))
-    recorder = RecordingRunner(det.pipeline.runner)
-    det.pipeline.runner = recorder
-    det.detect(task["scene"], max_frames=int(task["frames"]))
-    inputs = recorder.inputs["point_features"]
-    path = det.bundle.stage_path("point_features")
+    det = Detector(bundle, threads=int(task["threads"]))
+    inputs = record_stage_inputs(det, task["scene"], int(task["frames"])).inputs["point_features"]
+    path = bundle.stage_path("point_features")
     sess = ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
     names = {i.name for i in sess.get_inputs()}
     feed = {k: v for k, v in inputs.items() if k in names}
