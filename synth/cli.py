@@ -4,6 +4,7 @@ Light at import time (argparse only); the generator is imported when the command
 
     scatterdet synth --out data/synth --scenes 300 --seed 0 [--frames 50 --size 320x240
                      --workers 2 --val-fraction 0.2]
+    scatterdet synth --out data/synth --scenes 600 --extend   # 600 more train scenes
 """
 
 from __future__ import annotations
@@ -60,14 +61,20 @@ def configure_parser(parser: argparse.ArgumentParser) -> argparse.ArgumentParser
     """Add the synth options to ``parser`` and make ``run`` its handler."""
     parser.add_argument("--out", type=Path, required=True, help="output dataset directory")
     parser.add_argument("--scenes", type=_positive_int, required=True, help="number of scenes")
-    parser.add_argument("--seed", type=_non_negative_int, required=True, help="dataset seed")
-    parser.add_argument("--frames", type=_positive_int, default=50, help="frames per scene (50)")
+    parser.add_argument("--seed", type=_non_negative_int,
+                        help="dataset seed (required unless --extend)")
+    parser.add_argument("--frames", type=_positive_int, help="frames per scene (50)")
     parser.add_argument(
-        "--size", type=parse_size, default=(320, 240), metavar="WxH", help="image size (320x240)"
+        "--size", type=parse_size, metavar="WxH", help="image size (320x240)"
     )
     parser.add_argument("--workers", type=_positive_int, default=2, help="processes (2)")
     parser.add_argument(
-        "--val-fraction", type=_fraction, default=0.2, help="share of scenes in val (0.2)"
+        "--val-fraction", type=_fraction, help="share of scenes in val (0.2)"
+    )
+    parser.add_argument(
+        "--extend", action="store_true",
+        help="add --scenes train scenes to the dataset at --out (its seed, frames and size; "
+        "val unchanged)",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(run=run, func=run)
@@ -86,19 +93,34 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
 
 
 def run(args: argparse.Namespace) -> int:
-    """Generate the dataset that ``args`` describes; print a summary; return 0."""
-    from synth.generate import generate_dataset
+    """Generate (or extend) the dataset that ``args`` describes; print a summary; return 0.
 
-    summary = generate_dataset(
-        out=args.out,
-        scenes=args.scenes,
-        seed=args.seed,
-        frames=args.frames,
-        size=args.size,
-        val_fraction=args.val_fraction,
-        workers=args.workers,
-        progress=not args.no_progress,
-    )
+    Raises ValueError for options that contradict each other or a dataset that cannot be
+    extended."""
+    from synth.generate import extend_dataset, generate_dataset
+
+    if args.extend:
+        given = [f"--{k.replace('_', '-')}" for k in ("seed", "frames", "size", "val_fraction")
+                 if getattr(args, k) is not None]
+        if given:
+            raise ValueError(f"--extend takes the seed, frames and size from "
+                             f"{args.out / 'splits.json'} and adds train scenes only: drop "
+                             f"{', '.join(given)}")
+        summary = extend_dataset(args.out, args.scenes, workers=args.workers,
+                                 progress=not args.no_progress)
+    else:
+        if args.seed is None:
+            raise ValueError("--seed is required (unless --extend)")
+        summary = generate_dataset(
+            out=args.out,
+            scenes=args.scenes,
+            seed=args.seed,
+            frames=50 if args.frames is None else args.frames,
+            size=(320, 240) if args.size is None else args.size,
+            val_fraction=0.2 if args.val_fraction is None else args.val_fraction,
+            workers=args.workers,
+            progress=not args.no_progress,
+        )
     per_class = ", ".join(f"{k} {v}" for k, v in summary.objects_per_class.items())
     print(
         f"wrote {summary.scenes} scenes ({len(summary.train)} train, {len(summary.val)} val) "

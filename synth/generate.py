@@ -16,6 +16,7 @@ import os
 import shutil
 import time
 from collections import Counter
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -363,6 +364,14 @@ def generate_dataset(
         _Job(out, "val", f"synth_{n_train + j:06d}", scene_seed(seed, "val", j), frames, size)
         for j in range(n_val)
     ]
+    return _run_jobs(out, jobs, (), (), seed, frames, size, workers, progress)
+
+
+def _run_jobs(out: Path, jobs: list[_Job], train_before: Sequence[str],
+              val_before: Sequence[str], seed: int, frames: int, size: tuple[int, int],
+              workers: int, progress: bool) -> DatasetSummary:
+    """Render ``jobs`` into ``out`` and write ``out/splits.json``: the ids of each split that
+    were there before, then the new ones. The summary counts the new scenes only."""
     out.mkdir(parents=True, exist_ok=True)
     from tqdm import tqdm
 
@@ -377,8 +386,8 @@ def generate_dataset(
     val = tuple(j.scene_id for j in jobs if j.split == "val")
     counts = Counter(label for d in done for label in d.labels)
     splits = {
-        "train": list(train),
-        "val": list(val),
+        "train": [*train_before, *train],
+        "val": [*val_before, *val],
         "generator": "synth",
         "seed": seed,
         "frames": frames,
@@ -401,3 +410,51 @@ def generate_dataset(
         objects_per_class={c: counts.get(c, 0) for c in CLASSES},
         boxes2d=sum(d.boxes2d for d in done),
     )
+
+
+def extend_dataset(out: Path, scenes: int, workers: int = 2,
+                   progress: bool = True) -> DatasetSummary:
+    """Add ``scenes`` train scenes to the dataset that :func:`generate_dataset` wrote at ``out``.
+
+    The seed, frame count and image size come from ``out/splits.json``; the k-th new scene is
+    train scene ``n + k`` of that seed (``n`` the train scenes already there), so extending is
+    deterministic, and its id continues after the highest id in either split. The val split
+    is left as it is, which keeps every figure measured on it comparable.
+    """
+    out = Path(out)
+    path = out / "splits.json"
+    if scenes < 1:
+        raise ValueError(f"scenes must be at least 1, got {scenes}")
+    if workers < 1:
+        raise ValueError(f"workers must be at least 1, got {workers}")
+    try:
+        meta = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ValueError(f"{path}: no such file (extend a dataset that `scatterdet synth` "
+                         "wrote)") from None
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: not valid JSON ({exc})") from None
+    if not isinstance(meta, dict) or meta.get("generator") != "synth":
+        raise ValueError(f"{path}: field 'generator' is not 'synth': only a dataset this "
+                         "generator wrote can be extended")
+    for key in ("seed", "frames"):
+        if not isinstance(meta.get(key), int) or isinstance(meta.get(key), bool):
+            raise ValueError(f"{path}: field {key!r} must be an integer, got {meta.get(key)!r}")
+    ids: dict[str, list[str]] = {}
+    for split in SPLITS:
+        v = meta.get(split)
+        if not isinstance(v, list) or not all(isinstance(x, str) for x in v):
+            raise ValueError(f"{path}: field {split!r} must be a list of scene ids")
+        ids[split] = v
+    size_v = meta.get("size")
+    if not isinstance(size_v, list) or len(size_v) != 2:
+        raise ValueError(f"{path}: field 'size' must be [width, height], got {size_v!r}")
+    size = _check_size((size_v[0], size_v[1]))
+    seed, frames = int(meta["seed"]), int(meta["frames"])
+    numbers = [int(x[len("synth_"):]) for x in ids["train"] + ids["val"]
+               if x.startswith("synth_") and x[len("synth_"):].isdigit()]
+    first_id = max(numbers, default=-1) + 1
+    n = len(ids["train"])
+    jobs = [_Job(out, "train", f"synth_{first_id + k:06d}", scene_seed(seed, "train", n + k),
+                 frames, size) for k in range(scenes)]
+    return _run_jobs(out, jobs, ids["train"], ids["val"], seed, frames, size, workers, progress)

@@ -11,7 +11,13 @@ import trimesh
 
 from runtime.scene import CLASSES, read_scene
 from synth import cli
-from synth.generate import generate_dataset, generate_scene, scene_layout, scene_seed
+from synth.generate import (
+    extend_dataset,
+    generate_dataset,
+    generate_scene,
+    scene_layout,
+    scene_seed,
+)
 from synth.render import visible_boxes
 
 
@@ -243,3 +249,65 @@ def test_cli_rejects_bad_options(argv, tmp_path, capsys):
     with pytest.raises(SystemExit):
         parser.parse_args(base + argv)
     assert "error" in capsys.readouterr().err
+
+
+def test_extend_dataset_adds_the_train_scenes_a_larger_dataset_would_have(tmp_path):
+    kw = dict(seed=4, frames=2, size=(64, 48), progress=False, workers=1)
+    generate_dataset(tmp_path / "big", scenes=4, val_fraction=0.0, **kw)
+    generate_dataset(tmp_path / "small", scenes=3, val_fraction=0.34, **kw)
+    # small: train 0-1, val synth_000002; extending adds train scenes 2 and 3 of seed 4
+    added = extend_dataset(tmp_path / "small", 2, workers=2, progress=False)
+    assert added.train == ("synth_000003", "synth_000004") and added.val == ()
+    splits = json.loads((tmp_path / "small" / "splits.json").read_text())
+    assert splits["train"] == ["synth_000000", "synth_000001", "synth_000003", "synth_000004"]
+    assert splits["val"] == ["synth_000002"]
+    assert (splits["seed"], splits["frames"], splits["size"]) == (4, 2, [64, 48])
+    for new, same in (("synth_000003", "synth_000002"), ("synth_000004", "synth_000003")):
+        a, b = tmp_path / "small" / "train" / new, tmp_path / "big" / "train" / same
+        assert (a / "depth" / "1.png").read_bytes() == (b / "depth" / "1.png").read_bytes()
+        assert (a / "pose" / "0.txt").read_text() == (b / "pose" / "0.txt").read_text()
+        assert read_scene(a).scene_id == new
+    # the val scene is untouched
+    assert read_scene(tmp_path / "small" / "val" / "synth_000002").scene_id == "synth_000002"
+
+
+def test_extend_dataset_refuses_what_it_cannot_extend(tmp_path):
+    with pytest.raises(ValueError, match="splits.json: no such file"):
+        extend_dataset(tmp_path, 1, progress=False)
+    (tmp_path / "splits.json").write_text("{")
+    with pytest.raises(ValueError, match="not valid JSON"):
+        extend_dataset(tmp_path, 1, progress=False)
+    (tmp_path / "splits.json").write_text(json.dumps({"generator": "other"}))
+    with pytest.raises(ValueError, match="'generator'"):
+        extend_dataset(tmp_path, 1, progress=False)
+    good = {"generator": "synth", "seed": 0, "frames": 2, "size": [64, 48],
+            "train": [], "val": []}
+    (tmp_path / "splits.json").write_text(json.dumps({**good, "frames": "2"}))
+    with pytest.raises(ValueError, match="'frames' must be an integer"):
+        extend_dataset(tmp_path, 1, progress=False)
+    (tmp_path / "splits.json").write_text(json.dumps({**good, "train": "synth_000000"}))
+    with pytest.raises(ValueError, match="'train' must be a list"):
+        extend_dataset(tmp_path, 1, progress=False)
+    (tmp_path / "splits.json").write_text(json.dumps(good))
+    with pytest.raises(ValueError, match="scenes must be at least 1"):
+        extend_dataset(tmp_path, 0, progress=False)
+
+
+def test_cli_extend_and_its_conflicting_options(tmp_path, capsys):
+    parser = cli.configure_parser(argparse.ArgumentParser(prog="synth"))
+    out = str(tmp_path / "ds")
+    base = ["--out", out, "--workers", "1", "--no-progress"]
+    args = parser.parse_args(base + ["--scenes", "1", "--seed", "2", "--frames", "1",
+                                     "--size", "64x48", "--val-fraction", "0"])
+    assert args.run(args) == 0
+    args = parser.parse_args(base + ["--scenes", "1", "--extend"])
+    assert args.run(args) == 0
+    assert "wrote 1 scenes (1 train, 0 val)" in capsys.readouterr().out
+    assert json.loads((tmp_path / "ds" / "splits.json").read_text())["train"] == [
+        "synth_000000", "synth_000001"]
+    args = parser.parse_args(base + ["--scenes", "1", "--extend", "--seed", "2"])
+    with pytest.raises(ValueError, match="drop --seed"):
+        args.run(args)
+    args = parser.parse_args(base + ["--scenes", "1"])
+    with pytest.raises(ValueError, match="--seed is required"):
+        args.run(args)
