@@ -3,18 +3,35 @@
 Workers are *spawned*, never forked: the callers run in processes that already hold thread
 pools (torch's intra-op pool, onnxruntime's, tqdm's monitor), and a fork taken while another
 thread holds a lock leaves the child waiting on that lock for ever. With one worker the jobs
-run in this process and nothing is started.
+run in this process and nothing is started. A worker whose parent dies (killed by a signal it
+cannot clean up after) exits within a second instead of rendering the queued jobs into a
+folder nobody reads.
 """
 
 from __future__ import annotations
 
 import multiprocessing
+import os
+import threading
+import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from typing import TypeVar
 
 J = TypeVar("J")
 R = TypeVar("R")
+
+
+def _exit_with_parent(parent: int) -> None:
+    """Worker initializer: a daemon thread that ends this process once ``parent`` is gone
+    (the worker is then re-parented, so its parent id changes)."""
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
 
 
 def process_map(fn: Callable[[J], R], jobs: Sequence[J], workers: int,
@@ -30,7 +47,8 @@ def process_map(fn: Callable[[J], R], jobs: Sequence[J], workers: int,
             yield fn(job)
         return
     context = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=context) as pool:
+    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=context,
+                             initializer=_exit_with_parent, initargs=(os.getpid(),)) as pool:
         futures = [pool.submit(fn, job) for job in jobs]
         try:
             for fut in (futures if ordered else as_completed(futures)):

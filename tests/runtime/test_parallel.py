@@ -70,3 +70,56 @@ def test_workers_do_not_inherit_a_lock_another_thread_holds():
     finally:
         release.set()
         holder.join()
+
+
+_ORPHAN_SCRIPT = """
+import os, sys, time
+from runtime.parallel import process_map
+from tests.runtime.test_parallel import _sleep_and_report
+out = sys.argv[1]
+list(process_map(_sleep_and_report, [out] * 8, workers=2))
+"""
+
+
+def _sleep_and_report(out: str) -> int:
+    with open(os.path.join(out, f"{os.getpid()}.pid"), "w") as f:
+        f.write("x")
+    import time
+
+    time.sleep(30)
+    return 0
+
+
+def _alive(pid: int) -> bool:
+    """Running (a zombie that nobody has reaped yet counts as gone)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            state = f.read().rsplit(")", 1)[1].split()[0]
+    except (FileNotFoundError, ProcessLookupError, IndexError):
+        return False
+    return state not in ("Z", "X")
+
+
+def test_workers_exit_when_their_parent_is_killed(tmp_path):
+    # SIGKILL to the parent alone (no process-group signal, as `kill PID` or a job
+    # scheduler sends) must not leave its workers running the queued jobs.
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    parent = subprocess.Popen([sys.executable, "-c", _ORPHAN_SCRIPT, str(tmp_path)], cwd=root,
+                              env={**os.environ, "PYTHONPATH": str(root)})
+    deadline = time.monotonic() + 60
+    while len(list(tmp_path.glob("*.pid"))) < 2 and time.monotonic() < deadline:
+        time.sleep(0.2)
+    workers = [int(p.stem) for p in tmp_path.glob("*.pid")]
+    assert len(workers) == 2, "the workers did not start"
+    parent.send_signal(signal.SIGKILL)
+    parent.wait()
+    deadline = time.monotonic() + 10
+    while any(_alive(w) for w in workers) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not any(_alive(w) for w in workers)
