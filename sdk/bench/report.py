@@ -1,5 +1,5 @@
-"""The benchmark's results as report.md and report.json, its plots, and the targets of issue 7
-(each met, not met, or not measured with the reason)."""
+"""The benchmark's results as report.md and report.json, its plots, and the targets of issues 7
+and 13 (each met, not met, or not measured with the reason)."""
 
 from __future__ import annotations
 
@@ -111,8 +111,8 @@ def evaluate_targets(sections: dict[str, Section]) -> list[Target]:
     frames = stages.data.get("frames") if stages else None
     steps_share = stages.data.get("glue_steps_share_p50") if stages else None
     out.append(ratio_target(
-        "glue share", "glue <= 20% of end-to-end time at 50 frames",
-        None if share is None else 100.0 * share, 20.0, False,
+        "glue share", "glue <= 15% of end-to-end time at 50 frames (issue 13; issue 7 asked 20%)",
+        None if share is None else 100.0 * share, 15.0, False,
         f"glue (everything outside the four ONNX stages, keyframes and resizing included) = "
         f"{_fmt(None if share is None else 100.0 * share)}% of the total at {frames} frames"
         + (f"; the glue steps between the stages alone: {_fmt(100.0 * steps_share)}%"
@@ -180,7 +180,20 @@ def evaluate_targets(sections: dict[str, Section]) -> list[Target]:
         + _frames_caveat(sframes),
         _why_missing(svc, "service")))
 
-    # issue 13's targets of the glue, the meshes and the service's memory
+    # issue 13's targets of the point_features stage, the latency, the glue, the meshes and
+    # the service's memory
+    pf_ratio = _row_value(sections, "backends", "point_features", "ratio")
+    out.append(ratio_target(
+        "point_features vs eager", "onnxruntime >= 1.5x faster than PyTorch eager on the "
+        "point_features stage", pf_ratio, 1.5, True,
+        f"eager p50 / onnxruntime p50 = {_fmt(pf_ratio)}x on the same recorded inputs",
+        _why_missing(back, "backends")))
+    total_ms = _row_value(sections, "stages", "total", "p50_ms")
+    out.append(ratio_target(
+        "detect p50", "Detector.detect p50 <= 0.5 s at 50 frames",
+        None if total_ms is None else total_ms / 1e3, 0.5, False,
+        f"Detector.detect p50 = {_fmt(None if total_ms is None else total_ms / 1e3)} s "
+        "(the stage breakdown's total)" + _frames_caveat(frames), "section 'stages' not run"))
     nms_ms = _row_value(sections, "stages", "select_detections", "p50_ms")
     out.append(ratio_target(
         "select_detections", "select_detections (scores, NMS) <= 15 ms p50 at 50 frames",

@@ -24,7 +24,7 @@ PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 STATUSES = {"met", "not met", "not measured"}
 TARGETS = {"onnxruntime vs eager", "glue share", "points vs grid", "encoder vs GEMM peak",
            "HTTP overhead", "select_detections", "meshes", "service memory",
-           "point_features roofline"}
+           "point_features roofline", "point_features vs eager", "detect p50"}
 
 
 def _numbers(obj, path=""):
@@ -80,7 +80,8 @@ def test_bench_quick_writes_every_section_with_well_formed_numbers(tmp_path, tin
     # where no ablation table exists
     assert targets["onnxruntime vs eager"]["status"] != "not measured"
     assert targets["HTTP overhead"]["status"] != "not measured"
-    for name in ("select_detections", "meshes", "service memory", "point_features roofline"):
+    for name in ("select_detections", "meshes", "service memory", "point_features roofline",
+                 "point_features vs eager", "detect p50"):
         assert targets[name]["status"] != "not measured", targets[name]
     memory = report["sections"]["service"]["data"]["memory_load"]
     assert len(memory["after_burst_mib"]) == memory["bursts"] and memory["ok"] > 0
