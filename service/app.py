@@ -102,7 +102,8 @@ def create_app(detector: DetectorLike, settings: ServiceSettings | None = None) 
     settings = settings or ServiceSettings()
     bundle = getattr(detector, "bundle", None)
     metrics = ServiceMetrics(detector.model_info)
-    limiter = InferenceLimiter(settings.max_concurrency, settings.queue)
+    limiter = InferenceLimiter(settings.max_concurrency, settings.queue,
+                               trim_memory=settings.trim_memory)
     metrics.bind_limiter(lambda: limiter.running, lambda: limiter.waiting)
     state = ServiceState(
         detector=detector, settings=settings, limiter=limiter, metrics=metrics,

@@ -7,6 +7,11 @@ them) and admits at most ``max_concurrency + queue`` jobs; one more is refused a
 passes gets :class:`~service.problems.DeadlineExceeded` (504): its job is dropped if it is
 still waiting, or left to finish if it runs (it keeps its slot until then, so CPU work stays
 bounded). The event loop only ever awaits, so health endpoints answer during inference.
+After a response has been sent and no job runs or waits, :meth:`InferenceLimiter.trim_if_idle`
+collects Python's garbage and hands the C heap's free pages back to the system
+(:func:`release_free_memory`): every request allocates and frees tens of MiB of decoded frames and
+intermediate arrays from several threads, and glibc keeps such memory in its per-thread arenas,
+so without it the resident size creeps up burst after burst.
 
 :func:`warmup_frames` is the small synthetic input of the start-up warm-up.
 """
@@ -14,6 +19,10 @@ bounded). The event loop only ever awaits, so health endpoints answer during inf
 from __future__ import annotations
 
 import asyncio
+import ctypes
+import ctypes.util
+import functools
+import gc
 import math
 import threading
 import time
@@ -29,6 +38,29 @@ from service.problems import DeadlineExceeded, Overloaded
 T = TypeVar("T")
 
 
+@functools.cache
+def _malloc_trim() -> Callable[[int], int] | None:
+    """glibc's ``malloc_trim``, or None where the C library has none (musl, macOS)."""
+    name = ctypes.util.find_library("c")
+    try:
+        fn = ctypes.CDLL(name).malloc_trim
+    except (OSError, AttributeError, TypeError):
+        return None
+    fn.argtypes = [ctypes.c_size_t]
+    fn.restype = ctypes.c_int
+    return fn  # type: ignore[no-any-return]
+
+
+def release_free_memory() -> bool:
+    """Collect Python's garbage cycles (arrays they hold are freed now, not at some later
+    collection), then return the C heap's free memory to the system (``malloc_trim(0)``:
+    every arena, free pages inside the heap too). True when the trim ran and released
+    something; False where the C library lacks it or nothing was released."""
+    gc.collect()
+    fn = _malloc_trim()
+    return bool(fn(0)) if fn is not None else False
+
+
 @dataclass(frozen=True)
 class Timed(Generic[T]):
     """A job's value with how long it waited for a slot and ran, milliseconds."""
@@ -41,12 +73,14 @@ class Timed(Generic[T]):
 class InferenceLimiter:
     """At most ``max_concurrency`` jobs running and ``queue`` waiting (see module doc)."""
 
-    def __init__(self, max_concurrency: int, queue: int) -> None:
+    def __init__(self, max_concurrency: int, queue: int, trim_memory: bool = False) -> None:
         if max_concurrency < 1 or queue < 0:
             raise ValueError(f"max_concurrency must be >= 1 and queue >= 0, got "
                              f"{max_concurrency}, {queue}")
         self.max_concurrency = int(max_concurrency)
         self.queue = int(queue)
+        self.trim_memory = bool(trim_memory)
+        self.trims = 0  # times the pool fell idle and the heap was trimmed
         self._executor = ThreadPoolExecutor(max_workers=self.max_concurrency,
                                             thread_name_prefix="scatterdet-inference")
         self._lock = threading.Lock()
@@ -118,6 +152,18 @@ class InferenceLimiter:
             raise Overloaded("the service is shutting down", retry_after=1) from None
         future.add_done_callback(self._release)
         return future
+
+    def trim_if_idle(self) -> bool:
+        """:func:`release_free_memory` when ``trim_memory`` is on and no job is running or
+        waiting; True when it ran. The service calls it after each response has been sent,
+        so the collection (tens of ms) never delays an answer."""
+        with self._lock:
+            idle = self._admitted == 0
+        if not (idle and self.trim_memory):
+            return False
+        release_free_memory()
+        self.trims += 1
+        return True
 
     async def run(self, fn: Callable[[], T], deadline: float, what: str = "inference"
                   ) -> Timed[T]:

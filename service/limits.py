@@ -31,6 +31,8 @@ SETTING_HELP: dict[str, str] = {
     "queue": "requests that may wait for an inference slot; beyond that 503 + Retry-After",
     "timeout": "request deadline in seconds (body, queue and inference); beyond it 504",
     "warmup": "run one warm-up inference at start-up before /readyz says ready",
+    "trim_memory": "hand the C heap's free memory back to the system (glibc malloc_trim) "
+                   "whenever the inference pool falls idle",
 }
 
 
@@ -51,13 +53,14 @@ class ServiceSettings:
     queue: int = 4
     timeout: float = 60.0
     warmup: bool = True
+    trim_memory: bool = True
 
     def __post_init__(self) -> None:
         for f in fields(self):
             value = getattr(self, f.name)
-            if f.name == "warmup":
+            if f.name in ("warmup", "trim_memory"):
                 if not isinstance(value, bool):
-                    raise ValueError(f"warmup must be a bool, got {value!r}")
+                    raise ValueError(f"{f.name} must be a bool, got {value!r}")
                 continue
             if isinstance(value, bool) or not isinstance(value, (int, float)):
                 raise ValueError(f"{f.name} must be a number, got {value!r}")

@@ -15,6 +15,7 @@ from typing import Any
 
 import anyio
 from fastapi import APIRouter, Request, Response
+from starlette.background import BackgroundTask
 
 from runtime.scene import SceneError
 from service.inputs import DetectRequest, build_scene, read_detect_request
@@ -191,7 +192,9 @@ async def detect(request: Request) -> Response:
     headers = {"Server-Timing": _server_timing(outcome.timings_ms),
                "X-ScatterDet-Detections": str(outcome.detections),
                "X-ScatterDet-Warnings": str(outcome.warnings)}
-    return Response(content=outcome.body, media_type=outcome.media_type, headers=headers)
+    # after the answer has gone out: the heap's free memory back to the system when idle
+    return Response(content=outcome.body, media_type=outcome.media_type, headers=headers,
+                    background=BackgroundTask(state.limiter.trim_if_idle))
 
 
 __all__ = ["GLB", "JSON", "PROBLEM_JSON", "negotiate", "router", "serve_detection"]

@@ -245,12 +245,18 @@ def load_requests(scenes: list[Path], frames: int, count: int) -> list[SceneRequ
     return [out[i % len(out)] for i in range(count)] if out else []
 
 
+SETTLE_S = 1.0
+"""Seconds between a burst's last answer and the memory reading after it."""
+
+
 def measure_memory_under_load(base: str, pid: int, requests: list[SceneRequest], *,
                               bursts: int, clients: int, per_client: int) -> dict[str, Any]:
     """The server's resident memory before a load and after each of ``bursts`` bursts: in a
     burst ``clients`` client threads send ``clients x per_client`` POST /detect, each thread
     its next request when the previous is answered, the requests taken in turn from
-    ``requests``. MiB, with the latencies."""
+    ``requests``. Each reading is taken ``SETTLE_S`` after the burst's last answer, the server
+    idle (it returns free memory after a response has been sent, not before). MiB, with the
+    latencies."""
     per_burst = clients * per_client
     start = resident_mib(pid)
     after: list[float | None] = []
@@ -262,6 +268,7 @@ def measure_memory_under_load(base: str, pid: int, requests: list[SceneRequest],
         burst_lat, burst_errors, _ = _run_clients(base, clients, batch)
         lat += burst_lat
         errors += burst_errors
+        time.sleep(SETTLE_S)
         after.append(resident_mib(pid))
     out: dict[str, Any] = {"bursts": bursts, "clients": clients, "per_client": per_client,
                            "frames": requests[0].frames if requests else 0,
@@ -379,7 +386,8 @@ def service_section(ctx: BenchContext) -> Section:
         "one connection each); requests/s = completed / wall time. The client shares the "
         "machine's cores with the server. Memory under load: a fresh `scatterdet serve` (its "
         "bundle's session settings, queue 16), resident memory (VmRSS) after the warm-up and "
-        f"after each of {ctx.sizes.load[0]} bursts of {ctx.sizes.load[1]} clients x "
+        f"{SETTLE_S:g} s after each of {ctx.sizes.load[0]} bursts of {ctx.sizes.load[1]} "
+        f"clients x "
         f"{ctx.sizes.load[2]} requests of {ctx.sizes.load[3]} frames, the requests cycling "
         "over the scenes and frame offsets 0, 10, 20, ... (different points every time).")
     sec.findings.append(

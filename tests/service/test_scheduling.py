@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import json
 import logging
+import os
+import sys
 import threading
 import time
 import warnings
@@ -236,3 +238,63 @@ def test_concurrent_inferences_each_report_their_own_skipped_frames(local_detect
         assert results[k].json()["warnings"] == [
             f"frame {index}.pose holds NaN or inf; frame skipped"]
         assert index not in results[k].json()["keyframes"]
+
+
+def _resident_mib() -> float:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+def test_release_free_memory_returns_freed_heap_pages_to_the_system():
+    from service.inference import release_free_memory
+
+    if not sys.platform.startswith("linux"):
+        pytest.skip("glibc's malloc_trim")
+    release_free_memory()
+    before = _resident_mib()
+    # 200 MiB in blocks below glibc's mmap threshold come from the heap; keeping one block in
+    # 64 alive pins the heap's top, so free() alone cannot shrink it
+    blocks = [bytearray(64 * 1024) for _ in range(3200)]
+    keep = blocks[::64]
+    del blocks
+    held = _resident_mib()
+    assert held > before + 150
+    assert release_free_memory()
+    assert _resident_mib() < held - 150
+    del keep
+
+
+def test_the_pool_trims_the_heap_only_when_idle():
+    from service.inference import InferenceLimiter
+
+    limiter = InferenceLimiter(1, 2, trim_memory=True)
+    quiet = InferenceLimiter(1, 2)
+    gate = threading.Event()
+    try:
+        assert limiter.submit(lambda: 1).result().value == 1
+        assert limiter.trim_if_idle() and limiter.trims == 1
+        busy = limiter.submit(gate.wait)
+        assert not limiter.trim_if_idle()  # a job runs: no collection under its feet
+        gate.set()
+        busy.result()
+        assert limiter.trim_if_idle() and limiter.trims == 2
+        quiet.submit(lambda: 1).result()
+        assert not quiet.trim_if_idle() and quiet.trims == 0
+    finally:
+        gate.set()
+        limiter.shutdown()
+        quiet.shutdown()
+    assert ServiceSettings().trim_memory is True
+    with pytest.raises(ValueError, match="trim_memory must be a bool"):
+        ServiceSettings(trim_memory=1)
+
+
+def test_a_detect_response_trims_the_idle_service_after_it_is_sent(tiny_request):
+    with _client(FakeDetector(), warmup=False) as client:
+        limiter = client.app.state.service.limiter
+        files, data = tiny_request
+        assert client.post("/detect", files=files, data=data).status_code == 200
+        assert limiter.trims == 1
+    with _client(FakeDetector(), warmup=False, trim_memory=False) as client:
+        assert client.post("/detect", files=files, data=data).status_code == 200
+        assert client.app.state.service.limiter.trims == 0
