@@ -17,7 +17,7 @@ import numpy as np
 from runtime.boxes import move_boxes, rotation_z
 from runtime.geometry import canonical_yaw, point_geometry, rotate_geometry
 from runtime.grid import grid_points
-from runtime.nms import rotated_nms_3d
+from runtime.nms import fuse_centres, rotated_nms_3d
 from runtime.sampling import ball_query, farthest_point_sampling, knn_graph
 from runtime.scatter import scatter_points
 from runtime.voxelize import build_unet_maps, voxelize
@@ -52,6 +52,10 @@ class GlueParams:
     point_geometry: bool = False
     # run the 3D stages in the world turned by the scene's canonical yaw (needs the geometry)
     canonical_yaw: bool = False
+    # centre fusion after the NMS (runtime.nms.fuse_centres) with the candidates overlapping a
+    # kept box by more than this 3D IoU, then the NMS again; 0 = none (bundles exported
+    # before it existed lack the key)
+    fuse_iou: float = 0.0
 
     @classmethod
     def from_config(cls, cfg: Mapping[str, Any]) -> GlueParams:
@@ -66,6 +70,9 @@ class GlueParams:
             raise ValueError(f"glue parameters missing from the config: {sorted(missing)}")
         if vals.get("canonical_yaw") and not vals.get("point_geometry"):
             raise ValueError("canonical_yaw needs point_geometry (the normals it is read from)")
+        fuse = vals.get("fuse_iou", 0.0)
+        if isinstance(fuse, bool) or not isinstance(fuse, (int, float)) or not 0.0 <= fuse < 1.0:
+            raise ValueError(f"fuse_iou must be a number in [0, 1), got {fuse!r}")
         if vals["point_sampling"] not in ("scatter", "grid"):
             raise ValueError(f"point_sampling must be 'scatter' or 'grid', got "
                              f"{vals['point_sampling']!r}")
@@ -270,14 +277,29 @@ def select_detections(
 
     center, size: (K, 3); yaw: (K,); objectness: (K,); class_probs: (K, C).
     score = objectness x the probability of the best class.
+
+    With ``params.fuse_iou`` > 0 each kept box's centre becomes the score-weighted mean of the
+    candidates overlapping it (:func:`runtime.nms.fuse_centres`) and the NMS runs again on the
+    fused boxes, which removes the duplicates that now coincide. The candidates are those at
+    ``params.score_threshold`` (or the lower ``score_threshold`` asked for), and the asked
+    threshold filters the result, so a higher display threshold only drops detections; it
+    never moves one.
     """
     thr = params.score_threshold if score_threshold is None else float(score_threshold)
+    fuse = params.fuse_iou > 0
+    base = min(thr, params.score_threshold) if fuse else thr
     labels = class_probs.argmax(axis=1).astype(np.int64)
     scores = (objectness * class_probs.max(axis=1)).astype(np.float32)
     boxes = np.concatenate([center, size, yaw[:, None]], axis=1).astype(np.float64)
-    keep = np.flatnonzero(scores >= thr)
+    keep = np.flatnonzero(scores >= base)
     order = keep[np.argsort(-scores[keep], kind="stable")]
-    kept = order[rotated_nms_3d(boxes[order], scores[order], labels[order], params.nms_iou,
-                                max_keep=params.max_detections)]
+    pos = rotated_nms_3d(boxes[order], scores[order], labels[order], params.nms_iou,
+                         max_keep=params.max_detections)  # positions in order
+    kept = order[pos]
+    if fuse and kept.size:
+        boxes[kept] = fuse_centres(boxes[order], scores[order], labels[order], pos,
+                                   params.fuse_iou)
+        kept = kept[rotated_nms_3d(boxes[kept], scores[kept], labels[kept], params.nms_iou)]
+        kept = kept[scores[kept] >= thr]
     return RawDetections(boxes=boxes[kept], labels=labels[kept], scores=scores[kept],
                          class_probs=class_probs[kept], proposal=kept.astype(np.int64))

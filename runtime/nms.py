@@ -41,7 +41,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from runtime.boxes import box_iou_3d_pairs, validate_boxes
 
-__all__ = ["rotated_nms_3d"]
+__all__ = ["fuse_centres", "rotated_nms_3d"]
 
 # Positions per block of the greedy pass (128 measured fastest among 48-384 on the proposals of
 # 12 generated scenes, 1024 each: fewer blocks mean fewer calls, larger ones more pairs).
@@ -205,3 +205,50 @@ def _greedy_keep(
                                  np.array(block_kept, dtype=np.int64), cols, False)  # (k, c)
             alive[cols[outer.any(axis=0)]] = False
     return np.array(kept, dtype=np.int64)
+
+
+def fuse_centres(boxes: ArrayLike, scores: ArrayLike, labels: ArrayLike, kept: ArrayLike,
+                 threshold: float) -> NDArray[np.float64]:
+    """The kept boxes with each centre moved to the score-weighted mean centre of every box of
+    its label that overlaps it by a 3D IoU greater than ``threshold`` (itself included).
+
+    A box the NMS keeps is the single highest-scoring proposal of its neighbourhood; the
+    proposals it suppressed, and its overlapping neighbours, are further estimates of the same
+    centre, and their weighted mean is a better one (weighted box fusion, Solovyev et al.,
+    2021, applied to the centre only). The pairs are found with the NMS's own pre-check, so
+    only overlapping boxes get an exact IoU.
+
+    boxes: (N, 7) all candidates; scores: (N,) weights, >= 0; labels: (N,) int; kept: (K,)
+    indices into them; threshold in [0, 1). Returns (K, 7) float64: the kept boxes, centres
+    fused, sizes and yaws unchanged. A box whose weights sum to 0 keeps its own centre.
+    """
+    box_array = validate_boxes(boxes)
+    n = len(box_array)
+    score_array = np.asarray(scores, dtype=np.float64).reshape(-1)
+    label_array = np.asarray(labels).reshape(-1)
+    rows_all = np.asarray(kept, dtype=np.int64).reshape(-1)
+    if score_array.shape != (n,) or label_array.shape != (n,):
+        raise ValueError(f"scores and labels must hold one value per box ({n}), got "
+                         f"{score_array.shape} and {label_array.shape}")
+    if rows_all.size and (rows_all.min() < 0 or rows_all.max() >= n):
+        raise ValueError(f"kept indices must lie in [0, {n}), got {rows_all.min()}.."
+                         f"{rows_all.max()}")
+    if not (isinstance(threshold, (int, float)) and 0.0 <= float(threshold) < 1.0):
+        raise ValueError(f"threshold must lie in [0, 1), got {threshold!r}")
+    if not (np.isfinite(score_array).all() and (score_array >= 0).all()):
+        raise ValueError("scores must be finite and >= 0")
+    out = box_array[rows_all].copy()
+    if rows_all.size == 0:
+        return out
+    bounds = _Bounds.of(box_array)
+    cols = np.arange(n, dtype=np.int64)
+    for start in range(0, rows_all.size, _ROW_BLOCK):
+        rows = rows_all[start:start + _ROW_BLOCK]
+        near = _suppressing(box_array, label_array, bounds, float(threshold), rows, cols, False)
+        near[np.arange(rows.size), rows] = True  # (r, N) itself included
+        weight = near * score_array[None, :]  # (r, N)
+        total = weight.sum(axis=1)  # (r,)
+        ok = total > 0
+        fused = (weight @ box_array[:, :3])[ok] / total[ok, None]  # (r', 3) metres
+        out[start + np.flatnonzero(ok), :3] = fused
+    return out

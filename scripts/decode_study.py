@@ -1,16 +1,19 @@
-"""What the decoding costs: mAP against the NMS overlap threshold, and mAP with parts of each
-box taken from the ground truth (which part of a box keeps it under IoU 0.5), from one pass
-of the network per scene.
+"""What the decoding costs: mAP against the NMS overlap threshold and the centre-fusion
+overlap, and mAP with parts of each box taken from the ground truth (which part of a box keeps
+it under IoU 0.5), from one pass of the network per scene.
 
     .venv/bin/python scripts/decode_study.py BUNDLE [--data data/synth --split val --limit N
-        --frames 50 --threads 2 --iou 0.05 0.1 0.15 0.25 0.35 --out runs/decode_study.json]
+        --frames 50 --threads 2 --iou 0.05 0.1 0.15 0.25 0.35 --fuse 0 0.01 0.02 0.05 0.1
+        --out runs/decode_study.json]
 
 Every val scene runs once through the bundle with its stage outputs recorded
 (``runtime.pipeline.RecordingRunner``); the proposal stage's decoded boxes are then put through
 ``runtime.glue.select_detections`` again with each ``nms_iou`` in turn (the bundle's candidate
 threshold and ``max_detections`` kept), moved back to the world and scored as ``scatterdet
-eval`` scores them. The model's ``nms_iou`` (``train.config.ModelConfig``) is what an export
-writes into the bundle; choose it on val only.
+eval`` scores them; the fusion rows do the same with each ``fuse_iou`` (centre fusion, then
+the NMS again: ``runtime.glue.select_detections``) at the bundle's ``nms_iou``. The model's
+``nms_iou`` and ``fuse_iou`` (``train.config.ModelConfig``) are what an export writes into the
+bundle; choose them on val only.
 
 The oracle rows keep the bundle's own detections and replace the heading, the size, both, or
 the centre of each one by those of the nearest ground-truth box of its class (centres within
@@ -37,6 +40,7 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=50)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--iou", type=float, nargs="+", default=[0.05, 0.1, 0.15, 0.25, 0.35])
+    ap.add_argument("--fuse", type=float, nargs="+", default=[0.0, 0.01, 0.02, 0.05, 0.1])
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
     study(args)
@@ -106,6 +110,10 @@ def study(args: argparse.Namespace) -> None:
     for iou in args.iou:
         rows.append({"nms_iou": iou, **score(decode(replace(glue, nms_iou=float(iou))))})
         print(json.dumps(rows[-1]))
+    fusion = []
+    for f in args.fuse:
+        fusion.append({"fuse_iou": f, **score(decode(replace(glue, fuse_iou=float(f))))})
+        print(json.dumps(fusion[-1]))
     own = decode(glue)  # the bundle's own detections
     oracle = []
     for name, columns in ORACLE_PARTS.items():
@@ -117,7 +125,8 @@ def study(args: argparse.Namespace) -> None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps({"bundle": str(args.bundle), "split": args.split,
                                         "scenes": len(recorded), "bundle_nms_iou": glue.nms_iou,
-                                        "rows": rows, "oracle": oracle}, indent=2))
+                                        "bundle_fuse_iou": glue.fuse_iou, "rows": rows,
+                                        "fusion": fusion, "oracle": oracle}, indent=2))
 
 
 if __name__ == "__main__":

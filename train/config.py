@@ -67,6 +67,8 @@ class ModelConfig:
     mean_sizes: tuple[tuple[float, float, float], ...] = DEFAULT_MEAN_SIZES
     # decoding
     nms_iou: float = 0.25
+    # centre fusion of the kept boxes (runtime.glue.select_detections); 0 = plain NMS
+    fuse_iou: float = 0.0
     score_threshold: float = 0.05
     max_detections: int = 128
     # reconstruction (train/shape_decoder.py); shape_code_dim 0 = no reconstruction branch

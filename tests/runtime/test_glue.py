@@ -60,3 +60,96 @@ def test_select_detections_of_proposals_under_the_threshold_is_empty():
     center, size, yaw, objectness, probs = proposals(rng, 20)
     det = select_detections(center, size, yaw, objectness * 0, probs, GLUE)
     assert det.boxes.shape == (0, 7) and det.proposal.shape == (0,)
+
+
+def _fuse_reference(boxes, scores, labels, kept, threshold):
+    """fuse_centres by the definition: the exact IoU of every pair (runtime.boxes)."""
+    from runtime.boxes import box_iou_3d
+
+    iou = box_iou_3d(boxes[kept], boxes)
+    scores = np.asarray(scores, dtype=np.float64)
+    out = boxes[kept].copy()
+    for r, i in enumerate(kept):
+        near = (iou[r] > threshold) & (labels == labels[i])
+        near[i] = True
+        w = scores * near
+        out[r, :3] = (w @ boxes[:, :3]) / w.sum()
+    return out
+
+
+def test_fuse_centres_is_the_weighted_mean_of_the_overlapping_boxes_of_a_label():
+    from runtime.nms import fuse_centres
+
+    boxes = np.array([[0, 0, 0, 1, 1, 1, 0], [0.4, 0, 0, 1, 1, 1, 0.3],
+                      [0.2, 0.2, 0, 1, 1, 1, 0], [5, 5, 0, 1, 1, 1, 0]], dtype=np.float64)
+    scores = np.array([0.9, 0.3, 0.8, 0.5])
+    labels = np.array([0, 0, 1, 0])  # box 2 overlaps box 0 but is another class
+    out = fuse_centres(boxes, scores, labels, [0, 3], 0.01)
+    np.testing.assert_allclose(out[0, :3], (0.9 * boxes[0, :3] + 0.3 * boxes[1, :3]) / 1.2)
+    np.testing.assert_array_equal(out[0, 3:], boxes[0, 3:])  # size and yaw unchanged
+    np.testing.assert_array_equal(out[1], boxes[3])  # alone: unchanged
+    # on crowded random proposals: the pre-checked pairs give what all exact IoUs give
+    rng = np.random.default_rng(3)
+    center, size, yaw, objectness, probs = proposals(rng, 300)
+    all_boxes = np.concatenate([center, size, yaw[:, None]], axis=1).astype(np.float64)
+    lab, sc = probs.argmax(1), objectness * probs.max(1)
+    kept = rng.choice(300, 150, replace=False)
+    for t in (0.0, 0.02, 0.3):
+        np.testing.assert_allclose(fuse_centres(all_boxes, sc, lab, kept, t),
+                                   _fuse_reference(all_boxes, sc, lab, kept, t), atol=1e-12)
+
+
+def test_fuse_centres_refuses_bad_arguments():
+    import pytest
+
+    from runtime.nms import fuse_centres
+
+    boxes = np.zeros((2, 7)) + [0, 0, 0, 1, 1, 1, 0]
+    with pytest.raises(ValueError, match="one value per box"):
+        fuse_centres(boxes, [1.0], [0, 0], [0], 0.1)
+    with pytest.raises(ValueError, match="kept indices"):
+        fuse_centres(boxes, [1.0, 1.0], [0, 0], [2], 0.1)
+    with pytest.raises(ValueError, match="threshold"):
+        fuse_centres(boxes, [1.0, 1.0], [0, 0], [0], 1.0)
+    with pytest.raises(ValueError, match="finite and >= 0"):
+        fuse_centres(boxes, [1.0, -1.0], [0, 0], [0], 0.1)
+
+
+def test_select_detections_with_fusion_moves_centres_and_drops_the_duplicates():
+    rng = np.random.default_rng(4)
+    params = dataclasses.replace(GLUE, fuse_iou=0.02)
+    outputs = proposals(rng)
+    plain = select_detections(*outputs, GLUE)
+    fused = select_detections(*outputs, params)
+    # every fused detection is a plain one (same proposal, score, size, yaw), a centre moved
+    pos = {int(p): k for k, p in enumerate(plain.proposal)}
+    assert set(fused.proposal.tolist()) <= set(pos)
+    rows = [pos[int(p)] for p in fused.proposal]
+    np.testing.assert_array_equal(fused.scores, plain.scores[rows])
+    np.testing.assert_array_equal(fused.boxes[:, 3:], plain.boxes[rows, 3:])
+    assert np.abs(fused.boxes[:, :3] - plain.boxes[rows, :3]).max() > 0.01
+    assert len(fused.boxes) < len(plain.boxes)  # duplicates that now coincide are gone
+    # no two fused detections of a label overlap by more than nms_iou
+    from runtime.boxes import box_iou_3d
+
+    iou = box_iou_3d(fused.boxes, fused.boxes)
+    same = fused.labels[:, None] == fused.labels[None, :]
+    np.fill_diagonal(same, False)
+    assert (iou[same] <= params.nms_iou + 1e-9).all()
+    # a display threshold only drops detections: it moves none
+    high = select_detections(*outputs, params, score_threshold=0.4)
+    keep = fused.scores >= 0.4
+    np.testing.assert_array_equal(high.proposal, fused.proposal[keep])
+    np.testing.assert_array_equal(high.boxes, fused.boxes[keep])
+
+
+def test_fuse_iou_is_validated_and_defaults_to_off():
+    import pytest
+
+    cfg = {f.name: getattr(GLUE, f.name) for f in dataclasses.fields(GLUE)}
+    cfg["unet_channels"] = [8, 8]
+    del cfg["unet_levels"], cfg["fuse_iou"]
+    assert GlueParams.from_config(cfg).fuse_iou == 0.0
+    for bad in (1.0, -0.1, True, "0.1"):
+        with pytest.raises(ValueError, match="fuse_iou"):
+            GlueParams.from_config({**cfg, "fuse_iou": bad})
