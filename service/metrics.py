@@ -92,17 +92,15 @@ class MetricsMiddleware:
             return
         t0 = time.perf_counter()
         status = 500
+        observed = False
 
-        async def status_send(message: dict[str, Any]) -> None:
-            nonlocal status
-            if message["type"] == "http.response.start":
-                status = int(message["status"])
-            await send(message)
-
-        self.metrics.in_flight.inc()
-        try:
-            await self.app(scope, receive, status_send)
-        finally:
+        def observe() -> None:
+            # once, when the answer is complete: work the app does after it (a response's
+            # background task, such as the service's memory trim) is not the request's time
+            nonlocal observed
+            if observed:
+                return
+            observed = True
             self.metrics.in_flight.dec()
             route = getattr(scope.get("route"), "path", None)
             if route is None:
@@ -112,3 +110,18 @@ class MetricsMiddleware:
             if method not in ("GET", "POST", "HEAD", "PUT", "DELETE", "PATCH", "OPTIONS"):
                 method = "other"
             self.metrics.observe_request(route, method, status, time.perf_counter() - t0)
+
+        async def status_send(message: dict[str, Any]) -> None:
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = int(message["status"])
+            last = message["type"] == "http.response.body" and not message.get("more_body")
+            if last:
+                observe()  # before the send: a client that has the answer sees it counted
+            await send(message)
+
+        self.metrics.in_flight.inc()
+        try:
+            await self.app(scope, receive, status_send)
+        finally:
+            observe()

@@ -33,10 +33,11 @@ def test_shipped_model_reaches_its_manifest_map_on_freshly_generated_val_scenes(
     data = manifest["data"]
     settings = manifest["metrics"]["evaluation"]
     ids = settings["scenes"]
-    first_val = data["split_sizes"]["train"]  # val ids follow the train ids
+    val = data["scenes"]  # the val split's ids in order: scene j of val is val[j]
+    # (not "the ids after the train ids": `synth --extend` adds train ids after the val ones)
     dirs = []
     for sid in ids:
-        j = int(sid.split("_")[1]) - first_val
+        j = val.index(sid)
         scene = generate_scene(scene_seed(int(data["generator_seed"]), "val", j),
                                frames=int(data["generator_frames"]),
                                size=tuple(data["generator_size"]))
