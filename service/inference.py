@@ -80,7 +80,7 @@ class InferenceLimiter:
         self.max_concurrency = int(max_concurrency)
         self.queue = int(queue)
         self.trim_memory = bool(trim_memory)
-        self.trims = 0  # times the pool fell idle and the heap was trimmed
+        self.trims = 0  # times trim_if_idle found the pool idle and trimmed
         self._executor = ThreadPoolExecutor(max_workers=self.max_concurrency,
                                             thread_name_prefix="scatterdet-inference")
         self._lock = threading.Lock()
@@ -159,10 +159,11 @@ class InferenceLimiter:
         so the collection (tens of ms) never delays an answer."""
         with self._lock:
             idle = self._admitted == 0
+            if idle and self.trim_memory:
+                self.trims += 1
         if not (idle and self.trim_memory):
             return False
         release_free_memory()
-        self.trims += 1
         return True
 
     async def run(self, fn: Callable[[], T], deadline: float, what: str = "inference"

@@ -31,8 +31,8 @@ SETTING_HELP: dict[str, str] = {
     "queue": "requests that may wait for an inference slot; beyond that 503 + Retry-After",
     "timeout": "request deadline in seconds (body, queue and inference); beyond it 504",
     "warmup": "run one warm-up inference at start-up before /readyz says ready",
-    "trim_memory": "hand the C heap's free memory back to the system (glibc malloc_trim) "
-                   "whenever the inference pool falls idle",
+    "trim_memory": "after a response has gone out and no inference runs or waits, collect "
+                   "garbage and hand the C heap's free memory back (glibc malloc_trim)",
 }
 
 
@@ -58,7 +58,7 @@ class ServiceSettings:
     def __post_init__(self) -> None:
         for f in fields(self):
             value = getattr(self, f.name)
-            if f.name in ("warmup", "trim_memory"):
+            if isinstance(f.default, bool):  # the switches (warmup, trim_memory)
                 if not isinstance(value, bool):
                     raise ValueError(f"{f.name} must be a bool, got {value!r}")
                 continue

@@ -111,16 +111,10 @@ def run(args: argparse.Namespace) -> int:
     else:
         if args.seed is None:
             raise ValueError("--seed is required (unless --extend)")
-        summary = generate_dataset(
-            out=args.out,
-            scenes=args.scenes,
-            seed=args.seed,
-            frames=50 if args.frames is None else args.frames,
-            size=(320, 240) if args.size is None else args.size,
-            val_fraction=0.2 if args.val_fraction is None else args.val_fraction,
-            workers=args.workers,
-            progress=not args.no_progress,
-        )
+        given = {k: getattr(args, k) for k in ("frames", "size", "val_fraction")
+                 if getattr(args, k) is not None}  # the others keep generate_dataset's defaults
+        summary = generate_dataset(out=args.out, scenes=args.scenes, seed=args.seed,
+                                   workers=args.workers, progress=not args.no_progress, **given)
     per_class = ", ".join(f"{k} {v}" for k, v in summary.objects_per_class.items())
     print(
         f"wrote {summary.scenes} scenes ({len(summary.train)} train, {len(summary.val)} val) "

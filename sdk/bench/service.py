@@ -387,9 +387,8 @@ def service_section(ctx: BenchContext) -> Section:
         "machine's cores with the server. Memory under load: a fresh `scatterdet serve` (its "
         "bundle's session settings, queue 16), resident memory (VmRSS) after the warm-up and "
         f"{SETTLE_S:g} s after each of {ctx.sizes.load[0]} bursts of {ctx.sizes.load[1]} "
-        f"clients x "
-        f"{ctx.sizes.load[2]} requests of {ctx.sizes.load[3]} frames, the requests cycling "
-        "over the scenes and frame offsets 0, 10, 20, ... (different points every time).")
+        f"clients x {ctx.sizes.load[2]} requests of {ctx.sizes.load[3]} frames, the requests "
+        "cycling over the scenes and frame offsets 0, 10, 20, ... (different points every time).")
     sec.findings.append(
         f"POST /detect takes {lat['http_over_sdk']:.2f}x Detector.detect on the same "
         f"{req.frames} frames ({100 * lat['overhead_fraction']:.0f}% overhead: multipart "
