@@ -13,7 +13,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["GEOMETRY_CHANNELS", "canonical_yaw", "point_geometry", "rotate_geometry"]
+__all__ = ["CENTROID_CELL", "GEOMETRY_CHANNELS", "canonical_yaw", "centroid_offsets",
+           "point_geometry", "rotate_geometry"]
 
 GEOMETRY_CHANNELS = 6
 """normal (3) then viewing direction (3), unit vectors, world frame."""
@@ -78,3 +79,48 @@ def canonical_yaw(geometry: np.ndarray) -> float:
         return 0.0
     a = float(np.angle(total)) / 4.0
     return a if a > -np.pi / 4 else a + np.pi / 2
+
+
+CENTROID_CELL = 0.1
+"""metres: the grid cell of :func:`centroid_offsets`."""
+
+
+def centroid_offsets(points: np.ndarray, radii: tuple[float, ...] | list[float],
+                     cell: float = CENTROID_CELL) -> np.ndarray:
+    """Where the mass of the cloud lies around each point, at several scales.
+
+    For each radius r, the offset from each point to the centroid of the points in the
+    axis-aligned cube of half-width ``round(r / cell)`` cells around the point's grid cell,
+    divided by r (so mostly in [-1, 1]). points: (P, 3) float, metres, in the frame the
+    backbone works in (the cube is axis-aligned there). Returns (P, 3 len(radii)) float32,
+    radius by radius, x y z each.
+
+    With predicted depth an object's points are smeared along the viewing rays by more than
+    its own size, so no single point (nor its normal or viewing direction) tells on which side
+    of the object it lies; the centroid of its neighbourhood does, and a rotation-equivariant
+    linear fit on these offsets explains part of the horizontal distance to the object's
+    centre that the backbone's own features did not (``scripts/vote_errors.py``). The sums are
+    box filters (``scipy.ndimage.uniform_filter``) over a dense grid of counts and coordinate
+    sums, so the cost grows with the cloud's extent, not with the points in each cube.
+    """
+    from scipy.ndimage import uniform_filter
+
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    out = np.zeros((len(p), 3 * len(radii)), np.float32)
+    if len(p) == 0 or len(radii) == 0:
+        return out
+    lo = p.min(axis=0)
+    idx = np.floor((p - lo) / cell).astype(np.int64)  # (P, 3) grid cells
+    shape = tuple(int(v) for v in idx.max(axis=0) + 1)
+    flat = np.ravel_multi_index(tuple(idx.T), shape)
+    size = int(np.prod(shape))
+    rel = p - lo
+    grids = [np.bincount(flat, weights=w, minlength=size).astype(np.float64).reshape(shape)
+             for w in (None, rel[:, 0], rel[:, 1], rel[:, 2])]  # count, then x y z sums
+    at = tuple(idx.T)
+    for j, r in enumerate(radii):
+        width = 2 * max(1, int(round(float(r) / cell))) + 1
+        count, sx, sy, sz = (uniform_filter(g, size=width, mode="constant")[at] for g in grids)
+        centroid = np.stack([sx, sy, sz], axis=1) / np.maximum(count, 1e-12)[:, None]
+        out[:, 3 * j:3 * j + 3] = ((centroid - rel) / float(r)).astype(np.float32)
+    return out

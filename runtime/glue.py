@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from runtime.boxes import move_boxes, rotation_z
-from runtime.geometry import canonical_yaw, point_geometry, rotate_geometry
+from runtime.geometry import canonical_yaw, centroid_offsets, point_geometry, rotate_geometry
 from runtime.grid import grid_points
 from runtime.nms import fuse_centres, rotated_nms_3d
 from runtime.sampling import ball_query, farthest_point_sampling, knn_graph
@@ -56,6 +56,12 @@ class GlueParams:
     # kept box by more than this 3D IoU, then the NMS again; 0 = none (bundles exported
     # before it existed lack the key)
     fuse_iou: float = 0.0
+    # the proposals' vote groups spread over the whole ball (runtime.sampling.ball_query)
+    # instead of the vote_nsample nearest votes; bundles exported before it lack the key
+    vote_spread: bool = False
+    # radii (metres) of the neighbourhood-centroid offsets appended to the backbone's input
+    # after the geometry (runtime.geometry.centroid_offsets); () = none (older bundles)
+    centroid_radii: tuple[float, ...] = ()
 
     @classmethod
     def from_config(cls, cfg: Mapping[str, Any]) -> GlueParams:
@@ -73,6 +79,15 @@ class GlueParams:
         fuse = vals.get("fuse_iou", 0.0)
         if isinstance(fuse, bool) or not isinstance(fuse, (int, float)) or not 0.0 <= fuse < 1.0:
             raise ValueError(f"fuse_iou must be a number in [0, 1), got {fuse!r}")
+        radii = vals.get("centroid_radii", ())
+        if (not isinstance(radii, (list, tuple)) or any(
+                isinstance(r, bool) or not isinstance(r, (int, float)) or not 0 < r < 10
+                for r in radii)):
+            raise ValueError(f"centroid_radii must be a list of radii in (0, 10) metres, got "
+                             f"{radii!r}")
+        vals["centroid_radii"] = tuple(float(r) for r in radii)
+        if not isinstance(vals.get("vote_spread", False), bool):
+            raise ValueError(f"vote_spread must be true or false, got {vals['vote_spread']!r}")
         if vals["point_sampling"] not in ("scatter", "grid"):
             raise ValueError(f"point_sampling must be 'scatter' or 'grid', got "
                              f"{vals['point_sampling']!r}")
@@ -106,17 +121,30 @@ class PointInputs:
 class BackboneFrame:
     """Where the 3D stages work: the world turned by the scene's canonical yaw (or the world
     itself). motion: (4, 4) world -> this frame; points: (P, 3) float32 metres in it;
-    geometry: (P, 6) float32 normals and viewing directions in it, or None."""
+    geometry: (P, 6) float32 normals and viewing directions in it, or None; centroids:
+    (P, 3 R) float32 offsets to the neighbourhood centroids at the R ``centroid_radii``
+    (``runtime.geometry.centroid_offsets``) in it, or None."""
 
     motion: np.ndarray
     points: np.ndarray
     geometry: np.ndarray | None
+    centroids: np.ndarray | None = None
+
+    @property
+    def extra(self) -> np.ndarray | None:
+        """What the glue appends to the point stage's features: (P, E) float32 or None."""
+        parts = [a for a in (self.geometry, self.centroids) if a is not None]
+        if not parts:
+            return None
+        return np.concatenate(parts, axis=1).astype(np.float32)
 
     def features(self, point_features: np.ndarray) -> np.ndarray:
-        """The backbone's input: the point stage's (P, D) features, then the geometry."""
-        if self.geometry is None:
+        """The backbone's input: the point stage's (P, D) features, then the geometry and the
+        centroid offsets."""
+        extra = self.extra
+        if extra is None:
             return point_features
-        return np.concatenate([point_features, self.geometry], axis=1).astype(np.float32)
+        return np.concatenate([point_features, extra], axis=1).astype(np.float32)
 
 
 @dataclass(frozen=True, eq=False)
@@ -227,12 +255,20 @@ def backbone_frame(points: np.ndarray, geometry: np.ndarray | None,
     horizontal direction (``runtime.geometry.canonical_yaw``), so that the same room gives the
     same voxels and the same boxes whatever the yaw of its world frame; else the world."""
     if not params.canonical_yaw or geometry is None:
-        return BackboneFrame(motion=np.eye(4), points=np.asarray(points, np.float32),
-                             geometry=geometry)
+        pts = np.asarray(points, np.float32)
+        return BackboneFrame(motion=np.eye(4), points=pts, geometry=geometry,
+                             centroids=_centroids(pts, params))
     motion = rotation_z(-canonical_yaw(geometry))
     pts = (np.asarray(points, np.float64) @ motion[:3, :3].T).astype(np.float32)
     return BackboneFrame(motion=motion, points=pts,
-                         geometry=rotate_geometry(geometry, motion[:3, :3]))
+                         geometry=rotate_geometry(geometry, motion[:3, :3]),
+                         centroids=_centroids(pts, params))
+
+
+def _centroids(points: np.ndarray, params: GlueParams) -> np.ndarray | None:
+    if not params.centroid_radii:
+        return None
+    return centroid_offsets(points, params.centroid_radii)
 
 
 def detections_to_world(det: RawDetections, frame: BackboneFrame) -> RawDetections:
@@ -259,7 +295,8 @@ def build_voxel_inputs(points: np.ndarray, params: GlueParams) -> VoxelInputs:
 def build_proposal_inputs(vote_xyz: np.ndarray, params: GlueParams) -> ProposalInputs:
     """FPS of ``num_proposals`` votes (N, 3) and a ball query of votes around each."""
     centers = farthest_point_sampling(vote_xyz, params.num_proposals)
-    groups = ball_query(vote_xyz, vote_xyz[centers], params.vote_radius, params.vote_nsample)
+    groups = ball_query(vote_xyz, vote_xyz[centers], params.vote_radius, params.vote_nsample,
+                        spread=params.vote_spread)
     return ProposalInputs(center_index=centers, group_index=groups)
 
 

@@ -134,7 +134,11 @@ def farthest_point_sampling(points: np.ndarray, k: int, start: int = 0) -> np.nd
     return _pad_columns(idx[None], kk, 0)[0]
 
 
-def ball_query(points: np.ndarray, centers: np.ndarray, radius: float, nsample: int) -> np.ndarray:
+SPREAD_CAP = 512  # spread ball query: neighbours ranked per centre at most
+
+
+def ball_query(points: np.ndarray, centers: np.ndarray, radius: float, nsample: int,
+               spread: bool = False) -> np.ndarray:
     """Group up to ``nsample`` points within ``radius`` of every centre.
 
     Args:
@@ -142,13 +146,20 @@ def ball_query(points: np.ndarray, centers: np.ndarray, radius: float, nsample: 
         centers: (k, 3) float, same frame and unit.
         radius: metres, finite and > 0; a point at distance ``<= radius`` is inside.
         nsample: indices per centre, >= 1.
+        spread: pick the ``nsample`` points spread over the whole ball instead of the nearest:
+            of the ``m`` points within ``radius`` (the ``SPREAD_CAP`` nearest at most), ranked
+            by distance, those at ranks ``round(i (m - 1) / (nsample - 1))``. Ranks evenly
+            spaced are evenly spaced in the ball's volume, so the group covers the ball as
+            PointNet++'s pick of the first ``nsample`` in (random) index order does, while
+            staying deterministic. On dense points the ``nsample`` nearest cover only a small
+            core of the ball (16 of 150 votes within 0.3 m reach 0.12 m).
 
     Returns:
         (k, nsample) int64 indices into ``points``. Each row holds the (at most ``nsample``)
-        points within ``radius`` nearest to its centre, in ascending distance, padded by
-        repeating the first (nearest) one. A centre with no point within ``radius`` gets its
-        nearest point, repeated. Unlike PointNet++'s CUDA kernel (first ``nsample`` in index
-        order) the choice does not depend on the order of ``points``.
+        points within ``radius`` nearest to its centre (or spread over the ball), in ascending
+        distance, padded by repeating the first (nearest) one. A centre with no point within
+        ``radius`` gets its nearest point, repeated. Unlike PointNet++'s CUDA kernel (first
+        ``nsample`` in index order) the choice does not depend on the order of ``points``.
     """
     pts = as_points(points)
     ctr = as_points(centers, "centers")
@@ -162,7 +173,7 @@ def ball_query(points: np.ndarray, centers: np.ndarray, radius: float, nsample: 
     if ctr.shape[0] == 0:
         return np.zeros((0, ns), dtype=np.int64)
     tree = cKDTree(pts, leafsize=32, balanced_tree=False)
-    m = min(ns, n)
+    m = min(max(ns, SPREAD_CAP) if spread else ns, n)
     # distance_upper_bound is strict: nudge it up one ulp so that d == radius is inside
     _, idx = tree.query(ctr, k=m, distance_upper_bound=np.nextafter(rad, np.inf), workers=-1)
     idx = np.asarray(idx, dtype=np.int64).reshape(ctr.shape[0], m)  # (k, m), n = missing
@@ -170,5 +181,10 @@ def ball_query(points: np.ndarray, centers: np.ndarray, radius: float, nsample: 
     if empty.size:
         _, nearest = tree.query(ctr[empty], k=1)
         idx[empty, 0] = np.asarray(nearest, dtype=np.int64).reshape(-1)
+    if spread and m > ns:
+        inside = np.maximum((idx < n).sum(axis=1), 1)  # (k,) points within the radius
+        ranks = np.rint(np.arange(ns)[None, :] * ((inside[:, None] - 1) / max(ns - 1, 1)))
+        ranks = ranks.astype(np.int64)  # (k, ns), repeats where fewer than ns are inside
+        idx = np.take_along_axis(idx, ranks, axis=1)
     idx = np.where(idx == n, idx[:, :1], idx)
     return _pad_columns(idx, ns, 0)

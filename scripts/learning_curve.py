@@ -3,7 +3,8 @@
 the run's training hours.
 
     .venv/bin/python scripts/learning_curve.py RUN [--data data/synth --limit N --frames 50
-        --threads 1 --plot docs/img/learning_curve.png --table docs/learning_curve.json]
+        --threads 1 --fuse-iou F --plot docs/img/learning_curve.png
+        --table docs/learning_curve.json]
 
 Evaluations are appended to RUN/curve.jsonl as they finish, so the script can run beside the
 training (at low priority) and be re-run to pick up new snapshots; each row holds the stage,
@@ -29,7 +30,13 @@ def _meta(path: Path) -> dict[str, str]:
 
 
 def evaluate_snapshots(run: Path, data: Path, limit: int | None, frames: int,
-                       threads: int, stage: str | None = None) -> list[dict]:
+                       threads: int, stage: str | None = None,
+                       fuse_iou: float | None = None) -> list[dict]:
+    """fuse_iou: decode with this centre fusion instead of the snapshot's own (0 = plain NMS,
+    as every point of the earlier curves); a snapshot's row is kept per fusion setting."""
+    import dataclasses
+
+    from runtime.pipeline import Pipeline
     from sdk.eval_cli import load_detector
     from sdk.evaluate import evaluate, scene_dirs
 
@@ -38,26 +45,35 @@ def evaluate_snapshots(run: Path, data: Path, limit: int | None, frames: int,
     if curve_path.exists():
         for line in curve_path.read_text().splitlines():
             rec = json.loads(line)
-            done[rec["snapshot"]] = rec
+            done[(rec["snapshot"], rec.get("fuse_iou", 0.0))] = rec
     scenes = scene_dirs(data, "val", limit)
     pattern = f"{stage}_*.safetensors" if stage else "*.safetensors"
+    wanted = set()
     for snap in sorted((run / "snapshots").glob(pattern)):
-        if snap.name in done:
-            continue
         meta = _meta(snap)
         det = load_detector(str(snap), threads)
+        pipe = det.pipeline
+        if fuse_iou is not None:
+            det.pipeline = Pipeline.with_params(
+                dataclasses.replace(pipe.glue, fuse_iou=float(fuse_iou)), pipe.num_classes,
+                pipe.runner, pipe.shape_grid)
+        key = (snap.name, det.pipeline.glue.fuse_iou)
+        wanted.add(key)
+        if key in done:
+            continue
         ev = evaluate(det, scenes, max_frames=frames, progress=False)
         rep = ev.report.to_dict()
         rec = {"snapshot": snap.name, "stage": meta.get("stage"), "step": int(meta["step"]),
                "stage_hours": float(meta["stage_seconds"]) / 3600.0, "scenes": len(scenes),
                "map25": rep["mean"]["ap@0.25"], "map50": rep["mean"]["ap@0.5"],
                "chair_ap25": rep["classes"]["chair"]["ap@0.25"],
-               "chair_ap50": rep["classes"]["chair"]["ap@0.5"]}
+               "chair_ap50": rep["classes"]["chair"]["ap@0.5"],
+               "fuse_iou": key[1]}
         with curve_path.open("a") as f:
             f.write(json.dumps(rec) + "\n")
         print(json.dumps(rec), flush=True)
-        done[snap.name] = rec
-    rows = [r for r in done.values() if stage is None or r["stage"] == stage]
+        done[key] = rec
+    rows = [r for k, r in done.items() if k in wanted]
     return sorted(rows, key=lambda r: (r["stage"] or "", r["step"]))
 
 
@@ -113,9 +129,12 @@ def main() -> int:
     ap.add_argument("--stage", help="only this stage's snapshots (e.g. detect)")
     ap.add_argument("--continues", type=Path, metavar="TABLE",
                     help="the --table of the run this one started from")
+    ap.add_argument("--fuse-iou", type=float, metavar="F",
+                    help="decode with this centre fusion (0 = plain NMS) instead of the "
+                    "snapshot's own")
     args = ap.parse_args()
     rows = evaluate_snapshots(args.run, args.data, args.limit, args.frames, args.threads,
-                              args.stage)
+                              args.stage, args.fuse_iou)
     if args.continues:
         rows = [dict(r, run=str(args.run), label=args.label) for r in rows]
         rows = continued(rows, args.continues)

@@ -60,6 +60,11 @@ class ModelConfig:
     num_proposals: int = 1024
     vote_radius: float = 0.3
     vote_nsample: int = 16
+    # vote groups spread over the ball instead of the nearest votes (runtime.sampling.ball_query)
+    vote_spread: bool = False
+    # offsets to the neighbourhood centroids at these radii (metres) appended to the backbone's
+    # input (runtime.geometry.centroid_offsets); () = none
+    centroid_radii: tuple[float, ...] = ()
     heading_bins: int = 12
     # loss weights of the heading-bin and semantic cross-entropies (VoteNet: 0.1 each)
     heading_cls_weight: float = 0.1
@@ -96,10 +101,12 @@ class ModelConfig:
 
     @property
     def backbone_channels(self) -> int:
-        """Channels the backbone takes per point: the point feature, then the geometry."""
+        """Channels the backbone takes per point: the point feature, then the geometry and the
+        centroid offsets (3 per radius)."""
         from runtime.geometry import GEOMETRY_CHANNELS
 
-        return self.point_channels + (GEOMETRY_CHANNELS if self.point_geometry else 0)
+        return (self.point_channels + (GEOMETRY_CHANNELS if self.point_geometry else 0)
+                + 3 * len(self.centroid_radii))
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

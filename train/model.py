@@ -226,8 +226,9 @@ class ScatterDet(nn.Module):
         t = self._t
         frame = backbone_frame(points, geometry, glue)
         feats = point_feats
-        if frame.geometry is not None:
-            feats = torch.cat([point_feats, t(frame.geometry)], dim=1)  # (P, D + 6)
+        extra = frame.extra  # geometry, centroid offsets
+        if extra is not None:
+            feats = torch.cat([point_feats, t(extra)], dim=1)  # (P, D + E)
         vin = build_voxel_inputs(frame.points, glue)
         _, vote_xyz, vote_feats = self.backbone(
             feats, t(vin.point_to_voxel), t(vin.voxel_xyz),

@@ -116,14 +116,27 @@ def save_checkpoint(path: Path, model: ScatterDet, opt: torch.optim.Optimizer | 
 def load_weights(model: ScatterDet, path: Path, opt: torch.optim.Optimizer | None = None,
                  strict: bool = True) -> None:
     """Load a checkpoint's weights (and optimiser state). strict=False (for ``init``) takes
-    every tensor whose name and shape match and leaves the rest as initialised."""
+    every tensor whose name and shape match and leaves the rest as initialised, except that a
+    matrix that has grown only in its columns (a linear layer given more input channels, such
+    as the backbone's stem when centroid offsets are appended to its input) takes the
+    checkpoint's columns first and zeros after them, so the widened model starts out computing
+    what the checkpoint did."""
     if not Path(path).exists():
         raise ValueError(f"{path}: no such checkpoint")
     tensors = load_file(str(path))
     weights = {k[6:]: v for k, v in tensors.items() if k.startswith("model.")}
     if not strict:
         own = model.state_dict()
+        widened = {}
+        for k, v in weights.items():
+            o = own.get(k)
+            if (o is not None and o.ndim == 2 and v.ndim == 2 and o.shape[0] == v.shape[0]
+                    and o.shape[1] > v.shape[1]):
+                w = torch.zeros_like(o)
+                w[:, :v.shape[1]] = v
+                widened[k] = w
         weights = {k: v for k, v in weights.items() if k in own and own[k].shape == v.shape}
+        weights.update(widened)
     missing, unexpected = model.load_state_dict(weights, strict=False)
     if strict and unexpected:
         raise ValueError(f"{path}: unexpected weights {unexpected[:5]}")

@@ -6,7 +6,13 @@ import numpy as np
 import pytest
 
 from runtime.boxes import box_corners, move_boxes, rotation_z
-from runtime.geometry import canonical_yaw, point_geometry, rotate_geometry
+from runtime.geometry import (
+    CENTROID_CELL,
+    canonical_yaw,
+    centroid_offsets,
+    point_geometry,
+    rotate_geometry,
+)
 from runtime.glue import GlueParams, RawDetections, backbone_frame, detections_to_world
 from runtime.sampling import knn_graph
 
@@ -135,3 +141,71 @@ def test_move_boxes_carries_corners_under_a_mirror():
     for a, b in zip(moved, want):  # same corner sets (the order may differ under a mirror)
         d = np.linalg.norm(a[:, None] - b[None], axis=2)
         assert d.min(axis=1).max() < 1e-9
+
+
+def _centroid_brute(points, radii, cell=CENTROID_CELL):
+    p = np.asarray(points, np.float64)
+    idx = np.floor((p - p.min(axis=0)) / cell).astype(np.int64)
+    out = []
+    for r in radii:
+        k = max(1, int(round(r / cell)))
+        rows = []
+        for i in range(len(p)):
+            inside = np.all(np.abs(idx - idx[i]) <= k, axis=1)
+            rows.append((p[inside].mean(axis=0) - p[i]) / r)
+        out.append(np.array(rows))
+    return np.concatenate(out, axis=1)
+
+
+def test_centroid_offsets_equal_the_brute_force_cube_means():
+    rng = np.random.default_rng(9)
+    pts = np.concatenate([rng.uniform(0, 3, (300, 3)), rng.normal(1.0, 0.1, (100, 3))])
+    got = centroid_offsets(pts, (0.25, 0.6))
+    assert got.shape == (400, 6) and got.dtype == np.float32
+    np.testing.assert_allclose(got, _centroid_brute(pts, (0.25, 0.6)), atol=2e-5)
+
+
+def test_centroid_offsets_point_to_the_mass_and_handle_edge_cases():
+    # a dense blob and one point 0.3 m to its +x side: that point's offset points back (-x)
+    blob = np.random.default_rng(10).normal(0.0, 0.05, (200, 3))
+    pts = np.concatenate([blob, [[0.3, 0.0, 0.0]]])
+    off = centroid_offsets(pts, (0.5,))
+    assert off[-1, 0] < -0.4 and abs(off[-1, 1]) < 0.1
+    # a lone point is its own centroid; no points or no radii give empty channels
+    np.testing.assert_array_equal(centroid_offsets(np.zeros((1, 3)), (0.5,)), np.zeros((1, 3)))
+    assert centroid_offsets(np.zeros((0, 3)), (0.5,)).shape == (0, 3)
+    assert centroid_offsets(pts, ()).shape == (201, 0)
+
+
+def test_backbone_frame_appends_centroids_after_the_geometry():
+    rng = np.random.default_rng(11)
+    pts, pose = _room(rng, 0.3)
+    g = point_geometry(pts, np.zeros(len(pts), np.int32), pose, knn_graph(pts, 8))
+    plain = backbone_frame(pts, g, _params())
+    fr = backbone_frame(pts, g, _params(centroid_radii=(0.3, 0.8)))
+    assert plain.centroids is None
+    np.testing.assert_array_equal(fr.points, plain.points)
+    np.testing.assert_allclose(fr.centroids, centroid_offsets(fr.points, (0.3, 0.8)))
+    feats = rng.normal(size=(len(pts), 4)).astype(np.float32)
+    x = fr.features(feats)
+    assert x.shape == (len(pts), 4 + 6 + 6)
+    np.testing.assert_array_equal(x[:, :4], feats)
+    np.testing.assert_array_equal(x[:, 4:10], fr.geometry)
+    np.testing.assert_array_equal(x[:, 10:], fr.centroids)
+    # without a canonical frame (nor geometry) the offsets are computed in the world
+    world = backbone_frame(pts, None, _params(canonical_yaw=False, point_geometry=False,
+                                              centroid_radii=(0.3,)))
+    np.testing.assert_allclose(world.features(feats)[:, 4:], centroid_offsets(pts, (0.3,)))
+
+
+def test_centroid_radii_are_validated():
+    cfg = {f: getattr(_params(), f) for f in _params().__dataclass_fields__}
+    cfg.update(unet_channels=(8, 8, 8))
+    cfg.pop("unet_levels")
+    cfg.pop("centroid_radii")
+    assert GlueParams.from_config(cfg).centroid_radii == ()
+    assert GlueParams.from_config({**cfg, "centroid_radii": [0.25, 1]}).centroid_radii == (
+        0.25, 1.0)
+    for bad in ([0.0], [-1.0], [True], "0.5", [0.5, "x"], 0.5):
+        with pytest.raises(ValueError, match="centroid_radii"):
+            GlueParams.from_config({**cfg, "centroid_radii": bad})

@@ -7,7 +7,7 @@ import dataclasses
 
 import numpy as np
 
-from runtime.glue import GlueParams, select_detections
+from runtime.glue import GlueParams, build_proposal_inputs, select_detections
 from runtime.reference import nms_blocked_reference
 
 GLUE = GlueParams(image_size=(64, 48), feature_stride=4, point_sampling="scatter",
@@ -153,3 +153,28 @@ def test_fuse_iou_is_validated_and_defaults_to_off():
     for bad in (1.0, -0.1, True, "0.1"):
         with pytest.raises(ValueError, match="fuse_iou"):
             GlueParams.from_config({**cfg, "fuse_iou": bad})
+
+
+def test_vote_spread_is_validated_defaults_to_off_and_reaches_the_ball_query():
+    import pytest
+
+    cfg = {f.name: getattr(GLUE, f.name) for f in dataclasses.fields(GLUE)}
+    cfg["unet_channels"] = [8, 8]
+    del cfg["unet_levels"], cfg["vote_spread"]
+    assert GlueParams.from_config(cfg).vote_spread is False
+    assert GlueParams.from_config({**cfg, "vote_spread": True}).vote_spread is True
+    for bad in (1, "yes", None):
+        with pytest.raises(ValueError, match="vote_spread"):
+            GlueParams.from_config({**cfg, "vote_spread": bad})
+    rng = np.random.default_rng(8)
+    votes = rng.uniform(-1.0, 1.0, (5000, 3)).astype(np.float32)
+    params = dataclasses.replace(GLUE, num_proposals=8, vote_radius=0.5, vote_nsample=8)
+    near = build_proposal_inputs(votes, params)
+    spread = build_proposal_inputs(votes, dataclasses.replace(params, vote_spread=True))
+    np.testing.assert_array_equal(near.center_index, spread.center_index)
+
+    def reach(groups):
+        base = votes[near.center_index][:, None]
+        return np.linalg.norm(votes[groups] - base, axis=2).max(axis=1)
+
+    assert np.all(reach(spread.group_index) > reach(near.group_index))

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from runtime.sampling import (
+    SPREAD_CAP,
     _fps_reference,
     as_points,
     ball_query,
@@ -175,6 +176,45 @@ def test_ball_query_more_samples_than_points_and_no_centres():
     np.testing.assert_array_equal(idx[:, 0], [0, 1, 2])
     assert all(set(row.tolist()) == {0, 1, 2} for row in idx)
     assert ball_query(pts, np.zeros((0, 3)), 1.0, 4).shape == (0, 4)
+
+
+def test_spread_ball_query_takes_evenly_spaced_ranks_of_the_ball():
+    pts = _cloud(3000, seed=5)
+    ctr = _cloud(40, seed=6)
+    radius, ns = 0.4, 8
+    idx = ball_query(pts, ctr, radius, ns, spread=True)
+    assert idx.shape == (40, ns) and idx.dtype == np.int64
+    d = np.sqrt(_sq_dist(ctr, pts))
+    for c in range(40):
+        inside = np.flatnonzero(d[c] <= radius)
+        if inside.size == 0:
+            np.testing.assert_array_equal(idx[c], np.argmin(d[c]))
+            continue
+        ranked = np.sort(d[c, inside])[:SPREAD_CAP]
+        ranks = np.rint(np.arange(ns) * (ranked.size - 1) / (ns - 1)).astype(int)
+        np.testing.assert_allclose(d[c, idx[c]], ranked[ranks], rtol=1e-12)
+
+
+def test_spread_ball_query_covers_the_ball_and_ignores_point_order():
+    rng = np.random.default_rng(7)
+    pts = rng.uniform(-1.0, 1.0, (4000, 3))  # ~350 points in the ball, under SPREAD_CAP
+    ctr = np.zeros((1, 3))
+    near = ball_query(pts, ctr, 0.55, 8)
+    spread = ball_query(pts, ctr, 0.55, 8, spread=True)
+    reach = np.linalg.norm(pts[spread[0]], axis=1)
+    assert np.linalg.norm(pts[near[0]], axis=1).max() < 0.25
+    assert reach.max() > 0.5 and reach.min() < 0.1
+    order = rng.permutation(len(pts))
+    again = ball_query(pts[order], ctr, 0.55, 8, spread=True)
+    np.testing.assert_array_equal(order[again[0]], spread[0])
+
+
+def test_spread_ball_query_with_few_points_inside_keeps_them_all():
+    pts = np.array([[0.0, 0, 0], [0.2, 0, 0], [0.4, 0, 0], [3.0, 0, 0]])
+    idx = ball_query(pts, np.zeros((1, 3)), 0.5, 6, spread=True)
+    assert set(idx[0].tolist()) == {0, 1, 2} and idx[0, 0] == 0
+    lone = ball_query(pts, np.array([[2.0, 0, 0]]), 0.5, 4, spread=True)
+    np.testing.assert_array_equal(lone, [[3, 3, 3, 3]])
 
 
 def test_ball_query_rejects_bad_inputs():

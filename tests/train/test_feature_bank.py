@@ -131,3 +131,36 @@ def test_turned_samples_keep_rigid_poses_and_scatter(tiny):
         intr, _, fboxes = model.frame_inputs(sample)
         pin = build_point_inputs(sample.depth, intr, sample.poses, fboxes, model.glue, rng)
         assert len(pin.points) > 0
+
+
+def test_init_from_a_model_without_centroid_inputs_keeps_its_votes(tiny, tmp_path):
+    """A model whose backbone takes centroid offsets too starts from a checkpoint without them
+    (the stem's new input columns zero) and votes as it did; then those columns train."""
+    import dataclasses
+
+    from train.trainer import load_weights, save_checkpoint
+
+    torch.manual_seed(1)
+    cfg = _cfg()
+    old = ScatterDet(cfg.model)
+    draw = build_bank(old, [tiny], cfg, tmp_path / "bank", progress=False)[0][0]
+    save_checkpoint(tmp_path / "old.safetensors", old)
+    wide_cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model,
+                                                                  centroid_radii=(0.3, 0.8)))
+    wide = ScatterDet(wide_cfg.model)
+    load_weights(wide, tmp_path / "old.safetensors", strict=False)
+    stem = wide.backbone.unet.stem[0].weight
+    assert stem.shape[1] == old.backbone.unet.stem[0].weight.shape[1] + 6
+    assert torch.all(stem[:, -6:] == 0)
+    old.eval()
+    wide.eval()
+    feats = torch.tensor(draw.features.astype(np.float32))
+    with torch.no_grad():
+        a = old.votes(draw.points, feats, draw.geometry)
+        b = wide.votes(draw.points, feats, draw.geometry)
+    assert b.frame.centroids is not None and np.abs(b.frame.centroids).max() > 0
+    torch.testing.assert_close(a.vote_xyz, b.vote_xyz)
+    wide.train()
+    loss, _ = bank_step(wide, draw, wide_cfg, np.random.default_rng(0))
+    loss.backward()
+    assert stem.grad is not None and stem.grad[:, -6:].abs().sum() > 0
