@@ -99,28 +99,35 @@ def centroid_offsets(points: np.ndarray, radii: tuple[float, ...] | list[float],
     its own size, so no single point (nor its normal or viewing direction) tells on which side
     of the object it lies; the centroid of its neighbourhood does, and a rotation-equivariant
     linear fit on these offsets explains part of the horizontal distance to the object's
-    centre that the backbone's own features did not (``scripts/vote_errors.py``). The sums are
-    box filters (``scipy.ndimage.uniform_filter``) over a dense grid of counts and coordinate
-    sums, so the cost grows with the cloud's extent, not with the points in each cube.
+    centre that the backbone's own features did not (``scripts/vote_errors.py``). The cube sums
+    come from summed-area tables of a dense grid of counts and coordinate sums (float64), 8
+    corners per point and radius, so the cost grows with the cloud's extent and the points, not
+    with the points in each cube.
     """
-    from scipy.ndimage import uniform_filter
-
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     out = np.zeros((len(p), 3 * len(radii)), np.float32)
     if len(p) == 0 or len(radii) == 0:
         return out
     lo = p.min(axis=0)
-    idx = np.floor((p - lo) / cell).astype(np.int64)  # (P, 3) grid cells
-    shape = tuple(int(v) for v in idx.max(axis=0) + 1)
-    flat = np.ravel_multi_index(tuple(idx.T), shape)
-    size = int(np.prod(shape))
     rel = p - lo
-    grids = [np.bincount(flat, weights=w, minlength=size).astype(np.float64).reshape(shape)
-             for w in (None, rel[:, 0], rel[:, 1], rel[:, 2])]  # count, then x y z sums
-    at = tuple(idx.T)
+    idx = np.floor(rel / cell).astype(np.int64)  # (P, 3) grid cells
+    shape = idx.max(axis=0) + 1
+    flat = np.ravel_multi_index(tuple(idx.T), tuple(int(v) for v in shape))
+    size = int(np.prod(shape))
+    # (4, X+1, Y+1, Z+1): count, x, y, z sums, each cumulated over the three axes, zero-padded
+    table = np.zeros((4, *(int(v) + 1 for v in shape)))
+    for c, w in enumerate((None, rel[:, 0], rel[:, 1], rel[:, 2])):
+        g = np.bincount(flat, weights=w, minlength=size).reshape(tuple(int(v) for v in shape))
+        table[c, 1:, 1:, 1:] = g.cumsum(0).cumsum(1).cumsum(2)
     for j, r in enumerate(radii):
-        width = 2 * max(1, int(round(float(r) / cell))) + 1
-        count, sx, sy, sz = (uniform_filter(g, size=width, mode="constant")[at] for g in grids)
-        centroid = np.stack([sx, sy, sz], axis=1) / np.maximum(count, 1e-12)[:, None]
+        k = max(1, int(round(float(r) / cell)))
+        a = np.maximum(idx - k, 0)  # (P, 3) first cell of the cube
+        b = np.minimum(idx + k, shape - 1) + 1  # one past its last
+        total = np.zeros((4, len(p)))
+        for corner in range(8):
+            pick = [(b if corner >> axis & 1 else a)[:, axis] for axis in range(3)]
+            sign = (-1.0) ** (3 - bin(corner).count("1"))
+            total += sign * table[:, pick[0], pick[1], pick[2]]
+        centroid = total[1:].T / np.maximum(total[0], 1.0)[:, None]
         out[:, 3 * j:3 * j + 3] = ((centroid - rel) / float(r)).astype(np.float32)
     return out

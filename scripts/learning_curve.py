@@ -3,7 +3,7 @@
 the run's training hours.
 
     .venv/bin/python scripts/learning_curve.py RUN [--data data/synth --limit N --frames 50
-        --threads 1 --fuse-iou F --plot docs/img/learning_curve.png
+        --threads 1 --fuse-iou F --also-fused F --plot docs/img/learning_curve.png
         --table docs/learning_curve.json]
 
 Evaluations are appended to RUN/curve.jsonl as they finish, so the script can run beside the
@@ -97,6 +97,13 @@ def plot(rows: list[dict], out: Path, title: str) -> None:
     ax.plot(hours, [r["map25"] for r in rows], "o-", label="mAP@0.25")
     ax.plot(hours, [r["map50"] for r in rows], "s-", label="mAP@0.5")
     ax.plot(hours, [r["chair_ap50"] for r in rows], "^--", label="chair AP@0.5", alpha=0.7)
+    fused = [r for r in rows if "map25_fused" in r]
+    if fused:  # the same snapshots decoded with centre fusion, where measured
+        fh = [r["stage_hours"] for r in fused]
+        ax.plot(fh, [r["map25_fused"] for r in fused], "o-", color="C0", mfc="none", alpha=0.6,
+                label=f"mAP@0.25, centre fusion {fused[-1]['fuse_iou_fused']:g}")
+        ax.plot(fh, [r["map50_fused"] for r in fused], "s-", color="C1", mfc="none", alpha=0.6,
+                label="mAP@0.5, centre fusion")
     turns = [(a, b) for a, b in zip(rows, rows[1:]) if a.get("run") != b.get("run")]
     for k, (a, b) in enumerate(turns):  # where a continued run takes over, labels staggered
         ax.axvline(a["stage_hours"], color="grey", ls="--", lw=1)
@@ -132,9 +139,18 @@ def main() -> int:
     ap.add_argument("--fuse-iou", type=float, metavar="F",
                     help="decode with this centre fusion (0 = plain NMS) instead of the "
                     "snapshot's own")
+    ap.add_argument("--also-fused", type=float, metavar="F",
+                    help="evaluate every snapshot with centre fusion F too and draw it beside")
     args = ap.parse_args()
     rows = evaluate_snapshots(args.run, args.data, args.limit, args.frames, args.threads,
                               args.stage, args.fuse_iou)
+    if args.also_fused is not None:
+        fused = {r["snapshot"]: r for r in evaluate_snapshots(
+            args.run, args.data, args.limit, args.frames, args.threads, args.stage,
+            args.also_fused)}
+        rows = [dict(r, map25_fused=fused[r["snapshot"]]["map25"],
+                     map50_fused=fused[r["snapshot"]]["map50"],
+                     fuse_iou_fused=args.also_fused) for r in rows]
     if args.continues:
         rows = [dict(r, run=str(args.run), label=args.label) for r in rows]
         rows = continued(rows, args.continues)

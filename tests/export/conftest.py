@@ -21,9 +21,12 @@ SMALL = ModelConfig(
     voxel_size=0.08,
     num_proposals=32,
     vote_nsample=8,
-    # the shipped recipe: normals and viewing directions into the backbone, canonical frame
+    # the shipped recipe: normals and viewing directions into the backbone, canonical frame,
+    # centroid offsets into the backbone, vote groups spread over the ball
     point_geometry=True,
     canonical_yaw=True,
+    centroid_radii=(0.3, 0.8),
+    vote_spread=True,
 )
 CONFIGS = {
     "default": SMALL,
