@@ -112,12 +112,13 @@ def centroid_offsets(points: np.ndarray, radii: tuple[float, ...] | list[float],
     rel = p - lo
     idx = np.floor(rel / cell).astype(np.int64)  # (P, 3) grid cells
     shape = idx.max(axis=0) + 1
-    flat = np.ravel_multi_index(tuple(idx.T), tuple(int(v) for v in shape))
+    dims = tuple(int(v) for v in shape)
+    flat = np.ravel_multi_index(tuple(idx.T), dims)
     size = int(np.prod(shape))
     # (4, X+1, Y+1, Z+1): count, x, y, z sums, each cumulated over the three axes, zero-padded
-    table = np.zeros((4, *(int(v) + 1 for v in shape)))
+    table = np.zeros((4, *(d + 1 for d in dims)))
     for c, w in enumerate((None, rel[:, 0], rel[:, 1], rel[:, 2])):
-        g = np.bincount(flat, weights=w, minlength=size).reshape(tuple(int(v) for v in shape))
+        g = np.bincount(flat, weights=w, minlength=size).reshape(dims)
         table[c, 1:, 1:, 1:] = g.cumsum(0).cumsum(1).cumsum(2)
     for j, r in enumerate(radii):
         k = max(1, int(round(float(r) / cell)))

@@ -50,6 +50,9 @@ def evaluate_snapshots(run: Path, data: Path, limit: int | None, frames: int,
     pattern = f"{stage}_*.safetensors" if stage else "*.safetensors"
     wanted = set()
     for snap in sorted((run / "snapshots").glob(pattern)):
+        if fuse_iou is not None and (snap.name, float(fuse_iou)) in done:
+            wanted.add((snap.name, float(fuse_iou)))  # evaluated before: no need to load it
+            continue
         meta = _meta(snap)
         det = load_detector(str(snap), threads)
         pipe = det.pipeline
