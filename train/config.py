@@ -69,6 +69,10 @@ class ModelConfig:
     # loss weights of the heading-bin and semantic cross-entropies (VoteNet: 0.1 each)
     heading_cls_weight: float = 0.1
     sem_weight: float = 0.1
+    # vote loss averaged per object, then over objects, instead of over all on-object seeds
+    # (a bed's thousands of seeds outweigh a chair's hundreds in the per-seed mean, while mAP
+    # weighs every class alike)
+    vote_object_mean: bool = False
     mean_sizes: tuple[tuple[float, float, float], ...] = DEFAULT_MEAN_SIZES
     # decoding
     nms_iou: float = 0.25

@@ -61,11 +61,13 @@ def detection_loss(
     heading_bins: int,
     heading_cls_weight: float = 0.1,
     sem_weight: float = 0.1,
+    vote_object_mean: bool = False,
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """The total VoteNet loss and its parts.
 
     seed_xyz, vote_xyz: (N, 3); gt_boxes: (M, 7) world frame; gt_labels: (M,) int64;
-    mean_sizes: (NC, 3).
+    mean_sizes: (NC, 3). vote_object_mean: the vote loss is the mean over objects of each
+    object's mean seed error instead of the mean over all on-object seeds.
     """
     zero = seed_xyz.sum() * 0.0
     parts: dict[str, float] = {}
@@ -80,7 +82,15 @@ def detection_loss(
     owner = points_in_boxes(seed_xyz, gt_boxes)  # (N,)
     on = owner >= 0
     if on.any():
-        vote = (vote_xyz[on] - gt_boxes[owner[on], :3]).abs().sum(dim=1).mean()
+        err = (vote_xyz[on] - gt_boxes[owner[on], :3]).abs().sum(dim=1)
+        if vote_object_mean:
+            sums = torch.zeros(gt_boxes.shape[0], dtype=err.dtype, device=err.device)
+            sums = sums.index_add(0, owner[on], err)
+            counts = torch.bincount(owner[on], minlength=gt_boxes.shape[0])
+            seen = counts > 0
+            vote = (sums[seen] / counts[seen].to(err.dtype)).mean()
+        else:
+            vote = err.mean()
     else:
         vote = zero
     parts["vote"] = float(vote.detach())

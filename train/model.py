@@ -258,6 +258,7 @@ class ScatterDet(nn.Module):
         det, parts = detection_loss(
             t(v.seed_xyz), v.vote_xyz, prop, t(gt_boxes), t(gt_labels),
             self.proposal.mean_sizes, cfg.heading_bins, cfg.heading_cls_weight, cfg.sem_weight,
+            cfg.vote_object_mean,
         )
         parts["voxels"] = float(len(v.seed_xyz))
         return det, parts, prop, v.frame.motion
