@@ -1,16 +1,17 @@
 """Multi-view feature aggregation (paper Sec. 3.2): project every scattered point into every
-frame, bilinear-sample the feature maps, and take the masked mean and variance over the views
-that see it (the paper's two formulas). The PointPainting class maps ride along as extra
-channels. With the surface filter on, the aggregated feature is weighted by its score.
+frame, bilinear-sample the feature maps at the (frame, point) pairs in view, and take the mean
+and variance over the views that see each point (the paper's two formulas). The PointPainting
+class maps ride along as extra channels. With the surface filter on, the aggregated feature is
+weighted by its score.
 """
 
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as Fn
 from torch import nn
 
 from train.config import ModelConfig
+from train.rows import sum_rows
 from train.surface_filter import SurfaceFilter
 
 MIN_Z = 0.1  # metres in front of the camera for a projection to count
@@ -40,27 +41,60 @@ def project(
     return grid, valid
 
 
-def sample_views(maps: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
-    """Bilinear samples of (F, C, h, w) maps at grid (F, P, 2) -> (P, F, C)."""
-    out = Fn.grid_sample(maps, grid.unsqueeze(1), mode="bilinear", padding_mode="border",
-                         align_corners=False)  # (F, C, 1, P)
-    return out.squeeze(2).permute(2, 0, 1)
+def view_pairs(grid: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor,
+                                                                 torch.Tensor]:
+    """The (frame, point) pairs that count: frame (Q,) and point (Q,) int64, grouped by
+    frame, and their grid coordinates (Q, 2).
 
-
-def masked_mean_var(
-    samples: torch.Tensor, mask: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The paper's aggregation: mean and variance over valid views.
-
-    samples: (P, F, C); mask: (P, F) float 0/1. Returns mean (P, C), variance (P, C) and
-    the view count (P,). A point no view sees gets zeros.
+    grid: (F, P, 2) from ``project``; mask: (P, F) float 0/1. A point sees only a fifth to a
+    third of the frames of a scan, so the sampling runs on these pairs instead of all F x P.
     """
-    m = mask.unsqueeze(2)  # (P, F, 1)
-    count = mask.sum(dim=1)  # (P,)
+    pairs = torch.nonzero(mask.transpose(0, 1) > 0)  # (Q, 2) [frame, point]
+    frame, point = pairs[:, 0], pairs[:, 1]
+    return frame, point, grid[frame, point]
+
+
+def sample_pairs(maps: torch.Tensor, frame: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
+    """Bilinear samples of (F, C, h, w) maps for Q pairs -> (Q, C): frame (Q,) int64, grid
+    (Q, 2) in [-1, 1] (align_corners=False, pixel u covers [u, u+1)), coordinates clamped to
+    the border, as grid_sample(padding_mode="border") does.
+
+    The four taps are gathered from the maps laid out as (F * h * w, C) rows, so no
+    (frames x points x channels) tensor is formed.
+    """
+    num_frames, channels, h, w = maps.shape
+    x = (((grid[:, 0] + 1.0) * w - 1.0) * 0.5).clamp(0.0, w - 1.0)
+    y = (((grid[:, 1] + 1.0) * h - 1.0) * 0.5).clamp(0.0, h - 1.0)
+    x0f, y0f = torch.floor(x), torch.floor(y)
+    wx, wy = (x - x0f).unsqueeze(1), (y - y0f).unsqueeze(1)
+    x0, y0 = x0f.to(torch.int64), y0f.to(torch.int64)
+    x1, y1 = (x0 + 1).clamp(max=w - 1), (y0 + 1).clamp(max=h - 1)
+    rows = maps.permute(0, 2, 3, 1).reshape(num_frames * h * w, channels)
+    top = frame * (h * w) + y0 * w
+    bottom = frame * (h * w) + y1 * w
+    taps = torch.stack([top + x0, top + x1, bottom + x0, bottom + x1], dim=1)  # (Q, 4)
+    weights = torch.cat([(1.0 - wx) * (1.0 - wy), wx * (1.0 - wy), (1.0 - wx) * wy, wx * wy],
+                        dim=1)  # (Q, 4)
+    # index_select (one Gather) and a batched (1 x 4) @ (4 x C) product: in onnxruntime a
+    # 2-D index becomes a GatherND and the broadcast multiply a slow path, 3x the time
+    gathered = torch.index_select(rows, 0, taps.reshape(-1)).reshape(-1, 4, channels)
+    return torch.matmul(weights.unsqueeze(1), gathered).squeeze(1)
+
+
+def pair_mean_var(
+    samples: torch.Tensor, point: torch.Tensor, count: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The paper's aggregation: mean and variance over the views that see each point.
+
+    samples: (Q, C) of the pairs; point: (Q,) int64 the pair's point; count: (P,) float views
+    per point. Returns mean (P, C) and variance (P, C); a point no view sees gets zeros.
+    """
     denom = count.clamp(min=1.0).unsqueeze(1)  # (P, 1)
-    mean = (samples * m).sum(dim=1) / denom
-    var = (((samples - mean.unsqueeze(1)) ** 2) * m).sum(dim=1) / denom
-    return mean, var, count
+    zeros = samples.new_zeros(count.shape[0], samples.shape[1])
+    mean = sum_rows(zeros, point, samples) / denom
+    diff = samples - mean[point]
+    var = sum_rows(zeros, point, diff * diff) / denom
+    return mean, var
 
 
 class PointFeatureNet(nn.Module):
@@ -97,12 +131,17 @@ class PointFeatureNet(nn.Module):
         mask = valid.transpose(0, 1).to(points.dtype)  # (P, F)
         if view_mask is not None:
             mask = mask * view_mask
-        frac = (mask.sum(dim=1, keepdim=True) / num_frames)  # (P, 1)
-        maps = torch.cat([features, class_maps], dim=1)  # (F, C + N, h, w)
-        mean, var, _ = masked_mean_var(sample_views(maps, grid), mask)
-        point_feats = torch.cat([mean, var, frac], dim=1)  # (P, D)
+        count = mask.sum(dim=1)  # (P,)
+        frac = (count / num_frames).unsqueeze(1)  # (P, 1)
+        frame, point, pair_grid = view_pairs(grid, mask)
+        channels = features.shape[1] + class_maps.shape[1]
+        # one gather serves the aggregation and the surface filter: (F, C + N [+ Cs], h, w)
+        surface = [surface_features] if self.filter is not None else []
+        maps = torch.cat([features, class_maps, *surface], dim=1)
+        mean, var = pair_mean_var(sample_pairs(maps, frame, pair_grid), point, count)
+        point_feats = torch.cat([mean[:, :channels], var[:, :channels], frac], dim=1)  # (P, D)
         if self.filter is None:
             return point_feats, torch.full_like(points[:, 0], 20.0)
-        s_mean, s_var, _ = masked_mean_var(sample_views(surface_features, grid), mask)
-        logit = self.filter(torch.cat([s_mean, s_var, frac], dim=1), points, knn)  # (P,)
+        surface = torch.cat([mean[:, channels:], var[:, channels:], frac], dim=1)
+        logit = self.filter(surface, points, knn)  # (P,)
         return point_feats * torch.sigmoid(logit).unsqueeze(1), logit

@@ -16,6 +16,7 @@ import torch
 from torch import nn
 
 from train.config import ModelConfig
+from train.rows import sum_rows
 
 
 def scatter_mean(
@@ -25,11 +26,8 @@ def scatter_mean(
 
     The differentiable twin of ``runtime.voxelize.scatter_mean``; a test holds them equal.
     """
-    c = values.shape[1]
-    idx = index.unsqueeze(1).expand(-1, c)
-    total = values.new_zeros((num, c)).scatter_add(0, idx, values)
-    ones = values.new_ones((values.shape[0], 1))
-    count = values.new_zeros((num, 1)).scatter_add(0, index.unsqueeze(1), ones)
+    total = sum_rows(values.new_zeros((num, values.shape[1])), index, values)
+    count = sum_rows(values.new_zeros((num, 1)), index, values.new_ones((values.shape[0], 1)))
     return total / count.clamp(min=1.0)
 
 

@@ -93,10 +93,10 @@ def test_grid_points_stage_matches_torch(tmp_path, configs, model_factory):
     assert len(set(sizes)) == len(sizes)
 
 
-def test_backbone_scatter_add_is_stock_scatter_elements_add(bundles):
+def test_backbone_scatter_add_is_stock_scatter_nd_add(bundles):
     _, root, _ = bundles("default")
     graph = onnx.load(str(root / "backbone.onnx"))
-    scatters = [n for n in graph.graph.node if n.op_type == "ScatterElements"]
+    scatters = [n for n in graph.graph.node if n.op_type == "ScatterND"]
     assert scatters
     for n in scatters:
         attrs = {a.name: onnx.helper.get_attribute_value(a) for a in n.attribute}
@@ -104,16 +104,19 @@ def test_backbone_scatter_add_is_stock_scatter_elements_add(bundles):
     assert {n.domain for n in graph.graph.node} <= {"", "ai.onnx"}
 
 
-def test_point_stage_grid_sample_is_stock_bilinear_border(bundles):
+def test_point_stage_samples_the_pairs_in_view(bundles):
+    """The point stage lists the (frame, point) pairs in view (NonZero), gathers their taps and
+    sums them per point (ScatterND with add): no GridSample over every frame x point."""
     _, root, _ = bundles("default")
     graph = onnx.load(str(root / "point_features.onnx"))
-    samples = [n for n in graph.graph.node if n.op_type == "GridSample"]
-    assert len(samples) == 2  # backbone features + class maps, and the surface features
-    for n in samples:
+    ops = [n.op_type for n in graph.graph.node]
+    assert "GridSample" not in ops
+    assert ops.count("NonZero") == 1
+    sums = [n for n in graph.graph.node if n.op_type == "ScatterND"]
+    assert len(sums) == 2  # the mean, then the variance
+    for n in sums:
         attrs = {a.name: onnx.helper.get_attribute_value(a) for a in n.attribute}
-        assert attrs["mode"] in (b"bilinear", b"linear")
-        assert attrs["padding_mode"] == b"border"
-        assert attrs["align_corners"] == 0
+        assert attrs["reduction"] == b"add"
 
 
 def test_onnx_files_mirror_the_manifest_key_fields(bundles):

@@ -1,13 +1,14 @@
-"""Multi-view aggregation: projection, bilinear sampling and the masked mean / variance equal a
-direct computation over the views that see each point."""
+"""Multi-view aggregation: projection, bilinear sampling at the pairs in view and the mean /
+variance over them equal a direct computation over the views that see each point."""
 
 from __future__ import annotations
 
 import numpy as np
 import torch
+import torch.nn.functional as Fn
 
 from train.config import ModelConfig
-from train.point_features import PointFeatureNet, masked_mean_var, project, sample_views
+from train.point_features import PointFeatureNet, pair_mean_var, project, sample_pairs, view_pairs
 
 
 def _camera(yaw: float, t) -> np.ndarray:
@@ -35,12 +36,15 @@ def _bilinear(img: np.ndarray, u: float, v: float) -> np.ndarray:
     return out
 
 
-def test_masked_mean_and_variance_equal_direct_computation():
+def test_mean_and_variance_over_pairs_equal_direct_computation():
     rng = np.random.default_rng(0)
     samples = rng.normal(size=(50, 6, 4))
     mask = (rng.random((50, 6)) < 0.6).astype(np.float64)
     mask[0] = 0  # a point no view sees
-    mean, var, count = masked_mean_var(torch.from_numpy(samples), torch.from_numpy(mask))
+    point, view = np.nonzero(mask)
+    count = torch.from_numpy(mask.sum(1))
+    mean, var = pair_mean_var(torch.from_numpy(samples[point, view]), torch.from_numpy(point),
+                              count)
     for p in range(50):
         views = samples[p][mask[p] > 0]
         if len(views) == 0:
@@ -50,6 +54,22 @@ def test_masked_mean_and_variance_equal_direct_computation():
         np.testing.assert_allclose(mean[p].numpy(), views.mean(0), rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(var[p].numpy(), views.var(0), rtol=1e-10, atol=1e-12)
         assert count[p] == len(views)
+
+
+def test_pair_sampling_equals_grid_sample_with_border_padding():
+    rng = np.random.default_rng(3)
+    maps = torch.from_numpy(rng.normal(size=(3, 5, 7, 9)))
+    # inside, on the edges and beyond them (clamped to the border)
+    grid = torch.from_numpy(rng.uniform(-1.3, 1.3, size=(3, 40, 2)))
+    grid[:, :4] = torch.tensor([[-1.0, -1.0], [1.0, 1.0], [-1.0, 1.0], [1.0, -1.0]],
+                               dtype=grid.dtype)
+    mask = torch.from_numpy((rng.random((40, 3)) < 0.7).astype(np.float64))
+    frame, point, pair_grid = view_pairs(grid, mask)
+    assert torch.all(mask[point, frame] == 1) and len(point) == int(mask.sum())
+    got = sample_pairs(maps, frame, pair_grid)
+    ref = Fn.grid_sample(maps, grid.unsqueeze(1), mode="bilinear", padding_mode="border",
+                         align_corners=False).squeeze(2)  # (F, C, P)
+    np.testing.assert_allclose(got.numpy(), ref[frame, :, point].numpy(), atol=1e-12)
 
 
 def test_projection_and_sampling_equal_direct_pinhole_and_bilinear():
@@ -63,7 +83,10 @@ def test_projection_and_sampling_equal_direct_pinhole_and_bilinear():
     maps = rng.normal(size=(2, 3, h, w))
     grid, valid = project(torch.from_numpy(points), torch.from_numpy(np.stack([K, K])),
                           torch.from_numpy(w2c), (w, h))
-    got = sample_views(torch.from_numpy(maps), grid).numpy()  # (P, F, C)
+    frame, point, pair_grid = view_pairs(grid, valid.transpose(0, 1).double())
+    got = np.full((len(points), 2, 3), np.nan)
+    got[point.numpy(), frame.numpy()] = sample_pairs(torch.from_numpy(maps), frame,
+                                                     pair_grid).numpy()
     for f in range(2):
         cam = points @ w2c[f, :3, :3].T + w2c[f, :3, 3]
         uvw = cam @ K.T
