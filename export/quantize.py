@@ -12,7 +12,7 @@ parity against the fp32 bundle (matched boxes, mAP deltas). It fails like the fp
 when its mAP falls more than ``--int8-map-tolerance`` below fp32's. Measured on 2 cores with
 a training job alongside (random weights of the default 160x120 config, one synth val scene,
 50 keyframes): ConvInteger makes the image encoder about 5x slower, point_features (gathers
-and GridSample) gains nothing, the backbone 0.96-1.14x, the proposal head 1.0-1.56x (1.3x at
+and, then, GridSample) gains nothing, the backbone 0.96-1.14x, the proposal head 1.0-1.56x (1.3x at
 one thread); per-channel scales changed neither speed nor error consistently (off by default).
 """
 

@@ -1,10 +1,12 @@
 """Bilinear sampling of F feature maps at P points, the core of point_features, two ways:
-GridSample (what the shipped graph uses) and four row gathers + a weighted sum (index
-arithmetic in the graph), each in eager PyTorch and in onnxruntime, each onnxruntime session
-in a fresh process so that its peak memory is its own (the run's high-water mark above what
-the process held before it, onnxruntime's arena off). Random maps and points; the two forms
-agree to float rounding (checked). For issue 13's question of what an exported gather form
-would cost; the bench's point_features rows measure the shipped graph itself.
+GridSample (what the graph used before it sampled only the pairs in view) and four row gathers +
+a weighted sum (index arithmetic in the graph), over every frame x point pair, each in eager
+PyTorch and in onnxruntime, each onnxruntime session in a fresh process so that its peak memory
+is its own (the run's high-water mark above what the process held before it, onnxruntime's arena
+off). Random maps and points; the two forms agree to float rounding (checked). For issue 13's
+question of what an exported gather form would cost over all pairs; the shipped graph
+(train/point_features.py) gathers only the pairs in view, and the bench's point_features rows
+measure it.
 
     .venv/bin/python scripts/sampling_microbench.py [--frames 50 --channels 57 --points 9609
         --threads 2 --repeats 5]

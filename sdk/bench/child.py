@@ -186,7 +186,7 @@ def _point_features_work(task: dict[str, Any], bundle: Any, opts: Any,
     res: dict[str, Any] = {"frames": frames, "points": points, "ms": summarize(ms),
                            "best_ms": float(min(ms))}
     try:
-        work = count_work(path, {k: v.shape for k, v in feed.items()})
+        work = count_work(path, {k: v.shape for k, v in feed.items()}, feed)
     except ImportError:
         res["error"] = "onnx not installed (needed to count the graph's work)"
         return res

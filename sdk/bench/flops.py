@@ -11,6 +11,9 @@ elementwise op, 1 per input element of a reduction, 7 per output element of a bi
 GridSample: 4 multiplies and 3 adds per channel) and the bytes its tensors move through memory
 when nothing is fused and no cache is reused (inputs read, outputs written; a Gather reads its
 indices and the rows it gathers, a GridSample its grid and 4 corners per output element).
+Given the actual inputs, it also counts the nodes after a data-dependent shape (the point
+stage's NonZero over the pairs in view): their shapes come from one onnxruntime run of the graph
+with every value as an output.
 """
 
 from __future__ import annotations
@@ -167,10 +170,31 @@ def _dtypes(model: Any) -> dict[str, int]:
     return out
 
 
-def count_work(model: str | Path | Any, input_shapes: Mapping[str, Sequence[int]]) -> WorkCount:
+def _run_shapes(model: Any, inputs: Mapping[str, np.ndarray]) -> dict[str, tuple[int, ...]]:
+    """The shape of every node output in one onnxruntime run of ``model`` on ``inputs``."""
+    import onnx
+    import onnxruntime as ort
+
+    proto = onnx.ModelProto.FromString(model.SerializeToString())
+    have = {o.name for o in proto.graph.output}
+    names = [o for n in proto.graph.node for o in n.output if o and o not in have]
+    proto.graph.output.extend(onnx.ValueInfoProto(name=n) for n in names)
+    sess = ort.InferenceSession(proto.SerializeToString(), providers=["CPUExecutionProvider"])
+    outs = [o.name for o in sess.get_outputs()]
+    return {n: tuple(int(d) for d in np.shape(v)) for n, v in zip(outs, sess.run(outs, inputs))}
+
+
+def count_work(model: str | Path | Any, input_shapes: Mapping[str, Sequence[int]],
+               inputs: Mapping[str, np.ndarray] | None = None) -> WorkCount:
     """FLOPs and tensor traffic of one run of ``model`` on inputs of the given shapes (the
-    rules are in the module docstring); ops outside them count their traffic and no FLOPs."""
+    rules are in the module docstring); ops outside them count their traffic and no FLOPs.
+    inputs: the actual arrays, for graphs whose shapes depend on the data (NonZero): the
+    values that shape inference leaves open take their shapes from a run on them."""
     inferred, shapes = _fixed_shapes(model, input_shapes)
+    if inputs is not None and any(v is None for v in shapes.values()):
+        run = _run_shapes(inferred, inputs)
+        shapes = {k: (run.get(k) if v is None else v) for k, v in shapes.items()}
+        shapes.update({k: v for k, v in run.items() if k not in shapes})
     dtypes = _dtypes(inferred)
 
     def nbytes(name: str) -> int | None:

@@ -126,8 +126,9 @@ def _point_features_rows(sec: Section, r: dict[str, Any], peak: float) -> None:
     by_op = sorted((pf.get("by_op") or {}).items(), key=lambda kv: -kv[1][1])[:3]
     sec.findings.append(
         f"point_features takes {row['flop_per_sample']:.0f} FLOP and moves "
-        f"{row['bytes_per_sample']:.0f} bytes per point-view sample ({samples:,} samples; "
-        f"GridSample alone {grid[0] / samples:.0f} FLOP / {grid[1] / samples:.0f} bytes); "
+        f"{row['bytes_per_sample']:.0f} bytes per point-view sample ({samples:,} samples"
+        + (f"; GridSample alone {grid[0] / samples:.0f} FLOP / {grid[1] / samples:.0f} bytes"
+           if grid[1] else "") + "); "
         f"{memory_ms:.0f} ms at the copy bandwidth ({gbps:.1f} GB/s) against "
         f"{compute_ms:.0f} ms at the GEMM peak, so it is "
         f"{sec.data['point_features_bound']}-bound, and its p50 of {ms:.0f} ms is "

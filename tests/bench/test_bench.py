@@ -137,6 +137,32 @@ def test_count_work_follows_its_rules_for_sampling_reduction_and_gather():
     assert w.flops == 8 * sampled and w.bytes == sum(b for _, b in w.by_op.values())
 
 
+def test_count_work_takes_data_dependent_shapes_from_a_run():
+    """Rows gathered at NonZero's indices: shape inference leaves the row count open, the run
+    on the actual inputs gives it."""
+    from onnx import TensorProto, helper, numpy_helper
+
+    x = helper.make_tensor_value_info("x", TensorProto.FLOAT, ["N"])
+    table = helper.make_tensor_value_info("table", TensorProto.FLOAT, ["N", 4])
+    y = helper.make_tensor_value_info("y", TensorProto.FLOAT, [None, 4])
+    zero = numpy_helper.from_array(np.zeros((), dtype=np.float32), "zero")
+    axes = numpy_helper.from_array(np.zeros(1, dtype=np.int64), "axes")
+    nodes = [helper.make_node("Greater", ["x", "zero"], ["pos"]),
+             helper.make_node("NonZero", ["pos"], ["nz"]),  # (1, Q)
+             helper.make_node("Squeeze", ["nz", "axes"], ["idx"]),  # (Q,)
+             helper.make_node("Gather", ["table", "idx"], ["y"], axis=0)]  # (Q, 4)
+    graph = helper.make_graph(nodes, "g", [x, table], [y], initializer=[zero, axes])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
+    feed = {"x": np.array([1, -1, 2, 0, 3, -5], dtype=np.float32),
+            "table": np.ones((6, 4), dtype=np.float32)}
+    shapes = {k: v.shape for k, v in feed.items()}
+    assert "Gather" in count_work(model, shapes).uncounted  # unnamed nodes go by op
+    w = count_work(model, shapes, feed)
+    assert w.uncounted == []
+    assert w.by_op["Gather"] == [0, 8 * 3 + 2 * 4 * 3 * 4]  # 3 indices, 3 rows of 4 floats
+    assert w.by_op["NonZero"] == [0, 6 + 8 * 3]
+
+
 def test_copy_bandwidth_counts_a_read_and_a_write_per_copy():
     ticks = iter(range(100))
     r = measure_copy_bandwidth(4 << 20, repeats=3, clock=lambda: float(next(ticks)))
