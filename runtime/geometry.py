@@ -13,8 +13,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["CENTROID_CELL", "GEOMETRY_CHANNELS", "canonical_yaw", "centroid_offsets",
-           "point_geometry", "rotate_geometry"]
+__all__ = ["CENTROID_CELL", "EIGEN_GAP", "GEOMETRY_CHANNELS", "canonical_yaw",
+           "centroid_offsets", "least_eigenvectors", "point_geometry", "rotate_geometry"]
 
 GEOMETRY_CHANNELS = 6
 """normal (3) then viewing direction (3), unit vectors, world frame."""
@@ -40,10 +40,12 @@ def point_geometry(
         return np.zeros((0, GEOMETRY_CHANNELS), np.float32)
     nbr = pts[np.asarray(knn, dtype=np.int64).reshape(n, -1)]  # (P, K, 3)
     centred = nbr - nbr.mean(axis=1, keepdims=True)
-    cov = np.einsum("pki,pkj->pij", centred, centred)  # (P, 3, 3)
-    _, vecs = np.linalg.eigh(cov)
-    normal = vecs[:, :, 0]  # (P, 3) eigenvector of the least eigenvalue
-    degenerate = np.abs(cov).sum(axis=(1, 2)) < 1e-12
+    x, y, z = centred[..., 0], centred[..., 1], centred[..., 2]
+    # the six distinct entries of each scatter matrix xx yy zz xy xz yz, (P,) each
+    cov6 = np.stack([(x * x).sum(1), (y * y).sum(1), (z * z).sum(1),
+                     (x * y).sum(1), (x * z).sum(1), (y * z).sum(1)], axis=1)
+    normal = least_eigenvectors(cov6)
+    degenerate = np.abs(cov6[:, :3]).sum(1) + 2 * np.abs(cov6[:, 3:]).sum(1) < 1e-12
     centres = np.asarray(poses, dtype=np.float64)[:, :3, 3]  # (F, 3)
     fr = np.asarray(frame, dtype=np.int64).reshape(n)
     cam = np.where((fr >= 0)[:, None], centres[np.clip(fr, 0, len(centres) - 1)],
@@ -53,6 +55,56 @@ def point_geometry(
     normal *= np.where((normal * view).sum(axis=1, keepdims=True) < 0, -1.0, 1.0)
     normal[degenerate] = 0.0
     return np.concatenate([normal, view], axis=1).astype(np.float32)
+
+
+EIGEN_GAP = 1e-3
+"""Below this gap between the two least eigenvalues (relative to the largest) a scatter
+matrix's least eigenvector goes to ``numpy.linalg.eigh`` instead of the closed form."""
+
+
+def least_eigenvectors(cov6: np.ndarray) -> np.ndarray:
+    """Unit eigenvectors (P, 3) float64 of the least eigenvalue of symmetric 3x3 matrices given
+    by their six entries (P, 6) ``xx yy zz xy xz yz``.
+
+    Closed form: the eigenvalues from the trigonometric solution of the characteristic cubic,
+    the eigenvector as the longest cross product of two rows of ``C - lambda_min I``. Where the
+    two least eigenvalues are closer than ``EIGEN_GAP`` times the largest (a line of points, a
+    ball, all-equal points), the eigenvector is ill-conditioned and ``numpy.linalg.eigh``
+    answers for those rows, so that they get exactly its choice. Elsewhere the two agree to
+    about 1e-12 (a test holds them to 1e-9); the closed form takes the batched LAPACK calls
+    out of the glue (measured in the README, issue 13).
+    """
+    c = np.asarray(cov6, dtype=np.float64).reshape(-1, 6)
+    a, b, cc, d, e, f = c.T
+    q = (a + b + cc) / 3.0
+    off = d * d + e * e + f * f
+    p = np.sqrt(np.maximum(((a - q) ** 2 + (b - q) ** 2 + (cc - q) ** 2 + 2.0 * off) / 6.0, 0))
+    safe = np.where(p > 0, p, 1.0)
+    ba, bb, bc = (a - q) / safe, (b - q) / safe, (cc - q) / safe
+    bd, be, bf = d / safe, e / safe, f / safe
+    half_det = 0.5 * (ba * (bb * bc - bf * bf) - bd * (bd * bc - bf * be)
+                      + be * (bd * bf - bb * be))
+    phi = np.arccos(np.clip(half_det, -1.0, 1.0)) / 3.0
+    lam_max = q + 2.0 * p * np.cos(phi)
+    lam_min = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
+    lam_mid = 3.0 * q - lam_max - lam_min
+    rows = np.stack([np.stack([a - lam_min, d, e], 1), np.stack([d, b - lam_min, f], 1),
+                     np.stack([e, f, cc - lam_min], 1)], axis=1)  # (P, 3, 3)
+    cands = np.stack([np.cross(rows[:, 0], rows[:, 1]), np.cross(rows[:, 0], rows[:, 2]),
+                      np.cross(rows[:, 1], rows[:, 2])], axis=1)  # (P, 3, 3)
+    lengths = np.linalg.norm(cands, axis=2)  # (P, 3)
+    best = lengths.argmax(axis=1)
+    idx = np.arange(len(c))
+    out = cands[idx, best] / np.maximum(lengths[idx, best], 1e-300)[:, None]
+    scale = np.maximum(np.abs(lam_max), np.abs(lam_min))
+    hard = ~(lam_mid - lam_min > EIGEN_GAP * scale)  # also NaN and all-zero matrices
+    if hard.any():
+        h = c[hard]
+        mats = np.stack([np.stack([h[:, 0], h[:, 3], h[:, 4]], 1),
+                         np.stack([h[:, 3], h[:, 1], h[:, 5]], 1),
+                         np.stack([h[:, 4], h[:, 5], h[:, 2]], 1)], axis=1)
+        out[hard] = np.linalg.eigh(mats)[1][:, :, 0]
+    return out
 
 
 def rotate_geometry(geometry: np.ndarray, rotation: np.ndarray) -> np.ndarray:

@@ -10,6 +10,7 @@ from runtime.geometry import (
     CENTROID_CELL,
     canonical_yaw,
     centroid_offsets,
+    least_eigenvectors,
     point_geometry,
     rotate_geometry,
 )
@@ -39,6 +40,32 @@ def _room(rng: np.random.Generator, yaw: float) -> tuple[np.ndarray, np.ndarray]
     pose = np.eye(4)
     pose[:3, 3] = rotation_z(yaw)[:3, :3] @ np.array([2.0, 2.0, 1.5])
     return pts.astype(np.float32), pose[None]
+
+
+def _six(m: np.ndarray) -> np.ndarray:
+    return np.stack([m[:, 0, 0], m[:, 1, 1], m[:, 2, 2], m[:, 0, 1], m[:, 0, 2], m[:, 1, 2]], 1)
+
+
+def test_least_eigenvectors_match_eigh_also_where_they_are_ill_conditioned():
+    rng = np.random.default_rng(3)
+    spread = rng.normal(size=(500, 16, 3)) * rng.uniform(0.001, 1.0, (500, 1, 3))
+    rot = np.linalg.qr(rng.normal(size=(500, 3, 3)))[0]
+    pts = spread @ rot
+    mats = [np.einsum("pki,pkj->pij", pts, pts)]
+    line = rng.normal(size=(50, 16, 1)) * rng.normal(size=(50, 1, 3))  # two zero eigenvalues
+    mats.append(np.einsum("pki,pkj->pij", line, line))
+    mats.append(np.tile(np.eye(3) * 2.0, (5, 1, 1)))  # isotropic: three equal eigenvalues
+    mats.append(np.zeros((3, 3, 3)))
+    mats.append(np.tile(np.diag([1.0, 1.0, 0.2]), (4, 1, 1)))  # the two largest equal
+    m = np.concatenate(mats)
+    want = np.linalg.eigh(m)[1][:, :, 0]
+    got = least_eigenvectors(_six(m))
+    sign = np.where((want * got).sum(1) < 0, -1.0, 1.0)
+    np.testing.assert_allclose(got * sign[:, None], want, atol=1e-9)
+    np.testing.assert_allclose(np.linalg.norm(got, axis=1), 1.0, atol=1e-12)
+    lam = np.linalg.eigvalsh(m)[:, 0]
+    residual = np.einsum("pij,pj->pi", m, got) - lam[:, None] * got
+    assert np.abs(residual).max() < 1e-9 * max(1.0, np.abs(m).max())
 
 
 def test_normals_of_a_plane_face_the_camera():
