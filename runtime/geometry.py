@@ -14,7 +14,8 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = ["CENTROID_CELL", "EIGEN_GAP", "GEOMETRY_CHANNELS", "canonical_yaw",
-           "centroid_offsets", "least_eigenvectors", "point_geometry", "rotate_geometry"]
+           "centroid_offsets", "least_eigenvectors", "point_geometry", "rotate_geometry",
+           "scatter_matrices"]
 
 GEOMETRY_CHANNELS = 6
 """normal (3) then viewing direction (3), unit vectors, world frame."""
@@ -40,10 +41,7 @@ def point_geometry(
         return np.zeros((0, GEOMETRY_CHANNELS), np.float32)
     nbr = pts[np.asarray(knn, dtype=np.int64).reshape(n, -1)]  # (P, K, 3)
     centred = nbr - nbr.mean(axis=1, keepdims=True)
-    x, y, z = centred[..., 0], centred[..., 1], centred[..., 2]
-    # the six distinct entries of each scatter matrix xx yy zz xy xz yz, (P,) each
-    cov6 = np.stack([(x * x).sum(1), (y * y).sum(1), (z * z).sum(1),
-                     (x * y).sum(1), (x * z).sum(1), (y * z).sum(1)], axis=1)
+    cov6 = scatter_matrices(centred)
     normal = least_eigenvectors(cov6)
     degenerate = np.abs(cov6[:, :3]).sum(1) + 2 * np.abs(cov6[:, 3:]).sum(1) < 1e-12
     centres = np.asarray(poses, dtype=np.float64)[:, :3, 3]  # (F, 3)
@@ -55,6 +53,14 @@ def point_geometry(
     normal *= np.where((normal * view).sum(axis=1, keepdims=True) < 0, -1.0, 1.0)
     normal[degenerate] = 0.0
     return np.concatenate([normal, view], axis=1).astype(np.float32)
+
+
+def scatter_matrices(centred: np.ndarray) -> np.ndarray:
+    """The six distinct entries ``xx yy zz xy xz yz`` (P, 6) of each point's scatter matrix,
+    from its neighbours' offsets to their mean (P, K, 3)."""
+    x, y, z = centred[..., 0], centred[..., 1], centred[..., 2]
+    return np.stack([(x * x).sum(1), (y * y).sum(1), (z * z).sum(1),
+                     (x * y).sum(1), (x * z).sum(1), (y * z).sum(1)], axis=1)
 
 
 EIGEN_GAP = 1e-3
