@@ -24,9 +24,10 @@ i.e. the worst absolute error in units of the output's own scale (its largest ma
 which stays meaningful for outputs with zeros and near-zeros where an element-wise ratio
 explodes. A stage whose max_rel exceeds ``rtol`` (default 1e-4) raises :class:`ParityError`.
 
-Opset 18: NonZero, Gather, ScatterND(reduction=add) (the point stage's pairs in view and their
-sums) and ScatterElements(reduction=add) (TorchScript's form of the row sums) are stock
-operators there, with no custom domains.
+Opset 18: NonZero, Gather, CumSum (the point stage's pairs in view and their per-point sums as
+differences of running sums) and ScatterElements(reduction=add) (the backbone's voxel means)
+are stock operators there, with no custom domains. No graph uses ScatterND(reduction=add):
+onnxruntime's CPU kernel races on repeated indices with more than one thread (train/rows.py).
 """
 
 from __future__ import annotations

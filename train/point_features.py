@@ -11,7 +11,7 @@ import torch
 from torch import nn
 
 from train.config import ModelConfig
-from train.rows import sum_rows
+from train.rows import segment_sum
 from train.surface_filter import SurfaceFilter
 
 MIN_Z = 0.1  # metres in front of the camera for a projection to count
@@ -44,13 +44,14 @@ def project(
 def view_pairs(grid: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor,
                                                                  torch.Tensor]:
     """The (frame, point) pairs that count: frame (Q,) and point (Q,) int64, grouped by
-    frame, and their grid coordinates (Q, 2).
+    point (ascending), and their grid coordinates (Q, 2).
 
     grid: (F, P, 2) from ``project``; mask: (P, F) float 0/1. A point sees only a fifth to a
-    third of the frames of a scan, so the sampling runs on these pairs instead of all F x P.
+    third of the frames of a scan, so the sampling runs on these pairs instead of all F x P;
+    grouped by point, their per-point sums are ``segment_sum``'s.
     """
-    pairs = torch.nonzero(mask.transpose(0, 1) > 0)  # (Q, 2) [frame, point]
-    frame, point = pairs[:, 0], pairs[:, 1]
+    pairs = torch.nonzero(mask > 0)  # (Q, 2) [point, frame], row-major: grouped by point
+    point, frame = pairs[:, 0], pairs[:, 1]
     return frame, point, grid[frame, point]
 
 
@@ -82,18 +83,18 @@ def sample_pairs(maps: torch.Tensor, frame: torch.Tensor, grid: torch.Tensor) ->
 
 
 def pair_mean_var(
-    samples: torch.Tensor, point: torch.Tensor, count: torch.Tensor
+    samples: torch.Tensor, point: torch.Tensor, views: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The paper's aggregation: mean and variance over the views that see each point.
 
-    samples: (Q, C) of the pairs; point: (Q,) int64 the pair's point; count: (P,) float views
-    per point. Returns mean (P, C) and variance (P, C); a point no view sees gets zeros.
+    samples: (Q, C) of the pairs, grouped by point as ``view_pairs`` gives them; point: (Q,)
+    int64 the pair's point; views: (P,) int64 pairs per point. Returns mean (P, C) and
+    variance (P, C); a point no view sees gets zeros.
     """
-    denom = count.clamp(min=1.0).unsqueeze(1)  # (P, 1)
-    zeros = samples.new_zeros(count.shape[0], samples.shape[1])
-    mean = sum_rows(zeros, point, samples) / denom
+    denom = views.clamp(min=1).to(samples.dtype).unsqueeze(1)  # (P, 1)
+    mean = segment_sum(samples, views) / denom
     diff = samples - mean[point]
-    var = sum_rows(zeros, point, diff * diff) / denom
+    var = segment_sum(diff * diff, views) / denom
     return mean, var
 
 
@@ -138,7 +139,8 @@ class PointFeatureNet(nn.Module):
         # one gather serves the aggregation and the surface filter: (F, C + N [+ Cs], h, w)
         surface = [surface_features] if self.filter is not None else []
         maps = torch.cat([features, class_maps, *surface], dim=1)
-        mean, var = pair_mean_var(sample_pairs(maps, frame, pair_grid), point, count)
+        views = (mask > 0).sum(dim=1)  # (P,) int64
+        mean, var = pair_mean_var(sample_pairs(maps, frame, pair_grid), point, views)
         point_feats = torch.cat([mean[:, :channels], var[:, :channels], frac], dim=1)  # (P, D)
         if self.filter is None:
             return point_feats, torch.full_like(points[:, 0], 20.0)

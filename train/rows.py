@@ -1,18 +1,24 @@
-"""Row sums by index, exported to the fast scatter of onnxruntime."""
+"""Row sums of consecutive groups, exported without a scatter.
+
+onnxruntime's CPU ScatterND with ``reduction="add"`` (what ``index_add`` exports to) races
+when indices repeat and more than one intra-op thread runs it: the same inputs gave sums off by
+up to 0.15 from one run to the next with two threads, none with one (measured on the point
+stage of val scenes; onnxruntime issues 18048 and 23396 report the same). The point stage's
+pairs come grouped by point, so their per-point sums are differences of one running sum
+instead: no scatter, deterministic, and the same in eager PyTorch and onnxruntime.
+"""
 
 from __future__ import annotations
 
 import torch
 
 
-def sum_rows(zeros: torch.Tensor, index: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
-    """zeros (P, C) plus rows (Q, C) summed into the rows that index (Q,) int64 names.
-
-    index_add becomes ScatterND(reduction="add") through the dynamo exporter, 30-60x faster
-    in onnxruntime than the ScatterElements that scatter_add becomes (7-17 ms against 440 ms
-    for 140k x 57 rows). The TorchScript exporter writes index_add as a scatter that keeps
-    one of the duplicate rows instead of their sum, so under its tracing scatter_add is used.
-    """
-    if torch.jit.is_tracing():
-        return zeros.scatter_add(0, index.unsqueeze(1).expand(-1, rows.shape[1]), rows)
-    return zeros.index_add(0, index, rows)
+def segment_sum(rows: torch.Tensor, counts: torch.Tensor) -> torch.Tensor:
+    """Sums (P, C) of rows (Q, C) that come in P consecutive groups of counts (P,) int64 rows
+    (an empty group sums to zero), as differences of a float64 running sum (CumSum): in
+    float64 the differences lose about 1e-16 of the running total, far below float32's
+    rounding of the sums themselves."""
+    running = torch.cumsum(rows.to(torch.float64), dim=0)
+    running = torch.cat([running.new_zeros((1, rows.shape[1])), running], dim=0)  # (Q + 1, C)
+    end = torch.cumsum(counts, dim=0)
+    return (running[end] - running[end - counts]).to(rows.dtype)

@@ -16,7 +16,6 @@ import torch
 from torch import nn
 
 from train.config import ModelConfig
-from train.rows import sum_rows
 
 
 def scatter_mean(
@@ -26,8 +25,12 @@ def scatter_mean(
 
     The differentiable twin of ``runtime.voxelize.scatter_mean``; a test holds them equal.
     """
-    total = sum_rows(values.new_zeros((num, values.shape[1])), index, values)
-    count = sum_rows(values.new_zeros((num, 1)), index, values.new_ones((values.shape[0], 1)))
+    # scatter_add exports to ScatterElements(add), which onnxruntime runs correctly with
+    # repeated indices; index_add's ScatterND(add) races there (train/rows.py)
+    c = values.shape[1]
+    total = values.new_zeros((num, c)).scatter_add(0, index.unsqueeze(1).expand(-1, c), values)
+    ones = values.new_ones((values.shape[0], 1))
+    count = values.new_zeros((num, 1)).scatter_add(0, index.unsqueeze(1), ones)
     return total / count.clamp(min=1.0)
 
 

@@ -8,6 +8,7 @@ import warnings
 
 import numpy as np
 import onnx
+import onnxruntime as ort
 import pytest
 import torch
 
@@ -93,30 +94,49 @@ def test_grid_points_stage_matches_torch(tmp_path, configs, model_factory):
     assert len(set(sizes)) == len(sizes)
 
 
-def test_backbone_scatter_add_is_stock_scatter_nd_add(bundles):
+def test_no_stage_sums_with_scatter_nd(bundles):
+    """onnxruntime's CPU ScatterND(add) races on repeated indices with more than one thread
+    (train/rows.py), so no graph may use it; the backbone's voxel means are ScatterElements."""
     _, root, _ = bundles("default")
-    graph = onnx.load(str(root / "backbone.onnx"))
-    scatters = [n for n in graph.graph.node if n.op_type == "ScatterND"]
-    assert scatters
-    for n in scatters:
-        attrs = {a.name: onnx.helper.get_attribute_value(a) for a in n.attribute}
-        assert attrs["reduction"] == b"add"
-    assert {n.domain for n in graph.graph.node} <= {"", "ai.onnx"}
+    for stage in STAGES:
+        graph = onnx.load(str(root / f"{stage}.onnx"))
+        assert "ScatterND" not in [n.op_type for n in graph.graph.node], stage
+        assert {n.domain for n in graph.graph.node} <= {"", "ai.onnx"}
+    backbone = onnx.load(str(root / "backbone.onnx"))
+    assert "ScatterElements" in [n.op_type for n in backbone.graph.node]
 
 
 def test_point_stage_samples_the_pairs_in_view(bundles):
     """The point stage lists the (frame, point) pairs in view (NonZero), gathers their taps and
-    sums them per point (ScatterND with add): no GridSample over every frame x point."""
+    sums them per point as differences of running sums (CumSum): no GridSample over every
+    frame x point, no scatter."""
     _, root, _ = bundles("default")
     graph = onnx.load(str(root / "point_features.onnx"))
     ops = [n.op_type for n in graph.graph.node]
     assert "GridSample" not in ops
     assert ops.count("NonZero") == 1
-    sums = [n for n in graph.graph.node if n.op_type == "ScatterND"]
-    assert len(sums) == 2  # the mean, then the variance
-    for n in sums:
-        attrs = {a.name: onnx.helper.get_attribute_value(a) for a in n.attribute}
-        assert attrs["reduction"] == b"add"
+    assert ops.count("CumSum") >= 2  # the mean, then the variance
+
+
+@pytest.mark.parametrize("stage", ["point_features", "backbone"])
+def test_stage_is_deterministic_with_two_threads(bundles, stage):
+    """The same inputs, eight runs with two intra-op threads on one session: the same outputs
+    every time, and the eager module's within the parity tolerance. Points share views and
+    voxels here, so a scatter with repeated indices would race (one did: up to 0.15 apart)."""
+    model, root, _ = bundles("default")
+    spec = stage_spec(model.cfg, stage)
+    inputs = WRAPPERS[stage].dummy_inputs(model.cfg, scale=20, seed=5)
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = 2
+    sess = ort.InferenceSession(str(root / f"{stage}.onnx"), so,
+                                providers=["CPUExecutionProvider"])
+    feed = {t.name: inputs[t.name] for t in spec.inputs}
+    runs = [sess.run(list(spec.output_names), feed) for _ in range(8)]
+    ref = run_torch(make_wrapper(model, stage), spec, feed)
+    for out in runs:
+        for name, got, first in zip(spec.output_names, out, runs[0]):
+            np.testing.assert_array_equal(got, first, err_msg=name)
+            assert relative_error(got, ref[name]) <= PARITY_RTOL, name
 
 
 def test_onnx_files_mirror_the_manifest_key_fields(bundles):

@@ -42,7 +42,7 @@ def test_mean_and_variance_over_pairs_equal_direct_computation():
     mask = (rng.random((50, 6)) < 0.6).astype(np.float64)
     mask[0] = 0  # a point no view sees
     point, view = np.nonzero(mask)
-    count = torch.from_numpy(mask.sum(1))
+    count = torch.from_numpy(mask.sum(1).astype(np.int64))
     mean, var = pair_mean_var(torch.from_numpy(samples[point, view]), torch.from_numpy(point),
                               count)
     for p in range(50):
@@ -66,6 +66,7 @@ def test_pair_sampling_equals_grid_sample_with_border_padding():
     mask = torch.from_numpy((rng.random((40, 3)) < 0.7).astype(np.float64))
     frame, point, pair_grid = view_pairs(grid, mask)
     assert torch.all(mask[point, frame] == 1) and len(point) == int(mask.sum())
+    assert torch.all(point[1:] >= point[:-1])  # grouped by point, as segment_sum needs
     got = sample_pairs(maps, frame, pair_grid)
     ref = Fn.grid_sample(maps, grid.unsqueeze(1), mode="bilinear", padding_mode="border",
                          align_corners=False).squeeze(2)  # (F, C, P)
@@ -116,6 +117,7 @@ def test_point_features_use_only_the_source_view_when_masked():
     out, _ = net(*args, view_mask=one)
     c = 4 + cfg.num_classes
     var = out[:, c:2 * c]
-    assert torch.all(var == 0)  # a single view has no variance
+    # a single view has no variance (to the rounding of the running sums' differences)
+    assert torch.all(var.abs() < 1e-12)
     full, _ = net(*args)
     assert torch.any(full[:, c:2 * c] > 0)
