@@ -17,8 +17,13 @@ def segment_sum(rows: torch.Tensor, counts: torch.Tensor) -> torch.Tensor:
     """Sums (P, C) of rows (Q, C) that come in P consecutive groups of counts (P,) int64 rows
     (an empty group sums to zero), as differences of a float64 running sum (CumSum): in
     float64 the differences lose about 1e-16 of the running total, far below float32's
-    rounding of the sums themselves."""
-    running = torch.cumsum(rows.to(torch.float64), dim=0)
-    running = torch.cat([running.new_zeros((1, rows.shape[1])), running], dim=0)  # (Q + 1, C)
-    end = torch.cumsum(counts, dim=0)
-    return (running[end] - running[end - counts]).to(rows.dtype)
+    rounding of the sums themselves. The running sum is read at each group's last row and at
+    the row before its first (none for the first group); one zero row appended to ``rows``
+    keeps those reads in range when there are no rows at all."""
+    padded = torch.cat([rows, rows.new_zeros((1, rows.shape[1]))], dim=0)  # (Q + 1, C)
+    running = torch.cumsum(padded.to(torch.float64), dim=0)
+    end = torch.cumsum(counts, dim=0)  # one past each group's last row
+    start = end - counts
+    before = running[(start - 1).clamp(min=0)] * (start > 0).unsqueeze(1)
+    total = (running[(end - 1).clamp(min=0)] - before) * (counts > 0).unsqueeze(1)
+    return total.to(rows.dtype)
