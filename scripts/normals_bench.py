@@ -58,7 +58,8 @@ def main() -> None:
             captured.clear()
             det.detect(scene, use_2d_boxes=boxes)
             pts, knn = captured[-1]
-            centred = pts[knn] - pts[knn].mean(axis=1, keepdims=True)
+            nbr = pts[knn]
+            centred = nbr - nbr.mean(axis=1, keepdims=True)
             t_eigh, a = _best(with_eigh, centred, args.repeats)
             t_closed, b = _best(closed_form, centred, args.repeats)
             diff = np.minimum(np.abs(a - b).max(1), np.abs(a + b).max(1)).max()

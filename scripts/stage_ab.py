@@ -4,7 +4,7 @@ stage's graph: run it with the bundle before (e.g. `git show REV:models/...` int
 after.
 
     .venv/bin/python scripts/stage_ab.py BUNDLE_A BUNDLE_B [--stage point_features]
-        [--scene data/synth/val/synth_000301 ...] [--rounds 7] [--threads 2]
+        [--scene data/synth/val/synth_000301 ...] [--rounds 7] [--threads 2] [--frames 50]
 """
 
 from __future__ import annotations
@@ -16,8 +16,7 @@ import time
 import numpy as np
 import onnxruntime as ort
 
-from runtime.bundle import load_bundle
-from runtime.pipeline import Pipeline, RecordingRunner
+from sdk.bench.stages import record_stage_inputs
 from sdk.detector import Detector, load_scene
 
 
@@ -37,18 +36,13 @@ def main() -> None:
     ap.add_argument("--scene", nargs="+", default=["data/synth/val/synth_000301"])
     ap.add_argument("--rounds", type=int, default=7)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--frames", type=int, default=50, help="keyframes per scene")
     args = ap.parse_args()
-    det = Detector(load_bundle(args.bundle_a), threads=args.threads)
-    rec = RecordingRunner(det.pipeline.runner)
-    pipe = Pipeline.with_params(det.pipeline.glue, det.pipeline.num_classes, rec,
-                                det.pipeline.shape_grid)
+    det = Detector(args.bundle_a, threads=args.threads)
     sessions = {name: _session(b, args.stage, args.threads)
                 for name, b in (("A", args.bundle_a), ("B", args.bundle_b))}
     for scene_path in args.scene:
-        net = det.prepare(load_scene(scene_path))
-        pipe.run(net.images, net.K_net, net.poses, net.boxes, net.labels,
-                 rng=np.random.default_rng(0))
-        feed = rec.inputs[args.stage]
+        feed = record_stage_inputs(det, load_scene(scene_path), args.frames).inputs[args.stage]
         outs = {}
         times: dict[str, list[float]] = {"A": [], "B": []}
         for name, sess in sessions.items():  # warm-up, and the outputs compared

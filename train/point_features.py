@@ -132,14 +132,13 @@ class PointFeatureNet(nn.Module):
         mask = valid.transpose(0, 1).to(points.dtype)  # (P, F)
         if view_mask is not None:
             mask = mask * view_mask
-        count = mask.sum(dim=1)  # (P,)
-        frac = (count / num_frames).unsqueeze(1)  # (P, 1)
+        views = (mask > 0).sum(dim=1)  # (P,) int64
+        frac = (views.to(points.dtype) / num_frames).unsqueeze(1)  # (P, 1)
         frame, point, pair_grid = view_pairs(grid, mask)
         channels = features.shape[1] + class_maps.shape[1]
         # one gather serves the aggregation and the surface filter: (F, C + N [+ Cs], h, w)
         surface = [surface_features] if self.filter is not None else []
         maps = torch.cat([features, class_maps, *surface], dim=1)
-        views = (mask > 0).sum(dim=1)  # (P,) int64
         mean, var = pair_mean_var(sample_pairs(maps, frame, pair_grid), point, views)
         point_feats = torch.cat([mean[:, :channels], var[:, :channels], frac], dim=1)  # (P, D)
         if self.filter is None:

@@ -28,7 +28,8 @@ def scatter_mean(
     # scatter_add exports to ScatterElements(add), which onnxruntime runs correctly with
     # repeated indices; index_add's ScatterND(add) races there (train/rows.py)
     c = values.shape[1]
-    total = values.new_zeros((num, c)).scatter_add(0, index.unsqueeze(1).expand(-1, c), values)
+    idx = index.unsqueeze(1).expand(-1, c)
+    total = values.new_zeros((num, c)).scatter_add(0, idx, values)
     ones = values.new_ones((values.shape[0], 1))
     count = values.new_zeros((num, 1)).scatter_add(0, index.unsqueeze(1), ones)
     return total / count.clamp(min=1.0)
