@@ -204,21 +204,26 @@ class SessionSettings:
     (``enable_mem_pattern``); arena_shrinkage: hand the arena's free chunks back after every
     run (run option ``memory.enable_memory_arena_shrinkage``; only with the arena on).
 
-    The defaults were chosen by measurement (issue 13): a fresh ``scatterdet serve`` of the
+    The defaults were chosen by measurement (issue 13). A fresh ``scatterdet serve`` of the
     shipped bundle under 6 bursts of 4 clients x 4 requests of 30 frames (different scenes and
     offsets) held 253 MiB after its warm-up, 756 after the first burst and 771 after the sixth
     with onnxruntime's defaults (the arena keeps every size it ever needed), 228 / 480 / 485
     with the shrinkage. Over 3 bursts of 4 x 2: defaults 254 -> 665 -> 767 MiB, shrinkage
     230 -> 403 -> 405, without the arena
     216 -> 470 -> 512 (and without memory patterns too 218 -> 362 -> 398, 460 at its
-    highest). On the same inputs, interleaved in one process (12 rounds, two cores shared
-    with other jobs), ``Pipeline.run`` took 1.07x the default's time with the shrinkage,
-    1.09x without the arena and memory patterns, 1.11x with the shrinkage and no patterns.
+    highest). But the shrinkage makes every run fault its large tensors in again: on the
+    same recorded inputs the point stage took 200 ms in a plain session and 443-481 ms with
+    it (backbone 125 vs 190 ms, encoder 155 vs 195 ms). So the bundle's default is no
+    shrinkage (a library caller, one detection after another, keeps the arena's high-water
+    mark and runs fastest) and ``scatterdet serve``, where concurrent requests of different
+    sizes would otherwise grow the arenas burst after burst, turns it on
+    (``service.inference.SERVICE_ARENA_SHRINKAGE``; ``Detector(arena_shrinkage=...)``).
+    Bundles exported before this choice say ``arena_shrinkage: true``.
     """
 
     cpu_mem_arena: bool = True
     mem_pattern: bool = True
-    arena_shrinkage: bool = True
+    arena_shrinkage: bool = False
 
     @classmethod
     def from_manifest(cls, section: Any, where: str = "manifest") -> SessionSettings:

@@ -29,6 +29,7 @@ from runtime.bundle import (
     SHAPE_CODE,
     Bundle,
     BundleError,
+    SessionSettings,
     create_sessions,
     run_stage,
     stage_run_options,
@@ -108,14 +109,18 @@ class StageDispatch:
 
 class OnnxStageRunner(StageDispatch):
     """The bundle's onnxruntime sessions as a :class:`StageRunner`; every call's inputs are
-    checked against the manifest (``runtime.bundle.run_stage``)."""
+    checked against the manifest (``runtime.bundle.run_stage``). settings: the sessions'
+    memory settings (default the bundle's); they decide the run options (arena shrinkage)
+    and, when ``sessions`` is None, how the sessions are built."""
 
     def __init__(self, bundle: Bundle, sessions: Mapping[str, Any] | None = None, *,
-                 providers: Sequence[str] | None = None, threads: int | None = None) -> None:
+                 providers: Sequence[str] | None = None, threads: int | None = None,
+                 settings: SessionSettings | None = None) -> None:
         self.bundle = bundle
+        settings = bundle.session_settings if settings is None else settings
         self.sessions = dict(sessions) if sessions is not None else create_sessions(
-            bundle, providers, threads)
-        settings = bundle.session_settings
+            bundle, providers, threads, settings=settings)
+        self.settings = settings
         self.run_options = {stage: stage_run_options(sess, settings)
                             for stage, sess in self.sessions.items()}
 
@@ -176,14 +181,16 @@ class Pipeline:
     """Posed frames (+ optional 2D boxes) to 3D detections through a :class:`StageRunner`.
 
     ``Pipeline(bundle, sessions)`` runs the bundle with onnxruntime (``sessions`` from
-    ``create_sessions``, or any StageRunner); :meth:`with_params` builds one from bare glue
-    parameters, for a runner that has no bundle (eager PyTorch).
+    ``create_sessions``, or any StageRunner; ``settings``: those the sessions were built
+    with, for their run options, default the bundle's); :meth:`with_params` builds one from
+    bare glue parameters, for a runner that has no bundle (eager PyTorch).
     """
 
-    def __init__(self, bundle: Bundle, runner: StageRunner | Mapping[str, Any]) -> None:
+    def __init__(self, bundle: Bundle, runner: StageRunner | Mapping[str, Any], *,
+                 settings: SessionSettings | None = None) -> None:
         self.glue: GlueParams = bundle.glue
         self.num_classes = bundle.num_classes
-        self.runner: StageRunner = (OnnxStageRunner(bundle, runner)
+        self.runner: StageRunner = (OnnxStageRunner(bundle, runner, settings=settings)
                                     if isinstance(runner, Mapping) else runner)
         self.shape_grid: int | None = bundle.mesh_grid if bundle.has_reconstruction else None
 

@@ -222,11 +222,15 @@ class Detector:
 
     bundle: a bundle directory (default: the shipped one); providers: onnxruntime execution
     providers (default CPU; "cuda" / "tensorrt" when available, CPU last); threads: intra-op
-    threads per session (default: onnxruntime's).
+    threads per session (default: onnxruntime's); arena_shrinkage: hand onnxruntime's free
+    arena memory back after every stage run (slower: each run faults its tensors in again,
+    but memory stays flat under concurrent requests of different sizes; ``scatterdet serve``
+    turns it on), default the bundle's setting (``SessionSettings``).
     """
 
     def __init__(self, bundle: str | Path | Bundle | None = None, *,
-                 providers: Sequence[str] | None = None, threads: int | None = None) -> None:
+                 providers: Sequence[str] | None = None, threads: int | None = None,
+                 arena_shrinkage: bool | None = None) -> None:
         if bundle is None:
             bundle = default_bundle_path()
             if not bundle.is_dir():
@@ -234,7 +238,15 @@ class Detector:
                     f"no default bundle at {bundle}: pass Detector(bundle_dir) or set "
                     f"{BUNDLE_ENV} to a bundle directory (`scatterdet export` writes one)")
         self.bundle = bundle if isinstance(bundle, Bundle) else load_bundle(bundle)
-        self.pipeline = Pipeline(self.bundle, create_sessions(self.bundle, providers, threads))
+        settings = self.bundle.session_settings
+        if arena_shrinkage is not None:
+            if not isinstance(arena_shrinkage, bool):
+                raise TypeError(f"arena_shrinkage must be True, False or None, got "
+                                f"{arena_shrinkage!r}")
+            settings = dataclasses.replace(settings, arena_shrinkage=arena_shrinkage)
+        self.session_settings = settings
+        self.pipeline = Pipeline(self.bundle, create_sessions(
+            self.bundle, providers, threads, settings=settings), settings=settings)
         self.classes = self.bundle.classes
         self.model_info = {"name": self.bundle.model_name, "version": self.bundle.model_version}
         self.keyframes = self.bundle.keyframes or DEFAULT_KEYFRAMES

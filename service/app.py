@@ -6,7 +6,9 @@
     # uvicorn.run(app, host="127.0.0.1", port=8000)   or: scatterdet serve --bundle ...
 
 The detector is loaded once by the caller from a local bundle (``load_bundle`` verifies its
-checksums); no endpoint loads a model or fetches anything. At start-up one warm-up inference
+checksums); no endpoint loads a model or fetches anything. ``scatterdet serve`` builds it
+with ``arena_shrinkage=SERVICE_ARENA_SHRINKAGE`` (``service.inference``: flat memory under
+concurrent requests); a caller of ``create_app`` chooses. At start-up one warm-up inference
 runs on a small synthetic scene in the inference pool; ``/readyz`` says ready after it.
 """
 
@@ -26,7 +28,7 @@ from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 
 from service import routes_detect, routes_health, routes_viewer
-from service.inference import InferenceLimiter, warmup_frames
+from service.inference import SERVICE_ARENA_SHRINKAGE, InferenceLimiter, warmup_frames
 from service.inputs import ModelReach, warmup_classes
 from service.limits import BodySizeLimitMiddleware, ServiceSettings
 from service.metrics import MetricsMiddleware, ServiceMetrics
@@ -162,5 +164,5 @@ def create_app_from_env() -> FastAPI:
         raise RuntimeError(f"{ENV_CONFIG} is not set (use `scatterdet serve`)")
     config = json.loads(raw)
     detector = Detector(config["bundle"], providers=config.get("providers"),
-                        threads=config.get("threads"))
+                        threads=config.get("threads"), arena_shrinkage=SERVICE_ARENA_SHRINKAGE)
     return create_app(detector, ServiceSettings.from_dict(config.get("settings", {})))

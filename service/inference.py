@@ -37,6 +37,14 @@ from service.problems import DeadlineExceeded, Overloaded
 
 T = TypeVar("T")
 
+#: The service's sessions hand onnxruntime's free arena memory back after every stage run
+#: (``Detector(arena_shrinkage=True)``, whatever the bundle's default): concurrent requests
+#: of different frame counts otherwise grow the arenas to every size they ever needed. A
+#: fresh server under 6 bursts of 4 clients x 4 requests of 30 frames held 253 / 756 / 771
+#: MiB (after warm-up, first and sixth burst) without it, 228 / 480 / 485 with it
+#: (``runtime.bundle.SessionSettings``); the cost is slower stage runs.
+SERVICE_ARENA_SHRINKAGE = True
+
 
 @functools.cache
 def _malloc_trim() -> Callable[[int], int] | None:

@@ -31,6 +31,7 @@ from sdk.bench.measure import summarize
 from sdk.bench.plots import PLOTS_MISSING, bar_chart
 from sdk.bench.report import Section
 from sdk.detector import Detector
+from service.inference import SERVICE_ARENA_SHRINKAGE
 
 __all__ = ["SceneRequest", "load_requests", "measure_latency", "measure_memory_under_load",
            "measure_throughput", "memory_verdict", "resident_mib", "running_server",
@@ -343,7 +344,9 @@ def service_section(ctx: BenchContext) -> Section:
         return sec
     frames = ctx.sizes.frames
     req = scene_request(ctx.scenes[0], frames)
-    detector = Detector(ctx.bundle, threads=ctx.threads)
+    # the server's own session settings, so that the difference is the HTTP layer's
+    detector = Detector(ctx.bundle, threads=ctx.threads,
+                        arena_shrinkage=SERVICE_ARENA_SHRINKAGE)
     w, h = req.sdk_frames[0]["image"].shape[1], req.sdk_frames[0]["image"].shape[0]
     inputs = f"{req.frames} frames of {w}x{h} PNG with 2D boxes ({ctx.scenes[0].name})"
     levels = ctx.sizes.concurrency

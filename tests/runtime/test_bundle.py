@@ -194,6 +194,11 @@ def test_session_settings_come_from_the_manifest_with_defaults(bundle_dir):
     runner = OnnxStageRunner(b, sessions)  # the shrinkage option reaches every run
     out = runner.backbone(x=np.ones((4, 3), np.float32), idx=np.zeros(4, np.int64))
     np.testing.assert_allclose(out["y"], 3.0, rtol=0, atol=0)
+    plain = SessionSettings(arena_shrinkage=False)  # a caller's settings beat the manifest's
+    assert OnnxStageRunner(b, sessions, settings=plain).run_options["backbone"] is None
+    built = OnnxStageRunner(b, threads=1, settings=SessionSettings(mem_pattern=False))
+    assert built.run_options["backbone"] is None
+    assert not built.sessions["backbone"].get_session_options().enable_mem_pattern
     no_arena = create_sessions(b, threads=1, cpu_mem_arena=False)
     assert not no_arena["backbone"].get_session_options().enable_cpu_mem_arena
     assert stage_run_options(no_arena["backbone"], b.session_settings) is None

@@ -104,3 +104,18 @@ def test_default_bundle_follows_the_environment_and_says_what_to_do_without_one(
     monkeypatch.setenv(BUNDLE_ENV, str(tmp_path / "nowhere"))
     with pytest.raises(BundleError, match=f"no default bundle at .*nowhere.*{BUNDLE_ENV}"):
         Detector()
+
+
+def test_arena_shrinkage_is_a_per_detector_choice_that_changes_no_result(tiny_bundle):
+    plain, shrinking = Detector(tiny_bundle, threads=1), Detector(
+        tiny_bundle, threads=1, arena_shrinkage=True)
+    assert not plain.session_settings.arena_shrinkage  # the exported default
+    assert all(o is None for o in plain.pipeline.runner.run_options.values())
+    assert all(o is not None for o in shrinking.pipeline.runner.run_options.values())
+    frames = _frames()
+    a = plain.detect(frames, score_threshold=0.0)
+    b = shrinking.detect(frames, score_threshold=0.0)
+    np.testing.assert_array_equal(a.points, b.points)
+    assert [d.score for d in a.detections] == [d.score for d in b.detections]
+    with pytest.raises(TypeError, match="arena_shrinkage must be True, False or None"):
+        Detector(tiny_bundle, arena_shrinkage="yes")
