@@ -387,8 +387,9 @@ def service_section(ctx: BenchContext) -> Section:
         f"alternating, {ctx.repeats} rounds after a warm-up. Throughput: "
         f"{max(levels[0], ctx.sizes.requests)}+ requests from 1, 2 and 4 client threads (httpx, "
         "one connection each); requests/s = completed / wall time. The client shares the "
-        "machine's cores with the server. Memory under load: a fresh `scatterdet serve` (its "
-        "bundle's session settings, queue 16), resident memory (VmRSS) after the warm-up and "
+        "machine's cores with the server; the `Detector` has the server's session settings "
+        "(arena shrinkage on). Memory under load: a fresh `scatterdet serve` (queue 16), "
+        "resident memory (VmRSS) after the warm-up and "
         f"{SETTLE_S:g} s after each of {ctx.sizes.load[0]} bursts of {ctx.sizes.load[1]} "
         f"clients x {ctx.sizes.load[2]} requests of {ctx.sizes.load[3]} frames, the requests "
         "cycling over the scenes and frame offsets 0, 10, 20, ... (different points every time).")
