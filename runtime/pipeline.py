@@ -120,7 +120,6 @@ class OnnxStageRunner(StageDispatch):
         settings = bundle.session_settings if settings is None else settings
         self.sessions = dict(sessions) if sessions is not None else create_sessions(
             bundle, providers, threads, settings=settings)
-        self.settings = settings
         self.run_options = {stage: stage_run_options(sess, settings)
                             for stage, sess in self.sessions.items()}
 
@@ -181,16 +180,14 @@ class Pipeline:
     """Posed frames (+ optional 2D boxes) to 3D detections through a :class:`StageRunner`.
 
     ``Pipeline(bundle, sessions)`` runs the bundle with onnxruntime (``sessions`` from
-    ``create_sessions``, or any StageRunner; ``settings``: those the sessions were built
-    with, for their run options, default the bundle's); :meth:`with_params` builds one from
-    bare glue parameters, for a runner that has no bundle (eager PyTorch).
+    ``create_sessions``, or any StageRunner); :meth:`with_params` builds one from bare glue
+    parameters, for a runner that has no bundle (eager PyTorch).
     """
 
-    def __init__(self, bundle: Bundle, runner: StageRunner | Mapping[str, Any], *,
-                 settings: SessionSettings | None = None) -> None:
+    def __init__(self, bundle: Bundle, runner: StageRunner | Mapping[str, Any]) -> None:
         self.glue: GlueParams = bundle.glue
         self.num_classes = bundle.num_classes
-        self.runner: StageRunner = (OnnxStageRunner(bundle, runner, settings=settings)
+        self.runner: StageRunner = (OnnxStageRunner(bundle, runner)
                                     if isinstance(runner, Mapping) else runner)
         self.shape_grid: int | None = bundle.mesh_grid if bundle.has_reconstruction else None
 

@@ -28,9 +28,9 @@ from typing import Any
 import numpy as np
 
 from runtime.boxes import box_corners
-from runtime.bundle import Bundle, BundleError, create_sessions, load_bundle
+from runtime.bundle import Bundle, BundleError, load_bundle
 from runtime.keyframes import select_keyframes
-from runtime.pipeline import Pipeline, StageRunner
+from runtime.pipeline import OnnxStageRunner, Pipeline, StageRunner
 from runtime.preprocess import frame_to_network, map_frames, resize_depth, scale_boxes
 from runtime.scene import (
     Frame,
@@ -245,8 +245,8 @@ class Detector:
                                 f"{arena_shrinkage!r}")
             settings = dataclasses.replace(settings, arena_shrinkage=arena_shrinkage)
         self.session_settings = settings
-        self.pipeline = Pipeline(self.bundle, create_sessions(
-            self.bundle, providers, threads, settings=settings), settings=settings)
+        self.pipeline = Pipeline(self.bundle, OnnxStageRunner(
+            self.bundle, providers=providers, threads=threads, settings=settings))
         self.classes = self.bundle.classes
         self.model_info = {"name": self.bundle.model_name, "version": self.bundle.model_version}
         self.keyframes = self.bundle.keyframes or DEFAULT_KEYFRAMES
