@@ -13,9 +13,9 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["CENTROID_CELL", "EIGEN_GAP", "GEOMETRY_CHANNELS", "canonical_yaw",
-           "centroid_offsets", "least_eigenvectors", "point_geometry", "rotate_geometry",
-           "scatter_matrices"]
+__all__ = ["CANONICAL_YAW_STEP", "CENTROID_CELL", "EIGEN_GAP", "GEOMETRY_CHANNELS",
+           "canonical_yaw", "centroid_offsets", "frame_yaw", "least_eigenvectors", "point_geometry",
+           "rotate_geometry", "scatter_matrices"]
 
 GEOMETRY_CHANNELS = 6
 """normal (3) then viewing direction (3), unit vectors, world frame."""
@@ -137,6 +137,30 @@ def canonical_yaw(geometry: np.ndarray) -> float:
         return 0.0
     a = float(np.angle(total)) / 4.0
     return a if a > -np.pi / 4 else a + np.pi / 2
+
+
+CANONICAL_YAW_STEP = float(np.radians(1.0))
+"""radians: the grid :func:`frame_yaw` rounds the canonical yaw to."""
+
+
+def frame_yaw(geometry: np.ndarray, step: float = CANONICAL_YAW_STEP) -> float:
+    """The yaw the 3D stages turn the world by: :func:`canonical_yaw` rounded to a multiple of
+    ``step``, in (-pi/4, pi/4].
+
+    The estimate sums every point's normal, and a normal can jump when a 1e-7 change of the
+    points swaps its k-th neighbour, so two backends (onnxruntime and PyTorch, two CPUs) give
+    yaws a little apart: 0.004 and 0.013 degrees on two val scenes whose scattered points agreed
+    to 5e-7 m. Turning the whole cloud by that much moves points across voxel borders
+    everywhere and sends the discontinuous glue (farthest point sampling, NMS) down another
+    path. On the eight val scenes where an exported model's ONNX and PyTorch runs matched 5 of
+    about 170 boxes, they matched 147 with the yaw on this grid: the two agree unless the
+    estimate lies within that difference of a rounding boundary. A frame at most step / 2 off
+    the room's axes changes nothing for a detector trained under any yaw. Rounding also folds
+    -pi/4 onto pi/4 (the same frame up to a quarter turn) where the continuous estimate flips
+    between the two.
+    """
+    q = float(np.round(canonical_yaw(geometry) / step) * step)
+    return q if q > -np.pi / 4 + 1e-9 else q + np.pi / 2
 
 
 CENTROID_CELL = 0.1

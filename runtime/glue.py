@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from runtime.boxes import move_boxes, rotation_z
-from runtime.geometry import canonical_yaw, centroid_offsets, point_geometry, rotate_geometry
+from runtime.geometry import centroid_offsets, frame_yaw, point_geometry, rotate_geometry
 from runtime.grid import grid_points
 from runtime.nms import fuse_centres, rotated_nms_3d
 from runtime.sampling import ball_query, farthest_point_sampling, knn_graph
@@ -252,13 +252,14 @@ def backbone_frame(points: np.ndarray, geometry: np.ndarray | None,
                    params: GlueParams) -> BackboneFrame:
     """Points (P, 3) and their geometry (P, 6) or None, world frame, in the frame the 3D
     stages work in: with ``canonical_yaw`` the world turned by minus the scene's dominant
-    horizontal direction (``runtime.geometry.canonical_yaw``), so that the same room gives the
-    same voxels and the same boxes whatever the yaw of its world frame; else the world."""
+    horizontal direction (``runtime.geometry.frame_yaw``, the canonical yaw on a 1 degree
+    grid), so that the same room gives the same voxels and the same boxes whatever the yaw of
+    its world frame; else the world."""
     if not params.canonical_yaw or geometry is None:
         pts = np.asarray(points, np.float32)
         return BackboneFrame(motion=np.eye(4), points=pts, geometry=geometry,
                              centroids=_centroids(pts, params))
-    motion = rotation_z(-canonical_yaw(geometry))
+    motion = rotation_z(-frame_yaw(geometry))
     pts = (np.asarray(points, np.float64) @ motion[:3, :3].T).astype(np.float32)
     return BackboneFrame(motion=motion, points=pts,
                          geometry=rotate_geometry(geometry, motion[:3, :3]),

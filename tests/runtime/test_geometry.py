@@ -7,9 +7,11 @@ import pytest
 
 from runtime.boxes import box_corners, move_boxes, rotation_z
 from runtime.geometry import (
+    CANONICAL_YAW_STEP,
     CENTROID_CELL,
     canonical_yaw,
     centroid_offsets,
+    frame_yaw,
     least_eigenvectors,
     point_geometry,
     rotate_geometry,
@@ -121,7 +123,7 @@ def test_the_same_room_turned_gives_the_same_backbone_points():
     frame = np.zeros(len(pts), np.int32)
     knn = knn_graph(pts, 8)
     a = backbone_frame(pts, point_geometry(pts, frame, pose, knn), _params())
-    R = rotation_z(1.1)
+    R = rotation_z(np.radians(63.0))  # whole degrees: the frame yaw's grid turns with it
     pts2 = (pts @ R[:3, :3].T).astype(np.float32)
     b = backbone_frame(pts2, point_geometry(pts2, frame, R @ pose, knn), _params())
     # equal up to a quarter turn: compare the sets of points turned by the nearest k pi/2
@@ -236,3 +238,43 @@ def test_centroid_radii_are_validated():
     for bad in ([0.0], [-1.0], [True], "0.5", [0.5, "x"], 0.5):
         with pytest.raises(ValueError, match="centroid_radii"):
             GlueParams.from_config({**cfg, "centroid_radii": bad})
+
+
+def test_frame_yaw_is_the_canonical_yaw_on_its_grid():
+    rng = np.random.default_rng(6)
+    for yaw in (0.0, 0.3, -0.6, 1.2):
+        pts, pose = _room(rng, yaw)
+        g = point_geometry(pts, np.zeros(len(pts), np.int32), pose, knn_graph(pts, 8))
+        got = frame_yaw(g)
+        steps = got / CANONICAL_YAW_STEP
+        assert abs(steps - round(steps)) < 1e-9
+        assert abs(got - canonical_yaw(g)) <= CANONICAL_YAW_STEP / 2 + 1e-9
+        assert -np.pi / 4 < got <= np.pi / 4
+
+
+def test_frame_yaw_ignores_a_tiny_change_of_the_normals():
+    # the backends' normals differ by ~1e-7 and a few swapped neighbours; the canonical yaw
+    # moves by thousandths of a degree, the frame must not move at all
+    rng = np.random.default_rng(7)
+    pts, pose = _room(rng, 0.25)
+    g = point_geometry(pts, np.zeros(len(pts), np.int32), pose, knn_graph(pts, 8))
+    g2 = g.copy()
+    g2[:, :3] += rng.normal(0, 1e-6, (len(g), 3))
+    jump = rng.normal(0, 1, (3, 3))
+    g2[:3, :3] = jump / np.linalg.norm(jump, axis=1, keepdims=True)  # a few normals jump
+    assert canonical_yaw(g2) != canonical_yaw(g)
+    assert frame_yaw(g2) == frame_yaw(g)
+    a = backbone_frame(pts, g, _params())
+    b = backbone_frame(pts, g2, _params())
+    np.testing.assert_array_equal(a.motion, b.motion)
+    np.testing.assert_array_equal(a.points, b.points)
+
+
+def test_frame_yaw_folds_both_ends_of_its_range_onto_one_frame():
+    def wall(angle):
+        g = np.zeros((4, 6))
+        g[:, 0], g[:, 1] = np.cos(angle), np.sin(angle)
+        return g
+
+    assert frame_yaw(wall(np.pi / 4 - 1e-4)) == frame_yaw(wall(-np.pi / 4 + 1e-4))
+    assert frame_yaw(wall(np.pi / 4 - 1e-4)) == pytest.approx(np.pi / 4)
