@@ -215,10 +215,12 @@ class SessionSettings:
     same recorded inputs the point stage took 200 ms in a plain session and 443-481 ms with
     it (backbone 125 vs 190 ms, encoder 155 vs 195 ms). So the bundle's default is no
     shrinkage (a library caller, one detection after another, keeps the arena's high-water
-    mark and runs fastest) and ``scatterdet serve``, where concurrent requests of different
-    sizes would otherwise grow the arenas burst after burst, turns it on
-    (``service.inference.SERVICE_ARENA_SHRINKAGE``; ``Detector(arena_shrinkage=...)``).
-    Bundles exported before this choice say ``arena_shrinkage: true``.
+    mark and runs fastest). ``scatterdet serve``, where concurrent requests of different
+    sizes would otherwise grow the arenas burst after burst, runs without the arena
+    (``service.inference.SERVICE_CPU_MEM_ARENA``, where the measurement is; with the
+    shrinkage instead, a run's outputs still held arena chunks when it shrank and some bursts
+    left a 384 MiB region behind). ``Detector(cpu_mem_arena=..., arena_shrinkage=...)``
+    chooses per detector. Bundles exported before this choice say ``arena_shrinkage: true``.
     """
 
     cpu_mem_arena: bool = True

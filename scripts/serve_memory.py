@@ -7,8 +7,12 @@ memory read 1, 2, 3 and 4 s after each burst (the benchmark reads once, after 1 
 The scenes are the benchmark's (synth seeds 7100-7102, 50 frames of 320x240, generated once
 into /tmp/serve_memory_scenes); bursts of 4 clients x 4 requests of 30 frames, as
 ``scatterdet bench``. ``--import-service`` imports ``service.inference`` in this (client)
-process first, as the benchmark's service section does: with it, the readings after bursts 3
-and 6 were ~495 MiB, without it 250-272 MiB throughout (same server code).
+process first, as the benchmark's service section does: that changed the clients' timing
+enough that, while the server shrank its onnxruntime arena after every run, the readings
+after bursts 3 and 6 were ~490-514 MiB in 7 of 8 runs (a 384 MiB arena region that a run's
+outputs still held when it shrank), 250-272 otherwise. The server now runs without the arena
+(``service.inference.SERVICE_CPU_MEM_ARENA``): 205 MiB after warm-up, 222-235 after every
+burst, with the flag.
 """
 
 from __future__ import annotations

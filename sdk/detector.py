@@ -222,14 +222,16 @@ class Detector:
 
     bundle: a bundle directory (default: the shipped one); providers: onnxruntime execution
     providers (default CPU; "cuda" / "tensorrt" when available, CPU last); threads: intra-op
-    threads per session (default: onnxruntime's); arena_shrinkage: hand onnxruntime's free
-    arena memory back after every stage run (slower: each run faults its tensors in again,
-    but memory stays flat under concurrent requests of different sizes; ``scatterdet serve``
-    turns it on), default the bundle's setting (``SessionSettings``).
+    threads per session (default: onnxruntime's); cpu_mem_arena: onnxruntime's CPU arena
+    allocator (off: every tensor goes back to the C heap when freed; ``scatterdet serve``
+    turns it off, ``service.inference.SERVICE_CPU_MEM_ARENA``); arena_shrinkage: hand the
+    arena's free memory back after every stage run (slower: each run faults its tensors in
+    again); both default to the bundle's setting (``SessionSettings``).
     """
 
     def __init__(self, bundle: str | Path | Bundle | None = None, *,
                  providers: Sequence[str] | None = None, threads: int | None = None,
+                 cpu_mem_arena: bool | None = None,
                  arena_shrinkage: bool | None = None) -> None:
         if bundle is None:
             bundle = default_bundle_path()
@@ -238,12 +240,12 @@ class Detector:
                     f"no default bundle at {bundle}: pass Detector(bundle_dir) or set "
                     f"{BUNDLE_ENV} to a bundle directory (`scatterdet export` writes one)")
         self.bundle = bundle if isinstance(bundle, Bundle) else load_bundle(bundle)
-        settings = self.bundle.session_settings
-        if arena_shrinkage is not None:
-            if not isinstance(arena_shrinkage, bool):
-                raise TypeError(f"arena_shrinkage must be True, False or None, got "
-                                f"{arena_shrinkage!r}")
-            settings = dataclasses.replace(settings, arena_shrinkage=arena_shrinkage)
+        chosen = {"cpu_mem_arena": cpu_mem_arena, "arena_shrinkage": arena_shrinkage}
+        for name, value in chosen.items():
+            if value is not None and not isinstance(value, bool):
+                raise TypeError(f"{name} must be True, False or None, got {value!r}")
+        settings = dataclasses.replace(self.bundle.session_settings,
+                                       **{k: v for k, v in chosen.items() if v is not None})
         self.session_settings = settings
         self.pipeline = Pipeline(self.bundle, OnnxStageRunner(
             self.bundle, providers=providers, threads=threads, settings=settings))

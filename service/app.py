@@ -7,7 +7,7 @@
 
 The detector is loaded once by the caller from a local bundle (``load_bundle`` verifies its
 checksums); no endpoint loads a model or fetches anything. ``scatterdet serve`` builds it
-with ``arena_shrinkage=SERVICE_ARENA_SHRINKAGE`` (``service.inference``: flat memory under
+with ``service.inference.serving_detector`` (no onnxruntime arena: flat memory under
 concurrent requests); a caller of ``create_app`` chooses. At start-up one warm-up inference
 runs on a small synthetic scene in the inference pool; ``/readyz`` says ready after it.
 """
@@ -28,7 +28,7 @@ from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 
 from service import routes_detect, routes_health, routes_viewer
-from service.inference import SERVICE_ARENA_SHRINKAGE, InferenceLimiter, warmup_frames
+from service.inference import InferenceLimiter, serving_detector, warmup_frames
 from service.inputs import ModelReach, warmup_classes
 from service.limits import BodySizeLimitMiddleware, ServiceSettings
 from service.metrics import MetricsMiddleware, ServiceMetrics
@@ -157,12 +157,10 @@ def create_app(detector: DetectorLike, settings: ServiceSettings | None = None) 
 def create_app_from_env() -> FastAPI:
     """:func:`create_app` configured by the JSON of :data:`ENV_CONFIG` (``bundle``,
     ``threads``, ``providers``, ``settings``); the uvicorn factory of multi-worker serving."""
-    from sdk.detector import Detector
-
     raw = os.environ.get(ENV_CONFIG)
     if not raw:
         raise RuntimeError(f"{ENV_CONFIG} is not set (use `scatterdet serve`)")
     config = json.loads(raw)
-    detector = Detector(config["bundle"], providers=config.get("providers"),
-                        threads=config.get("threads"), arena_shrinkage=SERVICE_ARENA_SHRINKAGE)
+    detector = serving_detector(config["bundle"], providers=config.get("providers"),
+                                threads=config.get("threads"))
     return create_app(detector, ServiceSettings.from_dict(config.get("settings", {})))

@@ -73,9 +73,9 @@ def run(args: argparse.Namespace) -> int:
     import uvicorn
 
     from runtime.bundle import load_bundle
-    from sdk.detector import Detector, default_bundle_path
+    from sdk.detector import default_bundle_path
     from service.app import ENV_CONFIG, create_app
-    from service.inference import SERVICE_ARENA_SHRINKAGE
+    from service.inference import serving_detector
     from service.limits import ServiceSettings
 
     settings = ServiceSettings(**{name: getattr(args, name) for name, _ in _settings_fields()})
@@ -89,8 +89,7 @@ def run(args: argparse.Namespace) -> int:
                               "log_level": args.log_level, "access_log": not args.no_access_log,
                               "server_header": False}
     if args.workers == 1:
-        detector = Detector(bundle, providers=args.providers, threads=args.threads,
-                            arena_shrinkage=SERVICE_ARENA_SHRINKAGE)
+        detector = serving_detector(bundle, providers=args.providers, threads=args.threads)
         uvicorn.run(create_app(detector, settings), **common)
         return 0
     load_bundle(bundle)  # verify once here, for a clear error before the workers start

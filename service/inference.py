@@ -37,13 +37,30 @@ from service.problems import DeadlineExceeded, Overloaded
 
 T = TypeVar("T")
 
-#: The service's sessions hand onnxruntime's free arena memory back after every stage run
-#: (``Detector(arena_shrinkage=True)``, whatever the bundle's default): concurrent requests
-#: of different frame counts otherwise grow the arenas to every size they ever needed. A
-#: fresh server under 6 bursts of 4 clients x 4 requests of 30 frames held 253 / 756 / 771
-#: MiB (after warm-up, first and sixth burst) without it, 228 / 480 / 485 with it
-#: (``runtime.bundle.SessionSettings``); the cost is slower stage runs.
-SERVICE_ARENA_SHRINKAGE = True
+#: The service's sessions run without onnxruntime's CPU arena (``Detector(cpu_mem_arena=False)``,
+#: whatever the bundle's default), so a freed tensor goes back to the C heap, which
+#: :func:`release_free_memory` returns to the system when the service is idle. With the
+#: arena, concurrent requests of different frame counts grow it to every size they ever
+#: needed: a fresh server under 6 bursts of 4 clients x 4 requests of 30 frames held 253 /
+#: 756 / 771 MiB (after warm-up, first and sixth burst). Shrinking the arena after every run
+#: (``arena_shrinkage``) held 228 / 480 / 485 before the idle trim existed and, with it, ~235
+#: after most bursts but 490-514 after bursts 3 and 6 in 7 of 8 runs: a run's outputs reach
+#: numpy without a copy and keep their arena chunk alive, so when the last run of a burst put
+#: one in the region of an earlier large tensor, the run's own shrink left that whole region
+#: (384 MiB mapped, 251 resident in /proc/PID/smaps) until the next burst. Without the arena:
+#: 205 after warm-up, 222-235 after every burst (``scripts/serve_memory.py --import-service``),
+#: and 30-frame requests one after another took a median 520 ms against 519 with the
+#: shrinkage (mean 484 / 510; two threads, the three variants interleaved in one process).
+SERVICE_CPU_MEM_ARENA = False
+
+
+def serving_detector(bundle: Any, *, providers: Any = None, threads: int | None = None) -> Any:
+    """The ``sdk.Detector`` that ``scatterdet serve`` runs over ``bundle`` (a directory or a
+    loaded Bundle): the caller's providers and threads, the service's memory settings."""
+    from sdk.detector import Detector
+
+    return Detector(bundle, providers=providers, threads=threads,
+                    cpu_mem_arena=SERVICE_CPU_MEM_ARENA)
 
 
 @functools.cache

@@ -31,7 +31,7 @@ from sdk.bench.measure import summarize
 from sdk.bench.plots import PLOTS_MISSING, bar_chart
 from sdk.bench.report import Section
 from sdk.detector import Detector
-from service.inference import SERVICE_ARENA_SHRINKAGE
+from service.inference import serving_detector
 
 __all__ = ["SceneRequest", "load_requests", "measure_latency", "measure_memory_under_load",
            "measure_throughput", "memory_verdict", "resident_mib", "running_server",
@@ -345,8 +345,7 @@ def service_section(ctx: BenchContext) -> Section:
     frames = ctx.sizes.frames
     req = scene_request(ctx.scenes[0], frames)
     # the server's own session settings, so that the difference is the HTTP layer's
-    detector = Detector(ctx.bundle, threads=ctx.threads,
-                        arena_shrinkage=SERVICE_ARENA_SHRINKAGE)
+    detector = serving_detector(ctx.bundle, threads=ctx.threads)
     w, h = req.sdk_frames[0]["image"].shape[1], req.sdk_frames[0]["image"].shape[0]
     inputs = f"{req.frames} frames of {w}x{h} PNG with 2D boxes ({ctx.scenes[0].name})"
     levels = ctx.sizes.concurrency
@@ -387,8 +386,9 @@ def service_section(ctx: BenchContext) -> Section:
         f"alternating, {ctx.repeats} rounds after a warm-up. Throughput: "
         f"{max(levels[0], ctx.sizes.requests)}+ requests from 1, 2 and 4 client threads (httpx, "
         "one connection each); requests/s = completed / wall time. The client shares the "
-        "machine's cores with the server; the `Detector` has the server's session settings "
-        "(arena shrinkage on). Memory under load: a fresh `scatterdet serve` (queue 16), "
+        "machine's cores with the server; the `Detector` is built as the server builds its "
+        "own (`service.inference.serving_detector`: onnxruntime's CPU arena off). Memory "
+        "under load: a fresh `scatterdet serve` (queue 16), "
         "resident memory (VmRSS) after the warm-up and "
         f"{SETTLE_S:g} s after each of {ctx.sizes.load[0]} bursts of {ctx.sizes.load[1]} "
         f"clients x {ctx.sizes.load[2]} requests of {ctx.sizes.load[3]} frames, the requests "

@@ -106,16 +106,31 @@ def test_default_bundle_follows_the_environment_and_says_what_to_do_without_one(
         Detector()
 
 
-def test_arena_shrinkage_is_a_per_detector_choice_that_changes_no_result(tiny_bundle):
-    plain, shrinking = Detector(tiny_bundle, threads=1), Detector(
-        tiny_bundle, threads=1, arena_shrinkage=True)
-    assert not plain.session_settings.arena_shrinkage  # the exported default
-    assert all(o is None for o in plain.pipeline.runner.run_options.values())
-    assert all(o is not None for o in shrinking.pipeline.runner.run_options.values())
+def _arena_on(det: Detector) -> list[bool]:
+    return [s.get_session_options().enable_cpu_mem_arena
+            for s in det.pipeline.runner.sessions.values()]
+
+
+def _shrinks(det: Detector) -> list[bool]:
+    return [o is not None for o in det.pipeline.runner.run_options.values()]
+
+
+@pytest.mark.parametrize("option, exported, sessions_say", [
+    ("arena_shrinkage", False, _shrinks),
+    ("cpu_mem_arena", True, _arena_on),
+])
+def test_session_memory_settings_are_per_detector_choices_that_change_no_result(
+        tiny_bundle, option, exported, sessions_say):
+    plain = Detector(tiny_bundle, threads=1)
+    other = Detector(tiny_bundle, threads=1, **{option: not exported})
+    assert getattr(plain.session_settings, option) is exported  # the exported default
+    assert getattr(other.session_settings, option) is (not exported)
+    assert set(sessions_say(plain)) == {exported}
+    assert set(sessions_say(other)) == {not exported}
     frames = _frames()
     a = plain.detect(frames, score_threshold=0.0)
-    b = shrinking.detect(frames, score_threshold=0.0)
+    b = other.detect(frames, score_threshold=0.0)
     np.testing.assert_array_equal(a.points, b.points)
     assert [d.score for d in a.detections] == [d.score for d in b.detections]
-    with pytest.raises(TypeError, match="arena_shrinkage must be True, False or None"):
-        Detector(tiny_bundle, arena_shrinkage="yes")
+    with pytest.raises(TypeError, match=f"{option} must be True, False or None"):
+        Detector(tiny_bundle, **{option: "yes"})

@@ -11,7 +11,7 @@ from pathlib import Path
 
 from service import cli
 from service.app import ENV_CONFIG, create_app_from_env
-from service.inference import SERVICE_ARENA_SHRINKAGE
+from service.inference import SERVICE_CPU_MEM_ARENA
 from service.limits import ServiceSettings
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -56,9 +56,10 @@ def test_worker_factory_reads_its_config_from_the_environment(service_bundle, mo
     state = app.state.service
     assert state.settings.max_frames == 5 and state.bundle_verified
     assert state.detector.model_info["version"] == "test-1"
-    # the server's sessions hand their arena back after every run, whatever the bundle says
-    assert state.detector.session_settings.arena_shrinkage is SERVICE_ARENA_SHRINKAGE is True
-    assert all(opt is not None for opt in state.detector.pipeline.runner.run_options.values())
+    # the server's sessions run without the arena, whatever the bundle says
+    assert state.detector.session_settings.cpu_mem_arena is SERVICE_CPU_MEM_ARENA is False
+    sessions = state.detector.pipeline.runner.sessions.values()
+    assert not any(s.get_session_options().enable_cpu_mem_arena for s in sessions)
 
 
 def test_single_worker_serve_builds_its_detector_with_the_service_settings(service_bundle,
@@ -72,4 +73,4 @@ def test_single_worker_serve_builds_its_detector_with_the_service_settings(servi
     assert cli.run(args) == 0
     detector = served["app"].state.service.detector
     assert served["port"] == 9002
-    assert detector.session_settings.arena_shrinkage is SERVICE_ARENA_SHRINKAGE
+    assert detector.session_settings.cpu_mem_arena is SERVICE_CPU_MEM_ARENA
