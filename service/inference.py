@@ -29,11 +29,16 @@ import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Any, Generic, TypeVar
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Generic, TypeVar
 
 import numpy as np
 
 from service.problems import DeadlineExceeded, Overloaded
+
+if TYPE_CHECKING:
+    from runtime.bundle import Bundle
+    from sdk.detector import Detector
 
 T = TypeVar("T")
 
@@ -54,7 +59,8 @@ T = TypeVar("T")
 SERVICE_CPU_MEM_ARENA = False
 
 
-def serving_detector(bundle: Any, *, providers: Any = None, threads: int | None = None) -> Any:
+def serving_detector(bundle: str | Path | Bundle, *, providers: Sequence[str] | None = None,
+                     threads: int | None = None) -> Detector:
     """The ``sdk.Detector`` that ``scatterdet serve`` runs over ``bundle`` (a directory or a
     loaded Bundle): the caller's providers and threads, the service's memory settings."""
     from sdk.detector import Detector
