@@ -53,7 +53,7 @@ T = TypeVar("T")
 #: numpy without a copy and keep their arena chunk alive, so when the last run of a burst put
 #: one in the region of an earlier large tensor, the run's own shrink left that whole region
 #: (384 MiB mapped, 251 resident in /proc/PID/smaps) until the next burst. Without the arena:
-#: 205 after warm-up, 222-235 after every burst (``scripts/serve_memory.py --import-service``),
+#: 205 after warm-up, 222-235 after every burst (``scripts/serve_memory.py``),
 #: and 30-frame requests one after another took a median 520 ms against 519 with the
 #: shrinkage (mean 484 / 510; two threads, the three variants interleaved in one process).
 SERVICE_CPU_MEM_ARENA = False

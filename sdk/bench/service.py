@@ -251,16 +251,19 @@ SETTLE_S = 1.0
 
 
 def measure_memory_under_load(base: str, pid: int, requests: list[SceneRequest], *,
-                              bursts: int, clients: int, per_client: int) -> dict[str, Any]:
+                              bursts: int, clients: int, per_client: int,
+                              readings: int = 1) -> dict[str, Any]:
     """The server's resident memory before a load and after each of ``bursts`` bursts: in a
     burst ``clients`` client threads send ``clients x per_client`` POST /detect, each thread
     its next request when the previous is answered, the requests taken in turn from
     ``requests``. Each reading is taken ``SETTLE_S`` after the burst's last answer, the server
     idle (it returns free memory after a response has been sent, not before). MiB, with the
-    latencies."""
+    latencies. ``readings`` > 1 reads that many times per burst, ``SETTLE_S`` apart (all of
+    them in ``readings_mib``; ``after_burst_mib`` keeps the first)."""
     per_burst = clients * per_client
     start = resident_mib(pid)
     after: list[float | None] = []
+    every: list[list[float | None]] = []
     lat: list[float] = []
     errors: list[str] = []
     t0 = time.perf_counter()
@@ -269,13 +272,19 @@ def measure_memory_under_load(base: str, pid: int, requests: list[SceneRequest],
         burst_lat, burst_errors, _ = _run_clients(base, clients, batch)
         lat += burst_lat
         errors += burst_errors
-        time.sleep(SETTLE_S)
-        after.append(resident_mib(pid))
+        burst_readings = []
+        for _ in range(readings):
+            time.sleep(SETTLE_S)
+            burst_readings.append(resident_mib(pid))
+        after.append(burst_readings[0])
+        every.append(burst_readings)
     out: dict[str, Any] = {"bursts": bursts, "clients": clients, "per_client": per_client,
                            "frames": requests[0].frames if requests else 0,
                            "distinct_requests": len({id(r) for r in requests}),
                            "start_mib": start, "after_burst_mib": after, "ok": len(lat),
                            "errors": errors[:3], "wall_s": time.perf_counter() - t0}
+    if readings > 1:
+        out["readings_mib"] = every
     if lat:
         out["latency_ms"] = summarize(lat)
     return out
