@@ -84,6 +84,15 @@ def test_viewer_page_is_served_self_contained_with_a_policy(viewer_server):
     assert "/viewer" not in schema["paths"]  # a page, not part of the API
 
 
+def expect(locator):
+    """Playwright's assertion, waiting in its own isolated world: page.wait_for_function
+    evaluates its string with eval() in the page, which the viewer's policy (no
+    'unsafe-eval') refuses as soon as the condition is not already true at the first look."""
+    from playwright.sync_api import expect as playwright_expect
+
+    return playwright_expect(locator)
+
+
 def open_form(new_browser_page, server):
     viewer = new_browser_page()
     viewer.page.goto(server.base_url + "/viewer")
@@ -103,8 +112,8 @@ def test_viewer_form_round_trips_a_scene_through_detect(viewer_server, upload_fi
         assert answer.value.status == 200
         served = answer.value.json()
         page.wait_for_selector("body[data-ready='true']", timeout=30_000)
-        page.wait_for_function("document.querySelectorAll('#frames canvas[data-boxes]').length"
-                               f" == {len(served['keyframes'])}", timeout=30_000)
+        expect(page.locator("#frames canvas[data-boxes]")).to_have_count(
+            len(served["keyframes"]), timeout=30_000)
         assert page.locator("#problem").is_hidden()
 
         detections = served["detections"]
@@ -151,8 +160,7 @@ def test_viewer_form_shows_the_services_problem_text(viewer_server, upload_files
         with page.expect_response("**/detect", timeout=60_000) as answer:
             page.click("#detect-button")
         assert answer.value.status == 413
-        page.wait_for_function("document.getElementById('problem').textContent"
-                               ".startsWith('413 ')")
+        expect(page.locator("#problem")).to_have_text(re.compile(r"^413 "), timeout=30_000)
         assert "max_file_bytes" in page.text_content("#problem")
         assert [e for e in viewer.errors if not REFUSAL.match(e)] == []
     finally:
