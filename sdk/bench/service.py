@@ -262,8 +262,7 @@ def measure_memory_under_load(base: str, pid: int, requests: list[SceneRequest],
     them in ``readings_mib``; ``after_burst_mib`` keeps the first)."""
     per_burst = clients * per_client
     start = resident_mib(pid)
-    after: list[float | None] = []
-    every: list[list[float | None]] = []
+    every: list[list[float | None]] = []  # per burst, its readings
     lat: list[float] = []
     errors: list[str] = []
     t0 = time.perf_counter()
@@ -276,12 +275,12 @@ def measure_memory_under_load(base: str, pid: int, requests: list[SceneRequest],
         for _ in range(readings):
             time.sleep(SETTLE_S)
             burst_readings.append(resident_mib(pid))
-        after.append(burst_readings[0])
         every.append(burst_readings)
     out: dict[str, Any] = {"bursts": bursts, "clients": clients, "per_client": per_client,
                            "frames": requests[0].frames if requests else 0,
                            "distinct_requests": len({id(r) for r in requests}),
-                           "start_mib": start, "after_burst_mib": after, "ok": len(lat),
+                           "start_mib": start, "after_burst_mib": [r[0] for r in every],
+                           "ok": len(lat),
                            "errors": errors[:3], "wall_s": time.perf_counter() - t0}
     if readings > 1:
         out["readings_mib"] = every
