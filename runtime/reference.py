@@ -1,8 +1,11 @@
 """Plain references of the glue kernels: slow, obvious implementations that the tests hold the
 runtime's fast paths equal to, and that ``scatterdet bench`` times them against.
 
+- :func:`frame_mask_reference`: the pixels that :func:`runtime.scatter.scatter_frame` picks in
+  one frame (per box the median valid depth, the ``f * r / d`` grid), in numpy, box by box.
 - :func:`dedup_reference`: the cross-frame KNN dedup of :func:`runtime.scatter.scatter_points`
-  by brute-force distances to every point kept so far (numpy, in row blocks).
+  by brute-force distances to every point kept so far (numpy, in row blocks), on the pixels of
+  :func:`frame_mask_reference`.
 - :func:`voxel_maps_reference`: voxelisation and the U-Net index maps of
   :func:`runtime.voxelize.voxelize` / :func:`runtime.voxelize.build_unet_maps` with Python
   dicts and sets, one voxel at a time.
@@ -25,19 +28,64 @@ from dataclasses import dataclass
 import numpy as np
 
 from runtime.boxes import box_iou_3d
+from runtime.keyframes import validate_pose_array
 from runtime.sampling import _fps_reference as fps_reference
-from runtime.scatter import scatter_frame
+from runtime.scatter import _back_project, _check_boxes
+from runtime.scene import validate_depth, validate_intrinsics
 
 __all__ = [
     "VoxelMapsReference",
     "dedup_reference",
     "fps_reference",
+    "frame_mask_reference",
     "nms_blocked_reference",
     "nms_reference",
     "voxel_maps_reference",
 ]
 
 _BLOCK_PAIRS = 4_000_000  # distances computed at once by dedup_reference (~100 MB of float64)
+
+
+def _grid_reference(lo: int, hi: int, stride: float) -> np.ndarray:
+    length = hi - lo
+    if length <= 0:
+        return np.zeros(0, dtype=np.int64)
+    n = int(math.floor((length - 1) / stride)) + 1
+    start = ((length - 1) - (n - 1) * stride) / 2.0
+    return lo + np.floor(start + np.arange(n) * stride + 0.5).astype(np.int64)
+
+
+def frame_mask_reference(depth: np.ndarray, K: np.ndarray, boxes: np.ndarray | None,
+                         r: float) -> np.ndarray:
+    """(h, w) bool: the pixels of one frame that scattering back-projects.
+
+    depth: (h, w) metres (0 = none); K: (3, 3) at depth resolution; boxes: (M, 4) depth pixels
+    ``[x0, y0, x1, y1]`` or None for the whole image; r: metres. Per box, ``d`` is
+    ``np.median`` of its valid depths and the grid of :func:`runtime.scatter._grid_kernel` is
+    laid with strides ``max(1, f * r / d)``; only grid pixels with valid depth are kept.
+    """
+    d_img = validate_depth(depth, "depth")
+    Kd = validate_intrinsics(K, "K")
+    h, w = d_img.shape
+    valid = d_img > 0
+    mask = np.zeros((h, w), dtype=bool)
+    if boxes is None:
+        ranges = [(0, w, 0, h)]
+    else:
+        b = _check_boxes(boxes, (w, h), "boxes")
+        pix = np.ceil(b - 0.5).astype(np.int64)
+        ranges = [(int(a), int(c), int(bb), int(d)) for a, bb, c, d in pix]
+    for u0, u1, v0, v1 in ranges:
+        if u1 <= u0 or v1 <= v0:
+            continue
+        inside = d_img[v0:v1, u0:u1][valid[v0:v1, u0:u1]]
+        if inside.size == 0:
+            continue
+        d = float(np.median(inside))
+        us = _grid_reference(u0, u1, max(1.0, float(Kd[0, 0]) * r / d))
+        vs = _grid_reference(v0, v1, max(1.0, float(Kd[1, 1]) * r / d))
+        mask[np.ix_(vs, us)] = True
+    return mask & valid
 
 
 def dedup_reference(
@@ -58,7 +106,10 @@ def dedup_reference(
     kept = np.zeros((0, 3), np.float64)
     out_pts, out_frame = [], []
     for f in range(depths.shape[0]):
-        pts, _ = scatter_frame(depths[f], Ks[f], poses[f], None if boxes is None else boxes[f], r)
+        mask = frame_mask_reference(depths[f], Ks[f], None if boxes is None else boxes[f], r)
+        pose, _ = validate_pose_array(np.asarray(poses[f], np.float64)[None], "pose")
+        pts, _ = _back_project(validate_depth(depths[f], "depth"),
+                               validate_intrinsics(Ks[f], "K"), pose[0], mask)
         if kept.shape[0] and pts.shape[0]:
             near = np.zeros(pts.shape[0], dtype=bool)
             p64 = pts.astype(np.float64)

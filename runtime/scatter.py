@@ -6,7 +6,7 @@ Three steps, as in the paper:
    ``f * r / d`` pixels (``f`` focal length in pixels, ``d`` the median valid depth inside the
    box, ``r`` the minimum 3D spacing), so that the scattered points lie roughly ``r`` apart.
 2. Before adding a frame's points, drop those closer than ``r`` to any point kept from earlier
-   frames (nearest-neighbour test, ``scipy.spatial.cKDTree``).
+   frames (a compiled spatial hash of the kept points, :func:`dedup_across_frames`).
 3. After all frames, randomly sample at most ``P_max`` points.
 
 Pixel convention (``shared/FORMAT.md``): pixel ``(u, v)`` covers ``[u, u+1) x [v, v+1)`` and
@@ -20,13 +20,13 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numba
 import numpy as np
-from scipy.spatial import cKDTree
 
 from runtime.keyframes import validate_pose_array
 from runtime.scene import validate_depth, validate_intrinsics
 
-__all__ = ["ScatteredPoints", "scatter_frame", "scatter_points"]
+__all__ = ["ScatteredPoints", "dedup_across_frames", "scatter_frame", "scatter_points"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -80,7 +80,8 @@ def _check_boxes(boxes: object, image_size: tuple[int, int], where: str) -> np.n
     return np.clip(b, 0.0, np.array([w, h, w, h], dtype=np.float64))
 
 
-def _grid(lo: int, hi: int, stride: float) -> np.ndarray:
+@numba.njit(cache=True, nogil=True)
+def _grid_kernel(lo: int, hi: int, stride: float) -> np.ndarray:
     """Pixel indices in ``[lo, hi)`` on a grid of the given stride (>= 1), centred in the range.
 
     With ``L = hi - lo`` pixels, ``n = floor((L - 1) / stride) + 1`` samples at
@@ -92,35 +93,80 @@ def _grid(lo: int, hi: int, stride: float) -> np.ndarray:
         return np.zeros(0, dtype=np.int64)
     n = int(math.floor((length - 1) / stride)) + 1
     start = ((length - 1) - (n - 1) * stride) / 2.0
-    return lo + np.floor(start + np.arange(n) * stride + 0.5).astype(np.int64)
+    out = np.empty(n, dtype=np.int64)
+    for j in range(n):
+        out[j] = lo + np.int64(math.floor(start + j * stride + 0.5))
+    return out
 
 
-def _frame_mask(
-    depth: np.ndarray, fx: float, fy: float, boxes: np.ndarray | None, r: float
-) -> np.ndarray:
-    """(h, w) bool: the pixels to back-project (grid pixels of every box with valid depth)."""
-    h, w = depth.shape
-    valid = depth > 0
-    mask = np.zeros((h, w), dtype=bool)
+@numba.njit(cache=True, nogil=True)
+def _frame_masks_kernel(depths: np.ndarray, fx: np.ndarray, fy: np.ndarray,
+                        ranges: np.ndarray, starts: np.ndarray, r: float) -> np.ndarray:
+    """(F, h, w) bool: each frame's pixels to back-project (see :func:`_frame_mask`).
+
+    depths: (F, h, w) float32, 0 = no depth; fx, fy: (F,) float64; ranges: (M, 4) int64 pixel
+    ranges ``[u0, u1, v0, v1)`` of the boxes, frame f's at ``ranges[starts[f]:starts[f + 1]]``.
+    The box's depth is the median of its valid depths as ``np.median`` of float32 gives it
+    (the middle value, or the float32 mean of the two middle ones).
+    """
+    nf, h, w = depths.shape
+    out = np.zeros((nf, h, w), dtype=np.bool_)
+    buf = np.empty(h * w, dtype=np.float32)
+    for f in range(nf):
+        for k in range(starts[f], starts[f + 1]):
+            u0, u1, v0, v1 = ranges[k, 0], ranges[k, 1], ranges[k, 2], ranges[k, 3]
+            if u1 <= u0 or v1 <= v0:
+                continue
+            n = 0
+            for v in range(v0, v1):
+                for u in range(u0, u1):
+                    x = depths[f, v, u]
+                    if x > 0:
+                        buf[n] = x
+                        n += 1
+            if n == 0:
+                continue
+            vals = np.sort(buf[:n])
+            if n % 2 == 1:
+                d = np.float64(vals[n // 2])
+            else:
+                d = np.float64((vals[n // 2 - 1] + vals[n // 2]) / np.float32(2.0))
+            us = _grid_kernel(u0, u1, max(1.0, fx[f] * r / d))
+            vs = _grid_kernel(v0, v1, max(1.0, fy[f] * r / d))
+            for v in vs:
+                for u in us:
+                    if depths[f, v, u] > 0:
+                        out[f, v, u] = True
+    return out
+
+
+def _pixel_ranges(boxes: np.ndarray | None, w: int, h: int) -> np.ndarray:
+    """(M, 4) int64 ``[u0, u1, v0, v1)`` of the pixels inside each box (the whole image for
+    None): pixel u is inside [x0, x1) when its centre u + 0.5 is, u in
+    [ceil(x0 - .5), ceil(x1 - .5))."""
     if boxes is None:
-        ranges = [(0, w, 0, h)]
-    else:
-        # pixel u is inside [x0, x1) when its centre u + 0.5 is: u in [ceil(x0 - .5), ceil(x1 - .5))
-        pix = np.ceil(boxes - 0.5).astype(np.int64)
-        ranges = [(int(a), int(c), int(b), int(d)) for a, b, c, d in pix]
-    for u0, u1, v0, v1 in ranges:
-        if u1 <= u0 or v1 <= v0:
-            continue
-        sub = depth[v0:v1, u0:u1]
-        inside = sub[valid[v0:v1, u0:u1]]
-        if inside.size == 0:
-            continue
-        d = float(np.median(inside))
-        us = _grid(u0, u1, max(1.0, fx * r / d))
-        vs = _grid(v0, v1, max(1.0, fy * r / d))
-        mask[np.ix_(vs, us)] = True  # overlapping boxes mark a pixel once
-    mask &= valid
-    return mask
+        return np.array([[0, w, 0, h]], dtype=np.int64)
+    pix = np.ceil(np.asarray(boxes, np.float64).reshape(-1, 4) - 0.5).astype(np.int64)
+    return pix[:, [0, 2, 1, 3]]
+
+
+def _frame_masks(depths: np.ndarray, Ks: np.ndarray, boxes: Sequence[np.ndarray | None],
+                 r: float) -> np.ndarray:
+    """(F, h, w) bool: the grid pixels of every box with valid depth, per frame.
+
+    depths: (F, h, w) float32 validated; Ks: (F, 3, 3); boxes: per frame the clipped (M, 4)
+    boxes or None for the whole image. Per box, ``d`` is the median valid depth inside it; the
+    grid strides are ``fx * r / d`` and ``fy * r / d`` (at least 1), centred in the box;
+    overlapping boxes mark a pixel once.
+    """
+    nf, h, w = depths.shape
+    per = [_pixel_ranges(b, w, h) for b in boxes]
+    starts = np.concatenate([[0], np.cumsum([len(p) for p in per])]).astype(np.int64)
+    ranges = np.concatenate(per) if per else np.zeros((0, 4), np.int64)
+    Ks = np.asarray(Ks, np.float64).reshape(nf, 3, 3)
+    return _frame_masks_kernel(np.ascontiguousarray(depths, np.float32),
+                               np.ascontiguousarray(Ks[:, 0, 0]), np.ascontiguousarray(Ks[:, 1, 1]),
+                               np.ascontiguousarray(ranges, np.int64), starts, float(r))
 
 
 def _back_project(
@@ -176,45 +222,121 @@ def scatter_frame(
     _check_frame_pose(p[0], "pose")
     rr = _check_r(r)
     b = None if boxes is None else _check_boxes(boxes, (d.shape[1], d.shape[0]), "boxes")
-    mask = _frame_mask(d, float(Kd[0, 0]), float(Kd[1, 1]), b, rr)
+    mask = _frame_masks(d[None], Kd[None], [b], rr)[0]
     return _back_project(d, Kd, p[0], mask)
 
 
-class _KeptSet:
-    """Points kept so far, for "is any kept point closer than r?" queries.
+_CELL_MARGIN = 1.0 + 1e-6
+"""Hash cells are this much wider than ``r``: two points closer than ``r`` then always lie in
+the same or adjacent cells, whatever the rounding of ``x / cell``."""
 
-    A logarithmic forest of cKDTrees (Bentley-Saxe): each frame's kept points form a block;
-    while the block before the newest holds at most twice as many points, the two are merged
-    and their tree rebuilt. There are O(log F) trees and every point is rebuilt O(log F)
-    times, instead of one tree of all kept points rebuilt per frame. Measured on 50 frames of
-    80x60, whole images, 36k points kept (2 cores): 0.10 s, against 0.23 s for one tree of all
-    kept points rebuilt per frame and 0.39 s for a numpy voxel hash of the kept set (sorted
-    cell keys, 27-cell lookups); all three give identical points.
-    Queries run single-threaded: ``workers=-1`` spawns threads per call, which costs more than
-    it saves on a few thousand points.
+_CELL_BITS = 21  # bits of each cell index in a hash key (three of them in an int64)
+_HASH_MUL = -7046029254386353131  # 0x9E3779B97F4A7C15 as an int64 (Fibonacci hashing)
+
+
+@numba.njit(cache=True, nogil=True)
+def _dedup_kernel(points: np.ndarray, starts: np.ndarray, r: float) -> np.ndarray:
+    """(N,) bool: True for the points that lie at least ``r`` from every kept point of the
+    earlier frames; a point is kept when it is True.
+
+    points: (N, 3) float32, the frames' candidates one frame after another; starts: (F + 1,)
+    int64, frame f's candidates are ``points[starts[f]:starts[f + 1]]``.
+
+    A spatial hash of the kept points (cells of ``r * _CELL_MARGIN``, open addressing, one
+    linked list of points per cell): each candidate looks at the 27 cells around its own.
+    Distances are those of :func:`runtime.reference.dedup_reference` (float64 differences,
+    ``sqrt(dx^2 + dy^2 + dz^2) < r``), so the kept set is the same.
     """
+    n = points.shape[0]
+    keep = np.ones(n, dtype=np.bool_)
+    bits = 4
+    while (1 << bits) < 2 * n:
+        bits += 1
+    mask = (1 << bits) - 1
+    shift = 64 - bits  # the product's top bits index the table (its low bits mix poorly)
+    cap = 1 << bits
+    keys = np.full(cap, -1, dtype=np.int64)
+    heads = np.full(cap, -1, dtype=np.int64)
+    nxt = np.full(n, -1, dtype=np.int64)
+    cells = np.empty((n, 3), dtype=np.int64)
+    cell = r * _CELL_MARGIN
+    lo3 = np.empty(3, dtype=np.float64)
+    for a in range(3):
+        lo3[a] = np.float64(points[:, a].min())
+    for i in range(n):  # from 1: the cells around a point never go below 0
+        for a in range(3):
+            cells[i, a] = np.int64(math.floor((np.float64(points[i, a]) - lo3[a]) / cell)) + 1
+    for f in range(starts.shape[0] - 1):
+        lo, hi = starts[f], starts[f + 1]
+        for i in range(lo, hi):
+            px = np.float64(points[i, 0])
+            py = np.float64(points[i, 1])
+            pz = np.float64(points[i, 2])
+            near = False
+            for dx in range(-1, 2):
+                for dy in range(-1, 2):
+                    for dz in range(-1, 2):
+                        key = (((cells[i, 0] + dx) << (2 * _CELL_BITS))
+                               | ((cells[i, 1] + dy) << _CELL_BITS) | (cells[i, 2] + dz))
+                        slot = ((key * _HASH_MUL) >> shift) & mask
+                        while keys[slot] != -1 and keys[slot] != key:
+                            slot = (slot + 1) & mask
+                        j = heads[slot] if keys[slot] == key else -1
+                        while j >= 0:
+                            ex = px - np.float64(points[j, 0])
+                            ey = py - np.float64(points[j, 1])
+                            ez = pz - np.float64(points[j, 2])
+                            if math.sqrt(ex * ex + ey * ey + ez * ez) < r:
+                                near = True
+                                break
+                            j = nxt[j]
+                        if near:
+                            break
+                    if near:
+                        break
+                if near:
+                    break
+            keep[i] = not near
+        for i in range(lo, hi):  # this frame's kept points join the set for the next frames
+            if not keep[i]:
+                continue
+            key = (cells[i, 0] << (2 * _CELL_BITS)) | (cells[i, 1] << _CELL_BITS) | cells[i, 2]
+            slot = ((key * _HASH_MUL) >> shift) & mask
+            while keys[slot] != -1 and keys[slot] != key:
+                slot = (slot + 1) & mask
+            keys[slot] = key
+            nxt[i] = heads[slot]
+            heads[slot] = i
+    return keep
 
-    def __init__(self) -> None:
-        self._blocks: list[tuple[np.ndarray, cKDTree]] = []
 
-    def far_from_all(self, query: np.ndarray, r: float) -> np.ndarray:
-        """(n,) bool: True where no kept point lies closer than ``r`` (strictly) to ``query``."""
-        keep = np.ones(query.shape[0], dtype=bool)
-        for _, tree in self._blocks:
-            idx = np.flatnonzero(keep)
-            if idx.size == 0:
-                break
-            dist, _ = tree.query(query[idx], k=1, distance_upper_bound=r)
-            keep[idx[dist < r]] = False
-        return keep
+def dedup_across_frames(points: np.ndarray, starts: np.ndarray, r: float) -> np.ndarray:
+    """(N,) bool: which of the frames' candidate points to keep (step 2 of the module doc).
 
-    def add(self, pts: np.ndarray) -> None:
-        if pts.shape[0] == 0:
-            return
-        block = pts
-        while self._blocks and self._blocks[-1][0].shape[0] <= 2 * block.shape[0]:
-            block = np.concatenate([self._blocks.pop()[0], block], axis=0)
-        self._blocks.append((block, cKDTree(block, balanced_tree=False)))
+    points: (N, 3) float32 world, one frame's candidates after another; starts: (F + 1,) int
+    offsets of the frames in ``points``; r: metres. A candidate is dropped when a point kept
+    from an earlier frame lies closer than ``r``; points of one frame never drop each other.
+    Compiled (numba, :func:`_dedup_kernel`); ``scatterdet bench``'s kernel table times it
+    against the brute-force reference and one cKDTree rebuilt per frame. It replaced a forest
+    of cKDTrees (one per merged block of frames): the same kept set, and on the benchmark's
+    50-frame scene the whole of :func:`scatter_points` (with the compiled frame masks) took
+    18 ms instead of 60 (this machine, 2 cores, both shared with a training run).
+    """
+    pts = np.ascontiguousarray(points, dtype=np.float32).reshape(-1, 3)
+    st = np.ascontiguousarray(starts, dtype=np.int64)
+    if st.ndim != 1 or st.size < 1 or st[0] != 0 or st[-1] != pts.shape[0] or (
+            np.diff(st) < 0).any():
+        raise ValueError(f"starts must rise from 0 to the number of points ({pts.shape[0]}), "
+                         f"got {st.tolist()[:8]}")
+    if pts.shape[0] == 0:
+        return np.zeros(0, dtype=bool)
+    if not np.isfinite(pts).all():
+        raise ValueError("points hold NaN or inf")
+    extent = float((pts.max(axis=0).astype(np.float64) - pts.min(axis=0)).max())
+    if extent / (r * _CELL_MARGIN) >= (1 << _CELL_BITS) - 3:
+        raise ValueError(f"the points span {extent:.1f} m: more than {(1 << _CELL_BITS) - 3} "
+                         f"cells of r = {r} m along one axis, the dedup's hash keys")
+    return _dedup_kernel(pts, st, float(r))
 
 
 def scatter_points(
@@ -272,24 +394,26 @@ def scatter_points(
         raise ValueError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
 
     h, w = d_all.shape[1:]
-    kept = _KeptSet()
+    checked = [validate_depth(d_all[f], f"depths[{f}]") for f in range(n_frames)]
+    Ks_ok = [validate_intrinsics(K_all[f], f"Ks[{f}]") for f in range(n_frames)]
+    b_ok = [None if boxes is None else _check_boxes(boxes[f], (w, h), f"boxes[{f}]")
+            for f in range(n_frames)]
+    masks = (_frame_masks(np.stack(checked), np.stack(Ks_ok), b_ok, rr) if n_frames
+             else np.zeros((0, h, w), bool))
     out_pts, out_pix, out_frame = [], [], []
     for f in range(n_frames):
-        depth = validate_depth(d_all[f], f"depths[{f}]")
-        K = validate_intrinsics(K_all[f], f"Ks[{f}]")
-        b = None if boxes is None else _check_boxes(boxes[f], (w, h), f"boxes[{f}]")
-        mask = _frame_mask(depth, float(K[0, 0]), float(K[1, 1]), b, rr)
-        if not mask.any():
+        if not masks[f].any():
             continue
-        pts, pix = _back_project(depth, K, p_all[f], mask)
-        sel = kept.far_from_all(pts, rr)
-        pts, pix = pts[sel], pix[sel]
-        if pts.shape[0] == 0:
-            continue
-        kept.add(pts)
+        pts, pix = _back_project(checked[f], Ks_ok[f], p_all[f], masks[f])
         out_pts.append(pts)
         out_pix.append(pix)
         out_frame.append(np.full(pts.shape[0], f, dtype=np.int32))
+    if out_pts:
+        starts = np.concatenate([[0], np.cumsum([len(p) for p in out_pts])])
+        sel = dedup_across_frames(np.concatenate(out_pts), starts, rr)
+        out_pts = [p[sel[a:b]] for p, a, b in zip(out_pts, starts[:-1], starts[1:])]
+        out_pix = [p[sel[a:b]] for p, a, b in zip(out_pix, starts[:-1], starts[1:])]
+        out_frame = [p[sel[a:b]] for p, a, b in zip(out_frame, starts[:-1], starts[1:])]
 
     if not out_pts:
         return ScatteredPoints(

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from runtime.reference import dedup_reference
-from runtime.scatter import ScatteredPoints, scatter_frame, scatter_points
+from runtime.reference import dedup_reference, frame_mask_reference
+from runtime.scatter import ScatteredPoints, dedup_across_frames, scatter_frame, scatter_points
 
 H, W = 30, 40
 K = np.array([[50.0, 0.0, 20.0], [0.0, 50.0, 15.0], [0.0, 0.0, 1.0]])
@@ -268,3 +268,71 @@ def test_scatter_points_rejects_bad_inputs():
     bad[1, 0, 0] = np.inf
     with pytest.raises(ValueError, match=r"poses\[1\]"):
         scatter_points(depths, Ks, bad, None, r=0.04, p_max=10, rng=rng)
+
+
+def _mask_of(pix: np.ndarray, h: int, w: int) -> np.ndarray:
+    m = np.zeros((h, w), bool)
+    m[(pix[:, 1] - 0.5).astype(int), (pix[:, 0] - 0.5).astype(int)] = True
+    return m
+
+
+def test_compiled_frame_mask_equals_the_numpy_reference():
+    """Random depth with holes and repeated values (even and odd counts of valid pixels, ties
+    in the median), boxes overlapping, empty, clipped or outside the image."""
+    rng = np.random.default_rng(3)
+    h, w = 30, 40
+    for trial in range(60):
+        depth = rng.choice([0.5, 1.25, 2.0, 3.3], size=(h, w)).astype(np.float32)
+        if trial % 2:
+            depth = rng.uniform(0.3, 6.0, size=(h, w)).astype(np.float32)
+        depth[rng.random((h, w)) < 0.3] = 0.0
+        K = np.array([[rng.uniform(20, 90), 0, w / 2], [0, rng.uniform(20, 90), h / 2], [0, 0, 1]])
+        x0, y0 = rng.uniform(-5, w, 6), rng.uniform(-5, h, 6)
+        boxes = np.stack([x0, y0, x0 + rng.uniform(0, 25, 6), y0 + rng.uniform(0, 20, 6)], 1)
+        r = float(rng.choice([0.01, 0.04, 0.1]))
+        for b in (boxes, None, np.zeros((0, 4))):
+            _, pix = scatter_frame(depth, K, np.eye(4), b, r=r)
+            np.testing.assert_array_equal(_mask_of(pix, h, w),
+                                          frame_mask_reference(depth, K, b, r))
+
+
+def _dedup_brute_force(points: np.ndarray, starts: np.ndarray, r: float) -> np.ndarray:
+    keep = np.ones(len(points), bool)
+    p64 = points.astype(np.float64)
+    for f in range(1, len(starts) - 1):
+        lo, hi = starts[f], starts[f + 1]
+        kept = p64[:lo][keep[:lo]]
+        if len(kept) and hi > lo:
+            d = np.sqrt(((p64[lo:hi, None] - kept[None]) ** 2).sum(-1))
+            keep[lo:hi] = ~(d < r).any(axis=1)
+    return keep
+
+
+def test_dedup_across_frames_equals_brute_force():
+    rng = np.random.default_rng(5)
+    for trial in range(20):
+        n_frames = int(rng.integers(1, 9))
+        sizes = rng.integers(0, 300, n_frames)
+        centre = rng.uniform(-1e3, 1e3, 3) if trial % 3 == 0 else np.zeros(3)
+        pts = (centre + rng.normal(0, 0.3, (int(sizes.sum()), 3))).astype(np.float32)
+        starts = np.concatenate([[0], np.cumsum(sizes)])
+        r = float(rng.choice([0.02, 0.05, 0.2]))
+        got = dedup_across_frames(pts, starts, r)
+        np.testing.assert_array_equal(got, _dedup_brute_force(pts, starts, r))
+        assert got[: starts[1]].all()  # the first frame's points are all kept
+
+
+def test_dedup_across_frames_refuses_what_it_cannot_hash():
+    pts = np.zeros((4, 3), np.float32)
+    with pytest.raises(ValueError, match="starts"):
+        dedup_across_frames(pts, np.array([0, 5]), 0.04)
+    with pytest.raises(ValueError, match="starts"):
+        dedup_across_frames(pts, np.array([0, 3, 2, 4]), 0.04)
+    far = np.array([[0, 0, 0], [2e5, 0, 0]], np.float32)
+    with pytest.raises(ValueError, match="span"):
+        dedup_across_frames(far, np.array([0, 1, 2]), 0.04)
+    nan = pts.copy()
+    nan[1, 2] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        dedup_across_frames(nan, np.array([0, 2, 4]), 0.04)
+    assert dedup_across_frames(np.zeros((0, 3), np.float32), np.array([0]), 0.04).shape == (0,)
