@@ -31,7 +31,13 @@ from runtime.boxes import box_corners
 from runtime.bundle import Bundle, BundleError, load_bundle
 from runtime.keyframes import select_keyframes
 from runtime.pipeline import OnnxStageRunner, Pipeline, StageRunner
-from runtime.preprocess import frame_to_network, map_frames, resize_depth, scale_boxes
+from runtime.preprocess import (
+    frame_to_network,
+    images_to_tensor,
+    map_frames,
+    resize_depth,
+    scale_boxes,
+)
 from runtime.scene import (
     Frame,
     Scene,
@@ -327,15 +333,15 @@ class Detector:
         size = glue.image_size
 
         def to_network(f: Frame) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-            """One keyframe decoded (when read from a file), resized and normalised."""
-            chw, Kn = frame_to_network(f.color(), f.K, size)
+            """One keyframe decoded (when read from a file) and resized to the network's size."""
+            small, Kn = frame_to_network(f.color(), f.K, size)
             if not oracle_depth:
-                return chw, Kn, None
+                return small, Kn, None
             d = f.depth_m()
             if d is None:
                 raise SceneError(f"frame {f.frame_id}: oracle depth asked for but the frame "
                                  "has no depth")
-            return chw, Kn, resize_depth(d, glue.feature_size)
+            return small, Kn, resize_depth(d, glue.feature_size)
 
         prepared = map_frames(to_network, chosen)  # on every core: cv2 releases the GIL
         images = [p[0] for p in prepared]
@@ -348,7 +354,8 @@ class Detector:
             boxes.append(scale_boxes(np.array([b.bbox for b in b2]).reshape(-1, 4), sx, sy))
             labels.append(np.array([b.class_id for b in b2], dtype=np.int64))
         return NetworkInputs(
-            images=np.stack(images), K_net=np.stack(Ks), poses=np.stack([f.pose for f in chosen]),
+            images=images_to_tensor(np.stack(images)), K_net=np.stack(Ks),
+            poses=np.stack([f.pose for f in chosen]),
             boxes=boxes if with_boxes else None, labels=labels if with_boxes else None,
             oracle_depth=np.stack(depths) if oracle_depth else None, frames=tuple(chosen),
             skipped=tuple(skipped), used_2d_boxes=bool(with_boxes))
