@@ -202,7 +202,11 @@ class SessionSettings:
     cpu_mem_arena: onnxruntime's CPU arena allocator (``SessionOptions.enable_cpu_mem_arena``);
     mem_pattern: planning each run's memory from the shapes of the previous runs
     (``enable_mem_pattern``); arena_shrinkage: hand the arena's free chunks back after every
-    run (run option ``memory.enable_memory_arena_shrinkage``; only with the arena on).
+    run (run option ``memory.enable_memory_arena_shrinkage``; only with the arena on);
+    intra_op_spinning: the intra-op threads busy-wait for work after a run (session config
+    ``session.intra_op.allow_spinning``; onnxruntime's default is on). Every stage has its own
+    session and thread pool, so with spinning on a stage's idle threads keep a core busy
+    while the glue and the next stage run (``scripts/spin_ab.py`` measures the two).
 
     The defaults were chosen by measurement (issue 13). A fresh ``scatterdet serve`` of the
     shipped bundle under 6 bursts of 4 clients x 4 requests of 30 frames (different scenes and
@@ -226,6 +230,7 @@ class SessionSettings:
     cpu_mem_arena: bool = True
     mem_pattern: bool = True
     arena_shrinkage: bool = False
+    intra_op_spinning: bool = True
 
     @classmethod
     def from_manifest(cls, section: Any, where: str = "manifest") -> SessionSettings:
@@ -501,6 +506,8 @@ def create_sessions(
             opts.intra_op_num_threads = threads
         opts.enable_cpu_mem_arena = base.cpu_mem_arena
         opts.enable_mem_pattern = base.mem_pattern
+        opts.add_session_config_entry("session.intra_op.allow_spinning",
+                                      "1" if base.intra_op_spinning else "0")
         sess = ort.InferenceSession(str(bundle.stage_path(stage)), sess_options=opts,
                                     providers=chosen)
         meta = sess.get_modelmeta().custom_metadata_map

@@ -232,13 +232,15 @@ class Detector:
     allocator (off: every tensor goes back to the C heap when freed; ``scatterdet serve``
     turns it off, ``service.inference.SERVICE_CPU_MEM_ARENA``); arena_shrinkage: hand the
     arena's free memory back after every stage run (slower: each run faults its tensors in
-    again); both default to the bundle's setting (``SessionSettings``).
+    again); intra_op_spinning: onnxruntime's intra-op threads busy-wait after a run; all three
+    default to the bundle's setting (``SessionSettings``).
     """
 
     def __init__(self, bundle: str | Path | Bundle | None = None, *,
                  providers: Sequence[str] | None = None, threads: int | None = None,
                  cpu_mem_arena: bool | None = None,
-                 arena_shrinkage: bool | None = None) -> None:
+                 arena_shrinkage: bool | None = None,
+                 intra_op_spinning: bool | None = None) -> None:
         if bundle is None:
             bundle = default_bundle_path()
             if not bundle.is_dir():
@@ -246,7 +248,8 @@ class Detector:
                     f"no default bundle at {bundle}: pass Detector(bundle_dir) or set "
                     f"{BUNDLE_ENV} to a bundle directory (`scatterdet export` writes one)")
         self.bundle = bundle if isinstance(bundle, Bundle) else load_bundle(bundle)
-        chosen = {"cpu_mem_arena": cpu_mem_arena, "arena_shrinkage": arena_shrinkage}
+        chosen = {"cpu_mem_arena": cpu_mem_arena, "arena_shrinkage": arena_shrinkage,
+                  "intra_op_spinning": intra_op_spinning}
         for name, value in chosen.items():
             if value is not None and not isinstance(value, bool):
                 raise TypeError(f"{name} must be True, False or None, got {value!r}")

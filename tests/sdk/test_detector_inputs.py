@@ -8,6 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
+from runtime.bundle import SessionSettings
 from runtime.scene import SceneError, SceneWarning
 from sdk import Detector
 
@@ -115,9 +116,16 @@ def _shrinks(det: Detector) -> list[bool]:
     return [o is not None for o in det.pipeline.runner.run_options.values()]
 
 
+def _spins(det: Detector) -> list[bool]:
+    key = "session.intra_op.allow_spinning"
+    return [s.get_session_options().get_session_config_entry(key) == "1"
+            for s in det.pipeline.runner.sessions.values()]
+
+
 @pytest.mark.parametrize("option, exported, sessions_say", [
     ("arena_shrinkage", False, _shrinks),
     ("cpu_mem_arena", True, _arena_on),
+    ("intra_op_spinning", SessionSettings().intra_op_spinning, _spins),
 ])
 def test_session_memory_settings_are_per_detector_choices_that_change_no_result(
         tiny_bundle, option, exported, sessions_say):
