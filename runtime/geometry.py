@@ -11,6 +11,9 @@ their geometry instead of recomputing it. Torch-free.
 
 from __future__ import annotations
 
+import math
+
+import numba
 import numpy as np
 
 __all__ = ["CANONICAL_YAW_STEP", "CENTROID_CELL", "EIGEN_GAP", "GEOMETRY_CHANNELS",
@@ -186,31 +189,75 @@ def centroid_offsets(points: np.ndarray, radii: tuple[float, ...] | list[float],
     corners per point and radius, so the cost grows with the cloud's extent and the points, not
     with the points in each cube.
     """
-    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    out = np.zeros((len(p), 3 * len(radii)), np.float32)
+    p = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
     if len(p) == 0 or len(radii) == 0:
-        return out
-    lo = p.min(axis=0)
-    rel = p - lo
-    idx = np.floor(rel / cell).astype(np.int64)  # (P, 3) grid cells
-    shape = idx.max(axis=0) + 1
-    dims = tuple(int(v) for v in shape)
-    flat = np.ravel_multi_index(tuple(idx.T), dims)
-    size = int(np.prod(shape))
-    # (4, X+1, Y+1, Z+1): count, x, y, z sums, each cumulated over the three axes, zero-padded
-    table = np.zeros((4, *(d + 1 for d in dims)))
-    for c, w in enumerate((None, rel[:, 0], rel[:, 1], rel[:, 2])):
-        g = np.bincount(flat, weights=w, minlength=size).reshape(dims)
-        table[c, 1:, 1:, 1:] = g.cumsum(0).cumsum(1).cumsum(2)
-    for j, r in enumerate(radii):
-        k = max(1, int(round(float(r) / cell)))
-        a = np.maximum(idx - k, 0)  # (P, 3) first cell of the cube
-        b = np.minimum(idx + k, shape - 1) + 1  # one past its last
-        total = np.zeros((4, len(p)))
-        for corner in range(8):
-            pick = [(b if corner >> axis & 1 else a)[:, axis] for axis in range(3)]
-            sign = (-1.0) ** (3 - bin(corner).count("1"))
-            total += sign * table[:, pick[0], pick[1], pick[2]]
-        centroid = total[1:].T / np.maximum(total[0], 1.0)[:, None]
-        out[:, 3 * j:3 * j + 3] = ((centroid - rel) / float(r)).astype(np.float32)
+        return np.zeros((len(p), 3 * len(radii)), np.float32)
+    rs = np.array([float(r) for r in radii], np.float64)
+    ks = np.array([max(1, int(round(float(r) / cell))) for r in radii], np.int64)
+    return _centroid_kernel(p, rs, ks, float(cell))
+
+
+@numba.njit(cache=True, nogil=True)
+def _centroid_kernel(p: np.ndarray, radii: np.ndarray, ks: np.ndarray,
+                     cell: float) -> np.ndarray:
+    """:func:`centroid_offsets` compiled: (P, 3 R) float32 from (P, 3) float64 points, the
+    radii and their half-widths in cells. The same float64 operations in the same order as
+    the numpy formulation it replaced (``runtime.reference.centroid_offsets_reference``):
+    per-cell sums in point order, cumulative sums along x, then y, then z, and the 8 corners
+    of each cube added in corner order, so the offsets are equal bit for bit."""
+    n = p.shape[0]
+    lo = np.empty(3)
+    for a in range(3):
+        lo[a] = p[:, a].min()
+    rel = np.empty((n, 3))
+    idx = np.empty((n, 3), np.int64)
+    shape = np.zeros(3, np.int64)
+    for i in range(n):
+        for a in range(3):
+            rel[i, a] = p[i, a] - lo[a]
+            idx[i, a] = np.int64(math.floor(rel[i, a] / cell))
+            shape[a] = max(shape[a], idx[i, a] + 1)
+    sx, sy, sz = shape[0], shape[1], shape[2]
+    # (4, X+1, Y+1, Z+1): count, x, y, z sums, cumulated over the three axes, zero-padded
+    table = np.zeros((4, sx + 1, sy + 1, sz + 1))
+    for i in range(n):
+        x, y, z = idx[i, 0] + 1, idx[i, 1] + 1, idx[i, 2] + 1
+        table[0, x, y, z] += 1.0
+        for c in range(3):
+            table[c + 1, x, y, z] += rel[i, c]
+    for c in range(4):
+        for x in range(2, sx + 1):
+            for y in range(1, sy + 1):
+                for z in range(1, sz + 1):
+                    table[c, x, y, z] += table[c, x - 1, y, z]
+        for x in range(1, sx + 1):
+            for y in range(2, sy + 1):
+                for z in range(1, sz + 1):
+                    table[c, x, y, z] += table[c, x, y - 1, z]
+        for x in range(1, sx + 1):
+            for y in range(1, sy + 1):
+                for z in range(2, sz + 1):
+                    table[c, x, y, z] += table[c, x, y, z - 1]
+    out = np.zeros((n, 3 * radii.shape[0]), np.float32)
+    lo_c = np.empty(3, np.int64)
+    hi_c = np.empty(3, np.int64)
+    total = np.empty(4)
+    for j in range(radii.shape[0]):
+        k = ks[j]
+        for i in range(n):
+            for a in range(3):
+                lo_c[a] = max(idx[i, a] - k, 0)  # the cube's first cell
+                hi_c[a] = min(idx[i, a] + k, shape[a] - 1) + 1  # one past its last
+            total[:] = 0.0
+            for corner in range(8):
+                cx = hi_c[0] if corner & 1 else lo_c[0]
+                cy = hi_c[1] if corner >> 1 & 1 else lo_c[1]
+                cz = hi_c[2] if corner >> 2 & 1 else lo_c[2]
+                ones = (corner & 1) + (corner >> 1 & 1) + (corner >> 2 & 1)
+                sign = 1.0 if (3 - ones) % 2 == 0 else -1.0
+                for c in range(4):
+                    total[c] += sign * table[c, cx, cy, cz]
+            count = max(total[0], 1.0)
+            for a in range(3):
+                out[i, 3 * j + a] = np.float32(((total[a + 1] / count) - rel[i, a]) / radii[j])
     return out

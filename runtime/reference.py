@@ -9,6 +9,8 @@ runtime's fast paths equal to, and that ``scatterdet bench`` times them against.
 - :func:`voxel_maps_reference`: voxelisation and the U-Net index maps of
   :func:`runtime.voxelize.voxelize` / :func:`runtime.voxelize.build_unet_maps` with Python
   dicts and sets, one voxel at a time.
+- :func:`centroid_offsets_reference`: the neighbourhood centroids of
+  :func:`runtime.geometry.centroid_offsets` from numpy summed-area tables.
 - :func:`fps_reference`: farthest point sampling in plain numpy (it lives beside the compiled
   path in :mod:`runtime.sampling`).
 - :func:`nms_reference`: textbook greedy rotated 3D NMS, one box at a time.
@@ -28,6 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from runtime.boxes import box_iou_3d
+from runtime.geometry import CENTROID_CELL
 from runtime.keyframes import validate_pose_array
 from runtime.sampling import _fps_reference as fps_reference
 from runtime.scatter import _back_project, _check_boxes
@@ -35,6 +38,7 @@ from runtime.scene import validate_depth, validate_intrinsics
 
 __all__ = [
     "VoxelMapsReference",
+    "centroid_offsets_reference",
     "dedup_reference",
     "fps_reference",
     "frame_mask_reference",
@@ -44,6 +48,41 @@ __all__ = [
 ]
 
 _BLOCK_PAIRS = 4_000_000  # distances computed at once by dedup_reference (~100 MB of float64)
+
+
+def centroid_offsets_reference(points: np.ndarray, radii: tuple[float, ...] | list[float],
+                               cell: float = CENTROID_CELL) -> np.ndarray:
+    """:func:`runtime.geometry.centroid_offsets` in numpy (dense grids of counts and coordinate
+    sums, summed-area tables by ``cumsum``, 8 corners gathered per radius): the formulation the
+    compiled kernel replaced, which the tests hold it equal to bit for bit."""
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    out = np.zeros((len(p), 3 * len(radii)), np.float32)
+    if len(p) == 0 or len(radii) == 0:
+        return out
+    lo = p.min(axis=0)
+    rel = p - lo
+    idx = np.floor(rel / cell).astype(np.int64)  # (P, 3) grid cells
+    shape = idx.max(axis=0) + 1
+    dims = tuple(int(v) for v in shape)
+    flat = np.ravel_multi_index(tuple(idx.T), dims)
+    size = int(np.prod(shape))
+    # (4, X+1, Y+1, Z+1): count, x, y, z sums, each cumulated over the three axes, zero-padded
+    table = np.zeros((4, *(d + 1 for d in dims)))
+    for c, w in enumerate((None, rel[:, 0], rel[:, 1], rel[:, 2])):
+        g = np.bincount(flat, weights=w, minlength=size).reshape(dims)
+        table[c, 1:, 1:, 1:] = g.cumsum(0).cumsum(1).cumsum(2)
+    for j, r in enumerate(radii):
+        k = max(1, int(round(float(r) / cell)))
+        a = np.maximum(idx - k, 0)  # (P, 3) first cell of the cube
+        b = np.minimum(idx + k, shape - 1) + 1  # one past its last
+        total = np.zeros((4, len(p)))
+        for corner in range(8):
+            pick = [(b if corner >> axis & 1 else a)[:, axis] for axis in range(3)]
+            sign = (-1.0) ** (3 - bin(corner).count("1"))
+            total += sign * table[:, pick[0], pick[1], pick[2]]
+        centroid = total[1:].T / np.maximum(total[0], 1.0)[:, None]
+        out[:, 3 * j:3 * j + 3] = ((centroid - rel) / float(r)).astype(np.float32)
+    return out
 
 
 def _grid_reference(lo: int, hi: int, stride: float) -> np.ndarray:

@@ -17,6 +17,7 @@ from runtime.geometry import (
     rotate_geometry,
 )
 from runtime.glue import GlueParams, RawDetections, backbone_frame, detections_to_world
+from runtime.reference import centroid_offsets_reference
 from runtime.sampling import knn_graph
 
 
@@ -192,6 +193,17 @@ def test_centroid_offsets_equal_the_brute_force_cube_means():
     got = centroid_offsets(pts, (0.25, 0.6))
     assert got.shape == (400, 6) and got.dtype == np.float32
     np.testing.assert_allclose(got, _centroid_brute(pts, (0.25, 0.6)), atol=2e-5)
+
+
+def test_compiled_centroid_offsets_equal_the_numpy_formulation_bit_for_bit():
+    rng = np.random.default_rng(11)
+    for trial in range(12):
+        n = int(rng.integers(1, 2500))
+        pts = rng.normal(0, float(rng.uniform(0.2, 3.0)), (n, 3)) + rng.uniform(-50, 50, 3)
+        pts = pts.astype(np.float32)
+        radii = tuple(float(r) for r in rng.uniform(0.04, 1.5, int(rng.integers(1, 4))))
+        np.testing.assert_array_equal(centroid_offsets(pts, radii),
+                                      centroid_offsets_reference(pts, radii))
 
 
 def test_centroid_offsets_point_to_the_mass_and_handle_edge_cases():
