@@ -26,6 +26,7 @@ import itertools
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from runtime.sampling import as_points
@@ -145,18 +146,45 @@ def _check_coords(coords: object) -> np.ndarray:
     return arr
 
 
-def _lookup(
-    sorted_keys: np.ndarray, order: np.ndarray, queries: np.ndarray, missing: int
-) -> np.ndarray:
-    """Rows (in the original order) holding each query key, ``missing`` where absent.
+_HASH_MUL = -7046029254386353131  # 0x9E3779B97F4A7C15 as an int64 (Fibonacci hashing)
 
-    sorted_keys: (V,) ascending keys; order: (V,) original row of each sorted key.
+
+@numba.njit(cache=True, nogil=True)
+def _neighbour_rows(keys: np.ndarray, rows: np.ndarray, deltas: np.ndarray,
+                    missing: int) -> np.ndarray:
+    """(V, D) int64: the row holding key ``keys[i] + deltas[j]``, ``missing`` where none does.
+
+    keys: (V,) int64 unique keys of the level; rows: (V,) int64 the row of each key; deltas:
+    (D,) int64 key offsets. One open-addressing hash table of the keys (twice their count,
+    indexed by the top bits of a Fibonacci product), then D probes per key.
     """
-    if sorted_keys.size == 0:
-        return np.full(queries.shape, missing, dtype=np.int64)
-    pos = np.searchsorted(sorted_keys, queries)
-    pos = np.minimum(pos, sorted_keys.size - 1)
-    return np.where(sorted_keys[pos] == queries, order[pos], missing).astype(np.int64)
+    n = keys.shape[0]
+    bits = 4
+    while (1 << bits) < 2 * n:
+        bits += 1
+    mask = (1 << bits) - 1
+    shift = 64 - bits
+    table_keys = np.empty(1 << bits, dtype=np.int64)
+    table_rows = np.full(1 << bits, -1, dtype=np.int64)
+    for i in range(n):
+        slot = ((keys[i] * _HASH_MUL) >> shift) & mask
+        while table_rows[slot] != -1:
+            slot = (slot + 1) & mask
+        table_keys[slot] = keys[i]
+        table_rows[slot] = rows[i]
+    out = np.empty((n, deltas.shape[0]), dtype=np.int64)
+    for i in range(n):
+        for j in range(deltas.shape[0]):
+            q = keys[i] + deltas[j]
+            slot = ((q * _HASH_MUL) >> shift) & mask
+            found = missing
+            while table_rows[slot] != -1:
+                if table_keys[slot] == q:
+                    found = table_rows[slot]
+                    break
+                slot = (slot + 1) & mask
+            out[i, j] = found
+    return out
 
 
 def voxelize(points: np.ndarray, voxel_size: float) -> Voxels:
@@ -217,8 +245,7 @@ def build_unet_maps(coords: np.ndarray, levels: int) -> UNetMaps:
     transitions: list[UNetTransition] = []
     for level in range(int(levels)):
         n = cur.shape[0]
-        queries = keys[:, None] + _NEIGHBOUR_KEYS[None, :]  # (V_l, 27)
-        neighbours = _lookup(sorted_keys, order, queries, n)
+        neighbours = _neighbour_rows(keys, np.arange(n, dtype=np.int64), _NEIGHBOUR_KEYS, n)
         out_levels.append(UNetLevel(coords=cur.astype(np.int32), neighbours=neighbours))
         if level == levels - 1:
             break
@@ -231,8 +258,6 @@ def build_unet_maps(coords: np.ndarray, levels: int) -> UNetMaps:
         down[up_parent, up_offset] = np.arange(n, dtype=np.int64)  # unique (parent, offset)
         transitions.append(UNetTransition(down=down, up_parent=up_parent, up_offset=up_offset))
         keys = parent_keys
-        sorted_keys = parent_keys
-        order = np.arange(parent_keys.size, dtype=np.int64)
         cur = _decode(parent_keys)
     return UNetMaps(levels=tuple(out_levels), transitions=tuple(transitions))
 
