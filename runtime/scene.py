@@ -402,19 +402,30 @@ def read_matrix(path: Path) -> np.ndarray:
         raise SceneError(f"{path}: not a whitespace-separated matrix of numbers") from None
 
 
-def read_color(path: Path) -> np.ndarray:
-    """A colour frame as (H, W, 3) uint8 RGB."""
+def decode_color(data: np.ndarray) -> np.ndarray | None:
+    """Encoded JPEG/PNG bytes (a uint8 array) as (H, W, 3) uint8 RGB, or None when OpenCV
+    cannot decode them. The one decoder of colour frames: files (:func:`read_color`) and the
+    service's uploads alike (OpenCV, EXIF orientation applied)."""
     import cv2
 
+    try:
+        img = cv2.imdecode(data, cv2.IMREAD_COLOR)
+    except cv2.error:
+        return None
+    if img is None or img.ndim != 3 or img.shape[2] != 3:
+        return None
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)  # the same bytes as img[..., ::-1], 3x faster
+
+
+def read_color(path: Path) -> np.ndarray:
+    """A colour frame as (H, W, 3) uint8 RGB."""
     data = np.fromfile(path, dtype=np.uint8) if path.exists() else None
     if data is None or data.size == 0:
         raise SceneError(f"{path}: missing or empty image file")
-    img = cv2.imdecode(data, cv2.IMREAD_COLOR)
+    img = decode_color(data)
     if img is None:
         raise SceneError(f"{path}: cannot decode image (corrupt or not JPEG/PNG)")
-    if img.ndim != 3 or img.shape[2] != 3:  # IMREAD_COLOR gives 3 channels; kept as a guard
-        raise SceneError(f"{path}: decoded to shape {img.shape}, not (H, W, 3)")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)  # the same bytes as img[..., ::-1], 3x faster
+    return img
 
 
 def read_depth(path: Path) -> np.ndarray:

@@ -34,6 +34,7 @@ from runtime.scene import (
     Scene,
     SceneError,
     SkippedFrame,
+    decode_color,
     validate_boxes2d,
     validate_image,
     validate_intrinsics,
@@ -442,17 +443,12 @@ async def _check_form(form: FormData, settings: ServiceSettings,
 
 def decode_image(part: ImagePart) -> np.ndarray:
     """The pixels of an uploaded image as (H, W, 3) uint8 RGB, decoded as
-    ``runtime.scene.read_color`` decodes a file (OpenCV, EXIF orientation applied)."""
-    import cv2
-
-    try:
-        img = cv2.imdecode(np.frombuffer(part.data, dtype=np.uint8), cv2.IMREAD_COLOR)
-    except cv2.error:
-        img = None
+    ``runtime.scene.read_color`` decodes a file (``runtime.scene.decode_color``)."""
+    img = decode_color(np.frombuffer(part.data, dtype=np.uint8))
     if img is None:
         raise InvalidInput(f"frame {part.index}: cannot decode the {part.format} image "
                            "(truncated or corrupt)", frame=part.index, field="image")
-    return np.ascontiguousarray(img[:, :, ::-1])
+    return img
 
 
 def _decoded_or_error(part: ImagePart) -> np.ndarray | InvalidInput:
