@@ -177,6 +177,9 @@ class TrainConfig:
     # after stage 1, keep the image encoder's BatchNorm statistics: a sample's 32 frames of one
     # room are a far narrower batch than stage 1's frames from many rooms
     freeze_image_bn: bool = True
+    # stage "depth" trains only the depth head on the frozen encoder: the feature maps, and so
+    # the 3D stages trained on them, stay valid while the depth gets better
+    depth_head_only: bool = False
     model: ModelConfig = field(default_factory=ModelConfig)
 
     def to_dict(self) -> dict[str, Any]:

@@ -228,12 +228,20 @@ def _run_stage(model: ScatterDet, cfg: TrainConfig, stage: StageConfig,
     cached = stage.name in ("detect", "recon") and cfg.cache_draws > 0
     params: list[torch.nn.Parameter] = []
     targets: dict = {}
+    for p in model.parameters():  # a depth-head-only stage before this one froze the rest
+        p.requires_grad_(True)
     if recon:
         from train.recon import recon_bank_forward, recon_setup
 
         params, targets = recon_setup(model, cfg, scenes)
     elif cached:  # stage 3: the backbone and the head train
         params = [*model.backbone.parameters(), *model.proposal.parameters()]
+    elif stage.name == "depth" and cfg.depth_head_only:
+        for p in model.parameters():
+            p.requires_grad_(False)
+        params = list(model.image.depth.parameters())
+        for p in params:
+            p.requires_grad_(True)
     else:
         params = list(model.parameters())
     opt = torch.optim.Adam(params, lr=stage.lr)
@@ -252,6 +260,9 @@ def _run_stage(model: ScatterDet, cfg: TrainConfig, stage: StageConfig,
     # the same samples
     rng = np.random.default_rng([cfg.seed, zlib.crc32(stage.name.encode()), start])
     model.train(not (recon or cached))
+    if stage.name == "depth" and cfg.depth_head_only:
+        model.eval()  # the encoder's BatchNorm statistics stay those the 3D stages know
+        model.image.depth.train()
     if recon:
         model.shape_head.train()
     elif cached:

@@ -164,3 +164,25 @@ def test_init_from_a_model_without_centroid_inputs_keeps_its_votes(tiny, tmp_pat
     loss, _ = bank_step(wide, draw, wide_cfg, np.random.default_rng(0))
     loss.backward()
     assert stem.grad is not None and stem.grad[:, -6:].abs().sum() > 0
+
+
+def test_depth_head_only_stage_leaves_the_encoder_and_its_statistics_alone(tiny, tmp_path):
+    import dataclasses
+
+    from train.trainer import _run_stage
+
+    cfg = dataclasses.replace(_cfg(), depth_batch=4, depth_head_only=True, cache_draws=0)
+    torch.manual_seed(0)
+    model = ScatterDet(cfg.model)
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    with (tmp_path / "log.jsonl").open("a") as log:
+        _run_stage(model, cfg, StageConfig("depth", 2, 1e-2), [tiny], tmp_path, {}, log, False)
+    after = {k: v.clone() for k, v in model.state_dict().items()}
+    changed = {k for k in before if not torch.equal(before[k], after[k])}
+    assert changed and all(k.startswith("image.depth.") for k in changed), sorted(changed)[:5]
+    # the next stage trains everything again (the freeze does not leak)
+    full = dataclasses.replace(cfg, depth_head_only=False)
+    with (tmp_path / "log.jsonl").open("a") as log:
+        _run_stage(model, full, StageConfig("depth", 1, 1e-2), [tiny], tmp_path, {}, log, False)
+    assert not torch.equal(after["image.encoder.stem.0.0.weight"],
+                           model.state_dict()["image.encoder.stem.0.0.weight"])
