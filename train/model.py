@@ -262,3 +262,16 @@ class ScatterDet(nn.Module):
         )
         parts["voxels"] = float(len(v.seed_xyz))
         return det, parts, prop, v.frame.motion
+
+
+def train_only(model: nn.Module, part: nn.Module) -> list[nn.Parameter]:
+    """Everything of ``model`` but ``part`` frozen and in eval mode (BatchNorm statistics
+    included), ``part`` trainable and in train mode; returns ``part``'s parameters."""
+    model.eval()
+    for p in model.parameters():
+        p.requires_grad_(False)
+    part.train()
+    params = list(part.parameters())
+    for p in params:
+        p.requires_grad_(True)
+    return params

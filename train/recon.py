@@ -35,7 +35,7 @@ from train.config import TrainConfig
 from train.data import CachedScene, Sample
 from train.feature_bank import BankDraw, moved_draw
 from train.losses import NEAR
-from train.model import ForwardOutput, ScatterDet
+from train.model import ForwardOutput, ScatterDet, train_only
 from train.shape_fit import ShapeRun, load_decoder_weights, load_shape_run, shape_fields
 from train.vote_head import Proposals
 
@@ -104,14 +104,7 @@ def recon_setup(model: ScatterDet, cfg: TrainConfig, scenes: list[CachedScene]
 
 def freeze_for_recon(model: ScatterDet) -> list[torch.nn.Parameter]:
     """Everything but the shape head frozen and in eval mode; returns the head's parameters."""
-    model.eval()
-    for p in model.parameters():
-        p.requires_grad_(False)
-    model.shape_head.train()
-    params = list(model.shape_head.parameters())
-    for p in params:
-        p.requires_grad_(True)
-    return params
+    return train_only(model, model.shape_head)
 
 
 def recon_forward(model: ScatterDet, sample: Sample, targets: SceneTargets,

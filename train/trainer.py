@@ -44,7 +44,7 @@ from train.data import (
     make_sample,
     photometric,
 )
-from train.model import ForwardOutput, ScatterDet
+from train.model import ForwardOutput, ScatterDet, train_only
 
 
 def pick_device(name: str = "auto") -> torch.device:
@@ -226,6 +226,7 @@ def _run_stage(model: ScatterDet, cfg: TrainConfig, stage: StageConfig,
     recon = stage.name == "recon"  # the fourth stage: shape-code head, detector frozen
     # stage 3 (and recon) on the frozen image and point stages' cached outputs
     cached = stage.name in ("detect", "recon") and cfg.cache_draws > 0
+    head_only = stage.name == "depth" and cfg.depth_head_only
     params: list[torch.nn.Parameter] = []
     targets: dict = {}
     for p in model.parameters():  # a depth-head-only stage before this one froze the rest
@@ -236,12 +237,8 @@ def _run_stage(model: ScatterDet, cfg: TrainConfig, stage: StageConfig,
         params, targets = recon_setup(model, cfg, scenes)
     elif cached:  # stage 3: the backbone and the head train
         params = [*model.backbone.parameters(), *model.proposal.parameters()]
-    elif stage.name == "depth" and cfg.depth_head_only:
-        for p in model.parameters():
-            p.requires_grad_(False)
-        params = list(model.image.depth.parameters())
-        for p in params:
-            p.requires_grad_(True)
+    elif head_only:  # the encoder's BatchNorm statistics stay those the 3D stages know
+        params = train_only(model, model.image.depth)
     else:
         params = list(model.parameters())
     opt = torch.optim.Adam(params, lr=stage.lr)
@@ -259,9 +256,8 @@ def _run_stage(model: ScatterDet, cfg: TrainConfig, stage: StageConfig,
     # crc32, not hash(): str hashes change between processes, and a resumed run must draw
     # the same samples
     rng = np.random.default_rng([cfg.seed, zlib.crc32(stage.name.encode()), start])
-    model.train(not (recon or cached))
-    if stage.name == "depth" and cfg.depth_head_only:
-        model.eval()  # the encoder's BatchNorm statistics stay those the 3D stages know
+    model.train(not (recon or cached or head_only))
+    if head_only:
         model.image.depth.train()
     if recon:
         model.shape_head.train()
