@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
+from runtime.hashing import EMPTY, find_slot, table_bits
 from runtime.keyframes import validate_pose_array
 from runtime.scene import validate_depth, validate_intrinsics
 
@@ -102,7 +103,7 @@ def _grid_kernel(lo: int, hi: int, stride: float) -> np.ndarray:
 @numba.njit(cache=True, nogil=True)
 def _frame_masks_kernel(depths: np.ndarray, fx: np.ndarray, fy: np.ndarray,
                         ranges: np.ndarray, starts: np.ndarray, r: float) -> np.ndarray:
-    """(F, h, w) bool: each frame's pixels to back-project (see :func:`_frame_mask`).
+    """(F, h, w) bool: each frame's pixels to back-project (see :func:`_frame_masks`).
 
     depths: (F, h, w) float32, 0 = no depth; fx, fy: (F,) float64; ranges: (M, 4) int64 pixel
     ranges ``[u0, u1, v0, v1)`` of the boxes, frame f's at ``ranges[starts[f]:starts[f + 1]]``.
@@ -231,7 +232,34 @@ _CELL_MARGIN = 1.0 + 1e-6
 the same or adjacent cells, whatever the rounding of ``x / cell``."""
 
 _CELL_BITS = 21  # bits of each cell index in a hash key (three of them in an int64)
-_HASH_MUL = -7046029254386353131  # 0x9E3779B97F4A7C15 as an int64 (Fibonacci hashing)
+
+
+@numba.njit(cache=True, nogil=True)
+def _cell_key(cx: int, cy: int, cz: int) -> int:
+    return (cx << (2 * _CELL_BITS)) | (cy << _CELL_BITS) | cz
+
+
+@numba.njit(cache=True, nogil=True)
+def _near_kept(points: np.ndarray, i: int, cells: np.ndarray, keys: np.ndarray,
+               heads: np.ndarray, nxt: np.ndarray, bits: int, r: float) -> bool:
+    """Whether a kept point lies closer than ``r`` to ``points[i]``: the 27 cells around
+    its own, each cell's kept points walked from ``heads`` along ``nxt``."""
+    px = np.float64(points[i, 0])
+    py = np.float64(points[i, 1])
+    pz = np.float64(points[i, 2])
+    for dx in range(-1, 2):
+        for dy in range(-1, 2):
+            for dz in range(-1, 2):
+                key = _cell_key(cells[i, 0] + dx, cells[i, 1] + dy, cells[i, 2] + dz)
+                j = heads[find_slot(keys, key, bits)]  # -1 for an empty slot
+                while j >= 0:
+                    ex = px - np.float64(points[j, 0])
+                    ey = py - np.float64(points[j, 1])
+                    ez = pz - np.float64(points[j, 2])
+                    if math.sqrt(ex * ex + ey * ey + ez * ez) < r:
+                        return True
+                    j = nxt[j]
+    return False
 
 
 @numba.njit(cache=True, nogil=True)
@@ -249,15 +277,10 @@ def _dedup_kernel(points: np.ndarray, starts: np.ndarray, r: float) -> np.ndarra
     """
     n = points.shape[0]
     keep = np.ones(n, dtype=np.bool_)
-    bits = 4
-    while (1 << bits) < 2 * n:
-        bits += 1
-    mask = (1 << bits) - 1
-    shift = 64 - bits  # the product's top bits index the table (its low bits mix poorly)
-    cap = 1 << bits
-    keys = np.full(cap, -1, dtype=np.int64)
-    heads = np.full(cap, -1, dtype=np.int64)
-    nxt = np.full(n, -1, dtype=np.int64)
+    bits = table_bits(n)
+    keys = np.full(1 << bits, EMPTY, dtype=np.int64)  # cell keys (>= 0: cells start at 1)
+    heads = np.full(1 << bits, -1, dtype=np.int64)  # each cell's last kept point
+    nxt = np.full(n, -1, dtype=np.int64)  # the kept point before it in the same cell
     cells = np.empty((n, 3), dtype=np.int64)
     cell = r * _CELL_MARGIN
     lo3 = np.empty(3, dtype=np.float64)
@@ -269,41 +292,12 @@ def _dedup_kernel(points: np.ndarray, starts: np.ndarray, r: float) -> np.ndarra
     for f in range(starts.shape[0] - 1):
         lo, hi = starts[f], starts[f + 1]
         for i in range(lo, hi):
-            px = np.float64(points[i, 0])
-            py = np.float64(points[i, 1])
-            pz = np.float64(points[i, 2])
-            near = False
-            for dx in range(-1, 2):
-                for dy in range(-1, 2):
-                    for dz in range(-1, 2):
-                        key = (((cells[i, 0] + dx) << (2 * _CELL_BITS))
-                               | ((cells[i, 1] + dy) << _CELL_BITS) | (cells[i, 2] + dz))
-                        slot = ((key * _HASH_MUL) >> shift) & mask
-                        while keys[slot] != -1 and keys[slot] != key:
-                            slot = (slot + 1) & mask
-                        j = heads[slot] if keys[slot] == key else -1
-                        while j >= 0:
-                            ex = px - np.float64(points[j, 0])
-                            ey = py - np.float64(points[j, 1])
-                            ez = pz - np.float64(points[j, 2])
-                            if math.sqrt(ex * ex + ey * ey + ez * ez) < r:
-                                near = True
-                                break
-                            j = nxt[j]
-                        if near:
-                            break
-                    if near:
-                        break
-                if near:
-                    break
-            keep[i] = not near
+            keep[i] = not _near_kept(points, i, cells, keys, heads, nxt, bits, r)
         for i in range(lo, hi):  # this frame's kept points join the set for the next frames
             if not keep[i]:
                 continue
-            key = (cells[i, 0] << (2 * _CELL_BITS)) | (cells[i, 1] << _CELL_BITS) | cells[i, 2]
-            slot = ((key * _HASH_MUL) >> shift) & mask
-            while keys[slot] != -1 and keys[slot] != key:
-                slot = (slot + 1) & mask
+            key = _cell_key(cells[i, 0], cells[i, 1], cells[i, 2])
+            slot = find_slot(keys, key, bits)
             keys[slot] = key
             nxt[i] = heads[slot]
             heads[slot] = i

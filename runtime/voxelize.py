@@ -29,6 +29,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
+from runtime.hashing import EMPTY, find_slot, table_bits
 from runtime.sampling import as_points
 
 __all__ = [
@@ -146,44 +147,27 @@ def _check_coords(coords: object) -> np.ndarray:
     return arr
 
 
-_HASH_MUL = -7046029254386353131  # 0x9E3779B97F4A7C15 as an int64 (Fibonacci hashing)
-
-
 @numba.njit(cache=True, nogil=True)
 def _neighbour_rows(keys: np.ndarray, rows: np.ndarray, deltas: np.ndarray,
                     missing: int) -> np.ndarray:
     """(V, D) int64: the row holding key ``keys[i] + deltas[j]``, ``missing`` where none does.
 
-    keys: (V,) int64 unique keys of the level; rows: (V,) int64 the row of each key; deltas:
-    (D,) int64 key offsets. One open-addressing hash table of the keys (twice their count,
-    indexed by the top bits of a Fibonacci product), then D probes per key.
+    keys: (V,) int64 unique keys of the level (>= 0, as :func:`_encode` makes them); rows:
+    (V,) int64 the row of each key; deltas: (D,) int64 key offsets. One hash table of the keys
+    (``runtime.hashing``), then D probes per key.
     """
     n = keys.shape[0]
-    bits = 4
-    while (1 << bits) < 2 * n:
-        bits += 1
-    mask = (1 << bits) - 1
-    shift = 64 - bits
-    table_keys = np.empty(1 << bits, dtype=np.int64)
-    table_rows = np.full(1 << bits, -1, dtype=np.int64)
+    bits = table_bits(n)
+    table_keys = np.full(1 << bits, EMPTY, dtype=np.int64)
+    table_rows = np.full(1 << bits, missing, dtype=np.int64)
     for i in range(n):
-        slot = ((keys[i] * _HASH_MUL) >> shift) & mask
-        while table_rows[slot] != -1:
-            slot = (slot + 1) & mask
+        slot = find_slot(table_keys, keys[i], bits)
         table_keys[slot] = keys[i]
         table_rows[slot] = rows[i]
     out = np.empty((n, deltas.shape[0]), dtype=np.int64)
     for i in range(n):
         for j in range(deltas.shape[0]):
-            q = keys[i] + deltas[j]
-            slot = ((q * _HASH_MUL) >> shift) & mask
-            found = missing
-            while table_rows[slot] != -1:
-                if table_keys[slot] == q:
-                    found = table_rows[slot]
-                    break
-                slot = (slot + 1) & mask
-            out[i, j] = found
+            out[i, j] = table_rows[find_slot(table_keys, keys[i] + deltas[j], bits)]
     return out
 
 

@@ -1,0 +1,34 @@
+"""Open-addressing hash tables of non-negative int64 keys for the compiled glue kernels
+(``runtime.scatter``'s dedup, ``runtime.voxelize``'s neighbour maps). Torch-free.
+
+A table is an int64 key array of ``1 << bits`` slots filled with :data:`EMPTY` and any
+parallel value arrays the kernel keeps; a key's home slot is the top ``bits`` bits of its
+Fibonacci product (the low bits of the product mix poorly), and collisions probe linearly.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+EMPTY = -1  # the key of an unused slot: every key stored must be >= 0
+HASH_MUL = -7046029254386353131  # 0x9E3779B97F4A7C15 as an int64 (Fibonacci hashing)
+
+
+@numba.njit(cache=True, nogil=True)
+def table_bits(n: int) -> int:
+    """Slots (as a power of two) for ``n`` keys: at least twice as many, at least 16."""
+    bits = 4
+    while (1 << bits) < 2 * n:
+        bits += 1
+    return bits
+
+
+@numba.njit(cache=True, nogil=True)
+def find_slot(table: np.ndarray, key: int, bits: int) -> int:
+    """The slot holding ``key`` in ``table``, or the empty slot where it would go."""
+    mask = (1 << bits) - 1
+    slot = ((key * HASH_MUL) >> (64 - bits)) & mask
+    while table[slot] != EMPTY and table[slot] != key:
+        slot = (slot + 1) & mask
+    return slot
