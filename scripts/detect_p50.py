@@ -16,8 +16,6 @@ import json
 
 import numpy as np
 
-ONNX_STEPS = ("image_encoder", "point_features", "backbone", "proposal")
-
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -28,6 +26,7 @@ def main() -> None:
     args = ap.parse_args()
 
     import runtime
+    from runtime.bundle import STAGES  # the four ONNX stages: the rest is glue
     from sdk import Detector
 
     det = Detector(args.bundle, threads=args.threads)
@@ -38,7 +37,7 @@ def main() -> None:
     print(json.dumps({
         "runtime": runtime.__file__, "rounds": args.rounds,
         "total_ms": float(np.median([t["total"] for t in ts])),
-        "glue_ms": float(np.median([t["total"] - sum(t[k] for k in ONNX_STEPS) for t in ts])),
+        "glue_ms": float(np.median([t["total"] - sum(t[k] for k in STAGES) for t in ts])),
         "detections": len(runs[-1].detections)}))
 
 

@@ -18,8 +18,6 @@ from pathlib import Path
 
 import numpy as np
 
-ONNX_STEPS = ("image_encoder", "point_features", "backbone", "proposal")
-
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -30,6 +28,7 @@ def main() -> None:
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
 
+    from runtime.bundle import STAGES  # the four ONNX stages: the rest is glue
     from sdk import Detector
 
     with tempfile.TemporaryDirectory(prefix="spin-ab-") as tmp:
@@ -52,7 +51,7 @@ def main() -> None:
     for name, ts in runs.items():
         steps = [k for k in ts[0] if k != "meshes"]
         row = {k: float(np.median([t[k] for t in ts])) for k in steps}
-        row["glue"] = float(np.median([t["total"] - sum(t[s] for s in ONNX_STEPS) for t in ts]))
+        row["glue"] = float(np.median([t["total"] - sum(t[s] for s in STAGES) for t in ts]))
         table[name] = row
     names = list(table)
     print(f"{'step':24s}" + "".join(f"{n:>16s}" for n in names))

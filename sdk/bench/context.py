@@ -7,14 +7,17 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from runtime.bundle import STAGES
+
 __all__ = ["ONNX_STAGES", "SECTIONS", "BenchContext", "Sizes", "sizes_for"]
 
 SECTIONS: tuple[str, ...] = ("stages", "backends", "dense", "scaling", "kernels", "roofline",
                              "service")
 """Report sections in order (issue 7's numbering): names for ``--sections``."""
 
-ONNX_STAGES: tuple[str, ...] = ("image_encoder", "point_features", "backbone", "proposal")
-"""The learned stages; every other timed step of the pipeline is glue."""
+ONNX_STAGES: tuple[str, ...] = STAGES
+"""The learned stages (``runtime.bundle.STAGES``); every other timed step of the pipeline is
+glue."""
 
 
 @dataclass(frozen=True)
