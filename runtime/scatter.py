@@ -402,22 +402,18 @@ def scatter_points(
         out_pts.append(pts)
         out_pix.append(pix)
         out_frame.append(np.full(pts.shape[0], f, dtype=np.int32))
-    if out_pts:
-        starts = np.concatenate([[0], np.cumsum([len(p) for p in out_pts])])
-        sel = dedup_across_frames(np.concatenate(out_pts), starts, rr)
-        out_pts = [p[sel[a:b]] for p, a, b in zip(out_pts, starts[:-1], starts[1:])]
-        out_pix = [p[sel[a:b]] for p, a, b in zip(out_pix, starts[:-1], starts[1:])]
-        out_frame = [p[sel[a:b]] for p, a, b in zip(out_frame, starts[:-1], starts[1:])]
-
     if not out_pts:
         return ScatteredPoints(
             points=np.zeros((0, 3), dtype=np.float32),
             frame=np.zeros(0, dtype=np.int32),
             pixels=np.zeros((0, 2), dtype=np.float32),
         )
+    starts = np.concatenate([[0], np.cumsum([len(p) for p in out_pts])])
     points = np.concatenate(out_pts)
-    pixels = np.concatenate(out_pix)
-    frame = np.concatenate(out_frame)
+    sel = dedup_across_frames(points, starts, rr)
+    points = points[sel]
+    pixels = np.concatenate(out_pix)[sel]
+    frame = np.concatenate(out_frame)[sel]
     if points.shape[0] > p_max:
         pick = np.sort(rng.choice(points.shape[0], size=int(p_max), replace=False))
         points, pixels, frame = points[pick], pixels[pick], frame[pick]
