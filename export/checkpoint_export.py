@@ -26,6 +26,7 @@ scene); the end-to-end check still runs.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 from typing import Any
@@ -170,7 +171,10 @@ def glue_replay_parity(model: Any, bundle_dir: Path, scenes: list[Path], frames:
     from sdk.detector import Detector
     from sdk.evaluate import evaluate
 
-    glue = model.glue
+    # the graphs' arithmetic on the same glue decisions: the detections as select_detections
+    # leaves them, before the multi-view refinement (pure glue after the last graph, which both
+    # free-running runs of the end-to-end check do apply)
+    glue = dataclasses.replace(model.glue, refine=None)
     runner = ReplayRunner(OnnxStageRunner(load_bundle(bundle_dir), threads=threads),
                           TorchStageRunner(model, threads), glue, len(model.cfg.classes))
     detector = Detector.from_runner(runner, glue, model.cfg.classes,

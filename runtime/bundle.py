@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from runtime.glue import GlueParams
+from runtime.refine import RefineParams
 
 __all__ = [
     "FORMAT_VERSION",
@@ -433,6 +434,8 @@ def _check_glue_section(section: Any, glue: GlueParams, where: Path) -> None:
         got = section.get(f.name, f.default if f.default is not MISSING else None)
         if isinstance(want, tuple):
             got = tuple(got) if isinstance(got, list) else got
+        if isinstance(want, RefineParams):
+            want = dataclasses.asdict(want)
         if got != want:
             raise BundleError(f"{where}: glue parameter {f.name!r} is {got!r} in 'glue' but "
                               f"{want!r} in model_config")

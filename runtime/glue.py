@@ -18,6 +18,7 @@ from runtime.boxes import move_boxes, rotation_z
 from runtime.geometry import centroid_offsets, frame_yaw, point_geometry, rotate_geometry
 from runtime.grid import grid_points
 from runtime.nms import fuse_centres, rotated_nms_3d
+from runtime.refine import RefineParams, refine_boxes
 from runtime.sampling import ball_query, farthest_point_sampling, knn_graph
 from runtime.scatter import scatter_points
 from runtime.voxelize import build_unet_maps, voxelize
@@ -62,6 +63,9 @@ class GlueParams:
     # radii (metres) of the neighbourhood-centroid offsets appended to the backbone's input
     # after the geometry (runtime.geometry.centroid_offsets); () = none (older bundles)
     centroid_radii: tuple[float, ...] = ()
+    # the kept boxes fitted to the frames' 2D boxes, then the NMS again
+    # (runtime.refine; :func:`refine_detections`); None = none (older bundles lack the key)
+    refine: RefineParams | None = None
 
     @classmethod
     def from_config(cls, cfg: Mapping[str, Any]) -> GlueParams:
@@ -88,6 +92,8 @@ class GlueParams:
         vals["centroid_radii"] = tuple(float(r) for r in radii)
         if not isinstance(vals.get("vote_spread", False), bool):
             raise ValueError(f"vote_spread must be true or false, got {vals['vote_spread']!r}")
+        if vals.get("refine") is not None:
+            vals["refine"] = RefineParams.from_mapping(vals["refine"])
         if vals["point_sampling"] not in ("scatter", "grid"):
             raise ValueError(f"point_sampling must be 'scatter' or 'grid', got "
                              f"{vals['point_sampling']!r}")
@@ -277,6 +283,43 @@ def detections_to_world(det: RawDetections, frame: BackboneFrame) -> RawDetectio
     if np.array_equal(frame.motion, np.eye(4)):
         return det
     return replace(det, boxes=move_boxes(det.boxes, np.linalg.inv(frame.motion)))
+
+
+def refine_detections(det: RawDetections, boxes: Sequence[np.ndarray | None],
+                      labels: Sequence[np.ndarray | None], K: np.ndarray, poses: np.ndarray,
+                      params: GlueParams, score_threshold: float | None = None
+                      ) -> RawDetections:
+    """World detections fitted to the frames' 2D boxes and rescored by their multi-view
+    support (:func:`runtime.refine.refine_boxes` with ``params.refine``), then the class-aware
+    NMS again at ``params.nms_iou`` (duplicates of one object meet once they are fitted to the
+    same 2D boxes); in the order of the new scores. A ``score_threshold`` above the candidate
+    threshold ``params.score_threshold`` drops the detections whose new score is below it; at
+    the candidate threshold every candidate stays, however low its support made it (the tail
+    of the precision-recall curve that AP needs).
+
+    boxes / labels: per frame (M_f, 4) network pixels / (M_f,) class ids (a frame's None: no
+    boxes); K: (F, 3, 3) network pixels; poses: (F, 4, 4) camera-to-world. Without
+    ``params.refine`` or detections, ``det`` itself.
+    """
+    if params.refine is None or not len(det.boxes):
+        return det
+    thr = params.score_threshold if score_threshold is None else float(score_threshold)
+    fb = [np.zeros((0, 4)) if b is None or lab is None else np.asarray(b).reshape(-1, 4)
+          for b, lab in zip(boxes, labels)]
+    fl = [np.zeros(0, np.int64) if b is None or lab is None else np.asarray(lab).reshape(-1)
+          for b, lab in zip(boxes, labels)]
+    fitted, _, support = refine_boxes(det.boxes, det.labels, fb, fl, K, poses,
+                                      params.image_size, params.refine)
+    scores = det.scores
+    if params.refine.rescore > 0:
+        scores = (scores * support ** params.refine.rescore).astype(np.float32)
+    order = np.argsort(-scores, kind="stable")
+    keep = order[rotated_nms_3d(fitted[order], scores[order], det.labels[order],
+                                params.nms_iou)]
+    if thr > params.score_threshold:  # a display threshold; the candidates all stay (for AP)
+        keep = keep[scores[keep] >= thr]
+    return RawDetections(boxes=fitted[keep], labels=det.labels[keep], scores=scores[keep],
+                         class_probs=det.class_probs[keep], proposal=det.proposal[keep])
 
 
 def build_voxel_inputs(points: np.ndarray, params: GlueParams) -> VoxelInputs:

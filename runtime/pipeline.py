@@ -44,6 +44,7 @@ from runtime.glue import (
     detections_to_world,
     feature_boxes,
     point_index_inputs,
+    refine_detections,
     select_detections,
 )
 from runtime.meshing import decode_grid, mesh_from_logits, place_mesh
@@ -279,6 +280,7 @@ class Pipeline:
         *,
         points: np.ndarray | None = None,
         step_hook: StepHook | None = None,
+        score_threshold: float | None = None,
     ) -> PipelineResult:
         """Detect objects in F posed frames.
 
@@ -292,7 +294,8 @@ class Pipeline:
         of the predicted depth; points: (P, 3) float32 world points, metres, to aggregate
         features at instead of scattering or laying the grid (e.g. a crop of the dense grid,
         which the benchmark measures where the whole grid does not fit); step_hook: see
-        :data:`StepHook`.
+        :data:`StepHook`; score_threshold: the least score of a detection returned (default
+        the glue's candidate threshold; a higher one only drops detections).
         """
         t_start = time.perf_counter()
         imgs, K, P = self._check(images, K_net, poses, boxes, labels, oracle_depth)
@@ -366,9 +369,16 @@ class Pipeline:
         prop = timed("proposal", self.runner.proposal, vote_xyz=bb["vote_xyz"],
                      vote_features=bb["vote_features"], center_index=prin.center_index,
                      group_index=prin.group_index)
+        refine = glue.refine is not None and frame_boxes is not None and labels is not None
+        thr = glue.score_threshold if score_threshold is None else float(score_threshold)
+        # the refinement rescores, so it takes every candidate and the threshold follows it
         det = timed("select_detections", select_detections, prop["center"], prop["size"],
-                    prop["yaw"], prop["objectness"], prop["class_probs"], glue)
+                    prop["yaw"], prop["objectness"], prop["class_probs"], glue,
+                    min(thr, glue.score_threshold) if refine else thr)
         det = detections_to_world(det, frame)
+        if refine:
+            det = timed("refine_detections", refine_detections, det, frame_boxes, labels, K, P,
+                        glue, thr)
         codes = prop.get(SHAPE_CODE)
         timings["total"] = (time.perf_counter() - t_start) * 1e3
         return PipelineResult(detections=det, points=pin.points, point_frame=pin.frame,

@@ -400,11 +400,9 @@ class Detector:
         pipe = self.pipeline
         if score_threshold is None:
             score_threshold = self.default_score_threshold
-        if score_threshold is not None:
-            pipe = Pipeline.with_params(dataclasses.replace(pipe.glue, score_threshold=float(
-                score_threshold)), pipe.num_classes, pipe.runner, pipe.shape_grid)
         res = pipe.run(net.images, net.K_net, net.poses, net.boxes, net.labels,
-                       rng=np.random.default_rng(seed), oracle_depth=net.oracle_depth)
+                       rng=np.random.default_rng(seed), oracle_depth=net.oracle_depth,
+                       score_threshold=score_threshold)
         det = res.detections
         corners = box_corners(det.boxes) if len(det.boxes) else np.zeros((0, 8, 3))
         detections = tuple(

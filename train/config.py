@@ -78,6 +78,9 @@ class ModelConfig:
     nms_iou: float = 0.25
     # centre fusion of the kept boxes (runtime.glue.select_detections); 0 = plain NMS
     fuse_iou: float = 0.0
+    # multi-view refinement of the kept boxes from the frames' 2D boxes
+    # (runtime.refine.RefineParams fields, network pixels; {} = its defaults); None = none
+    refine: dict[str, Any] | None = None
     score_threshold: float = 0.05
     max_detections: int = 128
     # reconstruction (train/shape_decoder.py); shape_code_dim 0 = no reconstruction branch

@@ -1,16 +1,19 @@
 """runtime.pipeline.Pipeline with a stand-in StageRunner: given points replace scattering, the
-step hook wraps every timed step; runtime.grid's box and cell centres rebuild grid_points."""
+step hook wraps every timed step, the refinement runs where the bundle asks for it;
+runtime.grid's box and cell centres rebuild grid_points."""
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 
 import numpy as np
 import pytest
 
-from runtime.glue import GlueParams
+from runtime.glue import GlueParams, refine_detections
 from runtime.grid import cell_centres, grid_box, grid_points
 from runtime.pipeline import Pipeline, StageDispatch
+from runtime.refine import RefineParams
 
 GLUE = GlueParams(image_size=(64, 48), feature_stride=4, point_sampling="scatter",
                   min_spacing=0.08, max_points=400, grid_spacing=0.16, multiview=True,
@@ -93,3 +96,18 @@ def test_grid_box_and_cell_centres_rebuild_grid_points():
     assert dims.dtype == np.int64 and (dims >= 1).all()
     np.testing.assert_array_equal(cell_centres(first, dims, 0.2),
                                   grid_points(depth, Ks, poses, 0.2))
+
+
+def test_pipeline_refines_the_world_detections_only_when_the_bundle_asks_and_boxes_are_given():
+    images, Ks, poses = _frames(4)
+    boxes = [np.array([[18.0, 12.0, 46.0, 36.0]], np.float32)] * 4
+    labels = [np.array([0])] * 4
+    plain = Pipeline.with_params(GLUE, 3, FakeStages()).run(images, Ks, poses, boxes, labels)
+    glue = dataclasses.replace(GLUE, refine=RefineParams(min_views=2))
+    refined = Pipeline.with_params(glue, 3, FakeStages()).run(images, Ks, poses, boxes, labels)
+    assert "refine_detections" in refined.timings and "refine_detections" not in plain.timings
+    want = refine_detections(plain.detections, boxes, labels, Ks, poses, glue)
+    np.testing.assert_array_equal(refined.detections.boxes, want.boxes)
+    np.testing.assert_array_equal(refined.detections.proposal, want.proposal)
+    unboxed = Pipeline.with_params(glue, 3, FakeStages()).run(images, Ks, poses)
+    assert "refine_detections" not in unboxed.timings

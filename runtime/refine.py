@@ -1,0 +1,285 @@
+"""Multi-view refinement of the detected boxes from the frames' 2D boxes (glue).
+
+The scattered points of an object lie where the predicted depth puts them, smeared along the
+rays by more than the object's size, so a detected centre is off by decimetres; the 2D boxes
+the points were scattered from say where the object is in every frame that saw it, without
+any depth. Each detection is projected into every keyframe and matched to the frame's 2D box
+of its class that overlaps its projection most (2D IoU); then its centre, size and heading are
+fitted so that the bounding rectangles of the projected box meet the matched 2D boxes' edges
+in all those frames at once (Gauss-Newton, Cauchy-weighted pixel residuals; the matching is
+redone after each round). Edges on the image border (a clipped 2D box or a projection that
+leaves the image) and frames where the box is behind the camera are left out. The size only
+absorbs how much smaller an object's silhouette is than its box (so that it does not pull the
+centre away from the camera) and is put back afterwards; the fitted heading is kept when
+``fit_yaw``. A detection matched in fewer than ``min_views`` frames, or whose fit would move it
+by more than ``max_shift``, keeps its box. Each score is then multiplied by the detection's
+multi-view support (``rescore``): how well the 2D boxes of the frames that see it agree with it.
+
+Boxes are ``[x, y, z, dx, dy, dz, yaw]``, world frame, metres and radians; 2D boxes
+``[x0, y0, x1, y1]`` in the pixels of the intrinsics given with them (the runtime: network
+pixels, which the pixel parameters are in).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, fields
+from typing import Any
+
+import numpy as np
+
+from runtime.boxes import box_corners
+
+NEAR = 0.1
+"""Metres: a corner closer to the camera than this (or behind it) leaves the frame out."""
+
+
+@dataclass(frozen=True)
+class RefineParams:
+    """The refinement's parameters (the bundle manifest's ``model_config.refine``).
+
+    min_views: least frames matched to move a box; min_iou: least 2D IoU of a projection with
+    its matched 2D box; max_shift: metres, the largest centre move kept; robust_px: pixels,
+    scale of the Cauchy weights of the edge residuals; size_prior / yaw_prior: squared pixels
+    per squared metre / radian pulling the fitted size / heading towards the detected one;
+    fit_yaw: keep the fitted heading; rounds: match-and-fit rounds; steps: Gauss-Newton steps
+    per round; border: pixels, an edge this close to the image border counts as clipped;
+    rescore: exponent of the multi-view support each score is multiplied by (0: scores kept;
+    :func:`refine_boxes`).
+    """
+
+    min_views: int = 3
+    min_iou: float = 0.1
+    max_shift: float = 1.0
+    robust_px: float = 2.0
+    size_prior: float = 75.0
+    yaw_prior: float = 75.0
+    fit_yaw: bool = True
+    rounds: int = 3
+    steps: int = 4
+    border: float = 0.5
+    rescore: float = 0.5
+
+    @classmethod
+    def from_mapping(cls, data: Mapping[str, Any], where: str = "refine") -> RefineParams:
+        """From a config mapping; unknown keys and values of the wrong type or range raise
+        ValueError naming the key."""
+        if not isinstance(data, Mapping):
+            raise ValueError(f"{where} must be an object of refinement parameters, got "
+                             f"{data!r}")
+        known = {f.name: f for f in fields(cls)}
+        unknown = sorted(set(data) - set(known))
+        if unknown:
+            raise ValueError(f"{where}: unknown parameters {unknown}; known: {sorted(known)}")
+        vals: dict[str, Any] = {}
+        for name, value in data.items():
+            kind = type(getattr(cls(), name))
+            if kind is bool:
+                if not isinstance(value, bool):
+                    raise ValueError(f"{where}.{name} must be true or false, got {value!r}")
+            elif isinstance(value, bool) or not isinstance(value, (int, float)) or (
+                    kind is int and not float(value).is_integer()):
+                raise ValueError(f"{where}.{name} must be a {kind.__name__}, got {value!r}")
+            elif not (value >= 0 if name in ("min_iou", "size_prior", "yaw_prior", "border",
+                                             "rescore")
+                      else value > 0):
+                raise ValueError(f"{where}.{name} must be positive, got {value!r}")
+            vals[name] = kind(value)
+        if vals.get("min_iou", 0.0) > 1.0:
+            raise ValueError(f"{where}.min_iou must be in [0, 1], got {vals['min_iou']!r}")
+        return cls(**vals)
+
+
+def project_rects(boxes: np.ndarray, world_to_camera: np.ndarray, K: np.ndarray,
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Image rectangles of the projected boxes.
+
+    boxes: (N, 7) float64 world; world_to_camera: (F, 4, 4); K: (F, 3, 3) pixels.
+    Returns rects (N, F, 4) float64 ``[x0, y0, x1, y1]`` pixels (unclipped) and in_front
+    (N, F) bool: every corner at least :data:`NEAR` in front of the camera.
+    """
+    rects, in_front, _ = _project(boxes, world_to_camera, K, jacobian=False)
+    return rects, in_front
+
+
+def rects_jacobian(boxes: np.ndarray, world_to_camera: np.ndarray, K: np.ndarray,
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`project_rects` and its Jacobian (N, F, 4, 7): d rect edge / d box column, the
+    derivative of the corner that makes each edge."""
+    rects, _, jac = _project(boxes, world_to_camera, K, jacobian=True)
+    assert jac is not None  # asked for
+    return rects, jac
+
+
+def _project(boxes: np.ndarray, world_to_camera: np.ndarray, K: np.ndarray, *, jacobian: bool
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
+    corners = box_corners(boxes)  # (N, 8, 3)
+    R, t = world_to_camera[:, :3, :3], world_to_camera[:, :3, 3]  # (F, 3, 3), (F, 3)
+    cam = (corners.reshape(-1, 3) @ R.reshape(-1, 3).T).reshape(len(boxes), 8, len(R), 3)
+    cam = cam.transpose(0, 2, 1, 3) + t[None, :, None, :]  # (N, F, 8, 3)
+    z = cam[..., 2]
+    in_front = (z > NEAR).all(axis=2)
+    zs = np.where(z > NEAR, z, NEAR)
+    fx, fy = K[None, :, None, 0, 0], K[None, :, None, 1, 1]  # (1, F, 1)
+    u = fx * cam[..., 0] / zs + K[None, :, None, 0, 2]  # (N, F, 8)
+    v = fy * cam[..., 1] / zs + K[None, :, None, 1, 2]
+    pick = np.stack([u.argmin(2), v.argmin(2), u.argmax(2), v.argmax(2)], axis=-1)  # (N, F, 4)
+    rects = np.stack([u.min(2), v.min(2), u.max(2), v.max(2)], axis=-1)  # (N, F, 4)
+    if not jacobian:
+        return rects, in_front, None
+    n = len(boxes)
+    arm = corners - boxes[:, None, :3]  # (N, 8, 3) world offsets of the corners
+    c, s_ = np.cos(boxes[:, 6]), np.sin(boxes[:, 6])
+    local = np.stack([c[:, None] * arm[..., 0] + s_[:, None] * arm[..., 1],
+                      -s_[:, None] * arm[..., 0] + c[:, None] * arm[..., 1],
+                      arm[..., 2]], axis=-1)  # (N, 8, 3) box-frame offsets
+    dw = np.zeros((n, 8, 7, 3))  # d world corner / d box column
+    dw[:, :, 0, 0] = dw[:, :, 1, 1] = dw[:, :, 2, 2] = 1.0
+    half = np.where(boxes[:, None, 3:6] > 0, local / np.maximum(boxes[:, None, 3:6], 1e-9), 0.0)
+    dw[:, :, 3, :2] = half[..., 0, None] * np.stack([c, s_], -1)[:, None]
+    dw[:, :, 4, :2] = half[..., 1, None] * np.stack([-s_, c], -1)[:, None]
+    dw[:, :, 5, 2] = half[..., 2]
+    dw[:, :, 6, 0], dw[:, :, 6, 1] = -arm[..., 1], arm[..., 0]
+    nf = len(R)
+    idx = pick.reshape(n, nf * 4)  # the corner that makes each edge
+    dwp = dw[np.arange(n)[:, None], idx].reshape(n, nf, 4 * 7, 3)
+    dc = np.matmul(dwp, R.transpose(0, 2, 1)[None]).reshape(n, nf, 4, 7, 3)  # camera frame
+    cp = np.take_along_axis(cam, pick[..., None], axis=2)  # (N, F, 4, 3) the picked corners
+    zz = np.maximum(cp[..., 2], NEAR)[..., None]  # (N, F, 4, 1)
+    f4 = np.stack([fx, fy, fx, fy], axis=-1)[..., 0, :, None]  # (1, F, 4, 1)
+    # x for the x0 / x1 edges, y for y0 / y1
+    num = np.stack([cp[:, :, e, a] for e, a in enumerate((0, 1, 0, 1))], axis=2)[..., None]
+    dnum = np.stack([dc[:, :, e, :, a] for e, a in enumerate((0, 1, 0, 1))], axis=2)
+    jac = f4 * (dnum - num / zz * dc[..., 2]) / zz  # (N, F, 4, 7)
+    return rects, in_front, jac
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """2D IoU of rectangles a (N, 4) against b (M, 4): (N, M)."""
+    w = np.clip(np.minimum(a[:, None, 2], b[None, :, 2]) - np.maximum(a[:, None, 0], b[None, :, 0]),
+                0.0, None)
+    h = np.clip(np.minimum(a[:, None, 3], b[None, :, 3]) - np.maximum(a[:, None, 1], b[None, :, 1]),
+                0.0, None)
+    inter = w * h
+    area_a = (a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1])
+    area_b = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
+    return inter / np.maximum(area_a[:, None] + area_b[None, :] - inter, 1e-9)
+
+
+def match_views(rects: np.ndarray, usable: np.ndarray, labels: np.ndarray,
+                frame_boxes: Sequence[np.ndarray], frame_labels: Sequence[np.ndarray],
+                image_size: tuple[int, int], params: RefineParams
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """The 2D box each detection matches in each frame, and which of its edges to fit.
+
+    rects: (N, F, 4) projections (unclipped); usable: (N, F) bool; labels: (N,) class ids;
+    frame_boxes: per frame (M_f, 4); frame_labels: per frame (M_f,). A detection matches the
+    frame's 2D box of its class that overlaps its clipped projection most, by at least
+    ``min_iou``; an edge counts where neither the 2D box's nor the projection's edge lies on
+    the image border (within ``border``). Returns targets (N, F, 4) float64 (the matched 2D
+    box, zeros where none) and edges (N, F, 4) bool.
+    """
+    n, f = usable.shape
+    w, h = image_size
+    e = params.border
+    limits = np.array([e, e, w - e, h - e])
+    clipped = np.clip(rects, 0.0, np.array([w, h, w, h], dtype=np.float64))
+    free = np.concatenate([rects[..., :2] >= limits[:2], rects[..., 2:] <= limits[2:]],
+                          axis=-1)  # (N, F, 4) edges of the projection inside the image
+    targets = np.zeros((n, f, 4))
+    edges = np.zeros((n, f, 4), dtype=bool)
+    for j in range(f):
+        b = np.asarray(frame_boxes[j], dtype=np.float64).reshape(-1, 4)
+        if not len(b) or not usable[:, j].any():
+            continue
+        lab = np.asarray(frame_labels[j]).reshape(-1)
+        iou = _iou(clipped[:, j], b)  # (N, M)
+        iou[(lab[None, :] != labels[:, None])] = 0.0
+        best = iou.argmax(axis=1)
+        hit = usable[:, j] & (iou[np.arange(n), best] >= params.min_iou)
+        tb = b[best]  # (N, 4)
+        inner = np.concatenate([tb[:, :2] >= limits[:2], tb[:, 2:] <= limits[2:]], axis=-1)
+        targets[hit, j] = tb[hit]
+        edges[:, j] = hit[:, None] & inner & free[:, j]
+    return targets, edges
+
+
+def refine_boxes(boxes: np.ndarray, labels: np.ndarray, frame_boxes: Sequence[np.ndarray],
+                 frame_labels: Sequence[np.ndarray], K: np.ndarray, camera_to_world: np.ndarray,
+                 image_size: tuple[int, int], params: RefineParams
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Detected boxes fitted to the frames' 2D boxes (see the module's docstring).
+
+    boxes: (N, 7) world; labels: (N,) class ids; frame_boxes / frame_labels: per frame
+    (M_f, 4) pixels of ``K`` / (M_f,) class ids; K: (F, 3, 3) (or one (3, 3)); camera_to_world:
+    (F, 4, 4); image_size: (width, height) pixels. Returns the boxes (N, 7) float64 (centre
+    moved, heading with ``fit_yaw``, size unchanged); views (N,) int64: the frames each box
+    was fitted in, 0 for a box kept as it was; and support (N,) float64 in [0, 1]: over the
+    frames where the (fitted) box lies in front of the camera with its centre inside the
+    image, the mean 2D IoU of its clipped projection with the best 2D box of its class (0 in
+    a frame without one; 0 where no frame sees it): how well the frames' 2D boxes bear it out.
+    """
+    boxes = np.array(boxes, dtype=np.float64).reshape(-1, 7)
+    labels = np.asarray(labels).reshape(-1)
+    n = len(boxes)
+    if n == 0 or len(frame_boxes) == 0:
+        return boxes, np.zeros(n, dtype=np.int64), np.zeros(n)
+    w2c = np.linalg.inv(np.asarray(camera_to_world, dtype=np.float64))
+    K = np.broadcast_to(np.asarray(K, dtype=np.float64), (len(w2c), 3, 3))
+    reg = np.array([1e-6] * 3 + [params.size_prior] * 3 + [params.yaw_prior])  # (7,)
+    cur = boxes.copy()
+    views = np.zeros(n, dtype=np.int64)
+    for _ in range(params.rounds):
+        rects, front = project_rects(cur, w2c, K)
+        targets, edges = match_views(rects, front, labels, frame_boxes, frame_labels,
+                                     image_size, params)
+        views = edges.any(axis=2).sum(axis=1)
+        live = views >= params.min_views
+        if not live.any():
+            break
+        sub, tgt, m = cur[live].copy(), targets[live], edges[live]
+        prior = boxes[live]
+        for _ in range(params.steps):
+            r0, j0 = rects_jacobian(sub, w2c, K)
+            res = np.where(m, r0 - tgt, 0.0).reshape(len(sub), -1)  # (L, F*4) pixels
+            jac = np.where(m[..., None], j0, 0.0).reshape(len(sub), -1, 7)  # (L, F*4, 7)
+            wt = 1.0 / (1.0 + (res / params.robust_px) ** 2)  # Cauchy weights (L, F*4)
+            jw = (jac * wt[..., None]).transpose(0, 2, 1)  # (L, 7, F*4)
+            jtj = jw @ jac + np.diag(reg)  # (L, 7, 7)
+            jtr = (jw @ res[..., None])[..., 0] + reg * (sub - prior)  # (L, 7)
+            sub -= np.linalg.solve(jtj, jtr[..., None])[..., 0]
+            sub[:, 3:6] = np.clip(sub[:, 3:6], 0.5 * prior[:, 3:6], 1.5 * prior[:, 3:6])
+        sub[:, 3:6] = prior[:, 3:6]
+        if not params.fit_yaw:
+            sub[:, 6] = prior[:, 6]
+        far = np.linalg.norm(sub[:, :3] - prior[:, :3], axis=1) > params.max_shift
+        sub[far] = prior[far]
+        cur[live] = sub
+    turned = cur[:, 6] != boxes[:, 6]
+    cur[turned, 6] = (cur[turned, 6] + np.pi) % (2 * np.pi) - np.pi
+    moved = np.any(cur != boxes, axis=1)
+    support = multiview_support(cur, labels, frame_boxes, frame_labels, w2c, K, image_size)
+    return cur, np.where(moved, views, 0).astype(np.int64), support
+
+
+def multiview_support(boxes: np.ndarray, labels: np.ndarray, frame_boxes: Sequence[np.ndarray],
+                      frame_labels: Sequence[np.ndarray], world_to_camera: np.ndarray,
+                      K: np.ndarray, image_size: tuple[int, int]) -> np.ndarray:
+    """(N,) float64: the support of :func:`refine_boxes` of world boxes (N, 7)."""
+    w, h = image_size
+    rects, front = project_rects(boxes, world_to_camera, K)
+    cx = 0.5 * (rects[..., 0] + rects[..., 2])
+    cy = 0.5 * (rects[..., 1] + rects[..., 3])
+    seen = front & (cx >= 0) & (cx <= w) & (cy >= 0) & (cy <= h)  # (N, F)
+    clipped = np.clip(rects, 0.0, np.array([w, h, w, h], dtype=np.float64))
+    best = np.zeros(seen.shape)
+    for j in range(len(world_to_camera)):
+        b = np.asarray(frame_boxes[j], dtype=np.float64).reshape(-1, 4)
+        if not len(b) or not seen[:, j].any():
+            continue
+        iou = _iou(clipped[:, j], b)  # (N, M)
+        iou[np.asarray(frame_labels[j]).reshape(-1)[None, :] != labels[:, None]] = 0.0
+        best[:, j] = iou.max(axis=1)
+    count = seen.sum(axis=1)
+    return np.where(count > 0, np.where(seen, best, 0.0).sum(axis=1) / np.maximum(count, 1), 0.0)

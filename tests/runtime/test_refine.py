@@ -1,0 +1,256 @@
+"""runtime.refine: detected boxes fitted to the frames' 2D boxes."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from runtime.boxes import box_iou_3d
+from runtime.glue import GlueParams, RawDetections, refine_detections
+from runtime.refine import (
+    RefineParams,
+    multiview_support,
+    project_rects,
+    rects_jacobian,
+    refine_boxes,
+)
+
+SIZE = (160, 120)
+K = np.array([[120.0, 0.0, 80.0], [0.0, 120.0, 60.0], [0.0, 0.0, 1.0]])
+
+
+def look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """Camera-to-world pose (OpenCV camera: x right, y down, z forward) at ``eye`` facing
+    ``target``."""
+    z = target - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(z, [0.0, 0.0, 1.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    pose = np.eye(4)
+    pose[:3, :3] = np.stack([x, y, z], axis=1)
+    pose[:3, 3] = eye
+    return pose
+
+
+def ring(n: int = 12, radius: float = 3.5, height: float = 1.4, span: float = 1.6) -> np.ndarray:
+    """(n, 4, 4) poses on an arc around the origin, all facing it."""
+    angles = np.linspace(-span / 2, span / 2, n)
+    return np.stack([look_at(np.array([radius * np.cos(a), radius * np.sin(a), height]),
+                             np.array([0.0, 0.0, 0.4])) for a in angles])
+
+
+GT = np.array([[0.0, 0.0, 0.45, 0.5, 0.5, 0.9, 0.3],  # chair
+               [0.3, -1.1, 0.4, 1.2, 0.7, 0.8, -0.4],  # table
+               [-0.6, 0.9, 0.45, 0.5, 0.5, 0.9, 1.2]])  # another chair
+GT_LABELS = np.array([0, 1, 0])
+
+
+def frame_boxes(poses: np.ndarray, shrink: float = 0.9) -> tuple[list, list]:
+    """The 2D boxes a detector would give: each object's projected box a little smaller than
+    the box itself (a silhouette inside its box), clipped to the image, dropped when off it."""
+    small = GT.copy()
+    small[:, 3:6] *= shrink
+    Ks = np.broadcast_to(K, (len(poses), 3, 3))
+    rects, front = project_rects(small, np.linalg.inv(poses), Ks)
+    boxes, labels = [], []
+    for j in range(len(poses)):
+        r = np.clip(rects[:, j], 0.0, [SIZE[0], SIZE[1], SIZE[0], SIZE[1]])
+        ok = front[:, j] & (r[:, 2] - r[:, 0] > 2) & (r[:, 3] - r[:, 1] > 2)
+        boxes.append(r[ok])
+        labels.append(GT_LABELS[ok])
+    return boxes, labels
+
+
+def detected(shift: float = 0.25, seed: int = 0) -> np.ndarray:
+    """The ground truth as a depth-smeared detector sees it: centres off by ``shift`` metres,
+    sizes 15% off, headings 0.15 rad off."""
+    rng = np.random.default_rng(seed)
+    out = GT.copy()
+    d = rng.normal(size=(len(GT), 3))
+    out[:, :3] += shift * d / np.linalg.norm(d, axis=1, keepdims=True)
+    out[:, 3:6] *= 1.15
+    out[:, 6] += 0.15
+    return out
+
+
+def test_refine_boxes_moves_displaced_centres_onto_their_objects():
+    poses = ring()
+    fb, fl = frame_boxes(poses)
+    det = detected()
+    fitted, views, _ = refine_boxes(det, GT_LABELS, fb, fl, K, poses, SIZE, RefineParams())
+    before = np.linalg.norm(det[:, :3] - GT[:, :3], axis=1)
+    after = np.linalg.norm(fitted[:, :3] - GT[:, :3], axis=1)
+    assert (views >= 3).all()
+    assert (after < 0.06).all(), (before, after)
+    np.testing.assert_array_equal(fitted[:, 3:6], det[:, 3:6])  # the size is put back
+    assert (np.abs(fitted[:, 6] - GT[:, 6]) < np.abs(det[:, 6] - GT[:, 6])).all()
+    iou_before = np.diag(box_iou_3d(det, GT))
+    iou_after = np.diag(box_iou_3d(fitted, GT))
+    assert (iou_after > iou_before + 0.1).all(), (iou_before, iou_after)
+
+
+def test_refine_boxes_keeps_the_heading_without_fit_yaw():
+    poses = ring()
+    fb, fl = frame_boxes(poses)
+    det = detected()
+    fitted, _, _ = refine_boxes(det, GT_LABELS, fb, fl, K, poses, SIZE,
+                             RefineParams(fit_yaw=False))
+    np.testing.assert_array_equal(fitted[:, 6], det[:, 6])
+    assert (np.linalg.norm(fitted[:, :3] - GT[:, :3], axis=1) < 0.1).all()
+
+
+def test_refine_boxes_leaves_boxes_seen_in_too_few_frames():
+    poses = ring()[:2]
+    fb, fl = frame_boxes(poses)
+    det = detected()
+    fitted, views, _ = refine_boxes(det, GT_LABELS, fb, fl, K, poses, SIZE, RefineParams())
+    np.testing.assert_array_equal(fitted, det)
+    np.testing.assert_array_equal(views, 0)
+
+
+def test_refine_boxes_matches_only_boxes_of_the_detections_class():
+    poses = ring()
+    fb, fl = frame_boxes(poses)
+    det = detected()
+    other = [np.where(lab == 0, 2, 3) for lab in fl]  # every 2D box of another class
+    fitted, views, _ = refine_boxes(det, GT_LABELS, fb, other, K, poses, SIZE, RefineParams())
+    np.testing.assert_array_equal(fitted, det)
+    np.testing.assert_array_equal(views, 0)
+
+
+def test_refine_boxes_keeps_a_box_whose_fit_would_move_it_too_far():
+    poses = ring()
+    fb, fl = frame_boxes(poses)
+    det = detected(shift=0.25)
+    fitted, views, _ = refine_boxes(det, GT_LABELS, fb, fl, K, poses, SIZE,
+                                 RefineParams(max_shift=0.05))
+    np.testing.assert_array_equal(fitted, det)
+    np.testing.assert_array_equal(views, 0)
+
+
+def test_refine_boxes_ignores_clipped_edges():
+    """A camera close to the objects clips their 2D boxes at the image border; the clipped
+    edges are not fitted, so the fit stays as good as from the free edges alone."""
+    poses = ring(n=12, radius=2.0)
+    fb, fl = frame_boxes(poses)
+    assert any((b[:, [0, 1]] <= 0).any() or (b[:, 2] >= SIZE[0]).any() or
+               (b[:, 3] >= SIZE[1]).any() for b in fb if len(b))
+    det = detected()
+    fitted, views, _ = refine_boxes(det, GT_LABELS, fb, fl, K, poses, SIZE, RefineParams())
+    moved = views > 0
+    assert moved.any()
+    err = np.linalg.norm(fitted[moved, :3] - GT[moved, :3], axis=1)
+    assert (err < 0.08).all(), err
+
+
+def test_refine_boxes_of_nothing_is_nothing():
+    poses = ring()
+    fb, fl = frame_boxes(poses)
+    fitted, views, _ = refine_boxes(np.zeros((0, 7)), np.zeros(0, np.int64), fb, fl, K, poses,
+                                    SIZE, RefineParams())
+    assert fitted.shape == (0, 7) and views.shape == (0,)
+    det = detected()
+    fitted, views, _ = refine_boxes(det, GT_LABELS, [], [], K, poses[:0], SIZE, RefineParams())
+    np.testing.assert_array_equal(fitted, det)
+    fitted, views, _ = refine_boxes(det, GT_LABELS, [np.zeros((0, 4))] * len(poses),
+                                 [np.zeros(0, np.int64)] * len(poses), K, poses, SIZE,
+                                 RefineParams())
+    np.testing.assert_array_equal(fitted, det)
+    np.testing.assert_array_equal(views, 0)
+
+
+def test_refine_params_from_mapping_validates_every_key():
+    assert RefineParams.from_mapping({}) == RefineParams()
+    assert RefineParams.from_mapping({"min_views": 4, "robust_px": 3}).robust_px == 3.0
+    with pytest.raises(ValueError, match="unknown parameters \\['min_view'\\]"):
+        RefineParams.from_mapping({"min_view": 4})
+    with pytest.raises(ValueError, match="refine.fit_yaw must be true or false"):
+        RefineParams.from_mapping({"fit_yaw": 1})
+    with pytest.raises(ValueError, match="refine.min_views must be a int"):
+        RefineParams.from_mapping({"min_views": 2.5})
+    with pytest.raises(ValueError, match="refine.max_shift must be positive"):
+        RefineParams.from_mapping({"max_shift": -1.0})
+    with pytest.raises(ValueError, match="refine.min_iou must be in"):
+        RefineParams.from_mapping({"min_iou": 1.5})
+    with pytest.raises(ValueError, match="must be an object"):
+        RefineParams.from_mapping([1, 2])  # type: ignore[arg-type]
+
+
+def glue_params(**over) -> GlueParams:
+    base = dict(image_size=SIZE, feature_stride=4, point_sampling="scatter", min_spacing=0.04,
+                max_points=1000, grid_spacing=0.16, multiview=True, surface_filter=True,
+                knn_k=8, voxel_size=0.04, unet_levels=2, num_proposals=16, vote_radius=0.3,
+                vote_nsample=8, nms_iou=0.25, score_threshold=0.05, max_detections=16)
+    base.update(over)
+    return GlueParams(**base)
+
+
+def test_glue_params_read_the_refinement_from_the_config():
+    cfg = {**dataclasses.asdict(glue_params()), "unet_channels": [8, 16],
+           "refine": {"min_views": 4}}
+    assert GlueParams.from_config(cfg).refine == RefineParams(min_views=4)
+    cfg.pop("refine")
+    assert GlueParams.from_config(cfg).refine is None
+    with pytest.raises(ValueError, match="refine: unknown parameters"):
+        GlueParams.from_config({**cfg, "refine": {"views": 4}})
+
+
+def test_refine_detections_fits_and_merges_the_duplicates_of_one_object():
+    poses = ring()
+    fb, fl = frame_boxes(poses)
+    det = detected()
+    dup = det[0].copy()
+    dup[:3] = GT[0, :3] + [0.0, 0.3, -0.05]  # a second detection of the first chair
+    boxes = np.vstack([det, dup])
+    raw = RawDetections(boxes=boxes, labels=np.array([0, 1, 0, 0]),
+                        scores=np.array([0.9, 0.8, 0.7, 0.6], np.float32),
+                        class_probs=np.eye(9, dtype=np.float32)[[0, 1, 0, 0]],
+                        proposal=np.array([5, 2, 7, 1]))
+    Ks = np.broadcast_to(K, (len(poses), 3, 3))
+    out = refine_detections(raw, fb, fl, Ks, poses, glue_params(refine=RefineParams()))
+    np.testing.assert_array_equal(out.proposal, [5, 2, 7])  # the duplicate went
+    support = multiview_support(out.boxes, out.labels, fb, fl, np.linalg.inv(poses), Ks, SIZE)
+    assert (support > 0.5).all() and (support < 1.0).all()  # the 2D boxes are a little smaller
+    np.testing.assert_allclose(out.scores, raw.scores[:3] * np.sqrt(support), rtol=1e-6)
+    assert (np.linalg.norm(out.boxes[:, :3] - GT[:, :3], axis=1) < 0.06).all()
+    kept = refine_detections(raw, fb, fl, Ks, poses,
+                             glue_params(refine=RefineParams(rescore=0.0)))
+    np.testing.assert_array_equal(kept.scores, raw.scores[:3])
+    high = refine_detections(raw, fb, fl, Ks, poses, glue_params(refine=RefineParams()),
+                             score_threshold=0.6)
+    np.testing.assert_array_equal(high.proposal, out.proposal[out.scores >= 0.6])
+    # frames given no boxes (None) take no part; without the refinement nothing changes
+    out = refine_detections(raw, [None] * len(poses), [None] * len(poses), Ks, poses,
+                            glue_params(refine=RefineParams(rescore=0.0)))
+    np.testing.assert_array_equal(out.boxes, raw.boxes)  # unmoved, and apart: all kept
+    assert refine_detections(raw, fb, fl, Ks, poses, glue_params()) is raw
+
+
+def test_rects_jacobian_agrees_with_finite_differences():
+    poses = ring()
+    w2c = np.linalg.inv(poses)
+    Ks = np.broadcast_to(K, (len(poses), 3, 3))
+    boxes = detected()
+    rects, jac = rects_jacobian(boxes, w2c, Ks)
+    np.testing.assert_array_equal(rects, project_rects(boxes, w2c, Ks)[0])
+    step = 1e-6
+    for a in range(7):
+        moved = boxes.copy()
+        moved[:, a] += step
+        numeric = (project_rects(moved, w2c, Ks)[0] - rects) / step
+        np.testing.assert_allclose(jac[..., a], numeric, atol=1e-3 * np.abs(jac).max())
+
+
+def test_multiview_support_is_zero_for_a_box_no_frame_bears_out():
+    poses = ring()
+    fb, fl = frame_boxes(poses)
+    w2c = np.linalg.inv(poses)
+    Ks = np.broadcast_to(K, (len(poses), 3, 3))
+    ghost = np.array([[0.0, 2.0, 0.45, 0.5, 0.5, 0.9, 0.0]])  # where no object stands
+    behind = np.array([[9.0, 0.0, 0.45, 0.5, 0.5, 0.9, 0.0]])  # behind every camera
+    support = multiview_support(np.vstack([GT[:1], ghost, behind]), np.array([0, 0, 0]), fb, fl,
+                                w2c, Ks, SIZE)
+    assert support[0] > 0.5 and support[1] < 0.05 and support[2] == 0.0
