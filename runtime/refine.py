@@ -155,54 +155,68 @@ def _project(boxes: np.ndarray, world_to_camera: np.ndarray, K: np.ndarray, *, j
     return rects, in_front, jac
 
 
-def _iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """2D IoU of rectangles a (N, 4) against b (M, 4): (N, M)."""
-    w = np.clip(np.minimum(a[:, None, 2], b[None, :, 2]) - np.maximum(a[:, None, 0], b[None, :, 0]),
-                0.0, None)
-    h = np.clip(np.minimum(a[:, None, 3], b[None, :, 3]) - np.maximum(a[:, None, 1], b[None, :, 1]),
-                0.0, None)
-    inter = w * h
-    area_a = (a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1])
-    area_b = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
-    return inter / np.maximum(area_a[:, None] + area_b[None, :] - inter, 1e-9)
+def pad_frame_boxes(frame_boxes: Sequence[np.ndarray], frame_labels: Sequence[np.ndarray]
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Per-frame 2D boxes (M_f, 4) and class ids (M_f,) as one (F, M, 4) float64 array and
+    (F, M) int64 ids, M the most of any frame, padding rows with id -1."""
+    f = len(frame_boxes)
+    m = max([len(np.asarray(b).reshape(-1, 4)) for b in frame_boxes] + [1])
+    boxes = np.zeros((f, m, 4))
+    labels = np.full((f, m), -1, dtype=np.int64)
+    for j, (b, lab) in enumerate(zip(frame_boxes, frame_labels)):
+        b = np.asarray(b, dtype=np.float64).reshape(-1, 4)
+        boxes[j, :len(b)] = b
+        labels[j, :len(b)] = np.asarray(lab).reshape(-1)
+    return boxes, labels
+
+
+def best_boxes(rects: np.ndarray, labels: np.ndarray, boxes: np.ndarray, box_labels: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """For each detection and frame, the frame's 2D box of the detection's class that its
+    rectangle overlaps most.
+
+    rects: (N, F, 4) (clipped) projections; labels: (N,); boxes / box_labels: (F, M, 4) /
+    (F, M) from :func:`pad_frame_boxes`. Returns iou (N, F) float64 (0 without such a box) and
+    index (N, F) int64 into M.
+    """
+    r = rects[:, :, None, :]  # (N, F, 1, 4)
+    b = boxes[None]  # (1, F, M, 4)
+    w = np.clip(np.minimum(r[..., 2], b[..., 2]) - np.maximum(r[..., 0], b[..., 0]), 0.0, None)
+    h = np.clip(np.minimum(r[..., 3], b[..., 3]) - np.maximum(r[..., 1], b[..., 1]), 0.0, None)
+    inter = w * h  # (N, F, M)
+    area_r = (r[..., 2] - r[..., 0]) * (r[..., 3] - r[..., 1])
+    area_b = (b[..., 2] - b[..., 0]) * (b[..., 3] - b[..., 1])
+    iou = inter / np.maximum(area_r + area_b - inter, 1e-9)
+    iou[box_labels[None] != labels[:, None, None]] = 0.0
+    index = iou.argmax(axis=2)
+    return np.take_along_axis(iou, index[..., None], axis=2)[..., 0], index
 
 
 def match_views(rects: np.ndarray, usable: np.ndarray, labels: np.ndarray,
-                frame_boxes: Sequence[np.ndarray], frame_labels: Sequence[np.ndarray],
+                boxes: np.ndarray, box_labels: np.ndarray,
                 image_size: tuple[int, int], params: RefineParams
                 ) -> tuple[np.ndarray, np.ndarray]:
     """The 2D box each detection matches in each frame, and which of its edges to fit.
 
     rects: (N, F, 4) projections (unclipped); usable: (N, F) bool; labels: (N,) class ids;
-    frame_boxes: per frame (M_f, 4); frame_labels: per frame (M_f,). A detection matches the
-    frame's 2D box of its class that overlaps its clipped projection most, by at least
+    boxes / box_labels: the frames' 2D boxes from :func:`pad_frame_boxes`. A detection matches
+    the frame's 2D box of its class that overlaps its clipped projection most, by at least
     ``min_iou``; an edge counts where neither the 2D box's nor the projection's edge lies on
     the image border (within ``border``). Returns targets (N, F, 4) float64 (the matched 2D
     box, zeros where none) and edges (N, F, 4) bool.
     """
-    n, f = usable.shape
     w, h = image_size
     e = params.border
     limits = np.array([e, e, w - e, h - e])
     clipped = np.clip(rects, 0.0, np.array([w, h, w, h], dtype=np.float64))
     free = np.concatenate([rects[..., :2] >= limits[:2], rects[..., 2:] <= limits[2:]],
                           axis=-1)  # (N, F, 4) edges of the projection inside the image
-    targets = np.zeros((n, f, 4))
-    edges = np.zeros((n, f, 4), dtype=bool)
-    for j in range(f):
-        b = np.asarray(frame_boxes[j], dtype=np.float64).reshape(-1, 4)
-        if not len(b) or not usable[:, j].any():
-            continue
-        lab = np.asarray(frame_labels[j]).reshape(-1)
-        iou = _iou(clipped[:, j], b)  # (N, M)
-        iou[(lab[None, :] != labels[:, None])] = 0.0
-        best = iou.argmax(axis=1)
-        hit = usable[:, j] & (iou[np.arange(n), best] >= params.min_iou)
-        tb = b[best]  # (N, 4)
-        inner = np.concatenate([tb[:, :2] >= limits[:2], tb[:, 2:] <= limits[2:]], axis=-1)
-        targets[hit, j] = tb[hit]
-        edges[:, j] = hit[:, None] & inner & free[:, j]
-    return targets, edges
+    iou, index = best_boxes(clipped, labels, boxes, box_labels)
+    hit = usable & (iou >= params.min_iou) & (iou > 0)  # (N, F)
+    tb = boxes[np.arange(boxes.shape[0])[None, :], index]  # (N, F, 4)
+    inner = np.concatenate([tb[..., :2] >= limits[:2], tb[..., 2:] <= limits[2:]], axis=-1)
+    targets = np.where(hit[..., None], tb, 0.0)
+    return targets, hit[..., None] & inner & free
 
 
 def refine_boxes(boxes: np.ndarray, labels: np.ndarray, frame_boxes: Sequence[np.ndarray],
@@ -227,13 +241,13 @@ def refine_boxes(boxes: np.ndarray, labels: np.ndarray, frame_boxes: Sequence[np
         return boxes, np.zeros(n, dtype=np.int64), np.zeros(n)
     w2c = np.linalg.inv(np.asarray(camera_to_world, dtype=np.float64))
     K = np.broadcast_to(np.asarray(K, dtype=np.float64), (len(w2c), 3, 3))
+    fb, fl = pad_frame_boxes(frame_boxes, frame_labels)
     reg = np.array([1e-6] * 3 + [params.size_prior] * 3 + [params.yaw_prior])  # (7,)
     cur = boxes.copy()
     views = np.zeros(n, dtype=np.int64)
     for _ in range(params.rounds):
         rects, front = project_rects(cur, w2c, K)
-        targets, edges = match_views(rects, front, labels, frame_boxes, frame_labels,
-                                     image_size, params)
+        targets, edges = match_views(rects, front, labels, fb, fl, image_size, params)
         views = edges.any(axis=2).sum(axis=1)
         live = views >= params.min_views
         if not live.any():
@@ -273,13 +287,7 @@ def multiview_support(boxes: np.ndarray, labels: np.ndarray, frame_boxes: Sequen
     cy = 0.5 * (rects[..., 1] + rects[..., 3])
     seen = front & (cx >= 0) & (cx <= w) & (cy >= 0) & (cy <= h)  # (N, F)
     clipped = np.clip(rects, 0.0, np.array([w, h, w, h], dtype=np.float64))
-    best = np.zeros(seen.shape)
-    for j in range(len(world_to_camera)):
-        b = np.asarray(frame_boxes[j], dtype=np.float64).reshape(-1, 4)
-        if not len(b) or not seen[:, j].any():
-            continue
-        iou = _iou(clipped[:, j], b)  # (N, M)
-        iou[np.asarray(frame_labels[j]).reshape(-1)[None, :] != labels[:, None]] = 0.0
-        best[:, j] = iou.max(axis=1)
+    best, _ = best_boxes(clipped, np.asarray(labels).reshape(-1),
+                         *pad_frame_boxes(frame_boxes, frame_labels))  # (N, F)
     count = seen.sum(axis=1)
     return np.where(count > 0, np.where(seen, best, 0.0).sum(axis=1) / np.maximum(count, 1), 0.0)
