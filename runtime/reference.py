@@ -18,6 +18,9 @@ runtime's fast paths equal to, and that ``scatterdet bench`` times them against.
   before its bird's-eye pre-check and early stop (issue 13): the tests hold the runtime's kept
   set equal to it, and the benchmark times the runtime against it.
 
+- :func:`fit_boxes_reference`: the Gauss-Newton steps of :func:`runtime.refine.fit_boxes` in
+  numpy, every box and frame at once through :func:`runtime.refine.rects_jacobian`.
+
 None of these is used at inference. Torch-free.
 """
 
@@ -268,3 +271,26 @@ def nms_blocked_reference(
                     alive[i + 1 :] &= ~suppresses[k, i + 1 - start :]
         keep_mask[group[alive]] = True
     return order[keep_mask[order]].astype(np.int64)
+
+
+def fit_boxes_reference(boxes: np.ndarray, prior: np.ndarray, targets: np.ndarray,
+                        edges: np.ndarray, world_to_camera: np.ndarray, K: np.ndarray,
+                        reg: np.ndarray, robust_px: float, steps: int) -> np.ndarray:
+    """:func:`runtime.refine.fit_boxes` in numpy: (L, F * 4) residual and (L, F * 4, 7)
+    Jacobian arrays, normal equations by batched matmul (the first formulation)."""
+    from runtime.refine import rects_jacobian
+
+    sub = np.array(boxes, dtype=np.float64, copy=True).reshape(-1, 7)
+    prior = np.asarray(prior, dtype=np.float64)
+    K = np.broadcast_to(np.asarray(K, dtype=np.float64), (len(world_to_camera), 3, 3))
+    for _ in range(steps):
+        r0, j0 = rects_jacobian(sub, world_to_camera, K)
+        res = np.where(edges, r0 - targets, 0.0).reshape(len(sub), -1)  # (L, F*4) pixels
+        jac = np.where(edges[..., None], j0, 0.0).reshape(len(sub), -1, 7)  # (L, F*4, 7)
+        wt = 1.0 / (1.0 + (res / robust_px) ** 2)  # Cauchy weights (L, F*4)
+        jw = (jac * wt[..., None]).transpose(0, 2, 1)  # (L, 7, F*4)
+        jtj = jw @ jac + np.diag(reg)  # (L, 7, 7)
+        jtr = (jw @ res[..., None])[..., 0] + reg * (sub - prior)  # (L, 7)
+        sub -= np.linalg.solve(jtj, jtr[..., None])[..., 0]
+        sub[:, 3:6] = np.clip(sub[:, 3:6], 0.5 * prior[:, 3:6], 1.5 * prior[:, 3:6])
+    return sub

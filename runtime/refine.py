@@ -26,6 +26,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields
 from typing import Any
 
+import numba
 import numpy as np
 
 from runtime.boxes import box_corners
@@ -252,18 +253,9 @@ def refine_boxes(boxes: np.ndarray, labels: np.ndarray, frame_boxes: Sequence[np
         live = views >= params.min_views
         if not live.any():
             break
-        sub, tgt, m = cur[live].copy(), targets[live], edges[live]
+        sub, tgt, m = cur[live], targets[live], edges[live]
         prior = boxes[live]
-        for _ in range(params.steps):
-            r0, j0 = rects_jacobian(sub, w2c, K)
-            res = np.where(m, r0 - tgt, 0.0).reshape(len(sub), -1)  # (L, F*4) pixels
-            jac = np.where(m[..., None], j0, 0.0).reshape(len(sub), -1, 7)  # (L, F*4, 7)
-            wt = 1.0 / (1.0 + (res / params.robust_px) ** 2)  # Cauchy weights (L, F*4)
-            jw = (jac * wt[..., None]).transpose(0, 2, 1)  # (L, 7, F*4)
-            jtj = jw @ jac + np.diag(reg)  # (L, 7, 7)
-            jtr = (jw @ res[..., None])[..., 0] + reg * (sub - prior)  # (L, 7)
-            sub -= np.linalg.solve(jtj, jtr[..., None])[..., 0]
-            sub[:, 3:6] = np.clip(sub[:, 3:6], 0.5 * prior[:, 3:6], 1.5 * prior[:, 3:6])
+        sub = fit_boxes(sub, prior, tgt, m, w2c, K, reg, params.robust_px, params.steps)
         sub[:, 3:6] = prior[:, 3:6]
         if not params.fit_yaw:
             sub[:, 6] = prior[:, 6]
@@ -275,6 +267,119 @@ def refine_boxes(boxes: np.ndarray, labels: np.ndarray, frame_boxes: Sequence[np
     moved = np.any(cur != boxes, axis=1)
     support = multiview_support(cur, labels, frame_boxes, frame_labels, w2c, K, image_size)
     return cur, np.where(moved, views, 0).astype(np.int64), support
+
+
+def fit_boxes(boxes: np.ndarray, prior: np.ndarray, targets: np.ndarray, edges: np.ndarray,
+              world_to_camera: np.ndarray, K: np.ndarray, reg: np.ndarray, robust_px: float,
+              steps: int) -> np.ndarray:
+    """``steps`` Gauss-Newton steps of the boxes on their matched edges (compiled).
+
+    boxes / prior: (L, 7) float64 world, the start and what the regulariser ``reg`` (7,)
+    (squared pixels per unit of each column) pulls towards; targets: (L, F, 4) matched 2D
+    boxes; edges: (L, F, 4) bool, the edges to fit; world_to_camera: (F, 4, 4); K: (F, 3, 3).
+    Each step minimises the Cauchy-weighted (scale ``robust_px``) squared pixel residuals of
+    the projections' edges (:func:`rects_jacobian`) plus the regulariser, then clips every
+    size to [0.5, 1.5] of its prior. Returns the fitted (L, 7) float64; the same arithmetic as
+    ``runtime.reference.fit_boxes_reference`` (numpy), which the tests hold it close to.
+    """
+    out = np.array(boxes, dtype=np.float64, copy=True).reshape(-1, 7)
+    if len(out) == 0:
+        return out
+    w2c = np.ascontiguousarray(world_to_camera, dtype=np.float64)
+    Kc = np.ascontiguousarray(np.broadcast_to(K, (len(w2c), 3, 3)), dtype=np.float64)
+    _fit_kernel(out, np.ascontiguousarray(prior, dtype=np.float64),
+                np.ascontiguousarray(targets, dtype=np.float64),
+                np.ascontiguousarray(edges, dtype=np.bool_), w2c, Kc,
+                np.ascontiguousarray(reg, dtype=np.float64), float(robust_px), int(steps),
+                _CORNER_SIGNS, NEAR)
+    return out
+
+
+_CORNER_SIGNS = np.array([[1.0, 1.0, -1.0], [-1.0, 1.0, -1.0], [-1.0, -1.0, -1.0],
+                          [1.0, -1.0, -1.0], [1.0, 1.0, 1.0], [-1.0, 1.0, 1.0],
+                          [-1.0, -1.0, 1.0], [1.0, -1.0, 1.0]])
+"""(8, 3) box-frame signs of the corners, in :func:`runtime.boxes.box_corners`' order (the
+same corner wins a tie)."""
+
+
+@numba.njit(cache=True, nogil=True)
+def _fit_kernel(boxes: np.ndarray, prior: np.ndarray, targets: np.ndarray, edges: np.ndarray,
+                w2c: np.ndarray, K: np.ndarray, reg: np.ndarray, robust: float, steps: int,
+                signs: np.ndarray, near: float) -> None:
+    """:func:`fit_boxes` in place on ``boxes``, one box and one matched frame at a time."""
+    n_f = w2c.shape[0]
+    uv = np.empty((8, 2))
+    duv = np.empty((8, 2, 7))
+    for i in range(boxes.shape[0]):
+        for _ in range(steps):
+            jtj = np.zeros((7, 7))
+            jtr = np.zeros(7)
+            b = boxes[i]
+            c, s = np.cos(b[6]), np.sin(b[6])
+            for f in range(n_f):
+                if not (edges[i, f, 0] or edges[i, f, 1] or edges[i, f, 2] or edges[i, f, 3]):
+                    continue
+                R = w2c[f]
+                fx, fy, cx, cy = K[f, 0, 0], K[f, 1, 1], K[f, 0, 2], K[f, 1, 2]
+                for k in range(8):
+                    lx = 0.5 * signs[k, 0] * b[3]
+                    ly = 0.5 * signs[k, 1] * b[4]
+                    lz = 0.5 * signs[k, 2] * b[5]
+                    ax, ay = c * lx - s * ly, s * lx + c * ly  # world offset of the corner
+                    wx, wy, wz = b[0] + ax, b[1] + ay, b[2] + lz
+                    xc = R[0, 0] * wx + R[0, 1] * wy + R[0, 2] * wz + R[0, 3]
+                    yc = R[1, 0] * wx + R[1, 1] * wy + R[1, 2] * wz + R[1, 3]
+                    zc = R[2, 0] * wx + R[2, 1] * wy + R[2, 2] * wz + R[2, 3]
+                    z = zc if zc > near else near
+                    uv[k, 0] = fx * xc / z + cx
+                    uv[k, 1] = fy * yc / z + cy
+                    # d world corner / d column: x, y, z; dx, dy, dz; yaw
+                    for p in range(7):
+                        gx, gy, gz = 0.0, 0.0, 0.0
+                        if p == 0:
+                            gx = 1.0
+                        elif p == 1:
+                            gy = 1.0
+                        elif p == 2:
+                            gz = 1.0
+                        elif p == 3:
+                            gx, gy = 0.5 * signs[k, 0] * c, 0.5 * signs[k, 0] * s
+                        elif p == 4:
+                            gx, gy = -0.5 * signs[k, 1] * s, 0.5 * signs[k, 1] * c
+                        elif p == 5:
+                            gz = 0.5 * signs[k, 2]
+                        else:
+                            gx, gy = -ay, ax
+                        dx = R[0, 0] * gx + R[0, 1] * gy + R[0, 2] * gz
+                        dy = R[1, 0] * gx + R[1, 1] * gy + R[1, 2] * gz
+                        dz = R[2, 0] * gx + R[2, 1] * gy + R[2, 2] * gz
+                        duv[k, 0, p] = fx * (dx - xc / z * dz) / z
+                        duv[k, 1, p] = fy * (dy - yc / z * dz) / z
+                for e in range(4):
+                    if not edges[i, f, e]:
+                        continue
+                    a = e % 2  # u for x0 / x1, v for y0 / y1
+                    best = 0
+                    for k in range(1, 8):
+                        if (uv[k, a] < uv[best, a]) if e < 2 else (uv[k, a] > uv[best, a]):
+                            best = k
+                    r = uv[best, a] - targets[i, f, e]
+                    q = r / robust
+                    w = 1.0 / (1.0 + q * q)
+                    for p in range(7):
+                        jp = duv[best, a, p] * w
+                        jtr[p] += jp * r
+                        for p2 in range(7):
+                            jtj[p, p2] += jp * duv[best, a, p2]
+            for p in range(7):
+                jtj[p, p] += reg[p]
+                jtr[p] += reg[p] * (b[p] - prior[i, p])
+            delta = np.linalg.solve(jtj, jtr)
+            for p in range(7):
+                b[p] -= delta[p]
+            for p in range(3, 6):
+                lo, hi = 0.5 * prior[i, p], 1.5 * prior[i, p]
+                b[p] = lo if b[p] < lo else (hi if b[p] > hi else b[p])
 
 
 def multiview_support(boxes: np.ndarray, labels: np.ndarray, frame_boxes: Sequence[np.ndarray],

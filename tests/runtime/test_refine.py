@@ -11,6 +11,7 @@ from runtime.boxes import box_iou_3d
 from runtime.glue import GlueParams, RawDetections, refine_detections
 from runtime.refine import (
     RefineParams,
+    fit_boxes,
     multiview_support,
     project_rects,
     rects_jacobian,
@@ -254,3 +255,24 @@ def test_multiview_support_is_zero_for_a_box_no_frame_bears_out():
     support = multiview_support(np.vstack([GT[:1], ghost, behind]), np.array([0, 0, 0]), fb, fl,
                                 w2c, Ks, SIZE)
     assert support[0] > 0.5 and support[1] < 0.05 and support[2] == 0.0
+
+
+def test_fit_boxes_kernel_agrees_with_the_numpy_reference():
+    from runtime.reference import fit_boxes_reference
+    from runtime.refine import match_views, pad_frame_boxes
+
+    poses = ring(n=12, radius=2.5)  # near enough that some edges are clipped
+    fb, fl = frame_boxes(poses)
+    w2c = np.linalg.inv(poses)
+    Ks = np.broadcast_to(K, (len(poses), 3, 3))
+    det = detected()
+    rects, front = project_rects(det, w2c, Ks)
+    targets, edges = match_views(rects, front, GT_LABELS, *pad_frame_boxes(fb, fl), SIZE,
+                                 RefineParams())
+    assert edges.any(axis=(1, 2)).all() and not edges.all()
+    reg = np.array([1e-6] * 3 + [75.0] * 3 + [75.0])
+    for steps in (1, 4):
+        got = fit_boxes(det, det, targets, edges, w2c, Ks, reg, 2.0, steps)
+        want = fit_boxes_reference(det, det, targets, edges, w2c, Ks, reg, 2.0, steps)
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-9)
+    assert fit_boxes(det[:0], det[:0], targets[:0], edges[:0], w2c, Ks, reg, 2.0, 4).shape == (0, 7)
