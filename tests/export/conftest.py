@@ -22,11 +22,13 @@ SMALL = ModelConfig(
     num_proposals=32,
     vote_nsample=8,
     # the shipped recipe: normals and viewing directions into the backbone, canonical frame,
-    # centroid offsets into the backbone, vote groups spread over the ball
+    # centroid offsets into the backbone, vote groups spread over the ball, the multi-view
+    # refinement of the detections
     point_geometry=True,
     canonical_yaw=True,
     centroid_radii=(0.3, 0.8),
     vote_spread=True,
+    refine={},
 )
 CONFIGS = {
     "default": SMALL,

@@ -18,7 +18,7 @@ pytestmark = pytest.mark.slow  # exports a bundle (~15 s) unless another test mo
 
 TIMED = ("image_encoder", "build_point_inputs", "class_maps", "point_features",
          "backbone_frame", "build_voxel_inputs", "backbone", "build_proposal_inputs", "proposal",
-         "select_detections", "total")
+         "select_detections", "refine_detections", "total")  # the shipped recipe refines
 
 
 def _assert_same_detections(a, b):
