@@ -304,6 +304,12 @@ def refine_detections(det: RawDetections, boxes: Sequence[np.ndarray | None],
     if params.refine is None or not len(det.boxes):
         return det
     thr = params.score_threshold if score_threshold is None else float(score_threshold)
+    if thr > params.score_threshold:
+        # the support is at most 1, so a detection below a display threshold stays below it;
+        # and, scored lower than every detection shown, it can suppress none of them
+        det = _subset(det, np.flatnonzero(det.scores >= thr))
+        if not len(det.boxes):
+            return det
     fb = [np.zeros((0, 4)) if b is None or lab is None else np.asarray(b).reshape(-1, 4)
           for b, lab in zip(boxes, labels)]
     fl = [np.zeros(0, np.int64) if b is None or lab is None else np.asarray(lab).reshape(-1)
@@ -320,6 +326,12 @@ def refine_detections(det: RawDetections, boxes: Sequence[np.ndarray | None],
         keep = keep[scores[keep] >= thr]
     return RawDetections(boxes=fitted[keep], labels=det.labels[keep], scores=scores[keep],
                          class_probs=det.class_probs[keep], proposal=det.proposal[keep])
+
+
+def _subset(det: RawDetections, index: np.ndarray) -> RawDetections:
+    return RawDetections(boxes=det.boxes[index], labels=det.labels[index],
+                         scores=det.scores[index], class_probs=det.class_probs[index],
+                         proposal=det.proposal[index])
 
 
 def build_voxel_inputs(points: np.ndarray, params: GlueParams) -> VoxelInputs:

@@ -276,3 +276,26 @@ def test_fit_boxes_kernel_agrees_with_the_numpy_reference():
         want = fit_boxes_reference(det, det, targets, edges, w2c, Ks, reg, 2.0, steps)
         np.testing.assert_allclose(got, want, rtol=0, atol=1e-9)
     assert fit_boxes(det[:0], det[:0], targets[:0], edges[:0], w2c, Ks, reg, 2.0, 4).shape == (0, 7)
+
+
+def test_a_display_threshold_only_drops_detections_it_never_moves_one():
+    """Refining only the detections at or above a display threshold gives exactly the
+    detections of refining every candidate and then dropping those below it."""
+    poses = ring()
+    fb, fl = frame_boxes(poses)
+    rng = np.random.default_rng(4)
+    boxes = np.vstack([detected(seed=s) for s in range(4)])  # four detections per object
+    n = len(boxes)
+    labels = np.tile(GT_LABELS, 4)
+    raw = RawDetections(boxes=boxes, labels=labels,
+                        scores=np.sort(rng.uniform(0.1, 1.0, n))[::-1].astype(np.float32),
+                        class_probs=np.eye(9, dtype=np.float32)[labels], proposal=np.arange(n))
+    Ks = np.broadcast_to(K, (len(poses), 3, 3))
+    params = glue_params(refine=RefineParams())
+    every = refine_detections(raw, fb, fl, Ks, poses, params)
+    for thr in (0.3, 0.5, 0.8):
+        shown = refine_detections(raw, fb, fl, Ks, poses, params, score_threshold=thr)
+        want = every.scores >= thr
+        np.testing.assert_array_equal(shown.proposal, every.proposal[want])
+        np.testing.assert_array_equal(shown.boxes, every.boxes[want])
+        np.testing.assert_array_equal(shown.scores, every.scores[want])
