@@ -1,5 +1,6 @@
 """p50 of ``Detector.detect`` on one scene, and of its glue (all but the four ONNX stages), as
-one JSON line: what comparing two checkouts of the code side by side needs.
+one JSON line (with the median of every timed step): what comparing two checkouts of the code
+side by side needs.
 
     .venv/bin/python scripts/detect_p50.py SCENE [--bundle models/scatterdet-synth]
         [--rounds 7] [--threads 2]
@@ -38,7 +39,9 @@ def main() -> None:
         "runtime": runtime.__file__, "rounds": args.rounds,
         "total_ms": float(np.median([t["total"] for t in ts])),
         "glue_ms": float(np.median([t["total"] - sum(t[k] for k in STAGES) for t in ts])),
-        "detections": len(runs[-1].detections)}))
+        "detections": len(runs[-1].detections),
+        "steps_ms": {k: round(float(np.median([t.get(k, 0.0) for t in ts])), 2)
+                     for k in ts[-1] if k != "total"}}))
 
 
 if __name__ == "__main__":
