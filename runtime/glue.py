@@ -190,15 +190,16 @@ class RawDetections:
 
 
 def feature_boxes(
-    boxes: Sequence[np.ndarray] | None, params: GlueParams
+    boxes: Sequence[np.ndarray | None] | None, params: GlueParams
 ) -> list[np.ndarray] | None:
-    """Network-pixel 2D boxes (M, 4) per frame to feature-map pixels."""
+    """Network-pixel 2D boxes (M, 4) per frame to feature-map pixels (a frame's None: none)."""
     if boxes is None:
         return None
     s = 1.0 / params.feature_stride
     out = []
     for b in boxes:
-        f = np.asarray(b, dtype=np.float32).reshape(-1, 4) * s
+        f = (np.zeros((0, 4), np.float32) if b is None
+             else np.asarray(b, dtype=np.float32).reshape(-1, 4) * s)
         out.append(f)
     return out
 
@@ -297,9 +298,10 @@ def refine_detections(det: RawDetections, boxes: Sequence[np.ndarray | None],
     the candidate threshold every candidate stays, however low its support made it (the tail
     of the precision-recall curve that AP needs).
 
-    boxes / labels: per frame (M_f, 4) network pixels / (M_f,) class ids (a frame's None: no
-    boxes); K: (F, 3, 3) network pixels; poses: (F, 4, 4) camera-to-world. Without
-    ``params.refine`` or detections, ``det`` itself.
+    boxes / labels: per frame (M_f, 4) network pixels / (M_f,) class ids; a frame's None: its
+    2D boxes are not known (a frame given no boxes2d file), and it takes no part, where an
+    empty array says that the frame saw no object; K: (F, 3, 3) network pixels; poses:
+    (F, 4, 4) camera-to-world. Without ``params.refine`` or detections, ``det`` itself.
     """
     if params.refine is None or not len(det.boxes):
         return det
@@ -310,12 +312,14 @@ def refine_detections(det: RawDetections, boxes: Sequence[np.ndarray | None],
         det = _subset(det, np.flatnonzero(det.scores >= thr))
         if not len(det.boxes):
             return det
-    fb = [np.zeros((0, 4)) if b is None or lab is None else np.asarray(b).reshape(-1, 4)
-          for b, lab in zip(boxes, labels)]
-    fl = [np.zeros(0, np.int64) if b is None or lab is None else np.asarray(lab).reshape(-1)
-          for b, lab in zip(boxes, labels)]
-    fitted, _, support = refine_boxes(det.boxes, det.labels, fb, fl, K, poses,
-                                      params.image_size, params.refine)
+    known = [j for j, (b, lab) in enumerate(zip(boxes, labels))
+             if b is not None and lab is not None]
+    fb = [np.asarray(boxes[j]).reshape(-1, 4) for j in known]
+    fl = [np.asarray(labels[j]).reshape(-1) for j in known]
+    Kf = np.broadcast_to(np.asarray(K, dtype=np.float64), (len(poses), 3, 3))[known]
+    fitted, _, support = refine_boxes(det.boxes, det.labels, fb, fl, Kf,
+                                      np.asarray(poses)[known], params.image_size,
+                                      params.refine)
     scores = det.scores
     if params.refine.rescore > 0:
         scores = (scores * support ** params.refine.rescore).astype(np.float32)

@@ -287,7 +287,8 @@ class Pipeline:
         images: (F, 3, H, W) float32 RGB in [0, 1] at the bundle's network size (W, H);
         K_net: (F, 3, 3) (or one (3, 3)) intrinsics of the network images, pixels;
         poses: (F, 4, 4) camera-to-world; boxes: per frame (M_f, 4) float ``[x0, y0, x1, y1]``
-        network pixels, or None for whole images (a frame's None: no boxes in that frame);
+        network pixels, or None for whole images (a frame's None: its boxes are not known, so
+        no points from it, and the refinement leaves it out);
         labels: per frame (M_f,) class ids for the PointPainting maps, or None (no class
         maps); rng: the scattering's random sampling (default: seeded 0);
         oracle_depth: (F, h, w) float32 metres at feature resolution to scatter from instead
@@ -369,7 +370,7 @@ class Pipeline:
         prop = timed("proposal", self.runner.proposal, vote_xyz=bb["vote_xyz"],
                      vote_features=bb["vote_features"], center_index=prin.center_index,
                      group_index=prin.group_index)
-        refine = glue.refine is not None and frame_boxes is not None and labels is not None
+        refine = glue.refine is not None and boxes is not None and labels is not None
         thr = glue.score_threshold if score_threshold is None else float(score_threshold)
         # the refinement rescores, so it takes every candidate and the threshold follows it
         det = timed("select_detections", select_detections, prop["center"], prop["size"],
@@ -377,7 +378,7 @@ class Pipeline:
                     min(thr, glue.score_threshold) if refine else thr)
         det = detections_to_world(det, frame)
         if refine:
-            det = timed("refine_detections", refine_detections, det, frame_boxes, labels, K, P,
+            det = timed("refine_detections", refine_detections, det, boxes, labels, K, P,
                         glue, thr)
         codes = prop.get(SHAPE_CODE)
         timings["total"] = (time.perf_counter() - t_start) * 1e3

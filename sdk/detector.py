@@ -171,16 +171,17 @@ class NetworkInputs:
 
     images: (F, 3, H, W) float32 RGB in [0, 1] at the bundle's network size; K_net: (F, 3, 3)
     float64 intrinsics of those images, pixels; poses: (F, 4, 4) float64 camera-to-world;
-    boxes: per frame (M_f, 4) float network pixels and labels: per frame (M_f,) int64, or
-    None (whole images); oracle_depth: (F, h, w) float32 metres at feature resolution, or
-    None; frames: the keyframes; skipped: frames left out, with the reason.
+    boxes: per frame (M_f, 4) float network pixels and labels: per frame (M_f,) int64 (a
+    frame's None: it was given no 2D boxes), or None (whole images); oracle_depth: (F, h, w)
+    float32 metres at feature resolution, or None; frames: the keyframes; skipped: frames left
+    out, with the reason.
     """
 
     images: np.ndarray
     K_net: np.ndarray
     poses: np.ndarray
-    boxes: list[np.ndarray] | None
-    labels: list[np.ndarray] | None
+    boxes: list[np.ndarray | None] | None
+    labels: list[np.ndarray | None] | None
     oracle_depth: np.ndarray | None
     frames: tuple[Frame, ...]
     skipped: tuple[str, ...]
@@ -350,12 +351,17 @@ class Detector:
         images = [p[0] for p in prepared]
         Ks = [p[1] for p in prepared]
         depths = [p[2] for p in prepared if p[2] is not None]
-        boxes, labels = [], []
+        boxes: list[np.ndarray | None] = []
+        labels: list[np.ndarray | None] = []
         for f in chosen if with_boxes else ():
+            if f.boxes2d is None:  # not given (no boxes2d file): no points, no part in the fit
+                boxes.append(None)
+                labels.append(None)
+                continue
             sx, sy = size[0] / f.image_size[0], size[1] / f.image_size[1]
-            b2 = f.boxes2d or ()
-            boxes.append(scale_boxes(np.array([b.bbox for b in b2]).reshape(-1, 4), sx, sy))
-            labels.append(np.array([b.class_id for b in b2], dtype=np.int64))
+            boxes.append(scale_boxes(np.array([b.bbox for b in f.boxes2d]).reshape(-1, 4),
+                                     sx, sy))
+            labels.append(np.array([b.class_id for b in f.boxes2d], dtype=np.int64))
         return NetworkInputs(
             images=images_to_tensor(np.stack(images)), K_net=np.stack(Ks),
             poses=np.stack([f.pose for f in chosen]),

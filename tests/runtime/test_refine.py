@@ -299,3 +299,28 @@ def test_a_display_threshold_only_drops_detections_it_never_moves_one():
         np.testing.assert_array_equal(shown.proposal, every.proposal[want])
         np.testing.assert_array_equal(shown.boxes, every.boxes[want])
         np.testing.assert_array_equal(shown.scores, every.scores[want])
+
+
+def test_frames_without_known_boxes_take_no_part_in_the_refinement():
+    """A frame given no 2D boxes (None) is left out, as if it were not there; an empty array
+    is a frame that saw nothing and lowers the support of what it should have seen."""
+    poses = ring()
+    fb, fl = frame_boxes(poses)
+    det = detected()
+    raw = RawDetections(boxes=det, labels=GT_LABELS,
+                        scores=np.array([0.9, 0.8, 0.7], np.float32),
+                        class_probs=np.eye(9, dtype=np.float32)[GT_LABELS],
+                        proposal=np.arange(3))
+    Ks = np.broadcast_to(K, (len(poses), 3, 3))
+    params = glue_params(refine=RefineParams())
+    unknown = [None if j % 3 == 0 else b for j, b in enumerate(fb)]
+    out = refine_detections(raw, unknown, fl, Ks, poses, params)
+    kept = [j for j in range(len(poses)) if j % 3]
+    want = refine_detections(raw, [fb[j] for j in kept], [fl[j] for j in kept], Ks[kept],
+                             poses[kept], params)
+    np.testing.assert_array_equal(out.boxes, want.boxes)
+    np.testing.assert_array_equal(out.scores, want.scores)
+    empty = [np.zeros((0, 4)) if j % 3 == 0 else b for j, b in enumerate(fb)]
+    none = [np.zeros(0, np.int64) if j % 3 == 0 else lab for j, lab in enumerate(fl)]
+    blind = refine_detections(raw, empty, none, Ks, poses, params)
+    assert (blind.scores < out.scores).all()

@@ -142,3 +142,17 @@ def test_session_memory_settings_are_per_detector_choices_that_change_no_result(
     assert [d.score for d in a.detections] == [d.score for d in b.detections]
     with pytest.raises(TypeError, match=f"{option} must be True, False or None"):
         Detector(tiny_bundle, **{option: "yes"})
+
+
+def test_frames_given_no_2d_boxes_stay_unknown_in_the_network_inputs(tiny_bundle):
+    """A frame without boxes2d reaches the pipeline as None (its boxes unknown: no points
+    from it and no part in the refinement); one given an empty list as an empty array."""
+    frames = _frames(3)
+    frames[0]["boxes2d"] = [{"label": "chair", "bbox": [40, 30, 200, 220]}]
+    frames[1]["boxes2d"] = []
+    net = Detector(tiny_bundle).prepare(frames)
+    assert net.used_2d_boxes and net.boxes is not None and net.labels is not None
+    assert net.boxes[0].shape == (1, 4) and net.boxes[1].shape == (0, 4)
+    assert net.boxes[2] is None and net.labels[2] is None
+    result = Detector(tiny_bundle).detect(frames, score_threshold=0.0)  # runs through
+    assert result.keyframes == (0, 1, 2) and result.used_2d_boxes
