@@ -3,6 +3,7 @@ the best library alternative installed, on one scene's real inputs, as ratios.""
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from typing import Any
 
@@ -12,12 +13,21 @@ from scipy.spatial import cKDTree
 
 from runtime.glue import feature_boxes, select_detections
 from runtime.nms import rotated_nms_3d
+from runtime.pipeline import Pipeline
 from runtime.reference import (
     dedup_reference,
+    fit_boxes_reference,
     fps_reference,
     nms_blocked_reference,
     nms_reference,
     voxel_maps_reference,
+)
+from runtime.refine import (
+    RefineParams,
+    fit_boxes,
+    match_views,
+    pad_frame_boxes,
+    project_rects,
 )
 from runtime.sampling import farthest_point_sampling
 from runtime.scatter import scatter_points
@@ -99,6 +109,33 @@ def _previous_selection(outs: tuple[np.ndarray, ...], glue: Any) -> np.ndarray:
     order = keep[np.argsort(-scores[keep], kind="stable")]
     kept = order[nms_blocked_reference(boxes[order], scores[order], labels[order], glue.nms_iou)]
     return np.asarray(kept[: glue.max_detections])
+
+
+def _fit_row(det: Detector, net: Any, params: RefineParams, ctx: BenchContext
+             ) -> dict[str, Any]:
+    """The refinement's Gauss-Newton steps (``runtime.refine.fit_boxes``) on the first
+    round's matches of the scene's kept detections, against the numpy reference."""
+    glue = det.pipeline.glue
+    plain = Pipeline.with_params(dataclasses.replace(glue, refine=None), det.pipeline.num_classes,
+                                 det.pipeline.runner)
+    kept = plain.run(net.images, net.K_net, net.poses, net.boxes, net.labels).detections
+    boxes, labels = kept.boxes, kept.labels
+    known = [j for j, b in enumerate(net.boxes) if b is not None]
+    w2c = np.linalg.inv(net.poses[known])
+    Ks = net.K_net[known]
+    fb, fl = pad_frame_boxes([net.boxes[j] for j in known], [net.labels[j] for j in known])
+    rects, front = project_rects(boxes, w2c, Ks)
+    targets, edges = match_views(rects, front, labels, fb, fl, glue.image_size, params)
+    live = edges.any(axis=2).sum(axis=1) >= params.min_views
+    sub, tgt, m = boxes[live], targets[live], edges[live]
+    reg = np.array([1e-6] * 3 + [params.size_prior] * 3 + [params.yaw_prior])
+    args = (sub, sub, tgt, m, w2c, Ks, reg, params.robust_px, params.steps)
+    same = bool(np.allclose(fit_boxes(*args), fit_boxes_reference(*args), rtol=0, atol=1e-9))
+    return _row("box fit (refinement)", f"{len(sub)} detections x {len(known)} frames, "
+                f"{int(m.sum())} matched edges, {params.steps} steps",
+                {"runtime": lambda: fit_boxes(*args),
+                 "reference": lambda: fit_boxes_reference(*args)},
+                ctx.repeats, ctx.warmup, same)
 
 
 def kernels_section(ctx: BenchContext) -> Section:
@@ -209,6 +246,8 @@ def kernels_section(ctx: BenchContext) -> Section:
         ctx.repeats, ctx.warmup, None))
     sec.rows[-1]["previous_same"] = bool(np.array_equal(selected,
                                                         _previous_selection(outs, glue)))
+    if glue.refine is not None and net.boxes is not None and net.labels is not None:
+        sec.rows.append(_fit_row(det, net, glue.refine, ctx))
     sec.missing.append("rotated 3D NMS: no CPU library for oriented 3D box NMS is installed "
                        "(mmcv / pytorch3d are GPU- or torch-bound): reference only")
     sec.columns = [("name", "kernel"), ("runtime_ms", "runtime p50 ms"),
