@@ -23,6 +23,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--bundle", help="bundle directory (default: the shipped bundle)")
     p.add_argument("--no-2d-boxes", action="store_true",
                    help="scatter whole images, ignoring the scene's 2D boxes")
+    p.add_argument("--no-refine", action="store_true",
+                   help="leave out the multi-view refinement of the detections")
     p.add_argument("--frames", type=int, help="keyframes to use (default: the bundle's)")
     p.add_argument("--score-threshold", type=float,
                    help="keep detections scoring at least this (default: the bundle's)")
@@ -56,7 +58,8 @@ def run(args: argparse.Namespace) -> int:
     scene = load_scene(args.scene)  # a bad scene fails before the sessions are built
     detector = Detector(bundle, providers=providers, threads=args.threads)
     result = detector.detect(scene, use_2d_boxes=not args.no_2d_boxes, max_frames=args.frames,
-                             score_threshold=args.score_threshold, meshes=args.meshes)
+                             score_threshold=args.score_threshold, meshes=args.meshes,
+                             refine=not args.no_refine)
     gt_boxes, gt_labels = scene.gt_boxes() if scene.objects is not None else (None, None)
     t0 = time.perf_counter()
     paths = save_outputs(result, out, gt_boxes=gt_boxes, gt_labels=gt_labels)

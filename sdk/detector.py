@@ -379,6 +379,7 @@ class Detector:
         oracle_depth: bool = False,
         seed: int = 0,
         meshes: bool = False,
+        refine: bool = True,
     ) -> DetectionResult:
         """Detect objects.
 
@@ -393,6 +394,9 @@ class Detector:
         oracle_depth: scatter from the frames' depth instead of the predicted depth.
         meshes: also decode each detection's mesh (``result.meshes``); a BundleError (a
             ValueError) when the bundle has no reconstruction branch.
+        refine: fit the detections to the frames' 2D boxes and rescore them, where the bundle
+            has the multi-view refinement (its manifest's ``refine``; used only with 2D
+            boxes); False: the boxes as the detection head decoded them.
         """
         if meshes and not self.has_reconstruction:
             raise BundleError("meshes=True needs a bundle with the reconstruction branch (a "
@@ -404,6 +408,9 @@ class Detector:
                            oracle_depth=oracle_depth)
         prep_ms = (time.perf_counter() - t0) * 1e3
         pipe = self.pipeline
+        if not refine and pipe.glue.refine is not None:
+            pipe = Pipeline.with_params(dataclasses.replace(pipe.glue, refine=None),
+                                        pipe.num_classes, pipe.runner, pipe.shape_grid)
         if score_threshold is None:
             score_threshold = self.default_score_threshold
         res = pipe.run(net.images, net.K_net, net.poses, net.boxes, net.labels,

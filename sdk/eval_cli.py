@@ -21,6 +21,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--limit", type=int, help="evaluate only the first N scenes")
     p.add_argument("--frames", type=int, default=50, help="keyframes per scene (default 50)")
     p.add_argument("--no-2d-boxes", action="store_true", help="scatter whole images")
+    p.add_argument("--no-refine", action="store_true",
+                   help="leave out the multi-view refinement of the detections (the boxes as "
+                        "the detection head decoded them)")
     p.add_argument("--oracle-depth", action="store_true",
                    help="scatter from the scenes' depth frames (an upper bound)")
     p.add_argument("--threads", type=int, help="intra-op threads")
@@ -61,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
                          "(train the recon stage and export it)")
     scenes = scene_dirs(Path(args.data), args.split, args.limit)
     ev = evaluate(detector, scenes, max_frames=args.frames, use_2d_boxes=not args.no_2d_boxes,
-                  oracle_depth=args.oracle_depth, meshes=args.recon,
+                  oracle_depth=args.oracle_depth, meshes=args.recon, refine=not args.no_refine,
                   world_yaw=None if args.turn_world is None else math.radians(args.turn_world))
     table = ev.report.to_markdown()
     if ev.depth["pixels"]:
@@ -87,6 +90,7 @@ def run(args: argparse.Namespace) -> int:
         record = {"model": str(args.model), "data": str(args.data), "split": args.split,
                   "scenes": len(scenes), "frames": args.frames,
                   "use_2d_boxes": not args.no_2d_boxes, "oracle_depth": args.oracle_depth,
+                  "refine": not args.no_refine,
                   "turn_world_degrees": args.turn_world,
                   "metrics": ev.report.to_dict(), "depth": ev.depth,
                   "median_stage_ms": ev.stage_ms}

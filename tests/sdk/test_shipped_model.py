@@ -48,3 +48,21 @@ def test_shipped_model_reaches_its_manifest_map_on_freshly_generated_val_scenes(
         assert got is not None
         assert abs(got - manifest["metrics"][key]) <= TOLERANCE, (key, got,
                                                                   manifest["metrics"][key])
+
+
+def test_the_shipped_bundle_refines_with_2d_boxes_unless_asked_not_to(manifest, tmp_path):
+    data = manifest["data"]
+    sid = manifest["metrics"]["evaluation"]["scenes"][0]
+    j = data["scenes"].index(sid)
+    scene = generate_scene(scene_seed(int(data["generator_seed"]), "val", j),
+                           frames=12, size=tuple(data["generator_size"]))
+    path = scene.write(tmp_path / sid, sid)
+    det = Detector()
+    assert det.pipeline.glue.refine is not None  # the shipped recipe
+    refined = det.detect(path, score_threshold=det.candidate_threshold)
+    plain = det.detect(path, score_threshold=det.candidate_threshold, refine=False)
+    unboxed = det.detect(path, score_threshold=det.candidate_threshold, use_2d_boxes=False)
+    assert "refine_detections" in refined.timings
+    assert "refine_detections" not in plain.timings and "refine_detections" not in unboxed.timings
+    assert len(refined.detections) and len(plain.detections)
+    assert refined.boxes.shape != plain.boxes.shape or not (refined.boxes == plain.boxes).all()
