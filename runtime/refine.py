@@ -209,7 +209,7 @@ def match_views(rects: np.ndarray, usable: np.ndarray, labels: np.ndarray,
     w, h = image_size
     e = params.border
     limits = np.array([e, e, w - e, h - e])
-    clipped = np.clip(rects, 0.0, np.array([w, h, w, h], dtype=np.float64))
+    clipped = _clip_to_image(rects, image_size)
     free = np.concatenate([rects[..., :2] >= limits[:2], rects[..., 2:] <= limits[2:]],
                           axis=-1)  # (N, F, 4) edges of the projection inside the image
     iou, index = best_boxes(clipped, labels, boxes, box_labels)
@@ -243,7 +243,7 @@ def refine_boxes(boxes: np.ndarray, labels: np.ndarray, frame_boxes: Sequence[np
     w2c = np.linalg.inv(np.asarray(camera_to_world, dtype=np.float64))
     K = np.broadcast_to(np.asarray(K, dtype=np.float64), (len(w2c), 3, 3))
     fb, fl = pad_frame_boxes(frame_boxes, frame_labels)
-    reg = np.array([1e-6] * 3 + [params.size_prior] * 3 + [params.yaw_prior])  # (7,)
+    reg = regulariser(params)
     cur = boxes.copy()
     views = np.zeros(n, dtype=np.int64)
     for _ in range(params.rounds):
@@ -265,8 +265,19 @@ def refine_boxes(boxes: np.ndarray, labels: np.ndarray, frame_boxes: Sequence[np
     turned = cur[:, 6] != boxes[:, 6]
     cur[turned, 6] = (cur[turned, 6] + np.pi) % (2 * np.pi) - np.pi
     moved = np.any(cur != boxes, axis=1)
-    support = multiview_support(cur, labels, frame_boxes, frame_labels, w2c, K, image_size)
+    support = multiview_support(cur, labels, fb, fl, w2c, K, image_size)
     return cur, np.where(moved, views, 0).astype(np.int64), support
+
+
+def regulariser(params: RefineParams) -> np.ndarray:
+    """(7,) weights pulling each box column towards the detection in :func:`fit_boxes`: next
+    to nothing on the centre, ``size_prior`` on the size, ``yaw_prior`` on the heading."""
+    return np.array([1e-6] * 3 + [params.size_prior] * 3 + [params.yaw_prior])
+
+
+def _clip_to_image(rects: np.ndarray, image_size: tuple[int, int]) -> np.ndarray:
+    w, h = image_size
+    return np.clip(rects, 0.0, np.array([w, h, w, h], dtype=np.float64))
 
 
 def fit_boxes(boxes: np.ndarray, prior: np.ndarray, targets: np.ndarray, edges: np.ndarray,
@@ -382,17 +393,17 @@ def _fit_kernel(boxes: np.ndarray, prior: np.ndarray, targets: np.ndarray, edges
                 b[p] = lo if b[p] < lo else (hi if b[p] > hi else b[p])
 
 
-def multiview_support(boxes: np.ndarray, labels: np.ndarray, frame_boxes: Sequence[np.ndarray],
-                      frame_labels: Sequence[np.ndarray], world_to_camera: np.ndarray,
+def multiview_support(boxes: np.ndarray, labels: np.ndarray, frame_boxes: np.ndarray,
+                      frame_labels: np.ndarray, world_to_camera: np.ndarray,
                       K: np.ndarray, image_size: tuple[int, int]) -> np.ndarray:
-    """(N,) float64: the support of :func:`refine_boxes` of world boxes (N, 7)."""
+    """(N,) float64: the support of :func:`refine_boxes` of world boxes (N, 7); the frames'
+    2D boxes padded by :func:`pad_frame_boxes`."""
     w, h = image_size
     rects, front = project_rects(boxes, world_to_camera, K)
     cx = 0.5 * (rects[..., 0] + rects[..., 2])
     cy = 0.5 * (rects[..., 1] + rects[..., 3])
     seen = front & (cx >= 0) & (cx <= w) & (cy >= 0) & (cy <= h)  # (N, F)
-    clipped = np.clip(rects, 0.0, np.array([w, h, w, h], dtype=np.float64))
-    best, _ = best_boxes(clipped, np.asarray(labels).reshape(-1),
-                         *pad_frame_boxes(frame_boxes, frame_labels))  # (N, F)
+    best, _ = best_boxes(_clip_to_image(rects, image_size), np.asarray(labels).reshape(-1),
+                         frame_boxes, frame_labels)  # (N, F)
     count = seen.sum(axis=1)
     return np.where(count > 0, np.where(seen, best, 0.0).sum(axis=1) / np.maximum(count, 1), 0.0)

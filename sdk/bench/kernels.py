@@ -28,6 +28,7 @@ from runtime.refine import (
     match_views,
     pad_frame_boxes,
     project_rects,
+    regulariser,
 )
 from runtime.sampling import farthest_point_sampling
 from runtime.scatter import scatter_points
@@ -128,7 +129,7 @@ def _fit_row(det: Detector, net: Any, params: RefineParams, ctx: BenchContext
     targets, edges = match_views(rects, front, labels, fb, fl, glue.image_size, params)
     live = edges.any(axis=2).sum(axis=1) >= params.min_views
     sub, tgt, m = boxes[live], targets[live], edges[live]
-    reg = np.array([1e-6] * 3 + [params.size_prior] * 3 + [params.yaw_prior])
+    reg = regulariser(params)
     args = (sub, sub, tgt, m, w2c, Ks, reg, params.robust_px, params.steps)
     same = bool(np.allclose(fit_boxes(*args), fit_boxes_reference(*args), rtol=0, atol=1e-9))
     return _row("box fit (refinement)", f"{len(sub)} detections x {len(known)} frames, "

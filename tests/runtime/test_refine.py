@@ -13,6 +13,7 @@ from runtime.refine import (
     RefineParams,
     fit_boxes,
     multiview_support,
+    pad_frame_boxes,
     project_rects,
     rects_jacobian,
     refine_boxes,
@@ -213,7 +214,8 @@ def test_refine_detections_fits_and_merges_the_duplicates_of_one_object():
     Ks = np.broadcast_to(K, (len(poses), 3, 3))
     out = refine_detections(raw, fb, fl, Ks, poses, glue_params(refine=RefineParams()))
     np.testing.assert_array_equal(out.proposal, [5, 2, 7])  # the duplicate went
-    support = multiview_support(out.boxes, out.labels, fb, fl, np.linalg.inv(poses), Ks, SIZE)
+    support = multiview_support(out.boxes, out.labels, *pad_frame_boxes(fb, fl),
+                                np.linalg.inv(poses), Ks, SIZE)
     assert (support > 0.5).all() and (support < 1.0).all()  # the 2D boxes are a little smaller
     np.testing.assert_allclose(out.scores, raw.scores[:3] * np.sqrt(support), rtol=1e-6)
     assert (np.linalg.norm(out.boxes[:, :3] - GT[:, :3], axis=1) < 0.06).all()
@@ -252,14 +254,14 @@ def test_multiview_support_is_zero_for_a_box_no_frame_bears_out():
     Ks = np.broadcast_to(K, (len(poses), 3, 3))
     ghost = np.array([[0.0, 2.0, 0.45, 0.5, 0.5, 0.9, 0.0]])  # where no object stands
     behind = np.array([[9.0, 0.0, 0.45, 0.5, 0.5, 0.9, 0.0]])  # behind every camera
-    support = multiview_support(np.vstack([GT[:1], ghost, behind]), np.array([0, 0, 0]), fb, fl,
-                                w2c, Ks, SIZE)
+    support = multiview_support(np.vstack([GT[:1], ghost, behind]), np.array([0, 0, 0]),
+                                *pad_frame_boxes(fb, fl), w2c, Ks, SIZE)
     assert support[0] > 0.5 and support[1] < 0.05 and support[2] == 0.0
 
 
 def test_fit_boxes_kernel_agrees_with_the_numpy_reference():
     from runtime.reference import fit_boxes_reference
-    from runtime.refine import match_views, pad_frame_boxes
+    from runtime.refine import match_views
 
     poses = ring(n=12, radius=2.5)  # near enough that some edges are clipped
     fb, fl = frame_boxes(poses)
