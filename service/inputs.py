@@ -67,6 +67,7 @@ class DetectOptions:
     use_2d_boxes: bool = True
     seed: int = 0
     meshes: bool = False
+    refine: bool = True
 
 
 @dataclass(frozen=True)
@@ -242,6 +243,7 @@ def _options(form: FormData) -> DetectOptions:
         use_2d_boxes=_bool_option(form, "use_2d_boxes", True),
         seed=0 if seed is None else seed,
         meshes=_bool_option(form, "meshes", False),
+        refine=_bool_option(form, "refine", True),
     )
 
 

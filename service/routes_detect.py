@@ -114,7 +114,10 @@ def serve_detection(detector: DetectorLike, req: DetectRequest, media_type: str,
     scene = build_scene(req)
     decode_ms = (time.perf_counter() - t0) * 1e3
     o = req.options
-    extra = {"meshes": True} if o.meshes else {}  # detectors without meshes need not know it
+    # detectors without meshes or the refinement need not know of them
+    extra: dict[str, bool] = {"meshes": True} if o.meshes else {}
+    if not o.refine:
+        extra["refine"] = False
     try:
         result = detector.detect(scene, use_2d_boxes=o.use_2d_boxes, max_frames=o.max_frames,
                                  score_threshold=o.score_threshold, seed=o.seed, **extra)
@@ -150,7 +153,9 @@ async def detect(request: Request) -> Response:
     """Multipart form: ``frames`` (image files, JPEG or PNG, in order), ``cameras`` (JSON
     list, one ``{K, pose, boxes2d?}`` per image), optional ``score_threshold``,
     ``max_frames``, ``return_points``, ``use_2d_boxes``, ``seed``, ``meshes`` (GLB only:
-    a reconstructed mesh per detection, for bundles with the reconstruction branch)."""
+    a reconstructed mesh per detection, for bundles with the reconstruction branch),
+    ``refine`` (false: the boxes as the detection head decoded them, without the multi-view
+    refinement)."""
     state = service_state(request)
     settings = state.settings
     deadline = time.monotonic() + settings.timeout

@@ -116,7 +116,7 @@ class ModelManifestSummary(BaseModel):
 
 
 DETECT_FORM_FIELDS = ("frames", "cameras", "score_threshold", "max_frames", "return_points",
-                      "use_2d_boxes", "seed", "meshes")
+                      "use_2d_boxes", "seed", "meshes", "refine")
 
 
 def _inline_refs(schema: dict[str, Any]) -> dict[str, Any]:
@@ -173,6 +173,11 @@ def detect_request_body() -> dict[str, Any]:
                                                   "the GLB response (Accept: "
                                                   "model/gltf-binary; bundles with the "
                                                   "reconstruction branch)"},
+                        "refine": {"type": "boolean", "default": True,
+                                   "description": "fit the detections to the frames' 2D boxes "
+                                                  "and rescore them (bundles with the "
+                                                  "multi-view refinement); false: the boxes as "
+                                                  "the detection head decoded them"},
                     },
                 },
                 "encoding": {"frames": {"contentType": "image/jpeg, image/png"},

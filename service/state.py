@@ -26,7 +26,7 @@ class DetectorLike(Protocol):
 
     def detect(self, scene: Any, *, use_2d_boxes: bool = True, max_frames: int | None = None,
                score_threshold: float | None = None, seed: int = 0,
-               meshes: bool = False) -> DetectionResult: ...
+               meshes: bool = False, refine: bool = True) -> DetectionResult: ...
 
 
 @dataclass(eq=False)

@@ -145,6 +145,16 @@ def test_whole_image_scattering_without_2d_boxes(client, request_of, local_detec
     _assert_same_detections(r.json(), local)
 
 
+def test_refine_false_returns_the_head_boxes(client, request_of, local_detector):
+    assert local_detector.pipeline.glue.refine is not None  # the bundle refines by default
+    req = request_of()
+    r = _post(client, req, refine="false")
+    assert r.status_code == 200, r.text
+    _assert_same_detections(r.json(), local_detector.detect(_local_frames(req), refine=False))
+    bad = _post(client, req, refine="maybe")
+    assert bad.status_code == 422 and bad.json()["field"] == "refine", bad.text
+
+
 @pytest.mark.parametrize("bad", ["nan", "null"])
 def test_nan_pose_frames_are_skipped_with_a_warning(client, request_of, local_detector, bad):
     req = request_of()
