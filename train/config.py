@@ -169,6 +169,10 @@ class TrainConfig:
     # stage 3); ``batch_scenes`` samples per optimiser step
     cache_draws: int = 0
     batch_scenes: int = 1
+    # the chance that a stage-3 step takes one of its scene's cached draws without 2D boxes
+    # (-1: every cached draw equally likely, i.e. no_box_fraction of them); a fine-tune for the
+    # no-box mode raises it without rebuilding the bank
+    bank_no_box_share: float = -1.0
     bank_dir: str = ""  # where the cached draws live (default: the run's bank/; the recon
     # stage of another run directory may reuse its detector run's bank)
     log_every: int = 20

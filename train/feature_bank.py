@@ -163,6 +163,20 @@ def build_bank(model: ScatterDet, scenes: Sequence[CachedScene], cfg: TrainConfi
     return bank
 
 
+def pick_draw(draws: Sequence[BankDraw], no_box_share: float, rng: np.random.Generator
+              ) -> BankDraw:
+    """One of a scene's cached draws: uniformly (``no_box_share`` < 0), else a draw without 2D
+    boxes with probability ``no_box_share`` (uniformly among those; when the scene has no
+    draw of the kind picked, among the others)."""
+    if no_box_share < 0:
+        return draws[int(rng.integers(len(draws)))]
+    if no_box_share > 1:
+        raise ValueError(f"bank_no_box_share must be in [0, 1] (or -1), got {no_box_share!r}")
+    want_boxes = bool(rng.random() >= no_box_share)
+    pool = [d for d in draws if d.boxes == want_boxes] or list(draws)
+    return pool[int(rng.integers(len(pool)))]
+
+
 def moved_draw(model: ScatterDet, draw: BankDraw, cfg: TrainConfig, rng: np.random.Generator
                ) -> tuple[np.ndarray, torch.Tensor, np.ndarray | None, np.ndarray]:
     """A cached draw moved into a random world (:func:`train.data.world_augmentation`):

@@ -248,7 +248,7 @@ def _run_stage(model: ScatterDet, cfg: TrainConfig, stage: StageConfig,
         start = int(state["step"])
     bank = None
     if cached:
-        from train.feature_bank import bank_folder, bank_step, build_bank
+        from train.feature_bank import bank_folder, bank_step, build_bank, pick_draw
 
         # the bank is a function of the weights stage 3 starts from: a resumed run has them
         # back from last.safetensors (frozen parts unchanged), and reads the bank it wrote
@@ -290,7 +290,7 @@ def _run_stage(model: ScatterDet, cfg: TrainConfig, stage: StageConfig,
                 tgt = targets[scene.scene_id] if recon else None
                 if bank is not None:
                     draws = bank[scene_index]
-                    draw = draws[int(rng.integers(len(draws)))]
+                    draw = pick_draw(draws, cfg.bank_no_box_share, rng)
                     loss, p = (_as_pair(recon_bank_forward(model, draw, cfg, tgt, rng)) if recon
                                else bank_step(model, draw, cfg, rng))
                 else:

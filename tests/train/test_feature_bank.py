@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from train.config import ModelConfig, StageConfig, TrainConfig
-from train.feature_bank import bank_step, build_bank
+from train.feature_bank import BankDraw, bank_step, build_bank, pick_draw
 from train.model import ScatterDet
 
 from .test_overfit import SIZE, _tiny_scene
@@ -186,3 +186,23 @@ def test_depth_head_only_stage_leaves_the_encoder_and_its_statistics_alone(tiny,
         _run_stage(model, full, StageConfig("depth", 1, 1e-2), [tiny], tmp_path, {}, log, False)
     assert not torch.equal(after["image.encoder.stem.0.0.weight"],
                            model.state_dict()["image.encoder.stem.0.0.weight"])
+
+
+def test_pick_draw_follows_the_no_box_share():
+    def draw(boxes: bool) -> BankDraw:
+        return BankDraw(np.zeros((1, 3), np.float32), np.zeros((1, 2), np.float16), None,
+                        np.zeros((0, 7)), np.zeros(0, np.int64), boxes)
+
+    draws = [draw(True), draw(True), draw(True), draw(True), draw(False)]
+    rng = np.random.default_rng(0)
+
+    def share(value: float) -> float:
+        return float(np.mean([not pick_draw(draws, value, rng).boxes for _ in range(4000)]))
+
+    assert abs(share(-1.0) - 0.2) < 0.03  # uniform over the draws
+    assert abs(share(0.5) - 0.5) < 0.03
+    assert share(1.0) == 1.0 and share(0.0) == 0.0
+    only_boxes = draws[:4]
+    assert all(pick_draw(only_boxes, 1.0, rng).boxes for _ in range(20))  # falls back
+    with pytest.raises(ValueError, match="bank_no_box_share"):
+        pick_draw(draws, 1.5, rng)
