@@ -2,14 +2,17 @@
 
 The KNN graph feeds the surface filter's EdgeConv (paper Sec. 3.2); farthest point sampling
 and ball query group the votes into proposals (Sec. 3.3, VoteNet). Neighbour searches use
-``scipy.spatial.cKDTree``; farthest point sampling uses the compiled ``fpsample`` package behind
-the validating layer here, with :func:`_fps_reference` (plain numpy) held equal by a test.
+``scipy.spatial.cKDTree`` (the ball query of a request's votes: a compiled pass over every
+centre-point pair, held equal to the tree query by a test); farthest point sampling uses the
+compiled ``fpsample`` package behind the validating layer here, with :func:`_fps_reference`
+(plain numpy) held equal by a test.
 All outputs are deterministic. Torch-free.
 """
 
 from __future__ import annotations
 
 import fpsample
+import numba
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -172,8 +175,27 @@ def ball_query(points: np.ndarray, centers: np.ndarray, radius: float, nsample: 
         raise ValueError("ball_query needs at least one point, got 0")
     if ctr.shape[0] == 0:
         return np.zeros((0, ns), dtype=np.int64)
-    tree = cKDTree(pts, leafsize=32, balanced_tree=False)
     m = min(max(ns, SPREAD_CAP) if spread else ns, n)
+    if ctr.shape[0] * n <= BRUTE_FORCE_PAIRS:
+        out = np.empty((ctr.shape[0], ns), dtype=np.int64)
+        _ball_kernel(pts, ctr, np.nextafter(rad, np.inf), m, ns, spread and m > ns, out)
+        return out
+    return _ball_query_tree(pts, ctr, rad, ns, m, spread)
+
+
+BRUTE_FORCE_PAIRS = 20_000_000
+"""Centre-point pairs up to which :func:`ball_query` measures every distance (compiled, one
+pass per centre: the 256 proposals over the 5,400 votes of a val request take about half the
+time of the tree's k-nearest query of 512, 6 against 12 ms); beyond it the cKDTree query
+answers."""
+
+
+def _ball_query_tree(pts: np.ndarray, ctr: np.ndarray, rad: float, ns: int, m: int,
+                     spread: bool) -> np.ndarray:
+    """:func:`ball_query` by cKDTree's k-nearest query (``m`` neighbours within ``rad``),
+    for inputs past :data:`BRUTE_FORCE_PAIRS`; the tests hold the two equal."""
+    n = pts.shape[0]
+    tree = cKDTree(pts, leafsize=32, balanced_tree=False)
     # distance_upper_bound is strict: nudge it up one ulp so that d == radius is inside
     _, idx = tree.query(ctr, k=m, distance_upper_bound=np.nextafter(rad, np.inf), workers=-1)
     idx = np.asarray(idx, dtype=np.int64).reshape(ctr.shape[0], m)  # (k, m), n = missing
@@ -188,3 +210,41 @@ def ball_query(points: np.ndarray, centers: np.ndarray, radius: float, nsample: 
         idx = np.take_along_axis(idx, ranks, axis=1)
     idx = np.where(idx == n, idx[:, :1], idx)
     return _pad_columns(idx, ns, 0)
+
+
+@numba.njit(cache=True, nogil=True)
+def _ball_kernel(pts: np.ndarray, ctr: np.ndarray, bound: float, m: int, ns: int,
+                 spread: bool, out: np.ndarray) -> None:
+    """:func:`ball_query` into ``out`` (k, ns), one centre at a time: the points closer than
+    ``bound`` (the radius nudged up one ulp, as the tree query takes it) ranked by distance,
+    ties by index, the ``m`` nearest kept; then evenly spaced ranks (``spread``) or the
+    nearest, padded with the nearest; an empty ball gives the nearest point."""
+    n = pts.shape[0]
+    b2 = bound * bound
+    dist = np.empty(n)
+    cand = np.empty(n, dtype=np.int64)
+    for c in range(ctr.shape[0]):
+        cx, cy, cz = ctr[c, 0], ctr[c, 1], ctr[c, 2]
+        count = 0
+        best, best_d = 0, np.inf
+        for i in range(n):
+            dx, dy, dz = pts[i, 0] - cx, pts[i, 1] - cy, pts[i, 2] - cz
+            d2 = dx * dx + dy * dy + dz * dz
+            if d2 < best_d:
+                best, best_d = i, d2
+            if d2 < b2:
+                dist[count] = d2
+                cand[count] = i
+                count += 1
+        if count == 0:
+            out[c, :] = best
+            continue
+        order = np.argsort(dist[:count], kind="mergesort")  # stable: ties by index
+        inside = min(count, m)
+        if spread:
+            step = (inside - 1) / max(ns - 1, 1)
+            for j in range(ns):
+                out[c, j] = cand[order[int(np.rint(j * step))]]
+        else:
+            for j in range(ns):
+                out[c, j] = cand[order[j]] if j < inside else cand[order[0]]

@@ -30,7 +30,13 @@ from runtime.refine import (
     project_rects,
     regulariser,
 )
-from runtime.sampling import farthest_point_sampling
+from runtime.sampling import (
+    SPREAD_CAP,
+    _ball_query_tree,
+    as_points,
+    ball_query,
+    farthest_point_sampling,
+)
 from runtime.scatter import scatter_points
 from runtime.scene import scale_intrinsics
 from runtime.voxelize import NEIGHBOUR_OFFSETS, build_unet_maps, voxelize
@@ -214,6 +220,21 @@ def kernels_section(ctx: BenchContext) -> Section:
             "runtime's exact FPS from point 0 (fpsample 1.0.2 reads start_idx after its tree "
             "has reordered the points, see runtime/sampling.py), so they are no drop-in "
             "replacement despite their speed.")
+
+    # the proposals' vote groups of that run (ball query around the sampled votes)
+    vp, vc = as_points(votes), as_points(votes[fps_rt])
+    rad, ns, spread = glue.vote_radius, glue.vote_nsample, glue.vote_spread
+    m = min(max(ns, SPREAD_CAP) if spread else ns, len(vp))
+    groups = ball_query(vp, vc, rad, ns, spread=spread)
+    sec.rows.append(_row(
+        "ball query", f"{len(vc):,} centres x {len(vp):,} votes, r = {rad} m, {ns} per group"
+        + (" spread over the ball" if spread else ""), {
+            "runtime": lambda: ball_query(vp, vc, rad, ns, spread=spread),
+            "library": lambda: _ball_query_tree(vp, vc, rad, ns, m, spread)},
+        ctx.repeats, ctx.warmup, None))
+    sec.rows[-1]["library_name"] = f"cKDTree query of the {m} nearest within r"
+    sec.rows[-1]["library_same"] = bool(np.array_equal(
+        groups, _ball_query_tree(vp, vc, rad, ns, m, spread)))
 
     # rotated NMS of every proposal of that run
     prop = rec.outputs["proposal"]

@@ -290,3 +290,20 @@ def test_frame_yaw_folds_both_ends_of_its_range_onto_one_frame():
 
     assert frame_yaw(wall(np.pi / 4 - 1e-4)) == frame_yaw(wall(-np.pi / 4 + 1e-4))
     assert frame_yaw(wall(np.pi / 4 - 1e-4)) == pytest.approx(np.pi / 4)
+
+
+def test_neighbour_scatter_equals_the_gathered_scatter_matrices():
+    from runtime.geometry import neighbour_scatter, scatter_matrices
+    from runtime.sampling import knn_graph
+
+    pts = np.random.default_rng(4).random((700, 3)) * np.array([5.0, 4.0, 2.5])
+    knn = knn_graph(pts, 16)
+
+    def gathered(p):
+        nbr = p[knn]
+        return scatter_matrices(nbr - nbr.mean(axis=1, keepdims=True))
+
+    np.testing.assert_allclose(neighbour_scatter(pts, knn), gathered(pts), rtol=1e-12,
+                               atol=1e-15)
+    p32 = pts.astype(np.float32).astype(np.float64)  # the pipeline's points: exact sums
+    np.testing.assert_array_equal(neighbour_scatter(p32, knn), gathered(p32))

@@ -5,8 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+import runtime.sampling as sampling
 from runtime.sampling import (
     SPREAD_CAP,
+    _ball_query_tree,
     _fps_reference,
     as_points,
     ball_query,
@@ -231,3 +233,27 @@ def test_ball_query_rejects_bad_inputs():
 def test_as_points_returns_float64_contiguous():
     pts = as_points(_cloud(4)[:, :].T.copy().T)
     assert pts.dtype == np.float64 and pts.flags.c_contiguous
+
+
+@pytest.mark.parametrize("spread", [False, True])
+@pytest.mark.parametrize(("n", "k", "radius", "ns"), [
+    (5000, 256, 0.3, 32),  # a request's votes and proposals
+    (3000, 64, 1.5, 16),  # balls fuller than SPREAD_CAP
+    (40, 30, 0.2, 8),  # mostly empty balls
+    (5, 7, 10.0, 16),  # fewer points than samples
+])
+def test_compiled_ball_query_equals_the_tree_query(spread, n, k, radius, ns):
+    pts = as_points(_cloud(n, seed=n))
+    ctr = as_points(_cloud(k, seed=k + 1))
+    got = ball_query(pts, ctr, radius, ns, spread=spread)  # compiled: k * n is small
+    m = min(max(ns, SPREAD_CAP) if spread else ns, n)
+    np.testing.assert_array_equal(got, _ball_query_tree(pts, ctr, radius, ns, m, spread))
+
+
+def test_ball_query_past_the_brute_force_bound_uses_the_tree(monkeypatch):
+    pts, ctr = _cloud(2000, seed=1), _cloud(50, seed=2)
+    small = ball_query(pts, ctr, 0.5, 16, spread=True)
+    monkeypatch.setattr(sampling, "BRUTE_FORCE_PAIRS", 10)
+    monkeypatch.setattr(sampling, "_ball_kernel", None)  # would fail if called
+    np.testing.assert_array_equal(ball_query(pts, ctr, 0.5, 16, spread=True), small)
+
