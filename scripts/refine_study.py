@@ -38,6 +38,8 @@ GRID = [
     {"min_views": 5},
     {"min_iou": 0.3},
     {"max_shift": 0.5},
+    {"steps": 8},
+    {"rounds": 6},
 ]
 """Changes to :class:`runtime.refine.RefineParams` (network pixels) scored; ``nms``: False
 leaves out the NMS after the fit (``runtime.glue.refine_detections`` runs it)."""
