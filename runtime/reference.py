@@ -281,6 +281,8 @@ def fit_boxes_reference(boxes: np.ndarray, prior: np.ndarray, targets: np.ndarra
     from runtime.refine import rects_jacobian
 
     sub = np.array(boxes, dtype=np.float64, copy=True).reshape(-1, 7)
+    if len(sub) == 0:  # as the compiled fit: nothing to fit
+        return sub
     prior = np.asarray(prior, dtype=np.float64)
     K = np.broadcast_to(np.asarray(K, dtype=np.float64), (len(world_to_camera), 3, 3))
     for _ in range(steps):

@@ -277,7 +277,8 @@ def test_fit_boxes_kernel_agrees_with_the_numpy_reference():
         got = fit_boxes(det, det, targets, edges, w2c, Ks, reg, 2.0, steps)
         want = fit_boxes_reference(det, det, targets, edges, w2c, Ks, reg, 2.0, steps)
         np.testing.assert_allclose(got, want, rtol=0, atol=1e-9)
-    assert fit_boxes(det[:0], det[:0], targets[:0], edges[:0], w2c, Ks, reg, 2.0, 4).shape == (0, 7)
+    for fit in (fit_boxes, fit_boxes_reference):  # no detection to fit (the bench met one)
+        assert fit(det[:0], det[:0], targets[:0], edges[:0], w2c, Ks, reg, 2.0, 4).shape == (0, 7)
 
 
 def test_a_display_threshold_only_drops_detections_it_never_moves_one():
