@@ -31,9 +31,11 @@ def _meta(path: Path) -> dict[str, str]:
 
 def evaluate_snapshots(run: Path, data: Path, limit: int | None, frames: int,
                        threads: int, stage: str | None = None,
-                       fuse_iou: float | None = None) -> list[dict]:
+                       fuse_iou: float | None = None, refine: bool = True) -> list[dict]:
     """fuse_iou: decode with this centre fusion instead of the snapshot's own (0 = plain NMS,
-    as every point of the earlier curves); a snapshot's row is kept per fusion setting."""
+    as every point of the earlier curves); a snapshot's row is kept per fusion setting.
+    refine: False leaves out the multi-view refinement of a snapshot whose config has it (the
+    decoding of the curve's points before it); a run's curve.jsonl holds one kind."""
     import dataclasses
 
     from runtime.pipeline import Pipeline
@@ -56,10 +58,12 @@ def evaluate_snapshots(run: Path, data: Path, limit: int | None, frames: int,
         meta = _meta(snap)
         det = load_detector(str(snap), threads)
         pipe = det.pipeline
+        glue = pipe.glue if refine else dataclasses.replace(pipe.glue, refine=None)
         if fuse_iou is not None:
-            det.pipeline = Pipeline.with_params(
-                dataclasses.replace(pipe.glue, fuse_iou=float(fuse_iou)), pipe.num_classes,
-                pipe.runner, pipe.shape_grid)
+            glue = dataclasses.replace(glue, fuse_iou=float(fuse_iou))
+        if glue != pipe.glue:
+            det.pipeline = Pipeline.with_params(glue, pipe.num_classes, pipe.runner,
+                                                pipe.shape_grid)
         key = (snap.name, det.pipeline.glue.fuse_iou)
         wanted.add(key)
         if key in done:
@@ -71,7 +75,7 @@ def evaluate_snapshots(run: Path, data: Path, limit: int | None, frames: int,
                "map25": rep["mean"]["ap@0.25"], "map50": rep["mean"]["ap@0.5"],
                "chair_ap25": rep["classes"]["chair"]["ap@0.25"],
                "chair_ap50": rep["classes"]["chair"]["ap@0.5"],
-               "fuse_iou": key[1]}
+               "fuse_iou": key[1], "refine": det.pipeline.glue.refine is not None}
         with curve_path.open("a") as f:
             f.write(json.dumps(rec) + "\n")
         print(json.dumps(rec), flush=True)
@@ -144,13 +148,16 @@ def main() -> int:
                     "snapshot's own")
     ap.add_argument("--also-fused", type=float, metavar="F",
                     help="evaluate every snapshot with centre fusion F too and draw it beside")
+    ap.add_argument("--no-refine", action="store_true",
+                    help="leave out the multi-view refinement (as the earlier curves decoded)")
     args = ap.parse_args()
+    refine = not args.no_refine
     rows = evaluate_snapshots(args.run, args.data, args.limit, args.frames, args.threads,
-                              args.stage, args.fuse_iou)
+                              args.stage, args.fuse_iou, refine)
     if args.also_fused is not None:
         fused = {r["snapshot"]: r for r in evaluate_snapshots(
             args.run, args.data, args.limit, args.frames, args.threads, args.stage,
-            args.also_fused)}
+            args.also_fused, refine)}
         rows = [dict(r, map25_fused=fused[r["snapshot"]]["map25"],
                      map50_fused=fused[r["snapshot"]]["map50"],
                      fuse_iou_fused=args.also_fused) for r in rows]
