@@ -175,12 +175,18 @@ def ball_query(points: np.ndarray, centers: np.ndarray, radius: float, nsample: 
         raise ValueError("ball_query needs at least one point, got 0")
     if ctr.shape[0] == 0:
         return np.zeros((0, ns), dtype=np.int64)
-    m = min(max(ns, SPREAD_CAP) if spread else ns, n)
     if ctr.shape[0] * n <= BRUTE_FORCE_PAIRS:
+        m = _ranked_neighbours(ns, n, spread)
         out = np.empty((ctr.shape[0], ns), dtype=np.int64)
         _ball_kernel(pts, ctr, np.nextafter(rad, np.inf), m, ns, spread and m > ns, out)
         return out
-    return _ball_query_tree(pts, ctr, rad, ns, m, spread)
+    return _ball_query_tree(pts, ctr, rad, ns, spread)
+
+
+def _ranked_neighbours(nsample: int, n: int, spread: bool) -> int:
+    """How many of the nearest points within the radius :func:`ball_query` ranks per centre:
+    ``nsample``, or up to ``SPREAD_CAP`` to spread over; never more than the ``n`` points."""
+    return min(max(nsample, SPREAD_CAP) if spread else nsample, n)
 
 
 BRUTE_FORCE_PAIRS = 20_000_000
@@ -190,11 +196,12 @@ time of the tree's k-nearest query of 512, 6 against 12 ms); beyond it the cKDTr
 answers."""
 
 
-def _ball_query_tree(pts: np.ndarray, ctr: np.ndarray, rad: float, ns: int, m: int,
+def _ball_query_tree(pts: np.ndarray, ctr: np.ndarray, rad: float, ns: int,
                      spread: bool) -> np.ndarray:
-    """:func:`ball_query` by cKDTree's k-nearest query (``m`` neighbours within ``rad``),
-    for inputs past :data:`BRUTE_FORCE_PAIRS`; the tests hold the two equal."""
+    """:func:`ball_query` by cKDTree's k-nearest query (:func:`_ranked_neighbours` within
+    ``rad``), for inputs past :data:`BRUTE_FORCE_PAIRS`; the tests hold the two equal."""
     n = pts.shape[0]
+    m = _ranked_neighbours(ns, n, spread)
     tree = cKDTree(pts, leafsize=32, balanced_tree=False)
     # distance_upper_bound is strict: nudge it up one ulp so that d == radius is inside
     _, idx = tree.query(ctr, k=m, distance_upper_bound=np.nextafter(rad, np.inf), workers=-1)

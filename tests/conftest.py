@@ -51,17 +51,21 @@ def model_factory():
     return make_model
 
 
-@pytest.fixture(scope="session")
-def tiny_bundle(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A random-weight bundle directory (its metrics hold a fake path, which the service
-    must never reveal)."""
+def export_tiny_bundle(out: Path, cfg=None) -> Path:
+    """Export a random-weight model (:func:`make_model` of ``cfg``) as a bundle in ``out``;
+    its metrics hold a fake path, which the service must never reveal."""
     from export.bundle import export_bundle
 
-    out = tmp_path_factory.mktemp("tiny_bundle")
-    export_bundle(make_model(), out, train_config={"steps": 0, "note": "random init"},
+    export_bundle(make_model(cfg), out, train_config={"steps": 0, "note": "random init"},
                   data_info={"data": "synthetic", "root": str(out / "data")},
                   metrics={"map25": 0.0, "note": "/secret/path"}, model_version="test-1")
     return out
+
+
+@pytest.fixture(scope="session")
+def tiny_bundle(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A random-weight bundle directory of the SMALL config (:func:`export_tiny_bundle`)."""
+    return export_tiny_bundle(tmp_path_factory.mktemp("tiny_bundle"))
 
 
 @pytest.fixture(scope="session")

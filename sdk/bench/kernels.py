@@ -31,8 +31,8 @@ from runtime.refine import (
     regulariser,
 )
 from runtime.sampling import (
-    SPREAD_CAP,
     _ball_query_tree,
+    _ranked_neighbours,
     as_points,
     ball_query,
     farthest_point_sampling,
@@ -224,17 +224,17 @@ def kernels_section(ctx: BenchContext) -> Section:
     # the proposals' vote groups of that run (ball query around the sampled votes)
     vp, vc = as_points(votes), as_points(votes[fps_rt])
     rad, ns, spread = glue.vote_radius, glue.vote_nsample, glue.vote_spread
-    m = min(max(ns, SPREAD_CAP) if spread else ns, len(vp))
+    m = _ranked_neighbours(ns, len(vp), spread)
     groups = ball_query(vp, vc, rad, ns, spread=spread)
     sec.rows.append(_row(
         "ball query", f"{len(vc):,} centres x {len(vp):,} votes, r = {rad} m, {ns} per group"
         + (" spread over the ball" if spread else ""), {
             "runtime": lambda: ball_query(vp, vc, rad, ns, spread=spread),
-            "library": lambda: _ball_query_tree(vp, vc, rad, ns, m, spread)},
+            "library": lambda: _ball_query_tree(vp, vc, rad, ns, spread)},
         ctx.repeats, ctx.warmup, None))
     sec.rows[-1]["library_name"] = f"cKDTree query of the {m} nearest within r"
     sec.rows[-1]["library_same"] = bool(np.array_equal(
-        groups, _ball_query_tree(vp, vc, rad, ns, m, spread)))
+        groups, _ball_query_tree(vp, vc, rad, ns, spread)))
 
     # rotated NMS of every proposal of that run
     prop = rec.outputs["proposal"]

@@ -246,8 +246,7 @@ def test_compiled_ball_query_equals_the_tree_query(spread, n, k, radius, ns):
     pts = as_points(_cloud(n, seed=n))
     ctr = as_points(_cloud(k, seed=k + 1))
     got = ball_query(pts, ctr, radius, ns, spread=spread)  # compiled: k * n is small
-    m = min(max(ns, SPREAD_CAP) if spread else ns, n)
-    np.testing.assert_array_equal(got, _ball_query_tree(pts, ctr, radius, ns, m, spread))
+    np.testing.assert_array_equal(got, _ball_query_tree(pts, ctr, radius, ns, spread))
 
 
 def test_ball_query_past_the_brute_force_bound_uses_the_tree(monkeypatch):

@@ -56,16 +56,11 @@ SCENE_SEED = 11
 def service_bundle(tmp_path_factory) -> Path:
     """A tiny random bundle like tests/conftest.py's, with the multi-view refinement on as in
     the shipped bundle (so that the ``refine`` field has something to switch off)."""
-    from export.bundle import export_bundle
-    from tests.conftest import SMALL, make_model
+    from tests.conftest import SMALL, export_tiny_bundle
     from train.config import ModelConfig
 
-    out = tmp_path_factory.mktemp("service_bundle")
-    export_bundle(make_model(ModelConfig(**SMALL, refine={})), out,
-                  train_config={"steps": 0, "note": "random init"},
-                  data_info={"data": "synthetic", "root": str(out / "data")},
-                  metrics={"map25": 0.0, "note": "/secret/path"}, model_version="test-1")
-    return out
+    return export_tiny_bundle(tmp_path_factory.mktemp("service_bundle"),
+                              ModelConfig(**SMALL, refine={}))
 
 
 @pytest.fixture(scope="session")
