@@ -275,7 +275,8 @@ def nms_blocked_reference(
 
 def fit_boxes_reference(boxes: np.ndarray, prior: np.ndarray, targets: np.ndarray,
                         edges: np.ndarray, world_to_camera: np.ndarray, K: np.ndarray,
-                        reg: np.ndarray, robust_px: float, steps: int) -> np.ndarray:
+                        reg: np.ndarray, robust_px: float, steps: int,
+                        hulls: np.ndarray | None = None) -> np.ndarray:
     """:func:`runtime.refine.fit_boxes` in numpy: (L, F * 4) residual and (L, F * 4, 7)
     Jacobian arrays, normal equations by batched matmul (the first formulation)."""
     from runtime.refine import rects_jacobian
@@ -286,7 +287,7 @@ def fit_boxes_reference(boxes: np.ndarray, prior: np.ndarray, targets: np.ndarra
     prior = np.asarray(prior, dtype=np.float64)
     K = np.broadcast_to(np.asarray(K, dtype=np.float64), (len(world_to_camera), 3, 3))
     for _ in range(steps):
-        r0, j0 = rects_jacobian(sub, world_to_camera, K)
+        r0, j0 = rects_jacobian(sub, world_to_camera, K, hulls)
         res = np.where(edges, r0 - targets, 0.0).reshape(len(sub), -1)  # (L, F*4) pixels
         jac = np.where(edges[..., None], j0, 0.0).reshape(len(sub), -1, 7)  # (L, F*4, 7)
         wt = 1.0 / (1.0 + (res / robust_px) ** 2)  # Cauchy weights (L, F*4)

@@ -15,6 +15,14 @@ centre away from the camera) and is put back afterwards; the fitted heading is k
 by more than ``max_shift``, keeps its box. Each score is then multiplied by the detection's
 multi-view support (``rescore``): how well the 2D boxes of the frames that see it agree with it.
 
+What is projected is the detection's class hull when the parameters carry them
+(``RefineParams.hulls``), else its box's 8 corners. A 2D box bounds the object's silhouette,
+which for most classes is far from its 3D box's (a chair's back and seat leave the box's upper
+front empty, a monitor is a thin panel on a foot): the hull is the Minkowski mean of the
+training objects' convex hulls in their unit box frame (``train.shape_library.class_hulls``),
+so the extent of its projection in any direction is about the mean silhouette's. On val it
+moved the refined chairs' AP@0.25 / @0.5 from 0.65 / 0.35 to 0.78 / 0.51 (README).
+
 Boxes are ``[x, y, z, dx, dy, dz, yaw]``, world frame, metres and radians; 2D boxes
 ``[x0, y0, x1, y1]`` in the pixels of the intrinsics given with them (the runtime: network
 pixels, which the pixel parameters are in).
@@ -46,7 +54,11 @@ class RefineParams:
     fit_yaw: keep the fitted heading; rounds: match-and-fit rounds; steps: Gauss-Newton steps
     per round; border: pixels, an edge this close to the image border counts as clipped;
     rescore: exponent of the multi-view support each score is multiplied by (0: scores kept;
-    :func:`refine_boxes`).
+    :func:`refine_boxes`); hulls: per class id, T points of the unit box frame (``x, y, z``
+    in about ``[-0.5, 0.5]``, the box's size 1) whose projections stand for the object's
+    silhouette in the fit, the matching and the support (the class hulls that training
+    computes from the shape library, ``train.shape_library.class_hulls``); None: every box's 8
+    corners.
     """
 
     min_views: int = 3
@@ -60,6 +72,11 @@ class RefineParams:
     steps: int = 4
     border: float = 0.5
     rescore: float = 0.5
+    hulls: tuple[tuple[tuple[float, float, float], ...], ...] | None = None
+
+    def hull_array(self) -> np.ndarray | None:
+        """:attr:`hulls` as (C, T, 3) float64, or None."""
+        return None if self.hulls is None else np.array(self.hulls, dtype=np.float64)
 
     @classmethod
     def from_mapping(cls, data: Mapping[str, Any], where: str = "refine") -> RefineParams:
@@ -74,6 +91,9 @@ class RefineParams:
             raise ValueError(f"{where}: unknown parameters {unknown}; known: {sorted(known)}")
         vals: dict[str, Any] = {}
         for name, value in data.items():
+            if name == "hulls":
+                vals[name] = None if value is None else _check_hulls(value, f"{where}.hulls")
+                continue
             kind = type(getattr(cls(), name))
             if kind is bool:
                 if not isinstance(value, bool):
@@ -91,51 +111,87 @@ class RefineParams:
         return cls(**vals)
 
 
+HULL_REACH = 0.75
+"""Largest |coordinate| of a hull point in the unit box frame (the box spans 0.5)."""
+
+
+def _check_hulls(value: Any, where: str) -> tuple[tuple[tuple[float, float, float], ...], ...]:
+    """Class hulls from JSON: a list per class of the same number (>= 4) of finite [x, y, z]
+    within :data:`HULL_REACH`; ValueError naming ``where`` otherwise."""
+    try:
+        arr = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{where} must be a list per class of [x, y, z] points, all classes "
+                         "with the same number of points") from None
+    if arr.ndim != 3 or arr.shape[0] < 1 or arr.shape[1] < 4 or arr.shape[2] != 3:
+        raise ValueError(f"{where} must have shape (classes, points >= 4, 3), got "
+                         f"{arr.shape}")
+    if not np.isfinite(arr).all() or np.abs(arr).max() > HULL_REACH:
+        raise ValueError(f"{where}: every coordinate must be finite and within "
+                         f"+-{HULL_REACH} (the unit box frame)")
+    return tuple(tuple((float(x), float(y), float(z)) for x, y, z in c) for c in arr)
+
+
 def project_rects(boxes: np.ndarray, world_to_camera: np.ndarray, K: np.ndarray,
-                  ) -> tuple[np.ndarray, np.ndarray]:
+                  hulls: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Image rectangles of the projected boxes.
 
-    boxes: (N, 7) float64 world; world_to_camera: (F, 4, 4); K: (F, 3, 3) pixels.
+    boxes: (N, 7) float64 world; world_to_camera: (F, 4, 4); K: (F, 3, 3) pixels; hulls:
+    (N, T, 3) unit-box-frame points whose projections make each rectangle (the class hulls
+    of :func:`class_hulls`), None for the box's 8 corners.
     Returns rects (N, F, 4) float64 ``[x0, y0, x1, y1]`` pixels (unclipped) and in_front
-    (N, F) bool: every corner at least :data:`NEAR` in front of the camera.
+    (N, F) bool: every point at least :data:`NEAR` in front of the camera.
     """
-    rects, in_front, _ = _project(boxes, world_to_camera, K, jacobian=False)
+    rects, in_front, _ = _project(boxes, world_to_camera, K, hulls, jacobian=False)
     return rects, in_front
 
 
 def rects_jacobian(boxes: np.ndarray, world_to_camera: np.ndarray, K: np.ndarray,
-                   ) -> tuple[np.ndarray, np.ndarray]:
+                   hulls: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """:func:`project_rects` and its Jacobian (N, F, 4, 7): d rect edge / d box column, the
-    derivative of the corner that makes each edge."""
-    rects, _, jac = _project(boxes, world_to_camera, K, jacobian=True)
+    derivative of the point that makes each edge."""
+    rects, _, jac = _project(boxes, world_to_camera, K, hulls, jacobian=True)
     assert jac is not None  # asked for
     return rects, jac
 
 
-def _project(boxes: np.ndarray, world_to_camera: np.ndarray, K: np.ndarray, *, jacobian: bool
+def hull_points(boxes: np.ndarray, hulls: np.ndarray) -> np.ndarray:
+    """(N, T, 3) float64 world points of unit-box-frame hulls (N, T, 3) placed in boxes (N, 7)
+    (``runtime.meshing.unit_to_world`` of every box at once)."""
+    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
+    local = np.asarray(hulls, dtype=np.float64) * boxes[:, None, 3:6]
+    c, s = np.cos(boxes[:, 6])[:, None], np.sin(boxes[:, 6])[:, None]
+    return np.stack([c * local[..., 0] - s * local[..., 1] + boxes[:, None, 0],
+                     s * local[..., 0] + c * local[..., 1] + boxes[:, None, 1],
+                     local[..., 2] + boxes[:, None, 2]], axis=-1)
+
+
+def _project(boxes: np.ndarray, world_to_camera: np.ndarray, K: np.ndarray,
+             hulls: np.ndarray | None, *, jacobian: bool
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
-    corners = box_corners(boxes)  # (N, 8, 3)
+    corners = box_corners(boxes) if hulls is None else hull_points(boxes, hulls)  # (N, T, 3)
+    nt = corners.shape[1]
     R, t = world_to_camera[:, :3, :3], world_to_camera[:, :3, 3]  # (F, 3, 3), (F, 3)
-    cam = (corners.reshape(-1, 3) @ R.reshape(-1, 3).T).reshape(len(boxes), 8, len(R), 3)
-    cam = cam.transpose(0, 2, 1, 3) + t[None, :, None, :]  # (N, F, 8, 3)
+    cam = (corners.reshape(-1, 3) @ R.reshape(-1, 3).T).reshape(len(boxes), nt, len(R), 3)
+    cam = cam.transpose(0, 2, 1, 3) + t[None, :, None, :]  # (N, F, T, 3)
     z = cam[..., 2]
     in_front = (z > NEAR).all(axis=2)
     zs = np.where(z > NEAR, z, NEAR)
     fx, fy = K[None, :, None, 0, 0], K[None, :, None, 1, 1]  # (1, F, 1)
-    u = fx * cam[..., 0] / zs + K[None, :, None, 0, 2]  # (N, F, 8)
+    u = fx * cam[..., 0] / zs + K[None, :, None, 0, 2]  # (N, F, T)
     v = fy * cam[..., 1] / zs + K[None, :, None, 1, 2]
     pick = np.stack([u.argmin(2), v.argmin(2), u.argmax(2), v.argmax(2)], axis=-1)  # (N, F, 4)
     rects = np.stack([u.min(2), v.min(2), u.max(2), v.max(2)], axis=-1)  # (N, F, 4)
     if not jacobian:
         return rects, in_front, None
     n = len(boxes)
-    arm = corners - boxes[:, None, :3]  # (N, 8, 3) world offsets of the corners
+    arm = corners - boxes[:, None, :3]  # (N, T, 3) world offsets of the points
     c, s_ = np.cos(boxes[:, 6]), np.sin(boxes[:, 6])
     local = np.stack([c[:, None] * arm[..., 0] + s_[:, None] * arm[..., 1],
                       -s_[:, None] * arm[..., 0] + c[:, None] * arm[..., 1],
-                      arm[..., 2]], axis=-1)  # (N, 8, 3) box-frame offsets
-    dw = np.zeros((n, 8, 7, 3))  # d world corner / d box column
+                      arm[..., 2]], axis=-1)  # (N, T, 3) box-frame offsets
+    dw = np.zeros((n, nt, 7, 3))  # d world point / d box column
     dw[:, :, 0, 0] = dw[:, :, 1, 1] = dw[:, :, 2, 2] = 1.0
     half = np.where(boxes[:, None, 3:6] > 0, local / np.maximum(boxes[:, None, 3:6], 1e-9), 0.0)
     dw[:, :, 3, :2] = half[..., 0, None] * np.stack([c, s_], -1)[:, None]
@@ -228,7 +284,8 @@ def refine_boxes(boxes: np.ndarray, labels: np.ndarray, frame_boxes: Sequence[np
 
     boxes: (N, 7) world; labels: (N,) class ids; frame_boxes / frame_labels: per frame
     (M_f, 4) pixels of ``K`` / (M_f,) class ids; K: (F, 3, 3) (or one (3, 3)); camera_to_world:
-    (F, 4, 4); image_size: (width, height) pixels. Returns the boxes (N, 7) float64 (centre
+    (F, 4, 4); image_size: (width, height) pixels; the projections are those of the class
+    hulls of ``params`` (the box corners without them). Returns the boxes (N, 7) float64 (centre
     moved, heading with ``fit_yaw``, size unchanged); views (N,) int64: the frames each box
     was fitted in, 0 for a box kept as it was; and support (N,) float64 in [0, 1]: over the
     frames where the (fitted) box lies in front of the camera with its centre inside the
@@ -243,11 +300,16 @@ def refine_boxes(boxes: np.ndarray, labels: np.ndarray, frame_boxes: Sequence[np
     w2c = np.linalg.inv(np.asarray(camera_to_world, dtype=np.float64))
     K = np.broadcast_to(np.asarray(K, dtype=np.float64), (len(w2c), 3, 3))
     fb, fl = pad_frame_boxes(frame_boxes, frame_labels)
+    class_hulls = params.hull_array()
+    if class_hulls is not None and len(labels) and labels.max() >= len(class_hulls):
+        raise ValueError(f"class id {int(labels.max())} has no hull ({len(class_hulls)} "
+                         "classes in the refinement's hulls)")
+    hulls = None if class_hulls is None else class_hulls[labels]  # (N, T, 3)
     reg = regulariser(params)
     cur = boxes.copy()
     views = np.zeros(n, dtype=np.int64)
     for _ in range(params.rounds):
-        rects, front = project_rects(cur, w2c, K)
+        rects, front = project_rects(cur, w2c, K, hulls)
         targets, edges = match_views(rects, front, labels, fb, fl, image_size, params)
         views = edges.any(axis=2).sum(axis=1)
         live = views >= params.min_views
@@ -255,7 +317,8 @@ def refine_boxes(boxes: np.ndarray, labels: np.ndarray, frame_boxes: Sequence[np
             break
         sub, tgt, m = cur[live], targets[live], edges[live]
         prior = boxes[live]
-        sub = fit_boxes(sub, prior, tgt, m, w2c, K, reg, params.robust_px, params.steps)
+        sub = fit_boxes(sub, prior, tgt, m, w2c, K, reg, params.robust_px, params.steps,
+                        None if hulls is None else hulls[live])
         sub[:, 3:6] = prior[:, 3:6]
         if not params.fit_yaw:
             sub[:, 6] = prior[:, 6]
@@ -265,7 +328,7 @@ def refine_boxes(boxes: np.ndarray, labels: np.ndarray, frame_boxes: Sequence[np
     turned = cur[:, 6] != boxes[:, 6]
     cur[turned, 6] = (cur[turned, 6] + np.pi) % (2 * np.pi) - np.pi
     moved = np.any(cur != boxes, axis=1)
-    support = multiview_support(cur, labels, fb, fl, w2c, K, image_size)
+    support = multiview_support(cur, labels, fb, fl, w2c, K, image_size, hulls)
     return cur, np.where(moved, views, 0).astype(np.int64), support
 
 
@@ -282,12 +345,13 @@ def _clip_to_image(rects: np.ndarray, image_size: tuple[int, int]) -> np.ndarray
 
 def fit_boxes(boxes: np.ndarray, prior: np.ndarray, targets: np.ndarray, edges: np.ndarray,
               world_to_camera: np.ndarray, K: np.ndarray, reg: np.ndarray, robust_px: float,
-              steps: int) -> np.ndarray:
+              steps: int, hulls: np.ndarray | None = None) -> np.ndarray:
     """``steps`` Gauss-Newton steps of the boxes on their matched edges (compiled).
 
     boxes / prior: (L, 7) float64 world, the start and what the regulariser ``reg`` (7,)
     (squared pixels per unit of each column) pulls towards; targets: (L, F, 4) matched 2D
-    boxes; edges: (L, F, 4) bool, the edges to fit; world_to_camera: (F, 4, 4); K: (F, 3, 3).
+    boxes; edges: (L, F, 4) bool, the edges to fit; world_to_camera: (F, 4, 4); K: (F, 3, 3);
+    hulls: (L, T, 3) unit-box-frame points that make the projections (None: the 8 corners).
     Each step minimises the Cauchy-weighted (scale ``robust_px``) squared pixel residuals of
     the projections' edges (:func:`rects_jacobian`) plus the regulariser, then clips every
     size to [0.5, 1.5] of its prior. Returns the fitted (L, 7) float64; the same arithmetic as
@@ -298,29 +362,31 @@ def fit_boxes(boxes: np.ndarray, prior: np.ndarray, targets: np.ndarray, edges: 
         return out
     w2c = np.ascontiguousarray(world_to_camera, dtype=np.float64)
     Kc = np.ascontiguousarray(np.broadcast_to(K, (len(w2c), 3, 3)), dtype=np.float64)
+    pts = np.broadcast_to(BOX_CORNERS, (len(out), 8, 3)) if hulls is None else hulls
     _fit_kernel(out, np.ascontiguousarray(prior, dtype=np.float64),
                 np.ascontiguousarray(targets, dtype=np.float64),
                 np.ascontiguousarray(edges, dtype=np.bool_), w2c, Kc,
                 np.ascontiguousarray(reg, dtype=np.float64), float(robust_px), int(steps),
-                _CORNER_SIGNS, NEAR)
+                np.ascontiguousarray(pts, dtype=np.float64), NEAR)
     return out
 
 
-_CORNER_SIGNS = np.array([[1.0, 1.0, -1.0], [-1.0, 1.0, -1.0], [-1.0, -1.0, -1.0],
-                          [1.0, -1.0, -1.0], [1.0, 1.0, 1.0], [-1.0, 1.0, 1.0],
-                          [-1.0, -1.0, 1.0], [1.0, -1.0, 1.0]])
-"""(8, 3) box-frame signs of the corners, in :func:`runtime.boxes.box_corners`' order (the
-same corner wins a tie)."""
+BOX_CORNERS = 0.5 * np.array([[1.0, 1.0, -1.0], [-1.0, 1.0, -1.0], [-1.0, -1.0, -1.0],
+                              [1.0, -1.0, -1.0], [1.0, 1.0, 1.0], [-1.0, 1.0, 1.0],
+                              [-1.0, -1.0, 1.0], [1.0, -1.0, 1.0]])
+"""(8, 3) unit-box-frame corners, in :func:`runtime.boxes.box_corners`' order (the same corner
+wins a tie): the hull of a box."""
 
 
 @numba.njit(cache=True, nogil=True)
 def _fit_kernel(boxes: np.ndarray, prior: np.ndarray, targets: np.ndarray, edges: np.ndarray,
                 w2c: np.ndarray, K: np.ndarray, reg: np.ndarray, robust: float, steps: int,
-                signs: np.ndarray, near: float) -> None:
+                hulls: np.ndarray, near: float) -> None:
     """:func:`fit_boxes` in place on ``boxes``, one box and one matched frame at a time."""
     n_f = w2c.shape[0]
-    uv = np.empty((8, 2))
-    duv = np.empty((8, 2, 7))
+    n_t = hulls.shape[1]
+    uv = np.empty((n_t, 2))
+    duv = np.empty((n_t, 2, 7))
     for i in range(boxes.shape[0]):
         for _ in range(steps):
             jtj = np.zeros((7, 7))
@@ -332,10 +398,10 @@ def _fit_kernel(boxes: np.ndarray, prior: np.ndarray, targets: np.ndarray, edges
                     continue
                 R = w2c[f]
                 fx, fy, cx, cy = K[f, 0, 0], K[f, 1, 1], K[f, 0, 2], K[f, 1, 2]
-                for k in range(8):
-                    lx = 0.5 * signs[k, 0] * b[3]
-                    ly = 0.5 * signs[k, 1] * b[4]
-                    lz = 0.5 * signs[k, 2] * b[5]
+                for k in range(n_t):
+                    lx = hulls[i, k, 0] * b[3]
+                    ly = hulls[i, k, 1] * b[4]
+                    lz = hulls[i, k, 2] * b[5]
                     ax, ay = c * lx - s * ly, s * lx + c * ly  # world offset of the corner
                     wx, wy, wz = b[0] + ax, b[1] + ay, b[2] + lz
                     xc = R[0, 0] * wx + R[0, 1] * wy + R[0, 2] * wz + R[0, 3]
@@ -354,11 +420,11 @@ def _fit_kernel(boxes: np.ndarray, prior: np.ndarray, targets: np.ndarray, edges
                         elif p == 2:
                             gz = 1.0
                         elif p == 3:
-                            gx, gy = 0.5 * signs[k, 0] * c, 0.5 * signs[k, 0] * s
+                            gx, gy = hulls[i, k, 0] * c, hulls[i, k, 0] * s
                         elif p == 4:
-                            gx, gy = -0.5 * signs[k, 1] * s, 0.5 * signs[k, 1] * c
+                            gx, gy = -hulls[i, k, 1] * s, hulls[i, k, 1] * c
                         elif p == 5:
-                            gz = 0.5 * signs[k, 2]
+                            gz = hulls[i, k, 2]
                         else:
                             gx, gy = -ay, ax
                         dx = R[0, 0] * gx + R[0, 1] * gy + R[0, 2] * gz
@@ -371,7 +437,7 @@ def _fit_kernel(boxes: np.ndarray, prior: np.ndarray, targets: np.ndarray, edges
                         continue
                     a = e % 2  # u for x0 / x1, v for y0 / y1
                     best = 0
-                    for k in range(1, 8):
+                    for k in range(1, n_t):
                         if (uv[k, a] < uv[best, a]) if e < 2 else (uv[k, a] > uv[best, a]):
                             best = k
                     r = uv[best, a] - targets[i, f, e]
@@ -395,11 +461,12 @@ def _fit_kernel(boxes: np.ndarray, prior: np.ndarray, targets: np.ndarray, edges
 
 def multiview_support(boxes: np.ndarray, labels: np.ndarray, frame_boxes: np.ndarray,
                       frame_labels: np.ndarray, world_to_camera: np.ndarray,
-                      K: np.ndarray, image_size: tuple[int, int]) -> np.ndarray:
+                      K: np.ndarray, image_size: tuple[int, int],
+                      hulls: np.ndarray | None = None) -> np.ndarray:
     """(N,) float64: the support of :func:`refine_boxes` of world boxes (N, 7); the frames'
-    2D boxes padded by :func:`pad_frame_boxes`."""
+    2D boxes padded by :func:`pad_frame_boxes`; hulls (N, T, 3) as :func:`project_rects`'."""
     w, h = image_size
-    rects, front = project_rects(boxes, world_to_camera, K)
+    rects, front = project_rects(boxes, world_to_camera, K, hulls)
     cx = 0.5 * (rects[..., 0] + rects[..., 2])
     cy = 0.5 * (rects[..., 1] + rects[..., 3])
     seen = front & (cx >= 0) & (cx <= w) & (cy >= 0) & (cy <= h)  # (N, F)

@@ -181,6 +181,10 @@ class TrainConfig:
     threads: int = 0  # 0: torch's default
     init: str = ""  # weights to start from (e.g. another run's surface.safetensors)
     shape_library: str = ""  # stage "recon": a `scatterdet shape-decoder` run directory
+    # > 0: the refinement's class hulls (model.refine["hulls"]) computed from the shape
+    # library's training objects at the start of the run, this many points per class
+    # (train.shape_library.class_hulls); 0: the refinement projects the boxes' corners
+    refine_hulls: int = 0
     # after stage 1, keep the image encoder's BatchNorm statistics: a sample's 32 frames of one
     # room are a far narrower batch than stage 1's frames from many rooms
     freeze_image_bn: bool = True

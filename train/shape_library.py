@@ -231,3 +231,47 @@ def build_library(data: Path, split: str, out: Path, workers: int = 2, seed: int
     out.parent.mkdir(parents=True, exist_ok=True)
     lib.save(out)
     return lib
+
+
+HULL_POINTS = 48
+"""Points per class hull (the refinement fits T points per detection and frame: 48 are within
+the measurement noise of 256 on val and train, 26 lose mAP@0.5)."""
+
+
+def sphere_directions(n: int) -> np.ndarray:
+    """(n, 3) float64 unit vectors spread evenly over the sphere (the Fibonacci lattice)."""
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 4:
+        raise ValueError(f"the number of directions must be an int >= 4, got {n!r}")
+    i = np.arange(n) + 0.5
+    polar = np.arccos(1.0 - 2.0 * i / n)
+    turn = np.pi * (1.0 + 5.0 ** 0.5) * i
+    return np.stack([np.cos(turn) * np.sin(polar), np.sin(turn) * np.sin(polar),
+                     np.cos(polar)], axis=1)
+
+
+def class_hulls(library: ShapeLibrary, num_classes: int, points: int = HULL_POINTS
+                ) -> list[list[list[float]]]:
+    """Per class id, ``points`` unit-box-frame points of the Minkowski mean of the class's
+    objects' convex hulls: the refinement's silhouettes (``runtime.refine.RefineParams.hulls``).
+
+    The support point of a Minkowski sum in a direction is the sum of its terms' support
+    points, so each point is, for one of ``points`` directions spread over the sphere, the
+    mean over the class's objects of their surface sample farthest along it. The extent of the
+    hull along any direction is then about the mean object's (a box's would be the largest
+    object's corner), which is what a 2D box of the object's silhouette measures. A class
+    with no object in the library gets its box's 8 corners (repeated to ``points``). Rounded to
+    1e-4 for the JSON config.
+    """
+    from runtime.refine import BOX_CORNERS
+
+    dirs = sphere_directions(points)
+    out = []
+    for c in range(num_classes):
+        surf = library.surface[library.labels == c].astype(np.float64)  # (n, M, 3)
+        if len(surf) == 0:
+            hull = BOX_CORNERS[np.arange(points) % len(BOX_CORNERS)]
+        else:
+            far = (surf @ dirs.T).argmax(axis=1)  # (n, points): the farthest sample per dir
+            hull = np.take_along_axis(surf, far[..., None], axis=1).mean(axis=0)
+        out.append(np.round(hull, 4).tolist())
+    return out

@@ -34,7 +34,7 @@ import torch
 from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
-from train.config import StageConfig, TrainConfig
+from train.config import ModelConfig, StageConfig, TrainConfig
 from train.data import (
     CachedScene,
     Sample,
@@ -148,6 +148,23 @@ def load_weights(model: ScatterDet, path: Path, opt: torch.optim.Optimizer | Non
             _load_optimizer(opt, opt_t)
 
 
+def with_class_hulls(model_cfg: ModelConfig, cfg: TrainConfig) -> ModelConfig:
+    """``model_cfg`` with the refinement's class hulls from the shape library when
+    ``cfg.refine_hulls`` asks for them (``train.shape_library.class_hulls``), else itself."""
+    if not cfg.refine_hulls:
+        return model_cfg
+    if model_cfg.refine is None:
+        raise ValueError("refine_hulls needs the multi-view refinement (model.refine, e.g. {})")
+    if not cfg.shape_library:
+        raise ValueError("refine_hulls needs shape_library (a `scatterdet shape-decoder` run "
+                         "directory): the hulls come from its training objects")
+    from train.shape_library import ShapeLibrary, class_hulls
+
+    lib = ShapeLibrary.load(Path(cfg.shape_library) / "library_train.npz")
+    hulls = class_hulls(lib, len(model_cfg.classes), cfg.refine_hulls)
+    return dataclasses.replace(model_cfg, refine={**model_cfg.refine, "hulls": hulls})
+
+
 def _lr_at(stage: StageConfig, step: int) -> float:
     """Adam at the stage's rate, a short warm-up, cosine decay to 10% over the stage."""
     warm = min(50, stage.steps // 10)
@@ -177,7 +194,7 @@ def train(cfg: TrainConfig, device: str = "auto", resume: bool = True,
 
             cfg = recon_config(cfg)
         model_cfg = dataclasses.replace(cfg.model, mean_sizes=class_mean_sizes(scenes))
-        cfg = dataclasses.replace(cfg, model=model_cfg)
+        cfg = dataclasses.replace(cfg, model=with_class_hulls(model_cfg, cfg))
         cfg.save(saved)
     torch.manual_seed(cfg.seed)
     model = ScatterDet(cfg.model).to(dev)

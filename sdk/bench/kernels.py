@@ -131,15 +131,19 @@ def _fit_row(det: Detector, net: Any, params: RefineParams, ctx: BenchContext
     w2c = np.linalg.inv(net.poses[known])
     Ks = net.K_net[known]
     fb, fl = pad_frame_boxes([net.boxes[j] for j in known], [net.labels[j] for j in known])
-    rects, front = project_rects(boxes, w2c, Ks)
+    class_hulls = params.hull_array()  # the bundle's class hulls, or the corners
+    hulls = None if class_hulls is None else class_hulls[labels]
+    rects, front = project_rects(boxes, w2c, Ks, hulls)
     targets, edges = match_views(rects, front, labels, fb, fl, glue.image_size, params)
     live = edges.any(axis=2).sum(axis=1) >= params.min_views
     sub, tgt, m = boxes[live], targets[live], edges[live]
     reg = regulariser(params)
-    args = (sub, sub, tgt, m, w2c, Ks, reg, params.robust_px, params.steps)
+    args = (sub, sub, tgt, m, w2c, Ks, reg, params.robust_px, params.steps,
+            None if hulls is None else hulls[live])
     same = bool(np.allclose(fit_boxes(*args), fit_boxes_reference(*args), rtol=0, atol=1e-9))
+    points = 8 if hulls is None else hulls.shape[1]
     return _row("box fit (refinement)", f"{len(sub)} detections x {len(known)} frames, "
-                f"{int(m.sum())} matched edges, {params.steps} steps",
+                f"{int(m.sum())} matched edges, {points} hull points, {params.steps} steps",
                 {"runtime": lambda: fit_boxes(*args),
                  "reference": lambda: fit_boxes_reference(*args)},
                 ctx.repeats, ctx.warmup, same)

@@ -50,13 +50,16 @@ GT = np.array([[0.0, 0.0, 0.45, 0.5, 0.5, 0.9, 0.3],  # chair
 GT_LABELS = np.array([0, 1, 0])
 
 
-def frame_boxes(poses: np.ndarray, shrink: float = 0.9) -> tuple[list, list]:
+def frame_boxes(poses: np.ndarray, shrink: float = 0.9, hull: np.ndarray | None = None
+                ) -> tuple[list, list]:
     """The 2D boxes a detector would give: each object's projected box a little smaller than
-    the box itself (a silhouette inside its box), clipped to the image, dropped when off it."""
+    the box itself (a silhouette inside its box), clipped to the image, dropped when off it;
+    with ``hull`` (T, 3) the projections of that unit-frame shape in every object instead."""
     small = GT.copy()
     small[:, 3:6] *= shrink
     Ks = np.broadcast_to(K, (len(poses), 3, 3))
-    rects, front = project_rects(small, np.linalg.inv(poses), Ks)
+    hulls = None if hull is None else np.broadcast_to(hull, (len(GT), len(hull), 3))
+    rects, front = project_rects(small, np.linalg.inv(poses), Ks, hulls)
     boxes, labels = [], []
     for j in range(len(poses)):
         r = np.clip(rects[:, j], 0.0, [SIZE[0], SIZE[1], SIZE[0], SIZE[1]])
@@ -327,3 +330,97 @@ def test_frames_without_known_boxes_take_no_part_in_the_refinement():
     none = [np.zeros(0, np.int64) if j % 3 == 0 else lab for j, lab in enumerate(fl)]
     blind = refine_detections(raw, empty, none, Ks, poses, params)
     assert (blind.scores < out.scores).all()
+
+
+# --- class hulls: silhouettes other than the box's -----------------------------------------
+
+# a panel at the back of its box (a monitor, a chair's back): x in [-0.5, -0.3] of the unit
+# frame, the full width and height; its 2D boxes (frame_boxes with hull=PANEL) are far
+# smaller than the box's projection
+PANEL = np.array([[x, y, z] for x in (-0.5, -0.3) for y in (-0.5, 0.5) for z in (-0.5, 0.5)])
+
+
+def hull_params(points: np.ndarray, **kw) -> RefineParams:
+    return RefineParams.from_mapping({"hulls": [points.tolist()] * 2, **kw})
+
+
+def test_corner_hulls_refine_exactly_as_the_boxes():
+    from runtime.refine import BOX_CORNERS
+
+    poses = ring()
+    fb, fl = frame_boxes(poses)
+    det = detected()
+    plain = refine_boxes(det, GT_LABELS, fb, fl, K, poses, SIZE, RefineParams())
+    hulled = refine_boxes(det, GT_LABELS, fb, fl, K, poses, SIZE, hull_params(BOX_CORNERS))
+    for a, b in zip(plain, hulled):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_class_hulls_fit_silhouettes_the_box_corners_miss():
+    """Objects seen only as their back panels: fitted with the panel as the class hull the
+    centres land within centimetres of the objects; with the box corners they are pulled off
+    by decimetres."""
+    poses = ring()
+    fb, fl = frame_boxes(poses, shrink=1.0, hull=PANEL)
+    det = detected(shift=0.2)
+    params = dataclasses.replace(hull_params(PANEL), fit_yaw=False)
+    with_hull, views, _ = refine_boxes(det, GT_LABELS, fb, fl, K, poses, SIZE, params)
+    corners, _, _ = refine_boxes(det, GT_LABELS, fb, fl, K, poses, SIZE,
+                                 dataclasses.replace(RefineParams(), fit_yaw=False))
+    err_hull = np.linalg.norm(with_hull[:, :3] - GT[:, :3], axis=1)
+    err_box = np.linalg.norm(corners[:, :3] - GT[:, :3], axis=1)
+    assert (views >= 3).all()
+    # the sizes stay 15% off (the fit puts them back), which costs the hull fit a few cm
+    assert err_hull.max() < 0.05 and err_box.min() > 4 * err_hull.max()
+
+
+def test_fit_and_jacobian_with_hulls_agree_with_the_references():
+    from runtime.reference import fit_boxes_reference
+    from runtime.refine import match_views
+
+    rng = np.random.default_rng(2)
+    poses = ring(n=12, radius=2.5)
+    fb, fl = frame_boxes(poses)
+    w2c = np.linalg.inv(poses)
+    Ks = np.broadcast_to(K, (len(poses), 3, 3))
+    det = detected()
+    hulls = rng.uniform(-0.5, 0.5, size=(len(det), 20, 3))
+    rects, jac = rects_jacobian(det, w2c, Ks, hulls)
+    step = 1e-6
+    for a in range(7):
+        moved = det.copy()
+        moved[:, a] += step
+        numeric = (project_rects(moved, w2c, Ks, hulls)[0] - rects) / step
+        np.testing.assert_allclose(jac[..., a], numeric, atol=1e-3 * np.abs(jac).max())
+    front = project_rects(det, w2c, Ks, hulls)[1]
+    targets, edges = match_views(rects, front, GT_LABELS, *pad_frame_boxes(fb, fl), SIZE,
+                                 RefineParams())
+    assert edges.any()
+    reg = np.array([1e-6] * 3 + [75.0] * 3 + [75.0])
+    got = fit_boxes(det, det, targets, edges, w2c, Ks, reg, 2.0, 4, hulls)
+    want = fit_boxes_reference(det, det, targets, edges, w2c, Ks, reg, 2.0, 4, hulls)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("hulls, message", [
+    ([[[0.0, 0.0, 0.0]] * 3], "points >= 4"),  # too few points
+    ([[[0.0, 0.0]] * 8], "shape"),  # not 3D
+    ([[[0.0, 0.0, 0.0]] * 8, [[0.0, 0.0, 0.0]] * 6], "same number"),  # ragged
+    ([[[0.0, 0.0, 0.9]] * 8], "within"),  # outside the unit frame
+    ([[[0.0, float("nan"), 0.0]] * 8], "finite"),
+    ("corners", "list per class"),
+])
+def test_refine_params_refuse_malformed_hulls(hulls, message):
+    with pytest.raises(ValueError, match="refine.hulls") as err:
+        RefineParams.from_mapping({"hulls": hulls})
+    assert message in str(err.value)
+
+
+def test_a_class_without_a_hull_is_refused():
+    from runtime.refine import BOX_CORNERS
+
+    poses = ring()
+    fb, fl = frame_boxes(poses)
+    params = RefineParams.from_mapping({"hulls": [BOX_CORNERS.tolist()]})  # class 0 only
+    with pytest.raises(ValueError, match="class id 1 has no hull"):
+        refine_boxes(detected(), GT_LABELS, fb, fl, K, poses, SIZE, params)
