@@ -434,6 +434,18 @@ def _check_glue_section(section: Any, glue: GlueParams, where: Path) -> None:
         got = section.get(f.name, f.default if f.default is not MISSING else None)
         if isinstance(want, tuple):
             got = tuple(got) if isinstance(got, list) else got
+        if isinstance(want, RefineParams) and isinstance(got, Mapping):
+            # the refinement's own defaults fill the keys an older bundle lacks
+            try:
+                got_params = RefineParams.from_mapping(got, "glue.refine")
+            except ValueError as exc:
+                raise BundleError(f"{where}: {exc}") from None
+            differ = [r.name for r in fields(RefineParams)
+                      if getattr(got_params, r.name) != getattr(want, r.name)]
+            if differ:
+                raise BundleError(f"{where}: the refinement's {', '.join(differ)} in 'glue' "
+                                  "differ from model_config's")
+            continue
         if isinstance(want, RefineParams):
             want = dataclasses.asdict(want)
         if got != want:

@@ -26,6 +26,7 @@ from tqdm import tqdm
 
 GRID = [
     {},
+    {"hulls": None},
     {"rescore": 0.0},
     {"rescore": 1.0},
     {"rescore": 0.0, "nms": False},
@@ -41,8 +42,9 @@ GRID = [
     {"steps": 8},
     {"rounds": 6},
 ]
-"""Changes to :class:`runtime.refine.RefineParams` (network pixels) scored; ``nms``: False
-leaves out the NMS after the fit (``runtime.glue.refine_detections`` runs it)."""
+"""Changes to the bundle's :class:`runtime.refine.RefineParams` (network pixels) scored;
+``hulls`` None: the box corners instead of the bundle's class hulls; ``nms``: False leaves out
+the NMS after the fit (``runtime.glue.refine_detections`` runs it)."""
 
 
 def collect(args: argparse.Namespace) -> list[dict]:
@@ -146,7 +148,7 @@ def main() -> None:
     for change in GRID:
         change = dict(change)
         nms = change.pop("nms", True)
-        params = replace(RefineParams(), **change)
+        params = replace(bundle.glue.refine or RefineParams(), **change)
         glue = replace(bundle.glue, refine=params)
         boxes, moved, scores = [], [], []
         for s in scenes:

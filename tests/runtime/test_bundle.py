@@ -5,6 +5,7 @@ exercise runtime/bundle.py alone; tests/export covers real exported bundles."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 
@@ -278,3 +279,37 @@ def test_run_stage_rejects_missing_or_unknown_inputs(stage):
     sess, spec = stage
     with pytest.raises(BundleError, match=r"inputs missing \['idx'\], unexpected \['knn'\]"):
         run_stage(sess, spec, x=np.zeros((4, 3), np.float32), knn=np.zeros(4, np.int64))
+
+
+def _with_refine(bundle_dir, refine, glue_refine):
+    """The bundle with ``refine`` in its model_config (hash updated) and ``glue_refine`` in its
+    glue section."""
+    def edit(m):
+        m["model_config"]["refine"] = refine
+        m["config_sha256"] = config_sha256(m["model_config"])
+        m["glue"]["refine"] = glue_refine
+
+    _edit_manifest(bundle_dir, edit)
+
+
+def test_load_bundle_reads_a_refine_section_written_before_the_class_hulls(bundle_dir):
+    from runtime.refine import RefineParams
+
+    old = {k: v for k, v in dataclasses.asdict(RefineParams()).items() if k != "hulls"}
+    _with_refine(bundle_dir, {}, old)
+    assert load_bundle(bundle_dir).glue.refine == RefineParams()
+
+
+def test_load_bundle_refuses_a_refine_section_that_disagrees(bundle_dir):
+    from runtime.refine import BOX_CORNERS
+
+    hulls = [BOX_CORNERS.tolist()] * 9
+    _with_refine(bundle_dir, {"hulls": hulls}, {"rescore": 0.5})
+    with pytest.raises(BundleError, match="the refinement's hulls in 'glue' differ"):
+        load_bundle(bundle_dir)
+    _with_refine(bundle_dir, {"hulls": hulls}, {"hulls": hulls, "rescore": 0.0})
+    with pytest.raises(BundleError, match="the refinement's rescore in 'glue' differ"):
+        load_bundle(bundle_dir)
+    _with_refine(bundle_dir, {}, {"hulls": "corners"})
+    with pytest.raises(BundleError, match="glue.refine.hulls must be a list per class"):
+        load_bundle(bundle_dir)
