@@ -382,11 +382,13 @@ wins a tie): the hull of a box."""
 def _fit_kernel(boxes: np.ndarray, prior: np.ndarray, targets: np.ndarray, edges: np.ndarray,
                 w2c: np.ndarray, K: np.ndarray, reg: np.ndarray, robust: float, steps: int,
                 hulls: np.ndarray, near: float) -> None:
-    """:func:`fit_boxes` in place on ``boxes``, one box and one matched frame at a time."""
+    """:func:`fit_boxes` in place on ``boxes``, one box and one matched frame at a time: all T
+    points projected, the derivatives only of the (at most 4) points that make the edges."""
     n_f = w2c.shape[0]
     n_t = hulls.shape[1]
     uv = np.empty((n_t, 2))
-    duv = np.empty((n_t, 2, 7))
+    cam = np.empty((n_t, 5))  # per point: x_cam, y_cam, z (clamped), world offset x, y
+    duv = np.empty(7)
     for i in range(boxes.shape[0]):
         for _ in range(steps):
             jtj = np.zeros((7, 7))
@@ -402,7 +404,7 @@ def _fit_kernel(boxes: np.ndarray, prior: np.ndarray, targets: np.ndarray, edges
                     lx = hulls[i, k, 0] * b[3]
                     ly = hulls[i, k, 1] * b[4]
                     lz = hulls[i, k, 2] * b[5]
-                    ax, ay = c * lx - s * ly, s * lx + c * ly  # world offset of the corner
+                    ax, ay = c * lx - s * ly, s * lx + c * ly  # world offset of the point
                     wx, wy, wz = b[0] + ax, b[1] + ay, b[2] + lz
                     xc = R[0, 0] * wx + R[0, 1] * wy + R[0, 2] * wz + R[0, 3]
                     yc = R[1, 0] * wx + R[1, 1] * wy + R[1, 2] * wz + R[1, 3]
@@ -410,7 +412,18 @@ def _fit_kernel(boxes: np.ndarray, prior: np.ndarray, targets: np.ndarray, edges
                     z = zc if zc > near else near
                     uv[k, 0] = fx * xc / z + cx
                     uv[k, 1] = fy * yc / z + cy
-                    # d world corner / d column: x, y, z; dx, dy, dz; yaw
+                    cam[k, 0], cam[k, 1], cam[k, 2], cam[k, 3], cam[k, 4] = xc, yc, z, ax, ay
+                for e in range(4):
+                    if not edges[i, f, e]:
+                        continue
+                    a = e % 2  # u for x0 / x1, v for y0 / y1
+                    best = 0
+                    for k in range(1, n_t):
+                        if (uv[k, a] < uv[best, a]) if e < 2 else (uv[k, a] > uv[best, a]):
+                            best = k
+                    xc, yc, z, ax, ay = (cam[best, 0], cam[best, 1], cam[best, 2],
+                                         cam[best, 3], cam[best, 4])
+                    # d world point / d column: x, y, z; dx, dy, dz; yaw; then d u (or v)
                     for p in range(7):
                         gx, gy, gz = 0.0, 0.0, 0.0
                         if p == 0:
@@ -420,34 +433,28 @@ def _fit_kernel(boxes: np.ndarray, prior: np.ndarray, targets: np.ndarray, edges
                         elif p == 2:
                             gz = 1.0
                         elif p == 3:
-                            gx, gy = hulls[i, k, 0] * c, hulls[i, k, 0] * s
+                            gx, gy = hulls[i, best, 0] * c, hulls[i, best, 0] * s
                         elif p == 4:
-                            gx, gy = -hulls[i, k, 1] * s, hulls[i, k, 1] * c
+                            gx, gy = -hulls[i, best, 1] * s, hulls[i, best, 1] * c
                         elif p == 5:
-                            gz = hulls[i, k, 2]
+                            gz = hulls[i, best, 2]
                         else:
                             gx, gy = -ay, ax
-                        dx = R[0, 0] * gx + R[0, 1] * gy + R[0, 2] * gz
-                        dy = R[1, 0] * gx + R[1, 1] * gy + R[1, 2] * gz
                         dz = R[2, 0] * gx + R[2, 1] * gy + R[2, 2] * gz
-                        duv[k, 0, p] = fx * (dx - xc / z * dz) / z
-                        duv[k, 1, p] = fy * (dy - yc / z * dz) / z
-                for e in range(4):
-                    if not edges[i, f, e]:
-                        continue
-                    a = e % 2  # u for x0 / x1, v for y0 / y1
-                    best = 0
-                    for k in range(1, n_t):
-                        if (uv[k, a] < uv[best, a]) if e < 2 else (uv[k, a] > uv[best, a]):
-                            best = k
+                        if a == 0:
+                            dx = R[0, 0] * gx + R[0, 1] * gy + R[0, 2] * gz
+                            duv[p] = fx * (dx - xc / z * dz) / z
+                        else:
+                            dy = R[1, 0] * gx + R[1, 1] * gy + R[1, 2] * gz
+                            duv[p] = fy * (dy - yc / z * dz) / z
                     r = uv[best, a] - targets[i, f, e]
                     q = r / robust
                     w = 1.0 / (1.0 + q * q)
                     for p in range(7):
-                        jp = duv[best, a, p] * w
+                        jp = duv[p] * w
                         jtr[p] += jp * r
                         for p2 in range(7):
-                            jtj[p, p2] += jp * duv[best, a, p2]
+                            jtj[p, p2] += jp * duv[p2]
             for p in range(7):
                 jtj[p, p] += reg[p]
                 jtr[p] += reg[p] * (b[p] - prior[i, p])
