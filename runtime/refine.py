@@ -8,12 +8,13 @@ of its class that overlaps its projection most (2D IoU); then its centre, size a
 fitted so that the bounding rectangles of the projected box meet the matched 2D boxes' edges
 in all those frames at once (Gauss-Newton, Cauchy-weighted pixel residuals; the matching is
 redone after each round). Edges on the image border (a clipped 2D box or a projection that
-leaves the image) and frames where the box is behind the camera are left out. The size only
-absorbs how much smaller an object's silhouette is than its box (so that it does not pull the
-centre away from the camera) and is put back afterwards; the fitted heading is kept when
-``fit_yaw``. A detection matched in fewer than ``min_views`` frames, or whose fit would move it
-by more than ``max_shift``, keeps its box. Each score is then multiplied by the detection's
-multi-view support (``rescore``): how well the 2D boxes of the frames that see it agree with it.
+leaves the image) and frames where the box is behind the camera are left out. The size is fitted
+too, so that a silhouette smaller than the box does not pull the centre away from the camera;
+the box keeps the share ``keep_size`` of its change (0: the detected size); the fitted heading
+is kept when ``fit_yaw``. A detection matched in fewer than ``min_views`` frames, or whose fit
+would move it by more than ``max_shift``, keeps its box. Each score is then multiplied by the
+detection's multi-view support (``rescore``): how well the 2D boxes of the frames that see it
+agree with it.
 
 What is projected is the detection's class hull when the parameters carry them
 (``RefineParams.hulls``), else its box's 8 corners. A 2D box bounds the object's silhouette,
@@ -54,11 +55,12 @@ class RefineParams:
     fit_yaw: keep the fitted heading; rounds: match-and-fit rounds; steps: Gauss-Newton steps
     per round; border: pixels, an edge this close to the image border counts as clipped;
     rescore: exponent of the multi-view support each score is multiplied by (0: scores kept;
-    :func:`refine_boxes`); hulls: per class id, T points of the unit box frame (``x, y, z``
-    in about ``[-0.5, 0.5]``, the box's size 1) whose projections stand for the object's
-    silhouette in the fit, the matching and the support (the class hulls that training
-    computes from the shape library, ``train.shape_library.class_hulls``); None: every box's 8
-    corners.
+    :func:`refine_boxes`); keep_size: the share of the fitted change of the size that the box
+    keeps (0: the detected size, 1: the fitted one); hulls: per class id, T points of the unit
+    box frame (``x, y, z`` in about ``[-0.5, 0.5]``, the box's size 1) whose projections stand
+    for the object's silhouette in the fit, the matching and the support (the class hulls that
+    training computes from the shape library, ``train.shape_library.class_hulls``); None: every
+    box's 8 corners.
     """
 
     min_views: int = 3
@@ -72,6 +74,7 @@ class RefineParams:
     steps: int = 4
     border: float = 0.5
     rescore: float = 0.5
+    keep_size: float = 0.0
     hulls: tuple[tuple[tuple[float, float, float], ...], ...] | None = None
 
     def hull_array(self) -> np.ndarray | None:
@@ -102,12 +105,13 @@ class RefineParams:
                     kind is int and not float(value).is_integer()):
                 raise ValueError(f"{where}.{name} must be a {kind.__name__}, got {value!r}")
             elif not (value >= 0 if name in ("min_iou", "size_prior", "yaw_prior", "border",
-                                             "rescore")
+                                             "rescore", "keep_size")
                       else value > 0):
                 raise ValueError(f"{where}.{name} must be positive, got {value!r}")
             vals[name] = kind(value)
-        if vals.get("min_iou", 0.0) > 1.0:
-            raise ValueError(f"{where}.min_iou must be in [0, 1], got {vals['min_iou']!r}")
+        for name in ("min_iou", "keep_size"):
+            if vals.get(name, 0.0) > 1.0:
+                raise ValueError(f"{where}.{name} must be in [0, 1], got {vals[name]!r}")
         return cls(**vals)
 
 
@@ -284,13 +288,14 @@ def refine_boxes(boxes: np.ndarray, labels: np.ndarray, frame_boxes: Sequence[np
 
     boxes: (N, 7) world; labels: (N,) class ids; frame_boxes / frame_labels: per frame
     (M_f, 4) pixels of ``K`` / (M_f,) class ids; K: (F, 3, 3) (or one (3, 3)); camera_to_world:
-    (F, 4, 4); image_size: (width, height) pixels; the projections are those of the class
-    hulls of ``params`` (the box corners without them). Returns the boxes (N, 7) float64 (centre
-    moved, heading with ``fit_yaw``, size unchanged); views (N,) int64: the frames each box
-    was fitted in, 0 for a box kept as it was; and support (N,) float64 in [0, 1]: over the
-    frames where the (fitted) box lies in front of the camera with its centre inside the
-    image, the mean 2D IoU of its clipped projection with the best 2D box of its class (0 in
-    a frame without one; 0 where no frame sees it): how well the frames' 2D boxes bear it out.
+    (F, 4, 4); image_size: (width, height) pixels; the projections are those of the class hulls
+    of ``params`` (the box corners without them). Returns the boxes (N, 7) float64 (centre
+    moved, heading with ``fit_yaw``, size moved by ``keep_size`` of its fit); views (N,) int64:
+    the frames each box was fitted in, 0 for a box kept as it was; and support (N,) float64 in
+    [0, 1]: over the frames where the (fitted) box lies in front of the camera with its centre
+    inside the image, the mean 2D IoU of its clipped projection with the best 2D box of its
+    class (0 in a frame without one; 0 where no frame sees it): how well the frames' 2D boxes
+    bear it out.
     """
     boxes = np.array(boxes, dtype=np.float64).reshape(-1, 7)
     labels = np.asarray(labels).reshape(-1)
@@ -319,7 +324,10 @@ def refine_boxes(boxes: np.ndarray, labels: np.ndarray, frame_boxes: Sequence[np
         prior = boxes[live]
         sub = fit_boxes(sub, prior, tgt, m, w2c, K, reg, params.robust_px, params.steps,
                         None if hulls is None else hulls[live])
-        sub[:, 3:6] = prior[:, 3:6]
+        if params.keep_size:
+            sub[:, 3:6] = prior[:, 3:6] + params.keep_size * (sub[:, 3:6] - prior[:, 3:6])
+        else:  # bit for bit the detected size
+            sub[:, 3:6] = prior[:, 3:6]
         if not params.fit_yaw:
             sub[:, 6] = prior[:, 6]
         far = np.linalg.norm(sub[:, :3] - prior[:, :3], axis=1) > params.max_shift

@@ -1,7 +1,8 @@
 """What the multi-view 2D-box refinement of the centres (``runtime.refine``) buys on val.
 
     .venv/bin/python scripts/refine_study.py BUNDLE [--data data/synth --split val --limit N
-        --frames 50 --threads 2 --cache runs/refine_cache.pkl --out runs/refine_study.json]
+        --frames 50 --threads 2 --cache runs/refine_cache.pkl --out runs/refine_study.json
+        --library runs/shape_decoder --hull-points 16 24 48 96 192]
 
 Every scene runs once through the bundle with the refinement off (the candidate threshold, as
 ``scatterdet eval`` scores); its detections, keyframes (intrinsics, poses, 2D boxes) and ground
@@ -9,7 +10,10 @@ truth are cached (``--cache``: a second run reads them), the keyframes brought t
 pixels, and each setting of :data:`GRID` is applied to the cached detections as
 ``runtime.glue.refine_detections`` applies it (fit, then the NMS at 0.25) and scored, beside
 the unrefined boxes and the ground-truth-centre oracle of ``scripts/decode_study.py``. Also
-the median centre error (to the nearest same-class ground-truth box within 1 m).
+the median centre error (to the nearest same-class ground-truth box within 1 m). With
+``--library`` (a ``scatterdet shape-decoder`` run) each ``--hull-points`` count adds a row with
+the class hulls of that many points (``train.shape_library.class_hulls``) in place of the
+bundle's.
 """
 
 from __future__ import annotations
@@ -97,7 +101,12 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--cache", type=Path, default=None)
     ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--library", type=Path, default=None,
+                    help="shape-decoder run whose training objects make the --hull-points rows")
+    ap.add_argument("--hull-points", type=int, nargs="*", default=[])
     args = ap.parse_args()
+    if args.hull_points and args.library is None:
+        ap.error("--hull-points needs --library")
 
     from runtime.bundle import load_bundle
     from runtime.glue import RawDetections, refine_detections
@@ -145,8 +154,16 @@ def main() -> None:
     rows = [score("as detected", [s["boxes"] for s in scenes]),
             score("ground-truth centre", [with_ground_truth(s["boxes"], s["labels"], *s["gt"],
                                                             (0, 1, 2)) for s in scenes])]
-    for change in GRID:
-        change = dict(change)
+    grid: list[dict] = [dict(c) for c in GRID]
+    if args.hull_points:
+        from train.shape_library import ShapeLibrary, class_hulls
+
+        lib = ShapeLibrary.load(args.library / "library_train.npz")
+        for n in args.hull_points:
+            hulls = RefineParams.from_mapping({"hulls": class_hulls(lib, len(CLASSES), n)}).hulls
+            grid.append({"hulls": hulls, "label": f"class hulls of {n} points"})
+    for change in grid:
+        label = change.pop("label", None)
         nms = change.pop("nms", True)
         params = replace(bundle.glue.refine or RefineParams(), **change)
         glue = replace(bundle.glue, refine=params)
@@ -173,7 +190,9 @@ def main() -> None:
             scores.append(sc)
         if not nms:
             change["nms"] = False
-        row = score(json.dumps(change) if change else "refined (defaults)", boxes, scores)
+        if label is None:
+            label = json.dumps(change) if change else "refined (defaults)"
+        row = score(label, boxes, scores)
         row["moved_fraction"] = round(float(np.mean(moved)), 3)
         rows.append(row)
     if args.out:

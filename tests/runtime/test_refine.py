@@ -424,3 +424,21 @@ def test_a_class_without_a_hull_is_refused():
     params = RefineParams.from_mapping({"hulls": [BOX_CORNERS.tolist()]})  # class 0 only
     with pytest.raises(ValueError, match="class id 1 has no hull"):
         refine_boxes(detected(), GT_LABELS, fb, fl, K, poses, SIZE, params)
+
+
+def test_keep_size_keeps_that_share_of_the_fitted_size():
+    """keep_size 0 puts the detected size back, 1 keeps the fitted one, 0.5 half way; the
+    silhouettes (2D boxes of boxes 10% smaller) pull the fitted sizes below the detected."""
+    poses = ring()
+    fb, fl = frame_boxes(poses)
+    det = detected()
+    out = {k: refine_boxes(det, GT_LABELS, fb, fl, K, poses, SIZE,
+                           dataclasses.replace(RefineParams(), keep_size=k))[0]
+           for k in (0.0, 0.5, 1.0)}
+    np.testing.assert_array_equal(out[0.0][:, 3:6], det[:, 3:6])
+    assert (out[1.0][:, 3:6] < det[:, 3:6]).all()
+    # rounds refit from the blended boxes, so half way holds only roughly
+    between = (out[0.5][:, 3:6] < det[:, 3:6]) & (out[0.5][:, 3:6] > out[1.0][:, 3:6] - 0.02)
+    assert between.all()
+    with pytest.raises(ValueError, match=r"refine.keep_size must be in \[0, 1\]"):
+        RefineParams.from_mapping({"keep_size": 1.5})
