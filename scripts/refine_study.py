@@ -31,6 +31,9 @@ from tqdm import tqdm
 GRID = [
     {},
     {"hulls": None},
+    {"hulls": None, "keep_size": 0.0},
+    {"keep_size": 0.0},
+    {"keep_size": 1.0},
     {"rescore": 0.0},
     {"rescore": 1.0},
     {"rescore": 0.0, "nms": False},
