@@ -56,11 +56,13 @@ class RefineParams:
     per round; border: pixels, an edge this close to the image border counts as clipped;
     rescore: exponent of the multi-view support each score is multiplied by (0: scores kept;
     :func:`refine_boxes`); keep_size: the share of the fitted change of the size that the box
-    keeps (0: the detected size, 1: the fitted one); hulls: per class id, T points of the unit
-    box frame (``x, y, z`` in about ``[-0.5, 0.5]``, the box's size 1) whose projections stand
-    for the object's silhouette in the fit, the matching and the support (the class hulls that
-    training computes from the shape library, ``train.shape_library.class_hulls``); None: every
-    box's 8 corners.
+    keeps (0: the detected size, 1: the fitted one); flip_classes: class ids whose detections
+    are fitted a second time from half a turn (a chair's hull has a back, and the head's
+    heading can be off by pi), the fit with the higher support kept; hulls: per class id, T
+    points of the unit box frame (``x, y, z`` in about ``[-0.5, 0.5]``, the box's size 1)
+    whose projections stand for the object's silhouette in the fit, the matching and the
+    support (the class hulls that training computes from the shape library,
+    ``train.shape_library.class_hulls``); None: every box's 8 corners.
     """
 
     min_views: int = 3
@@ -75,6 +77,7 @@ class RefineParams:
     border: float = 0.5
     rescore: float = 0.5
     keep_size: float = 0.0
+    flip_classes: tuple[int, ...] = ()
     hulls: tuple[tuple[tuple[float, float, float], ...], ...] | None = None
 
     def hull_array(self) -> np.ndarray | None:
@@ -96,6 +99,13 @@ class RefineParams:
         for name, value in data.items():
             if name == "hulls":
                 vals[name] = None if value is None else _check_hulls(value, f"{where}.hulls")
+                continue
+            if name == "flip_classes":
+                if not isinstance(value, (list, tuple)) or any(
+                        isinstance(c, bool) or not isinstance(c, int) or c < 0 for c in value):
+                    raise ValueError(f"{where}.flip_classes must be a list of class ids, got "
+                                     f"{value!r}")
+                vals[name] = tuple(int(c) for c in value)
                 continue
             kind = type(getattr(cls(), name))
             if kind is bool:
@@ -310,9 +320,31 @@ def refine_boxes(boxes: np.ndarray, labels: np.ndarray, frame_boxes: Sequence[np
         raise ValueError(f"class id {int(labels.max())} has no hull ({len(class_hulls)} "
                          "classes in the refinement's hulls)")
     hulls = None if class_hulls is None else class_hulls[labels]  # (N, T, 3)
+    cur, views, support = _fit_rounds(boxes, labels, fb, fl, w2c, K, image_size, params, hulls)
+    flip = np.isin(labels, params.flip_classes)
+    if flip.any():  # the same fit from half a turn; the one the 2D boxes bear out better wins
+        turned = boxes[flip].copy()
+        turned[:, 6] = (turned[:, 6] + 2 * np.pi) % (2 * np.pi) - np.pi
+        alt, alt_views, alt_support = _fit_rounds(turned, labels[flip], fb, fl, w2c, K,
+                                                  image_size, params,
+                                                  None if hulls is None else hulls[flip])
+        alt[:, 6] = (alt[:, 6] + np.pi) % (2 * np.pi) - np.pi
+        better = alt_support > support[flip]
+        rows = np.flatnonzero(flip)[better]
+        cur[rows], views[rows], support[rows] = alt[better], alt_views[better], alt_support[better]
+    moved = np.any(cur != boxes, axis=1)
+    return cur, np.where(moved, views, 0).astype(np.int64), support
+
+
+def _fit_rounds(boxes: np.ndarray, labels: np.ndarray, fb: np.ndarray, fl: np.ndarray,
+                w2c: np.ndarray, K: np.ndarray, image_size: tuple[int, int],
+                params: RefineParams, hulls: np.ndarray | None
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`refine_boxes`' match-and-fit rounds from ``boxes`` (N, 7) (also the priors);
+    returns the boxes, the frames of the last round's fit (N,) and the support (N,)."""
     reg = regulariser(params)
     cur = boxes.copy()
-    views = np.zeros(n, dtype=np.int64)
+    views = np.zeros(len(boxes), dtype=np.int64)
     for _ in range(params.rounds):
         rects, front = project_rects(cur, w2c, K, hulls)
         targets, edges = match_views(rects, front, labels, fb, fl, image_size, params)
@@ -335,9 +367,8 @@ def refine_boxes(boxes: np.ndarray, labels: np.ndarray, frame_boxes: Sequence[np
         cur[live] = sub
     turned = cur[:, 6] != boxes[:, 6]
     cur[turned, 6] = (cur[turned, 6] + np.pi) % (2 * np.pi) - np.pi
-    moved = np.any(cur != boxes, axis=1)
     support = multiview_support(cur, labels, fb, fl, w2c, K, image_size, hulls)
-    return cur, np.where(moved, views, 0).astype(np.int64), support
+    return cur, views, support
 
 
 def regulariser(params: RefineParams) -> np.ndarray:

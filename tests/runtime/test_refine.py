@@ -442,3 +442,35 @@ def test_keep_size_keeps_that_share_of_the_fitted_size():
     assert between.all()
     with pytest.raises(ValueError, match=r"refine.keep_size must be in \[0, 1\]"):
         RefineParams.from_mapping({"keep_size": 1.5})
+
+
+def test_flip_classes_recover_a_heading_off_by_half_a_turn():
+    """Back-panel silhouettes seen by detections turned by pi: fitted from the detected
+    heading the panel is placed at the front and the boxes land off; the second fit from half
+    a turn that flip_classes asks for matches the frames' boxes better and is kept."""
+    poses = ring()
+    fb, fl = frame_boxes(poses, shrink=1.0, hull=PANEL)
+    det = detected(shift=0.1)
+    det[:, 6] += np.pi - 0.15  # the heading off by half a turn (and nothing else)
+    plain = dataclasses.replace(hull_params(PANEL), fit_yaw=False)
+    flipped = dataclasses.replace(plain, flip_classes=(0, 1))
+    fit_plain, _, sup_plain = refine_boxes(det, GT_LABELS, fb, fl, K, poses, SIZE, plain)
+    fit_flip, _, sup_flip = refine_boxes(det, GT_LABELS, fb, fl, K, poses, SIZE, flipped)
+    err_plain = np.linalg.norm(fit_plain[:, :3] - GT[:, :3], axis=1)
+    err_flip = np.linalg.norm(fit_flip[:, :3] - GT[:, :3], axis=1)
+    turn = np.abs((fit_flip[:, 6] - GT[:, 6] + np.pi) % (2 * np.pi) - np.pi)
+    assert (sup_flip > sup_plain).all() and (turn < 1e-9).all()
+    # without the flip two of the three stay where they were detected (0.1 m off), the
+    # third moves away; with it all three come within the few cm the sizes' error leaves
+    assert err_flip.max() < 0.06 and (err_plain > 1.5 * err_flip).all()
+    # a class not listed keeps its one fit, bit for bit
+    only_table = dataclasses.replace(plain, flip_classes=(1,))
+    fit_table, _, _ = refine_boxes(det, GT_LABELS, fb, fl, K, poses, SIZE, only_table)
+    chairs = GT_LABELS == 0
+    np.testing.assert_array_equal(fit_table[chairs], fit_plain[chairs])
+
+
+@pytest.mark.parametrize("value", ["chair", [-1], [True], [0.5]])
+def test_refine_params_refuse_malformed_flip_classes(value):
+    with pytest.raises(ValueError, match="refine.flip_classes must be a list of class ids"):
+        RefineParams.from_mapping({"flip_classes": value})
