@@ -34,6 +34,8 @@ GRID = [
     {"hulls": None, "keep_size": 0.0},
     {"keep_size": 0.0},
     {"keep_size": 1.0},
+    {"flip_classes": ()},
+    {"flip_classes": tuple(range(9))},
     {"rescore": 0.0},
     {"rescore": 1.0},
     {"rescore": 0.0, "nms": False},
