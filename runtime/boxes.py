@@ -26,8 +26,8 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["box_corners", "box_iou_3d", "box_iou_3d_pairs", "box_iou_bev", "move_boxes",
-           "rotation_z", "validate_boxes"]
+__all__ = ["UNIT_CORNERS", "box_corners", "box_iou_3d", "box_iou_3d_pairs", "box_iou_bev",
+           "box_points", "move_boxes", "rotation_z", "validate_boxes"]
 
 # Candidate pairs are processed in blocks of about this many (rows of ``a`` times ``len(b)``),
 # which bounds the temporary memory at a few tens of MiB whatever N and M are.
@@ -76,6 +76,15 @@ def validate_boxes(boxes: ArrayLike, name: str = "boxes") -> NDArray[np.float64]
     return array
 
 
+UNIT_CORNERS = 0.5 * np.concatenate(
+    [
+        np.concatenate([_BEV_SIGNS, -np.ones((4, 1))], axis=1),
+        np.concatenate([_BEV_SIGNS, np.ones((4, 1))], axis=1),
+    ]
+)
+"""(8, 3) the corners of a box in its unit frame (size 1), in :func:`box_corners`' order."""
+
+
 def box_corners(boxes: ArrayLike) -> NDArray[np.float64]:
     """Corners of oriented 3D boxes.
 
@@ -92,20 +101,34 @@ def box_corners(boxes: ArrayLike) -> NDArray[np.float64]:
     Raises:
         ValueError: ``boxes`` fails :func:`validate_boxes`.
     """
+    return box_points(boxes, UNIT_CORNERS)
+
+
+def box_points(boxes: ArrayLike, unit_points: ArrayLike) -> NDArray[np.float64]:
+    """Points given in the boxes' unit frame (size 1, centre 0), placed in the world.
+
+    Args:
+        boxes: (N, 7) ``[x, y, z, dx, dy, dz, yaw]``, world frame, metres and radians.
+        unit_points: (T, 3) the same points for every box, or (N, T, 3) per box.
+
+    Returns:
+        (N, T, 3) float64 world points, metres (``runtime.meshing.unit_to_world`` of every box
+        at once; :data:`UNIT_CORNERS` gives :func:`box_corners`).
+
+    Raises:
+        ValueError: ``boxes`` fails :func:`validate_boxes`.
+    """
     array = validate_boxes(boxes)
-    signs = np.concatenate(
-        [
-            np.concatenate([_BEV_SIGNS, -np.ones((4, 1))], axis=1),
-            np.concatenate([_BEV_SIGNS, np.ones((4, 1))], axis=1),
-        ]
-    )  # (8, 3)
-    local = 0.5 * signs[None, :, :] * array[:, None, 3:6]  # (N, 8, 3) box frame
+    unit = np.asarray(unit_points, dtype=np.float64)
+    if unit.ndim == 2:
+        unit = unit[None]
+    local = unit * array[:, None, 3:6]  # (N, T, 3) box frame
     cos, sin = np.cos(array[:, 6:7]), np.sin(array[:, 6:7])  # (N, 1) each
-    corners = np.empty_like(local)
-    corners[..., 0] = cos * local[..., 0] - sin * local[..., 1] + array[:, 0:1]
-    corners[..., 1] = sin * local[..., 0] + cos * local[..., 1] + array[:, 1:2]
-    corners[..., 2] = local[..., 2] + array[:, 2:3]
-    return corners
+    points = np.empty_like(local)
+    points[..., 0] = cos * local[..., 0] - sin * local[..., 1] + array[:, 0:1]
+    points[..., 1] = sin * local[..., 0] + cos * local[..., 1] + array[:, 1:2]
+    points[..., 2] = local[..., 2] + array[:, 2:3]
+    return points
 
 
 def rotation_z(angle: float) -> NDArray[np.float64]:

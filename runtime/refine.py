@@ -31,6 +31,7 @@ pixels, which the pixel parameters are in).
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields
 from typing import Any
@@ -38,7 +39,7 @@ from typing import Any
 import numba
 import numpy as np
 
-from runtime.boxes import box_corners
+from runtime.boxes import UNIT_CORNERS, box_points
 
 NEAR = 0.1
 """Metres: a corner closer to the camera than this (or behind it) leaves the frame out."""
@@ -80,9 +81,29 @@ class RefineParams:
     flip_classes: tuple[int, ...] = ()
     hulls: tuple[tuple[tuple[float, float, float], ...], ...] | None = None
 
+    @functools.cached_property
+    def _hull_array(self) -> np.ndarray | None:
+        if self.hulls is None:
+            return None
+        arr = np.array(self.hulls, dtype=np.float64)
+        arr.flags.writeable = False  # one array per parameters, shared by every call
+        return arr
+
     def hull_array(self) -> np.ndarray | None:
-        """:attr:`hulls` as (C, T, 3) float64, or None."""
-        return None if self.hulls is None else np.array(self.hulls, dtype=np.float64)
+        """:attr:`hulls` as (C, T, 3) float64 (read-only, converted once), or None."""
+        return self._hull_array
+
+    def detection_hulls(self, labels: np.ndarray) -> np.ndarray | None:
+        """(N, T, 3) the hull of each detection's class id in ``labels`` (N,), or None without
+        hulls; ValueError for a class id that has none."""
+        class_hulls = self._hull_array
+        if class_hulls is None:
+            return None
+        labels = np.asarray(labels).reshape(-1)
+        if len(labels) and labels.max() >= len(class_hulls):
+            raise ValueError(f"class id {int(labels.max())} has no hull ({len(class_hulls)} "
+                             "classes in the refinement's hulls)")
+        return class_hulls[labels]
 
     @classmethod
     def from_mapping(cls, data: Mapping[str, Any], where: str = "refine") -> RefineParams:
@@ -169,22 +190,11 @@ def rects_jacobian(boxes: np.ndarray, world_to_camera: np.ndarray, K: np.ndarray
     return rects, jac
 
 
-def hull_points(boxes: np.ndarray, hulls: np.ndarray) -> np.ndarray:
-    """(N, T, 3) float64 world points of unit-box-frame hulls (N, T, 3) placed in boxes (N, 7)
-    (``runtime.meshing.unit_to_world`` of every box at once)."""
-    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
-    local = np.asarray(hulls, dtype=np.float64) * boxes[:, None, 3:6]
-    c, s = np.cos(boxes[:, 6])[:, None], np.sin(boxes[:, 6])[:, None]
-    return np.stack([c * local[..., 0] - s * local[..., 1] + boxes[:, None, 0],
-                     s * local[..., 0] + c * local[..., 1] + boxes[:, None, 1],
-                     local[..., 2] + boxes[:, None, 2]], axis=-1)
-
-
 def _project(boxes: np.ndarray, world_to_camera: np.ndarray, K: np.ndarray,
              hulls: np.ndarray | None, *, jacobian: bool
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
-    corners = box_corners(boxes) if hulls is None else hull_points(boxes, hulls)  # (N, T, 3)
+    corners = box_points(boxes, UNIT_CORNERS if hulls is None else hulls)  # (N, T, 3)
     nt = corners.shape[1]
     R, t = world_to_camera[:, :3, :3], world_to_camera[:, :3, 3]  # (F, 3, 3), (F, 3)
     cam = (corners.reshape(-1, 3) @ R.reshape(-1, 3).T).reshape(len(boxes), nt, len(R), 3)
@@ -315,16 +325,12 @@ def refine_boxes(boxes: np.ndarray, labels: np.ndarray, frame_boxes: Sequence[np
     w2c = np.linalg.inv(np.asarray(camera_to_world, dtype=np.float64))
     K = np.broadcast_to(np.asarray(K, dtype=np.float64), (len(w2c), 3, 3))
     fb, fl = pad_frame_boxes(frame_boxes, frame_labels)
-    class_hulls = params.hull_array()
-    if class_hulls is not None and len(labels) and labels.max() >= len(class_hulls):
-        raise ValueError(f"class id {int(labels.max())} has no hull ({len(class_hulls)} "
-                         "classes in the refinement's hulls)")
-    hulls = None if class_hulls is None else class_hulls[labels]  # (N, T, 3)
+    hulls = params.detection_hulls(labels)  # (N, T, 3) or None
     cur, views, support = _fit_rounds(boxes, labels, fb, fl, w2c, K, image_size, params, hulls)
     flip = np.isin(labels, params.flip_classes)
     if flip.any():  # the same fit from half a turn; the one the 2D boxes bear out better wins
         turned = boxes[flip].copy()
-        turned[:, 6] = (turned[:, 6] + 2 * np.pi) % (2 * np.pi) - np.pi
+        turned[:, 6] = (turned[:, 6] + 2 * np.pi) % (2 * np.pi) - np.pi  # yaw + pi, wrapped
         alt, alt_views, alt_support = _fit_rounds(turned, labels[flip], fb, fl, w2c, K,
                                                   image_size, params,
                                                   None if hulls is None else hulls[flip])
@@ -401,20 +407,13 @@ def fit_boxes(boxes: np.ndarray, prior: np.ndarray, targets: np.ndarray, edges: 
         return out
     w2c = np.ascontiguousarray(world_to_camera, dtype=np.float64)
     Kc = np.ascontiguousarray(np.broadcast_to(K, (len(w2c), 3, 3)), dtype=np.float64)
-    pts = np.broadcast_to(BOX_CORNERS, (len(out), 8, 3)) if hulls is None else hulls
+    pts = np.broadcast_to(UNIT_CORNERS, (len(out), 8, 3)) if hulls is None else hulls
     _fit_kernel(out, np.ascontiguousarray(prior, dtype=np.float64),
                 np.ascontiguousarray(targets, dtype=np.float64),
                 np.ascontiguousarray(edges, dtype=np.bool_), w2c, Kc,
                 np.ascontiguousarray(reg, dtype=np.float64), float(robust_px), int(steps),
                 np.ascontiguousarray(pts, dtype=np.float64), NEAR)
     return out
-
-
-BOX_CORNERS = 0.5 * np.array([[1.0, 1.0, -1.0], [-1.0, 1.0, -1.0], [-1.0, -1.0, -1.0],
-                              [1.0, -1.0, -1.0], [1.0, 1.0, 1.0], [-1.0, 1.0, 1.0],
-                              [-1.0, -1.0, 1.0], [1.0, -1.0, 1.0]])
-"""(8, 3) unit-box-frame corners, in :func:`runtime.boxes.box_corners`' order (the same corner
-wins a tie): the hull of a box."""
 
 
 @numba.njit(cache=True, nogil=True)

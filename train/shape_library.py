@@ -262,14 +262,14 @@ def class_hulls(library: ShapeLibrary, num_classes: int, points: int = HULL_POIN
     with no object in the library gets its box's 8 corners (repeated to ``points``). Rounded to
     1e-4 for the JSON config.
     """
-    from runtime.refine import BOX_CORNERS
+    from runtime.boxes import UNIT_CORNERS
 
     dirs = sphere_directions(points)
     out = []
     for c in range(num_classes):
         surf = library.surface[library.labels == c].astype(np.float64)  # (n, M, 3)
         if len(surf) == 0:
-            hull = BOX_CORNERS[np.arange(points) % len(BOX_CORNERS)]
+            hull = UNIT_CORNERS[np.arange(points) % len(UNIT_CORNERS)]
         else:
             far = (surf @ dirs.T).argmax(axis=1)  # (n, points): the farthest sample per dir
             hull = np.take_along_axis(surf, far[..., None], axis=1).mean(axis=0)

@@ -131,8 +131,7 @@ def _fit_row(det: Detector, net: Any, params: RefineParams, ctx: BenchContext
     w2c = np.linalg.inv(net.poses[known])
     Ks = net.K_net[known]
     fb, fl = pad_frame_boxes([net.boxes[j] for j in known], [net.labels[j] for j in known])
-    class_hulls = params.hull_array()  # the bundle's class hulls, or the corners
-    hulls = None if class_hulls is None else class_hulls[labels]
+    hulls = params.detection_hulls(labels)  # the bundle's class hulls, or None: the corners
     rects, front = project_rects(boxes, w2c, Ks, hulls)
     targets, edges = match_views(rects, front, labels, fb, fl, glue.image_size, params)
     live = edges.any(axis=2).sum(axis=1) >= params.min_views

@@ -8,7 +8,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from runtime.refine import BOX_CORNERS, RefineParams
+from runtime.boxes import UNIT_CORNERS
+from runtime.refine import RefineParams
 from train.shape_library import ShapeLibrary, class_hulls, sphere_directions
 
 
@@ -54,7 +55,7 @@ def test_class_hulls_are_the_mean_silhouette_of_each_class():
     # the panel's stays within the back fifth of the box
     assert hulls[1][:, 0].max() < -0.3 + 0.02 and hulls[1][:, 0].min() > -0.5 - 1e-6
     # a class with no object: its box's corners
-    np.testing.assert_array_equal(np.unique(hulls[2], axis=0), np.unique(BOX_CORNERS, axis=0))
+    np.testing.assert_array_equal(np.unique(hulls[2], axis=0), np.unique(UNIT_CORNERS, axis=0))
     # and the hulls are what the refinement takes
     assert RefineParams.from_mapping({"hulls": hulls.tolist()}).hull_array().shape == (4, 48, 3)
 

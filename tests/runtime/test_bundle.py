@@ -301,9 +301,9 @@ def test_load_bundle_reads_a_refine_section_written_before_the_class_hulls(bundl
 
 
 def test_load_bundle_refuses_a_refine_section_that_disagrees(bundle_dir):
-    from runtime.refine import BOX_CORNERS
+    from runtime.boxes import UNIT_CORNERS
 
-    hulls = [BOX_CORNERS.tolist()] * 9
+    hulls = [UNIT_CORNERS.tolist()] * 9
     _with_refine(bundle_dir, {"hulls": hulls}, {"rescore": 0.5})
     with pytest.raises(BundleError, match="the refinement's hulls in 'glue' differ"):
         load_bundle(bundle_dir)

@@ -345,13 +345,13 @@ def hull_params(points: np.ndarray, **kw) -> RefineParams:
 
 
 def test_corner_hulls_refine_exactly_as_the_boxes():
-    from runtime.refine import BOX_CORNERS
+    from runtime.boxes import UNIT_CORNERS
 
     poses = ring()
     fb, fl = frame_boxes(poses)
     det = detected()
     plain = refine_boxes(det, GT_LABELS, fb, fl, K, poses, SIZE, RefineParams())
-    hulled = refine_boxes(det, GT_LABELS, fb, fl, K, poses, SIZE, hull_params(BOX_CORNERS))
+    hulled = refine_boxes(det, GT_LABELS, fb, fl, K, poses, SIZE, hull_params(UNIT_CORNERS))
     for a, b in zip(plain, hulled):
         np.testing.assert_array_equal(a, b)
 
@@ -417,11 +417,11 @@ def test_refine_params_refuse_malformed_hulls(hulls, message):
 
 
 def test_a_class_without_a_hull_is_refused():
-    from runtime.refine import BOX_CORNERS
+    from runtime.boxes import UNIT_CORNERS
 
     poses = ring()
     fb, fl = frame_boxes(poses)
-    params = RefineParams.from_mapping({"hulls": [BOX_CORNERS.tolist()]})  # class 0 only
+    params = RefineParams.from_mapping({"hulls": [UNIT_CORNERS.tolist()]})  # class 0 only
     with pytest.raises(ValueError, match="class id 1 has no hull"):
         refine_boxes(detected(), GT_LABELS, fb, fl, K, poses, SIZE, params)
 
