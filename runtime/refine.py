@@ -24,6 +24,12 @@ training objects' convex hulls in their unit box frame (``train.shape_library.cl
 so the extent of its projection in any direction is about the mean silhouette's. On val it
 moved the refined chairs' AP@0.25 / @0.5 from 0.65 / 0.35 to 0.78 / 0.51 (README).
 
+A hull with a back makes the heading matter: fitted from a wrong heading, the back lands on the
+wrong side and drags the centre. The detections of ``flip_classes`` are also fitted from half
+a turn, those of ``quarter_classes`` from all three other quarter turns, in the same batch as
+the detections' own fits; each keeps the fit of lowest :func:`fit_cost`. For chairs (a
+quarter turn off in 34% of the head's val detections) that moved val AP@0.5 from 0.51 to 0.64.
+
 Boxes are ``[x, y, z, dx, dy, dz, yaw]``, world frame, metres and radians; 2D boxes
 ``[x0, y0, x1, y1]`` in the pixels of the intrinsics given with them (the runtime: network
 pixels, which the pixel parameters are in).
@@ -59,7 +65,10 @@ class RefineParams:
     :func:`refine_boxes`); keep_size: the share of the fitted change of the size that the box
     keeps (0: the detected size, 1: the fitted one); flip_classes: class ids whose detections
     are fitted a second time from half a turn (a chair's hull has a back, and the head's
-    heading can be off by pi), the fit with the higher support kept; hulls: per class id, T
+    heading can be off by pi); quarter_classes: class ids whose detections are fitted from a
+    quarter turn either way as well (length and width swapped, so that the start covers the
+    same ground) and from half a turn (a near-square chair's heading can be off by pi/2); of
+    a detection's fits the one with the lowest :func:`fit_cost` is kept; hulls: per class id, T
     points of the unit box frame (``x, y, z`` in about ``[-0.5, 0.5]``, the box's size 1)
     whose projections stand for the object's silhouette in the fit, the matching and the
     support (the class hulls that training computes from the shape library,
@@ -79,6 +88,7 @@ class RefineParams:
     rescore: float = 0.5
     keep_size: float = 0.0
     flip_classes: tuple[int, ...] = ()
+    quarter_classes: tuple[int, ...] = ()
     hulls: tuple[tuple[tuple[float, float, float], ...], ...] | None = None
 
     @functools.cached_property
@@ -121,10 +131,10 @@ class RefineParams:
             if name == "hulls":
                 vals[name] = None if value is None else _check_hulls(value, f"{where}.hulls")
                 continue
-            if name == "flip_classes":
+            if name in ("flip_classes", "quarter_classes"):
                 if not isinstance(value, (list, tuple)) or any(
                         isinstance(c, bool) or not isinstance(c, int) or c < 0 for c in value):
-                    raise ValueError(f"{where}.flip_classes must be a list of class ids, got "
+                    raise ValueError(f"{where}.{name} must be a list of class ids, got "
                                      f"{value!r}")
                 vals[name] = tuple(int(c) for c in value)
                 continue
@@ -326,18 +336,34 @@ def refine_boxes(boxes: np.ndarray, labels: np.ndarray, frame_boxes: Sequence[np
     K = np.broadcast_to(np.asarray(K, dtype=np.float64), (len(w2c), 3, 3))
     fb, fl = pad_frame_boxes(frame_boxes, frame_labels)
     hulls = params.detection_hulls(labels)  # (N, T, 3) or None
-    cur, views, support = _fit_rounds(boxes, labels, fb, fl, w2c, K, image_size, params, hulls)
-    flip = np.isin(labels, params.flip_classes)
-    if flip.any():  # the same fit from half a turn; the one the 2D boxes bear out better wins
-        turned = boxes[flip].copy()
-        turned[:, 6] = (turned[:, 6] + 2 * np.pi) % (2 * np.pi) - np.pi  # yaw + pi, wrapped
-        alt, alt_views, alt_support = _fit_rounds(turned, labels[flip], fb, fl, w2c, K,
-                                                  image_size, params,
-                                                  None if hulls is None else hulls[flip])
-        alt[:, 6] = (alt[:, 6] + np.pi) % (2 * np.pi) - np.pi
-        better = alt_support > support[flip]
-        rows = np.flatnonzero(flip)[better]
-        cur[rows], views[rows], support[rows] = alt[better], alt_views[better], alt_support[better]
+    # the fits from other headings (flip_classes, quarter_classes) run in the same batch as
+    # the detections' own; of a detection's fits the one that meets the 2D boxes best wins
+    starts, owners = [boxes], [np.arange(n)]
+    half = np.isin(labels, params.flip_classes) | np.isin(labels, params.quarter_classes)
+    quarter = np.isin(labels, params.quarter_classes)
+    for turn, rows in ((np.pi, half), (np.pi / 2, quarter), (-np.pi / 2, quarter)):
+        if rows.any():
+            start = boxes[rows].copy()
+            start[:, 6] = (start[:, 6] + turn + np.pi) % (2 * np.pi) - np.pi
+            if abs(turn) < np.pi:  # a quarter turn: length and width trade places
+                start[:, [3, 4]] = start[:, [4, 3]]
+            starts.append(start)
+            owners.append(np.flatnonzero(rows))
+    owner = np.concatenate(owners)
+    fits, views_all, support_all = _fit_rounds(np.concatenate(starts), labels[owner], fb, fl,
+                                               w2c, K, image_size, params,
+                                               None if hulls is None else hulls[owner])
+    cur, views, support = fits[:n].copy(), views_all[:n].copy(), support_all[:n].copy()
+    if len(owner) > n:
+        fits[n:, 6] = (fits[n:, 6] + np.pi) % (2 * np.pi) - np.pi
+        cost = fit_cost(fits, labels[owner], fb, fl, w2c, K, image_size, params,
+                        None if hulls is None else hulls[owner])
+        best = cost[:n].copy()
+        for j in range(n, len(owner)):  # in order: a tie keeps the earlier fit
+            i = owner[j]
+            if cost[j] < best[i]:
+                best[i] = cost[j]
+                cur[i], views[i], support[i] = fits[j], views_all[j], support_all[j]
     moved = np.any(cur != boxes, axis=1)
     return cur, np.where(moved, views, 0).astype(np.int64), support
 
@@ -375,6 +401,24 @@ def _fit_rounds(boxes: np.ndarray, labels: np.ndarray, fb: np.ndarray, fl: np.nd
     cur[turned, 6] = (cur[turned, 6] + np.pi) % (2 * np.pi) - np.pi
     support = multiview_support(cur, labels, fb, fl, w2c, K, image_size, hulls)
     return cur, views, support
+
+
+def fit_cost(boxes: np.ndarray, labels: np.ndarray, frame_boxes: np.ndarray,
+             frame_labels: np.ndarray, world_to_camera: np.ndarray, K: np.ndarray,
+             image_size: tuple[int, int], params: RefineParams,
+             hulls: np.ndarray | None = None) -> np.ndarray:
+    """(N,) float64: how far world boxes (N, 7) are from meeting the frames' 2D boxes (padded
+    by :func:`pad_frame_boxes`): over the edges :func:`match_views` fits, the mean Cauchy cost
+    ``log(1 + (r / robust_px)^2)`` of the pixel residuals ``r``, the loss the fit minimises;
+    inf for a box matched in fewer than ``min_views`` frames (not fitted)."""
+    rects, front = project_rects(boxes, world_to_camera, K, hulls)
+    targets, edges = match_views(rects, front, np.asarray(labels).reshape(-1), frame_boxes,
+                                 frame_labels, image_size, params)
+    loss = np.log1p(((rects - targets) / params.robust_px) ** 2)
+    count = edges.sum(axis=(1, 2))
+    fitted = edges.any(axis=2).sum(axis=1) >= params.min_views
+    return np.where(fitted, np.where(edges, loss, 0.0).sum(axis=(1, 2)) / np.maximum(count, 1),
+                    np.inf)
 
 
 def regulariser(params: RefineParams) -> np.ndarray:

@@ -12,6 +12,7 @@ from runtime.glue import GlueParams, RawDetections, refine_detections
 from runtime.refine import (
     RefineParams,
     fit_boxes,
+    fit_cost,
     multiview_support,
     pad_frame_boxes,
     project_rects,
@@ -470,7 +471,60 @@ def test_flip_classes_recover_a_heading_off_by_half_a_turn():
     np.testing.assert_array_equal(fit_table[chairs], fit_plain[chairs])
 
 
+def test_quarter_classes_recover_a_heading_off_by_a_quarter_turn():
+    """Detections whose heading is a quarter turn off, length and width swapped with it (the
+    same ground covered, the back panel on the wrong side): the fits from the other three
+    quarters that quarter_classes asks for include the true heading, whose fit meets the
+    frames' boxes best (lowest fit_cost) and is kept; flip_classes alone cannot find it."""
+    poses = ring()
+    fb, fl = frame_boxes(poses, shrink=1.0, hull=PANEL)
+    det = detected(shift=0.1)
+    det[:, 6] += np.pi / 2 - 0.15  # the heading off by a quarter turn
+    det[:, [3, 4]] = det[:, [4, 3]]
+    plain = dataclasses.replace(hull_params(PANEL), fit_yaw=False)
+    flipped = dataclasses.replace(plain, flip_classes=(0, 1))
+    quarter = dataclasses.replace(plain, quarter_classes=(0, 1))
+    fits = {name: refine_boxes(det, GT_LABELS, fb, fl, K, poses, SIZE, params)[0]
+            for name, params in (("plain", plain), ("flip", flipped), ("quarter", quarter))}
+    err = {name: np.linalg.norm(b[:, :3] - GT[:, :3], axis=1) for name, b in fits.items()}
+    turn = np.abs((fits["quarter"][:, 6] - GT[:, 6] + np.pi) % (2 * np.pi) - np.pi)
+    assert (turn < 1e-9).all()
+    np.testing.assert_allclose(fits["quarter"][:, 3:5], det[:, [4, 3]])  # swapped back
+    assert err["quarter"].max() < 0.06
+    assert (err["plain"] > 1.5 * err["quarter"]).all()
+    assert (err["flip"] > 1.5 * err["quarter"]).all()
+    w2c = np.linalg.inv(poses)
+    pb, pl = pad_frame_boxes(fb, fl)
+    Ks = np.broadcast_to(K, (len(poses), 3, 3))
+    hulls = quarter.detection_hulls(GT_LABELS)
+    cost = {name: fit_cost(b, GT_LABELS, pb, pl, w2c, Ks, SIZE, quarter, hulls)
+            for name, b in fits.items()}
+    assert (cost["quarter"] < cost["plain"]).all() and (cost["quarter"] < cost["flip"]).all()
+
+
+def test_fit_cost_is_the_fits_loss_over_its_edges():
+    """Zero for the boxes whose hulls made the frames' boxes, growing as they move, inf for a
+    box seen in fewer than min_views frames (it would not be fitted)."""
+    poses = ring()
+    fb, fl = frame_boxes(poses, shrink=1.0, hull=PANEL)
+    params = hull_params(PANEL)
+    w2c = np.linalg.inv(poses)
+    pb, pl = pad_frame_boxes(fb, fl)
+    Ks = np.broadcast_to(K, (len(poses), 3, 3))
+    hulls = params.detection_hulls(GT_LABELS)
+    costs = []
+    for shift in (0.0, 0.05, 0.2):
+        moved = GT.copy()
+        moved[:, 0] += shift
+        costs.append(fit_cost(moved, GT_LABELS, pb, pl, w2c, Ks, SIZE, params, hulls))
+    np.testing.assert_allclose(costs[0], 0.0, atol=1e-12)
+    assert (costs[1] > 0).all() and (costs[2] > costs[1]).all()
+    few = dataclasses.replace(params, min_views=len(poses) + 1)
+    assert np.isinf(fit_cost(GT, GT_LABELS, pb, pl, w2c, Ks, SIZE, few, hulls)).all()
+
+
+@pytest.mark.parametrize("name", ["flip_classes", "quarter_classes"])
 @pytest.mark.parametrize("value", ["chair", [-1], [True], [0.5]])
-def test_refine_params_refuse_malformed_flip_classes(value):
-    with pytest.raises(ValueError, match="refine.flip_classes must be a list of class ids"):
-        RefineParams.from_mapping({"flip_classes": value})
+def test_refine_params_refuse_malformed_turn_classes(name, value):
+    with pytest.raises(ValueError, match=f"refine.{name} must be a list of class ids"):
+        RefineParams.from_mapping({name: value})
