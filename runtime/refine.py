@@ -187,8 +187,49 @@ def project_rects(boxes: np.ndarray, world_to_camera: np.ndarray, K: np.ndarray,
     Returns rects (N, F, 4) float64 ``[x0, y0, x1, y1]`` pixels (unclipped) and in_front
     (N, F) bool: every point at least :data:`NEAR` in front of the camera.
     """
-    rects, in_front, _ = _project(boxes, world_to_camera, K, hulls, jacobian=False)
+    boxes = np.ascontiguousarray(boxes, dtype=np.float64).reshape(-1, 7)
+    w2c = np.ascontiguousarray(world_to_camera, dtype=np.float64)
+    Kc = np.ascontiguousarray(np.broadcast_to(K, (len(w2c), 3, 3)), dtype=np.float64)
+    pts = np.broadcast_to(UNIT_CORNERS, (len(boxes), 8, 3)) if hulls is None else hulls
+    rects = np.empty((len(boxes), len(w2c), 4))
+    in_front = np.empty((len(boxes), len(w2c)), dtype=np.bool_)
+    _rects_kernel(boxes, np.ascontiguousarray(pts, dtype=np.float64), w2c, Kc, NEAR, rects,
+                  in_front)
     return rects, in_front
+
+
+@numba.njit(cache=True, nogil=True)
+def _rects_kernel(boxes: np.ndarray, pts: np.ndarray, w2c: np.ndarray, K: np.ndarray,
+                  near: float, rects: np.ndarray, in_front: np.ndarray) -> None:
+    """:func:`project_rects` compiled: the arithmetic of ``runtime.boxes.box_points`` and
+    :func:`_project` (numpy, which :func:`rects_jacobian` runs and the tests hold it to) one
+    point at a time, without the (N, F, T, 3) camera-frame array."""
+    nt = pts.shape[1]
+    wx, wy, wz = np.empty(nt), np.empty(nt), np.empty(nt)
+    for i in range(boxes.shape[0]):
+        c, s = np.cos(boxes[i, 6]), np.sin(boxes[i, 6])
+        for t in range(nt):
+            lx, ly = pts[i, t, 0] * boxes[i, 3], pts[i, t, 1] * boxes[i, 4]
+            wx[t] = c * lx - s * ly + boxes[i, 0]
+            wy[t] = s * lx + c * ly + boxes[i, 1]
+            wz[t] = pts[i, t, 2] * boxes[i, 5] + boxes[i, 2]
+        for f in range(w2c.shape[0]):
+            a = w2c[f]
+            front = True
+            x0, y0, x1, y1 = np.inf, np.inf, -np.inf, -np.inf
+            for t in range(nt):
+                x = a[0, 0] * wx[t] + a[0, 1] * wy[t] + a[0, 2] * wz[t] + a[0, 3]
+                y = a[1, 0] * wx[t] + a[1, 1] * wy[t] + a[1, 2] * wz[t] + a[1, 3]
+                z = a[2, 0] * wx[t] + a[2, 1] * wy[t] + a[2, 2] * wz[t] + a[2, 3]
+                if not z > near:
+                    front = False
+                    z = near
+                u = K[f, 0, 0] * x / z + K[f, 0, 2]
+                v = K[f, 1, 1] * y / z + K[f, 1, 2]
+                x0, x1 = min(x0, u), max(x1, u)
+                y0, y1 = min(y0, v), max(y1, v)
+            rects[i, f, 0], rects[i, f, 1], rects[i, f, 2], rects[i, f, 3] = x0, y0, x1, y1
+            in_front[i, f] = front
 
 
 def rects_jacobian(boxes: np.ndarray, world_to_camera: np.ndarray, K: np.ndarray,

@@ -236,13 +236,35 @@ def test_refine_detections_fits_and_merges_the_duplicates_of_one_object():
     assert refine_detections(raw, fb, fl, Ks, poses, glue_params()) is raw
 
 
+@pytest.mark.parametrize("with_hulls", [False, True])
+def test_compiled_rects_match_the_numpy_projection(with_hulls):
+    """project_rects (compiled) against the numpy projection that rects_jacobian runs, on
+    boxes in front of, straddling and behind the cameras (in_front and the NEAR clamp)."""
+    from runtime.refine import _project
+
+    rng = np.random.default_rng(3)
+    poses = ring()
+    w2c = np.linalg.inv(poses)
+    Ks = np.broadcast_to(K, (len(poses), 3, 3))
+    boxes = np.concatenate([detected(), GT])
+    boxes = np.concatenate([boxes, boxes + [4.0, 0, 0, 0, 0, 0, 0], boxes * [9, 9, 1, 1, 1, 1, 1]])
+    boxes[:, 6] = rng.uniform(-np.pi, np.pi, len(boxes))
+    hulls = (np.broadcast_to(PANEL, (len(boxes),) + PANEL.shape) if with_hulls else None)
+    rects, front = project_rects(boxes, w2c, Ks, hulls)
+    ref_rects, ref_front, _ = _project(boxes, w2c, Ks, hulls, jacobian=False)
+    np.testing.assert_array_equal(front, ref_front)
+    assert front.any() and not front.all()
+    np.testing.assert_allclose(rects, ref_rects, rtol=1e-12, atol=1e-9)
+
+
 def test_rects_jacobian_agrees_with_finite_differences():
     poses = ring()
     w2c = np.linalg.inv(poses)
     Ks = np.broadcast_to(K, (len(poses), 3, 3))
     boxes = detected()
     rects, jac = rects_jacobian(boxes, w2c, Ks)
-    np.testing.assert_array_equal(rects, project_rects(boxes, w2c, Ks)[0])
+    # compiled rects, numpy with the Jacobian: the same arithmetic up to rounding
+    np.testing.assert_allclose(rects, project_rects(boxes, w2c, Ks)[0], rtol=1e-12, atol=1e-9)
     step = 1e-6
     for a in range(7):
         moved = boxes.copy()
