@@ -188,14 +188,22 @@ def project_rects(boxes: np.ndarray, world_to_camera: np.ndarray, K: np.ndarray,
     (N, F) bool: every point at least :data:`NEAR` in front of the camera.
     """
     boxes = np.ascontiguousarray(boxes, dtype=np.float64).reshape(-1, 7)
-    w2c = np.ascontiguousarray(world_to_camera, dtype=np.float64)
-    Kc = np.ascontiguousarray(np.broadcast_to(K, (len(w2c), 3, 3)), dtype=np.float64)
-    pts = np.broadcast_to(UNIT_CORNERS, (len(boxes), 8, 3)) if hulls is None else hulls
+    w2c, Kc, pts = _kernel_views(len(boxes), world_to_camera, K, hulls)
     rects = np.empty((len(boxes), len(w2c), 4))
     in_front = np.empty((len(boxes), len(w2c)), dtype=np.bool_)
-    _rects_kernel(boxes, np.ascontiguousarray(pts, dtype=np.float64), w2c, Kc, NEAR, rects,
-                  in_front)
+    _rects_kernel(boxes, pts, w2c, Kc, NEAR, rects, in_front)
     return rects, in_front
+
+
+def _kernel_views(n: int, world_to_camera: np.ndarray, K: np.ndarray,
+                  hulls: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The compiled kernels' camera and hull arguments for ``n`` boxes: world_to_camera
+    (F, 4, 4), K (F, 3, 3) and the unit-frame points (n, T, 3) (the 8 corners without hulls),
+    contiguous float64."""
+    w2c = np.ascontiguousarray(world_to_camera, dtype=np.float64)
+    Kc = np.ascontiguousarray(np.broadcast_to(K, (len(w2c), 3, 3)), dtype=np.float64)
+    pts = np.broadcast_to(UNIT_CORNERS, (n, 8, 3)) if hulls is None else hulls
+    return w2c, Kc, np.ascontiguousarray(pts, dtype=np.float64)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -490,14 +498,12 @@ def fit_boxes(boxes: np.ndarray, prior: np.ndarray, targets: np.ndarray, edges: 
     out = np.array(boxes, dtype=np.float64, copy=True).reshape(-1, 7)
     if len(out) == 0:
         return out
-    w2c = np.ascontiguousarray(world_to_camera, dtype=np.float64)
-    Kc = np.ascontiguousarray(np.broadcast_to(K, (len(w2c), 3, 3)), dtype=np.float64)
-    pts = np.broadcast_to(UNIT_CORNERS, (len(out), 8, 3)) if hulls is None else hulls
+    w2c, Kc, pts = _kernel_views(len(out), world_to_camera, K, hulls)
     _fit_kernel(out, np.ascontiguousarray(prior, dtype=np.float64),
                 np.ascontiguousarray(targets, dtype=np.float64),
                 np.ascontiguousarray(edges, dtype=np.bool_), w2c, Kc,
                 np.ascontiguousarray(reg, dtype=np.float64), float(robust_px), int(steps),
-                np.ascontiguousarray(pts, dtype=np.float64), NEAR)
+                pts, NEAR)
     return out
 
 
