@@ -388,8 +388,8 @@ def refine_boxes(boxes: np.ndarray, labels: np.ndarray, frame_boxes: Sequence[np
     # the fits from other headings (flip_classes, quarter_classes) run in the same batch as
     # the detections' own; of a detection's fits the one that meets the 2D boxes best wins
     starts, owners = [boxes], [np.arange(n)]
-    half = np.isin(labels, params.flip_classes) | np.isin(labels, params.quarter_classes)
     quarter = np.isin(labels, params.quarter_classes)
+    half = np.isin(labels, params.flip_classes) | quarter
     for turn, rows in ((np.pi, half), (np.pi / 2, quarter), (-np.pi / 2, quarter)):
         if rows.any():
             start = boxes[rows].copy()
@@ -403,8 +403,7 @@ def refine_boxes(boxes: np.ndarray, labels: np.ndarray, frame_boxes: Sequence[np
                                                w2c, K, image_size, params,
                                                None if hulls is None else hulls[owner])
     cur, views, support = fits[:n].copy(), views_all[:n].copy(), support_all[:n].copy()
-    if len(owner) > n:
-        fits[n:, 6] = (fits[n:, 6] + np.pi) % (2 * np.pi) - np.pi
+    if len(owner) > n:  # every heading is in [-pi, pi) already: the starts' and _fit_rounds'
         cost = fit_cost(fits, labels[owner], fb, fl, w2c, K, image_size, params,
                         None if hulls is None else hulls[owner])
         best = cost[:n].copy()
