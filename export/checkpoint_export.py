@@ -195,31 +195,6 @@ def torch_detector(model: Any, threads: int | None = None) -> Any:
                                 {"name": "scatterdet", "version": "torch"})
 
 
-class _Captured(Exception):
-    def __init__(self, bound: Any) -> None:
-        super().__init__("captured")
-        self.bound = bound
-
-
-class _CapturePipeline:
-    """Stands in for a Detector's pipeline: keeps the arguments ``Detector.detect`` passes
-    to ``Pipeline.run`` and stops there (nothing is computed)."""
-
-    def __init__(self, inner: Any) -> None:
-        self.glue = inner.glue
-        self.num_classes = inner.num_classes
-        self.runner = inner.runner
-
-    def run(self, *args: Any, **kwargs: Any) -> Any:
-        import inspect
-
-        from runtime.pipeline import Pipeline
-
-        bound = inspect.signature(Pipeline.run).bind(self, *args, **kwargs)
-        bound.apply_defaults()
-        raise _Captured(bound.arguments)
-
-
 def parity_inputs(model: Any, scene_dir: Path, frames: int) -> Any:
     """The network inputs ``sdk.Detector.detect`` builds for a scene directory (keyframes,
     resizing, 2D boxes scaled to network pixels), as the Sample-like object
@@ -227,15 +202,9 @@ def parity_inputs(model: Any, scene_dir: Path, frames: int) -> Any:
     poses (F, 4, 4), boxes / labels per frame (or None)."""
     from types import SimpleNamespace
 
-    det = torch_detector(model)
-    det.pipeline = _CapturePipeline(det.pipeline)
-    try:
-        det.detect(scene_dir, max_frames=frames)
-    except _Captured as c:
-        a = c.bound
-        return SimpleNamespace(images=a["images"], K=a["K_net"], poses=a["poses"],
-                               boxes=a["boxes"], labels=a["labels"])
-    raise RuntimeError("Detector.detect did not call Pipeline.run")
+    net = torch_detector(model).prepare(scene_dir, max_frames=frames)  # what detect runs on
+    return SimpleNamespace(images=net.images, K=net.K_net, poses=net.poses, boxes=net.boxes,
+                           labels=net.labels)
 
 
 

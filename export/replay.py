@@ -49,7 +49,8 @@ def _empty(num_classes: int) -> RawDetections:
 
 class ReplayRunner(StageDispatch):
     """Returns ``primary``'s outputs (the pipeline goes on with them) after running
-    ``reference`` on the same glue inputs with its own chained continuous inputs.
+    ``reference`` on the same glue inputs with its own chained continuous inputs. Image
+    encoder runs in a row are the chunks of one pipeline run's frames (``Pipeline.encode``).
 
     results: one RawDetections per pipeline run (scene) from the reference's proposals, in
     order; errors: per stage and output, the largest max_abs and max_rel (max|a - b| /
@@ -65,12 +66,15 @@ class ReplayRunner(StageDispatch):
         self.results: list[RawDetections] = []
         self.errors: dict[str, dict[str, dict[str, float]]] = {}
         self._ref: dict[str, Mapping[str, np.ndarray]] = {}
+        self._last = ""
 
     def _run(self, stage: str, inputs: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
         out = dict(getattr(self.primary, stage)(**inputs))
-        if stage == "image_encoder":  # a new pipeline run begins
+        chunk = stage == "image_encoder" and self._last == "image_encoder"
+        if stage == "image_encoder" and not chunk:  # a new pipeline run begins
             self._ref = {}
             self.results.append(_empty(self.num_classes))
+        self._last = stage
         feed = dict(inputs)
         for name, (src, key) in CHAINED.get(stage, {}).items():
             chained = np.asarray(self._ref[src][key])
@@ -80,8 +84,10 @@ class ReplayRunner(StageDispatch):
                 chained = np.concatenate([chained, own[:, chained.shape[1]:]], axis=1)
             feed[name] = chained
         ref = {k: np.asarray(v) for k, v in getattr(self.reference, stage)(**feed).items()}
-        self._ref[stage] = ref
         self._record(stage, out, ref)
+        if chunk:  # the encoder runs on the frames in chunks (Pipeline.encode): join them
+            ref = {k: np.concatenate([self._ref[stage][k], v]) for k, v in ref.items()}
+        self._ref[stage] = ref
         if stage == "proposal":
             self.results[-1] = select_detections(ref["center"], ref["size"], ref["yaw"],
                                                  ref["objectness"], ref["class_probs"],

@@ -207,8 +207,8 @@ class SessionSettings:
     intra_op_spinning: the intra-op threads busy-wait for work after a run (session config
     ``session.intra_op.allow_spinning``; onnxruntime's default is on). Every stage has its own
     session and thread pool, so with spinning on a stage's idle threads keep a core busy
-    while the glue and the next stage run. Off by measurement: ``scripts/spin_ab.py`` (two
-    detectors alternating on the benchmark's 50-frame scene, 11 rounds, 2 threads, nothing
+    while the glue and the next stage run. Off by measurement: ``scripts/detect_ab.py spinning``
+    (two detectors alternating on the benchmark's 50-frame scene, 11 rounds, 2 threads, nothing
     else running) gave ``Detector.detect`` p50 576 ms with spinning and 533 ms without (558 /
     526 in a second run); beside a training job 1,257 against 951 ms. A manifest without the
     key (bundles exported before it) gets this default.

@@ -211,12 +211,14 @@ def build_point_inputs(
     boxes: Sequence[np.ndarray] | None,
     params: GlueParams,
     rng: np.random.Generator,
+    *,
+    geometry: bool = True,
 ) -> PointInputs:
     """Scatter points (or lay the dense grid) and build the point stage's index inputs.
 
     depth: (F, h, w) float32 metres at feature resolution; intrinsics: (F, 3, 3) at feature
     resolution; poses: (F, 4, 4) camera-to-world; boxes: per frame (M_f, 4) feature pixels,
-    or None to scatter whole images.
+    or None to scatter whole images; geometry: see :func:`point_index_inputs`.
     """
     if params.point_sampling == "grid":
         pts = grid_points(depth, intrinsics, poses, params.grid_spacing)
@@ -225,25 +227,28 @@ def build_point_inputs(
         sp = scatter_points(depth, intrinsics, poses, boxes, params.min_spacing,
                             params.max_points, rng)
         pts, frame = sp.points, sp.frame
-    return point_index_inputs(pts, frame, poses, params)
+    return point_index_inputs(pts, frame, poses, params, geometry=geometry)
 
 
 def point_index_inputs(
-    points: np.ndarray, frame: np.ndarray, poses: np.ndarray, params: GlueParams
+    points: np.ndarray, frame: np.ndarray, poses: np.ndarray, params: GlueParams, *,
+    geometry: bool = True,
 ) -> PointInputs:
     """The point stage's index inputs for given points: the KNN graph (zeros without the
     surface filter or point geometry), for the no-multi-view ablation the one-view mask, and
     the point geometry when the model takes it.
 
     points: (P, 3) float world, metres; frame: (P,) int32 source frame, -1 for points that
-    come from no frame (grid points); poses: (F, 4, 4) camera-to-world.
+    come from no frame (grid points); poses: (F, 4, 4) camera-to-world; geometry: False
+    leaves ``PointInputs.geometry`` None whatever the model takes, for a caller that computes
+    it later with :func:`point_geometry_of` (the pipeline, beside the point stage).
     """
     pts = np.asarray(points)
     num_frames = len(poses)
     need_knn = (params.surface_filter or params.point_geometry) and len(pts)
     knn = (knn_graph(pts, params.knn_k) if need_knn
            else np.zeros((len(pts), params.knn_k), dtype=np.int64))
-    geometry = point_geometry(pts, frame, poses, knn) if params.point_geometry else None
+    geom = point_geometry_of(pts, frame, poses, knn, params) if geometry else None
     view_mask = None
     if not params.multiview:
         if (np.asarray(frame) < 0).any():
@@ -252,7 +257,17 @@ def point_index_inputs(
         view_mask = np.zeros((len(pts), num_frames), dtype=np.float32)
         view_mask[np.arange(len(pts)), frame] = 1.0
     return PointInputs(points=pts.astype(np.float32), frame=np.asarray(frame, np.int32),
-                       knn=knn, view_mask=view_mask, geometry=geometry)
+                       knn=knn, view_mask=view_mask, geometry=geom)
+
+
+def point_geometry_of(points: np.ndarray, frame: np.ndarray, poses: np.ndarray,
+                      knn: np.ndarray, params: GlueParams) -> np.ndarray | None:
+    """The backbone's point geometry (``runtime.geometry.point_geometry``: (P, 6) float32
+    normals and viewing directions, world) when the model takes it, else None. Arguments as
+    :func:`point_index_inputs`, with its ``knn`` graph."""
+    if not params.point_geometry:
+        return None
+    return point_geometry(points, frame, poses, knn)
 
 
 def backbone_frame(points: np.ndarray, geometry: np.ndarray | None,

@@ -1,4 +1,5 @@
-"""Map a function over jobs in worker processes, for the data tools (synth, caches, shapes).
+"""Map a function over jobs in worker processes, for the data tools (synth, caches, shapes);
+and the runtime's shared, lazily started thread pools (:func:`shared_thread_pool`).
 
 Workers are *spawned*, never forked: the callers run in processes that already hold thread
 pools (torch's intra-op pool, onnxruntime's, tqdm's monitor), and a fork taken while another
@@ -15,8 +16,23 @@ import os
 import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor, as_completed
 from typing import TypeVar
+
+_thread_pools: dict[str, ThreadPoolExecutor] = {}
+_thread_pools_lock = threading.Lock()
+
+
+def shared_thread_pool(name: str, workers: int) -> ThreadPoolExecutor:
+    """The process's thread pool called ``name`` (its threads' name prefix), started with
+    ``workers`` threads at the first call; every later call gets the same pool."""
+    with _thread_pools_lock:
+        pool = _thread_pools.get(name)
+        if pool is None:
+            pool = _thread_pools[name] = ThreadPoolExecutor(max_workers=max(1, int(workers)),
+                                                            thread_name_prefix=name)
+        return pool
+
 
 J = TypeVar("J")
 R = TypeVar("R")

@@ -2,6 +2,7 @@
 
     images -> [image_encoder] -> depth (or oracle depth) -> glue.build_point_inputs
            -> preprocess.stack_class_maps -> [point_features] -> glue.build_voxel_inputs
+              (the point geometry, the 3D frame and the voxels run beside [point_features])
            -> [backbone] -> glue.build_proposal_inputs -> [proposal] -> glue.select_detections
     (reconstruction bundles) kept detections' shape codes -> [shape_decoder] on the unit grid
            -> meshing.mesh_from_logits -> meshing.place_mesh (see :meth:`Pipeline.meshes`)
@@ -17,8 +18,9 @@ way, so that training, export parity and deployment agree.
 from __future__ import annotations
 
 import contextlib
+import functools
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -35,23 +37,28 @@ from runtime.bundle import (
     stage_run_options,
 )
 from runtime.glue import (
+    BackboneFrame,
     GlueParams,
     RawDetections,
+    VoxelInputs,
     backbone_frame,
     build_point_inputs,
     build_proposal_inputs,
     build_voxel_inputs,
     detections_to_world,
     feature_boxes,
+    point_geometry_of,
     point_index_inputs,
     refine_detections,
     select_detections,
 )
 from runtime.meshing import decode_grid, mesh_from_logits, place_mesh
+from runtime.parallel import shared_thread_pool
 from runtime.preprocess import stack_class_maps
 from runtime.scene import scale_intrinsics
 
 __all__ = [
+    "EncodedFrames",
     "OnnxStageRunner",
     "Pipeline",
     "PipelineResult",
@@ -59,9 +66,20 @@ __all__ = [
     "StageDispatch",
     "StageRunner",
     "StepHook",
+    "OVERLAPPED_STEPS",
 ]
 
 Arrays = dict[str, np.ndarray]
+
+OVERLAPPED_STEPS = ("point_geometry", "backbone_frame", "build_voxel_inputs")
+"""Glue steps that :meth:`Pipeline.run` runs beside the point_features stage (they need the
+points, not their features): their timings are their own durations in the worker thread and
+not on the request's critical path; ``overlap_wait`` is what the run waited for them after the
+stage returned."""
+
+OVERLAP_WORKERS = 4
+"""Threads of the shared pool that runs the :data:`OVERLAPPED_STEPS` (one per request that
+runs at the same time, up to this)."""
 
 StepHook = Callable[[str], AbstractContextManager[Any]]
 """``hook(step_name)`` returns a context manager entered around one stage or glue step (its
@@ -154,7 +172,9 @@ class PipelineResult:
     points: (P, 3) float32 scattered points, world, metres; point_frame: (P,) int32 source
     frame (-1 for grid points); surface_score: (P,) float32 in (0, 1); depth: (F, h, w)
     float32 metres, the image encoder's prediction at feature resolution; timings: wall-clock
-    milliseconds of every stage and glue step, in pipeline order, plus "total";
+    milliseconds of every stage and glue step, in pipeline order (the
+    :data:`OVERLAPPED_STEPS` ran beside point_features, and ``overlap_wait`` is the wait for
+    them after it), plus "total";
     shape_codes: (N, D) float32 shape code of each kept detection (reconstruction bundles),
     else None; frame_motion: (4, 4) world -> the frame the 3D stages worked in
     (``runtime.glue.backbone_frame``; the identity without the canonical yaw).
@@ -170,6 +190,18 @@ class PipelineResult:
     frame_motion: np.ndarray = field(default_factory=lambda: np.eye(4))
 
 
+@dataclass(frozen=True, eq=False)
+class EncodedFrames:
+    """The image encoder's outputs for a run's frames, computed ahead of
+    :meth:`Pipeline.run` (:meth:`Pipeline.encode`, on frames as they were decoded).
+    outputs: the stage's arrays for all frames, in order; timings: "image_encoder" (the
+    stage's runs) and "frame_stream" (the time between them: waiting for frames, stacking
+    the outputs), milliseconds."""
+
+    outputs: Arrays
+    timings: dict[str, float]
+
+
 def _empty_detections(num_classes: int) -> RawDetections:
     return RawDetections(boxes=np.zeros((0, 7)), labels=np.zeros(0, dtype=np.int64),
                          scores=np.zeros(0, dtype=np.float32),
@@ -182,8 +214,13 @@ class Pipeline:
 
     ``Pipeline(bundle, sessions)`` runs the bundle with onnxruntime (``sessions`` from
     ``create_sessions``, or any StageRunner); :meth:`with_params` builds one from bare glue
-    parameters, for a runner that has no bundle (eager PyTorch).
+    parameters, for a runner that has no bundle (eager PyTorch). ``overlap`` (default True)
+    runs the :data:`OVERLAPPED_STEPS` beside the point_features stage, and tells
+    ``sdk.Detector.detect`` to run the image encoder on frames as they are decoded
+    (:meth:`encode`); False runs every step in turn, as a run with a step hook always does.
     """
+
+    overlap: bool = True
 
     def __init__(self, bundle: Bundle, runner: StageRunner | Mapping[str, Any]) -> None:
         self.glue: GlueParams = bundle.glue
@@ -268,6 +305,25 @@ class Pipeline:
                                  f"{d.shape}")
         return np.ascontiguousarray(imgs), K, P
 
+    def encode(self, chunks: Iterable[np.ndarray]) -> EncodedFrames:
+        """The image encoder on frames that arrive in chunks ((n, 3, H, W) float32 as
+        :meth:`run` takes its images, e.g. a ``runtime.preprocess.FrameStream``): one stage
+        run per chunk as it comes, the outputs joined in order. Outputs are the same bit for
+        bit as one run on all frames."""
+        t_start = time.perf_counter()
+        onnx_ms = 0.0
+        outs: list[Arrays] = []
+        for chunk in chunks:
+            t0 = time.perf_counter()
+            outs.append(self.runner.image_encoder(images=chunk))
+            onnx_ms += (time.perf_counter() - t0) * 1e3
+        if not outs:
+            raise ValueError("encode() got no frames")
+        joined = outs[0] if len(outs) == 1 else {
+            k: np.concatenate([o[k] for o in outs], axis=0) for k in outs[0]}
+        total = (time.perf_counter() - t_start) * 1e3
+        return EncodedFrames(joined, {"frame_stream": total - onnx_ms, "image_encoder": onnx_ms})
+
     def run(
         self,
         images: np.ndarray,
@@ -281,6 +337,7 @@ class Pipeline:
         points: np.ndarray | None = None,
         step_hook: StepHook | None = None,
         score_threshold: float | None = None,
+        encoded: EncodedFrames | None = None,
     ) -> PipelineResult:
         """Detect objects in F posed frames.
 
@@ -296,7 +353,9 @@ class Pipeline:
         features at instead of scattering or laying the grid (e.g. a crop of the dense grid,
         which the benchmark measures where the whole grid does not fit); step_hook: see
         :data:`StepHook`; score_threshold: the least score of a detection returned (default
-        the glue's candidate threshold; a higher one only drops detections).
+        the glue's candidate threshold; a higher one only drops detections); encoded: the
+        image encoder's outputs for ``images`` from :meth:`encode` (the stage is then not
+        run again, and its timings are those given).
         """
         t_start = time.perf_counter()
         imgs, K, P = self._check(images, K_net, poses, boxes, labels, oracle_depth)
@@ -305,14 +364,24 @@ class Pipeline:
         f = imgs.shape[0]
         timings: dict[str, float] = {}
 
-        def timed(name: str, fn: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
+        def timed_in(into: dict[str, float], name: str, fn: Callable[..., Any], *args: Any,
+                     **kwargs: Any) -> Any:
             with step_hook(name) if step_hook is not None else contextlib.nullcontext():
                 t0 = time.perf_counter()
                 out = fn(*args, **kwargs)
-                timings[name] = (time.perf_counter() - t0) * 1e3
+                into[name] = (time.perf_counter() - t0) * 1e3
             return out
 
-        enc = timed("image_encoder", self.runner.image_encoder, images=imgs)
+        timed = functools.partial(timed_in, timings)
+
+        ahead_ms = 0.0 if encoded is None else sum(encoded.timings.values())  # in the total
+        if encoded is None:
+            enc = timed("image_encoder", self.runner.image_encoder, images=imgs)
+        else:
+            enc = encoded.outputs
+            if len(enc["depth"]) != f:
+                raise ValueError(f"encoded holds {len(enc['depth'])} frames, images {f}")
+            timings.update(encoded.timings)
         depth = enc["depth"]  # (F, h, w)
         fh, fw = depth.shape[1:]
         s = 1.0 / glue.feature_stride
@@ -324,13 +393,13 @@ class Pipeline:
         scatter_depth = depth if oracle_depth is None else np.asarray(oracle_depth, np.float32)
         if points is None:
             pin = timed("build_point_inputs", build_point_inputs, scatter_depth, intr, P, fboxes,
-                        glue, rng)
+                        glue, rng, geometry=False)
         else:
             given = np.asarray(points, dtype=np.float32)
             if given.ndim != 2 or given.shape[1] != 3:
                 raise ValueError(f"points must have shape (P, 3), got {given.shape}")
             pin = timed("build_point_inputs", point_index_inputs, given,
-                        np.full(len(given), -1, np.int32), P, glue)
+                        np.full(len(given), -1, np.int32), P, glue, geometry=False)
         map_boxes: Sequence[np.ndarray | None] = [None] * f if fboxes is None else fboxes
         map_labels: Sequence[np.ndarray | None] = [None] * f if labels is None else labels
         cmaps = timed("class_maps", stack_class_maps, map_boxes, map_labels, (fh, fw),
@@ -338,7 +407,7 @@ class Pipeline:
 
         n_points = len(pin.points)
         if n_points == 0:
-            timings["total"] = (time.perf_counter() - t_start) * 1e3
+            timings["total"] = (time.perf_counter() - t_start) * 1e3 + ahead_ms
             return PipelineResult(
                 detections=_empty_detections(self.num_classes), points=pin.points,
                 point_frame=pin.frame, surface_score=np.zeros(0, np.float32), depth=depth,
@@ -353,10 +422,31 @@ class Pipeline:
         }
         if pin.view_mask is not None:
             pf_inputs["view_mask"] = pin.view_mask
-        pf = timed("point_features", self.runner.point_features, **pf_inputs)
 
-        frame = timed("backbone_frame", backbone_frame, pin.points, pin.geometry, glue)
-        vin = timed("build_voxel_inputs", build_voxel_inputs, frame.points, glue)
+        side: dict[str, float] = {}  # their timings, joined after point_features'
+
+        def frame_and_voxels() -> tuple[BackboneFrame, VoxelInputs]:
+            geometry = timed_in(side, "point_geometry", point_geometry_of, pin.points,
+                                pin.frame, P, pin.knn, glue)
+            frame = timed_in(side, "backbone_frame", backbone_frame, pin.points, geometry, glue)
+            return frame, timed_in(side, "build_voxel_inputs", build_voxel_inputs,
+                                   frame.points, glue)
+
+        if self.overlap and step_hook is None:
+            # they need the points, not their features: run them while onnxruntime (which
+            # leaves the GIL) computes the features; with a hook every step runs alone, so
+            # that what the hook sees (e.g. the memory of a step) is that step's
+            job = shared_thread_pool("scatterdet-overlap", OVERLAP_WORKERS).submit(
+                frame_and_voxels)
+            pf = timed("point_features", self.runner.point_features, **pf_inputs)
+            t_wait = time.perf_counter()
+            frame, vin = job.result()
+            timings.update(side)
+            timings["overlap_wait"] = (time.perf_counter() - t_wait) * 1e3
+        else:
+            pf = timed("point_features", self.runner.point_features, **pf_inputs)
+            frame, vin = frame_and_voxels()
+            timings.update(side)
         bb = timed(
             "backbone", self.runner.backbone,
             point_features=frame.features(pf["point_features"]),
@@ -381,7 +471,7 @@ class Pipeline:
             det = timed("refine_detections", refine_detections, det, boxes, labels, K, P,
                         glue, thr)
         codes = prop.get(SHAPE_CODE)
-        timings["total"] = (time.perf_counter() - t_start) * 1e3
+        timings["total"] = (time.perf_counter() - t_start) * 1e3 + ahead_ms
         return PipelineResult(detections=det, points=pin.points, point_frame=pin.frame,
                               surface_score=pf["surface_score"], depth=depth, timings=timings,
                               shape_codes=None if codes is None else codes[det.proposal],

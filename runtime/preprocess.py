@@ -12,14 +12,14 @@ request are prepared on every core instead of one.
 from __future__ import annotations
 
 import os
-import threading
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from typing import TypeVar
+from typing import Any, Generic, TypeVar
 
 import cv2
 import numpy as np
 
+from runtime.parallel import shared_thread_pool
 from runtime.scene import scale_intrinsics
 
 T = TypeVar("T")
@@ -28,18 +28,8 @@ R = TypeVar("R")
 MAX_FRAME_WORKERS = 4
 """Threads of the shared frame pool at most (one per core up to this)."""
 
-_pool: ThreadPoolExecutor | None = None
-_pool_lock = threading.Lock()
-
-
 def _frame_pool() -> ThreadPoolExecutor:
-    global _pool
-    with _pool_lock:
-        if _pool is None:
-            _pool = ThreadPoolExecutor(max_workers=max(1, min(MAX_FRAME_WORKERS,
-                                                              os.cpu_count() or 1)),
-                                       thread_name_prefix="scatterdet-frames")
-        return _pool
+    return shared_thread_pool("scatterdet-frames", min(MAX_FRAME_WORKERS, os.cpu_count() or 1))
 
 
 def map_frames(fn: Callable[[T], R], items: Sequence[T]) -> list[R]:
@@ -49,6 +39,51 @@ def map_frames(fn: Callable[[T], R], items: Sequence[T]) -> list[R]:
     if len(items) < 2:
         return [fn(item) for item in items]
     return list(_frame_pool().map(fn, items))
+
+
+ENCODER_CHUNK = 10
+"""Frames per image-encoder run when the frames stream in (:class:`FrameStream`): the
+encoder's outputs are the same bit for bit at any batch (convolutions see one image at a
+time) and it runs as fast on 10 as on 50 (107 against 105 ms for 50 frames measured)."""
+
+FIRST_CHUNK = 2
+"""Frames of the first chunk: the encoder starts once these are decoded, not ten."""
+
+
+F = TypeVar("F", bound=tuple[Any, ...])
+
+
+class FrameStream(Generic[T, F]):
+    """Per-frame work (``fn``: a frame to its (h, w, 3) uint8 network image, first, and
+    whatever else) on the shared frame pool, handed on in chunks as they finish: iterating
+    yields (n, 3, h, w) float32 views into :attr:`images` (``images_to_tensor``) of
+    :data:`ENCODER_CHUNK` frames at most (the first :data:`FIRST_CHUNK`), in order, so that the
+    image encoder runs on the first frames while the pool decodes the next. After the iteration
+    :attr:`results` holds every frame's ``fn`` result in order. An exception is raised as
+    :func:`map_frames` would raise it (that of the first failing frame), when its chunk comes."""
+
+    def __init__(self, fn: Callable[[T], F], items: Sequence[T],
+                 size: tuple[int, int], chunk: int = ENCODER_CHUNK,
+                 first: int = FIRST_CHUNK) -> None:
+        if chunk < 1 or first < 1:
+            raise ValueError(f"chunk and first must be >= 1, got {chunk} and {first}")
+        self.fn, self.items, self.chunk, self.first = fn, items, int(chunk), int(first)
+        w, h = size
+        self.images = np.empty((len(items), 3, h, w), dtype=np.float32)
+        self.results: list[F] = []
+
+    def __iter__(self) -> Iterator[np.ndarray]:
+        done = (self.fn(item) for item in self.items) if len(self.items) < 2 else \
+            _frame_pool().map(self.fn, self.items)
+        start = 0
+        for i, res in enumerate(done):
+            self.results.append(res)
+            if (i + 1 - start == (self.first if start == 0 else self.chunk)
+                    or i + 1 == len(self.items)):
+                out = self.images[start:i + 1]
+                images_to_tensor(np.stack([r[0] for r in self.results[start:]]), out=out)
+                yield out
+                start = i + 1
 
 
 def resize_image(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
@@ -99,9 +134,13 @@ def frame_to_network(
     return resize_image(image, size), scale_intrinsics(K, size[0] / W, size[1] / H)
 
 
-def images_to_tensor(images: np.ndarray) -> np.ndarray:
-    """(F, h, w, 3) uint8 RGB at network size -> (F, 3, h, w) float32 in [0, 1]."""
-    out = np.ascontiguousarray(images.transpose(0, 3, 1, 2), dtype=np.float32)
+def images_to_tensor(images: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """(F, h, w, 3) uint8 RGB at network size -> (F, 3, h, w) float32 in [0, 1], into ``out``
+    (a C-contiguous (F, 3, h, w) float32 array) when given."""
+    if out is None:
+        out = np.ascontiguousarray(images.transpose(0, 3, 1, 2), dtype=np.float32)
+    else:
+        out[...] = images.transpose(0, 3, 1, 2)
     np.divide(out, 255.0, out=out)  # in place: the same values as out / 255.0
     return out
 

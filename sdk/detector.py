@@ -32,6 +32,7 @@ from runtime.bundle import Bundle, BundleError, load_bundle
 from runtime.keyframes import select_keyframes
 from runtime.pipeline import OnnxStageRunner, Pipeline, StageRunner
 from runtime.preprocess import (
+    FrameStream,
     frame_to_network,
     images_to_tensor,
     map_frames,
@@ -188,6 +189,57 @@ class NetworkInputs:
     used_2d_boxes: bool
 
 
+@dataclass(frozen=True, eq=False)
+class _KeyframePlan:
+    """A validated scene's keyframes, before decoding: :meth:`to_network` brings one to the
+    network's input (on the frame pool), :meth:`inputs` assembles the results."""
+
+    frames: tuple[Frame, ...]
+    skipped: tuple[str, ...]
+    with_boxes: bool
+    size: tuple[int, int]
+    feature_size: tuple[int, int]
+    oracle_depth: bool
+
+    def to_network(self, f: Frame) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """One keyframe decoded (when read from a file) and resized to the network's size:
+        the (h, w, 3) uint8 image, its (3, 3) intrinsics and the oracle depth or None."""
+        small, Kn = frame_to_network(f.color(), f.K, self.size)
+        if not self.oracle_depth:
+            return small, Kn, None
+        d = f.depth_m()
+        if d is None:
+            raise SceneError(f"frame {f.frame_id}: oracle depth asked for but the frame "
+                             "has no depth")
+        return small, Kn, resize_depth(d, self.feature_size)
+
+    def inputs(self, prepared: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray | None]],
+               images: np.ndarray | None = None) -> NetworkInputs:
+        """The network inputs from every keyframe's :meth:`to_network`; ``images``: their
+        tensor when already made (a ``FrameStream``'s)."""
+        size = self.size
+        boxes: list[np.ndarray | None] = []
+        labels: list[np.ndarray | None] = []
+        for f in self.frames if self.with_boxes else ():
+            if f.boxes2d is None:  # not given (no boxes2d file): no points, no part in the fit
+                boxes.append(None)
+                labels.append(None)
+                continue
+            sx, sy = size[0] / f.image_size[0], size[1] / f.image_size[1]
+            boxes.append(scale_boxes(np.array([b.bbox for b in f.boxes2d]).reshape(-1, 4),
+                                     sx, sy))
+            labels.append(np.array([b.class_id for b in f.boxes2d], dtype=np.int64))
+        if images is None:
+            images = images_to_tensor(np.stack([p[0] for p in prepared]))
+        return NetworkInputs(
+            images=images, K_net=np.stack([p[1] for p in prepared]),
+            poses=np.stack([f.pose for f in self.frames]),
+            boxes=boxes if self.with_boxes else None, labels=labels if self.with_boxes else None,
+            oracle_depth=(np.stack([p[2] for p in prepared if p[2] is not None])
+                          if self.oracle_depth else None),
+            frames=self.frames, skipped=self.skipped, used_2d_boxes=self.with_boxes)
+
+
 def _as_frame(item: Any, index: int) -> Frame | None:
     """A caller's frame (a Frame or a mapping with image, K, pose[, boxes2d, depth]) as a
     validated Frame; None (with a warning) when its pose holds NaN or inf."""
@@ -302,6 +354,13 @@ class Detector:
     ) -> NetworkInputs:
         """Validate a scene, select its keyframes and bring them to the network's input: what
         :meth:`detect` runs the pipeline on (arguments as there)."""
+        plan = self._plan(scene, use_2d_boxes=use_2d_boxes, max_frames=max_frames,
+                          oracle_depth=oracle_depth)
+        return plan.inputs(map_frames(plan.to_network, plan.frames))
+
+    def _plan(self, scene: Scene | str | Path | Sequence[Any], *, use_2d_boxes: bool,
+              max_frames: int | None, oracle_depth: bool) -> _KeyframePlan:
+        """Validate a scene and select its keyframes: :meth:`prepare` but the decoding."""
         skipped: list[str] = []
         if isinstance(scene, (str, Path)):
             scene = read_scene(scene)
@@ -331,43 +390,11 @@ class Detector:
         has_boxes = np.array([bool(f.boxes2d) for f in frames]) if with_boxes else \
             np.zeros(len(frames), bool)
         keys = select_keyframes(poses, has_boxes, n_max)
-        chosen = [frames[int(i)] for i in keys]
-
-        glue = self.pipeline.glue
-        size = glue.image_size
-
-        def to_network(f: Frame) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-            """One keyframe decoded (when read from a file) and resized to the network's size."""
-            small, Kn = frame_to_network(f.color(), f.K, size)
-            if not oracle_depth:
-                return small, Kn, None
-            d = f.depth_m()
-            if d is None:
-                raise SceneError(f"frame {f.frame_id}: oracle depth asked for but the frame "
-                                 "has no depth")
-            return small, Kn, resize_depth(d, glue.feature_size)
-
-        prepared = map_frames(to_network, chosen)  # on every core: cv2 releases the GIL
-        images = [p[0] for p in prepared]
-        Ks = [p[1] for p in prepared]
-        depths = [p[2] for p in prepared if p[2] is not None]
-        boxes: list[np.ndarray | None] = []
-        labels: list[np.ndarray | None] = []
-        for f in chosen if with_boxes else ():
-            if f.boxes2d is None:  # not given (no boxes2d file): no points, no part in the fit
-                boxes.append(None)
-                labels.append(None)
-                continue
-            sx, sy = size[0] / f.image_size[0], size[1] / f.image_size[1]
-            boxes.append(scale_boxes(np.array([b.bbox for b in f.boxes2d]).reshape(-1, 4),
-                                     sx, sy))
-            labels.append(np.array([b.class_id for b in f.boxes2d], dtype=np.int64))
-        return NetworkInputs(
-            images=images_to_tensor(np.stack(images)), K_net=np.stack(Ks),
-            poses=np.stack([f.pose for f in chosen]),
-            boxes=boxes if with_boxes else None, labels=labels if with_boxes else None,
-            oracle_depth=np.stack(depths) if oracle_depth else None, frames=tuple(chosen),
-            skipped=tuple(skipped), used_2d_boxes=bool(with_boxes))
+        return _KeyframePlan(frames=tuple(frames[int(i)] for i in keys),
+                             skipped=tuple(skipped), with_boxes=bool(with_boxes),
+                             size=tuple(self.pipeline.glue.image_size),  # type: ignore[arg-type]
+                             feature_size=self.pipeline.glue.feature_size,
+                             oracle_depth=oracle_depth)
 
     def detect(
         self,
@@ -404,18 +431,29 @@ class Detector:
                               "trained with the recon stage (`scatterdet train --steps "
                               "recon=N`)")
         t0 = time.perf_counter()
-        net = self.prepare(scene, use_2d_boxes=use_2d_boxes, max_frames=max_frames,
-                           oracle_depth=oracle_depth)
+        plan = self._plan(scene, use_2d_boxes=use_2d_boxes, max_frames=max_frames,
+                          oracle_depth=oracle_depth)
         prep_ms = (time.perf_counter() - t0) * 1e3
         pipe = self.pipeline
         if not refine and pipe.glue.refine is not None:
             pipe = Pipeline.with_params(dataclasses.replace(pipe.glue, refine=None),
                                         pipe.num_classes, pipe.runner, pipe.shape_grid)
+            pipe.overlap = self.pipeline.overlap
         if score_threshold is None:
             score_threshold = self.default_score_threshold
+        encoded = None
+        if pipe.overlap:
+            # the image encoder runs on the first keyframes while the frame pool decodes the
+            # next
+            stream = FrameStream(plan.to_network, plan.frames, plan.size)
+            encoded = pipe.encode(stream)
+            net = plan.inputs(stream.results, images=stream.images)
+        else:
+            net = plan.inputs(map_frames(plan.to_network, plan.frames))
+            prep_ms = (time.perf_counter() - t0) * 1e3
         res = pipe.run(net.images, net.K_net, net.poses, net.boxes, net.labels,
                        rng=np.random.default_rng(seed), oracle_depth=net.oracle_depth,
-                       score_threshold=score_threshold)
+                       score_threshold=score_threshold, encoded=encoded)
         det = res.detections
         corners = box_corners(det.boxes) if len(det.boxes) else np.zeros((0, 8, 3))
         detections = tuple(

@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from runtime.pipeline import RecordingRunner
+from runtime.pipeline import OVERLAPPED_STEPS, RecordingRunner
 from runtime.voxelize import voxelize
 from sdk.bench.context import ONNX_STAGES, BenchContext
 from sdk.bench.measure import interleaved, summarize
@@ -62,18 +62,25 @@ def stages_section(ctx: BenchContext) -> Section:
                   f"scene(s) x {ctx.repeats} repeats after one warm-up each, {frames} keyframes, "
                   f"2D boxes on; the pipeline's own timings of every step. Inputs: {inputs}. "
                   "The meshes row is `detect(..., meshes=True)`'s mesh decoding of every kept "
-                  "detection of the first scene (not in the total).")
+                  "detection of the first scene (not in the total). The steps of kind "
+                  "'glue beside' run in a worker thread while point_features runs: their own "
+                  "durations, not on the critical path and in no sum; overlap_wait is the "
+                  "time the request waited for them after the stage returned; frame_stream is "
+                  "the image encoder's wait for keyframes the frame pool decodes beside it "
+                  "(preprocess is then reading the scene and choosing keyframes). The glue "
+                  "share is the total minus the ONNX stages.")
     for s in steps:
         summ = summarize([r[s] for r in runs])
-        sec.rows.append({"name": s, "kind": "onnx" if s in ONNX_STAGES else "glue",
+        kind = "onnx" if s in ONNX_STAGES else "glue beside" if s in OVERLAPPED_STEPS else "glue"
+        sec.rows.append({"name": s, "kind": kind,
                          "inputs": inputs_text(infos[0]), "p50_ms": summ["p50"],
                          "p95_ms": summ["p95"], "share": 100.0 * summ["p50"] / total["p50"]})
     sec.rows.append({"name": "total", "kind": "all", "inputs": inputs_text(infos[0]),
                      "p50_ms": total["p50"], "p95_ms": total["p95"], "share": 100.0})
     share = summarize(glue_share)
-    steps_share = summarize([sum(v for k, v in r.items() if k not in (*ONNX_STAGES, "total",
-                                                                      "preprocess"))
-                             / r["total"] for r in runs])
+    between = (*ONNX_STAGES, *OVERLAPPED_STEPS, "total", "preprocess", "frame_stream")
+    steps_share = summarize([sum(v for k, v in r.items() if k not in between) / r["total"]
+                             for r in runs])
     sec.rows.append({"name": "glue (all but the ONNX stages)", "kind": "glue",
                      "inputs": inputs_text(infos[0]),
                      "p50_ms": summarize([r["total"] - o for r, o in zip(runs, onnx_ms)])["p50"],

@@ -17,7 +17,8 @@ from runtime.pipeline import OnnxStageRunner, Pipeline
 pytestmark = pytest.mark.slow  # exports a bundle (~15 s) unless another test module did
 
 TIMED = ("image_encoder", "build_point_inputs", "class_maps", "point_features",
-         "backbone_frame", "build_voxel_inputs", "backbone", "build_proposal_inputs", "proposal",
+         "point_geometry", "backbone_frame", "build_voxel_inputs", "overlap_wait", "backbone",
+         "build_proposal_inputs", "proposal",
          "select_detections", "refine_detections", "total")  # the shipped recipe refines
 
 

@@ -1,18 +1,21 @@
 """runtime.pipeline.Pipeline with a stand-in StageRunner: given points replace scattering, the
-step hook wraps every timed step, the refinement runs where the bundle asks for it;
+step hook wraps every timed step, the 3D frame and voxels run beside the point stage, the
+refinement runs where the bundle asks for it;
 runtime.grid's box and cell centres rebuild grid_points."""
 
 from __future__ import annotations
 
 import contextlib
 import dataclasses
+import threading
 
 import numpy as np
 import pytest
 
+import runtime.pipeline as pipeline_mod
 from runtime.glue import GlueParams, refine_detections
 from runtime.grid import cell_centres, grid_box, grid_points
-from runtime.pipeline import Pipeline, StageDispatch
+from runtime.pipeline import OVERLAPPED_STEPS, Pipeline, StageDispatch
 from runtime.refine import RefineParams
 
 GLUE = GlueParams(image_size=(64, 48), feature_stride=4, point_sampling="scatter",
@@ -111,3 +114,75 @@ def test_pipeline_refines_the_world_detections_only_when_the_bundle_asks_and_box
     np.testing.assert_array_equal(refined.detections.proposal, want.proposal)
     unboxed = Pipeline.with_params(glue, 3, FakeStages()).run(images, Ks, poses)
     assert "refine_detections" not in unboxed.timings
+
+
+def test_frame_and_voxels_run_beside_the_point_stage_with_the_same_result(monkeypatch):
+    glue = dataclasses.replace(GLUE, point_geometry=True, canonical_yaw=True)
+    voxels_built = threading.Event()
+    real_voxels = pipeline_mod.build_voxel_inputs
+
+    def voxels(*args, **kwargs):
+        out = real_voxels(*args, **kwargs)
+        voxels_built.set()
+        return out
+
+    class WaitingPointStage(FakeStages):
+        """The point stage returns once the voxels exist: only a run that builds them
+        meanwhile, in another thread, sees them within the timeout."""
+
+        def __init__(self):
+            super().__init__()
+            self.saw_voxels: list[bool] = []
+
+        def _run(self, stage, inputs):
+            if stage == "point_features":
+                self.saw_voxels.append(voxels_built.wait(timeout=10.0))
+            return super()._run(stage, inputs)
+
+    monkeypatch.setattr(pipeline_mod, "build_voxel_inputs", voxels)
+    stages = WaitingPointStage()
+    res = Pipeline.with_params(glue, 3, stages).run(*_frames(4))
+    assert stages.saw_voxels == [True]
+    assert set(OVERLAPPED_STEPS) | {"overlap_wait"} <= set(res.timings)
+
+    voxels_built.clear()
+    seq_stages = FakeStages()  # a step hook runs every step alone, in order
+    seq = Pipeline.with_params(glue, 3, seq_stages).run(
+        *_frames(4), step_hook=lambda name: contextlib.nullcontext())
+    assert "overlap_wait" not in seq.timings and set(OVERLAPPED_STEPS) <= set(seq.timings)
+    fed, seq_fed = dict(stages.calls)["backbone"], dict(seq_stages.calls)["backbone"]
+    assert fed.keys() == seq_fed.keys()
+    for name in fed:
+        np.testing.assert_array_equal(fed[name], seq_fed[name])
+    np.testing.assert_array_equal(res.detections.boxes, seq.detections.boxes)
+    np.testing.assert_array_equal(res.frame_motion, seq.frame_motion)
+
+
+def test_an_error_in_a_step_beside_the_point_stage_reaches_the_caller(monkeypatch):
+    def broken(*args, **kwargs):
+        raise ValueError("voxelisation failed")
+
+    monkeypatch.setattr(pipeline_mod, "build_voxel_inputs", broken)
+    with pytest.raises(ValueError, match="voxelisation failed"):
+        Pipeline.with_params(GLUE, 3, FakeStages()).run(*_frames())
+
+
+def test_encoded_frames_in_chunks_replace_the_encoder_run_with_the_same_result():
+    images, Ks, poses = _frames(5)
+    whole_stages = FakeStages()
+    whole = Pipeline.with_params(GLUE, 3, whole_stages).run(images, Ks, poses)
+    stages = FakeStages()
+    pipe = Pipeline.with_params(GLUE, 3, stages)
+    encoded = pipe.encode([images[:2], images[2:]])
+    assert [len(inputs["images"]) for stage, inputs in stages.calls] == [2, 3]
+    assert set(encoded.timings) == {"image_encoder", "frame_stream"}
+    res = pipe.run(images, Ks, poses, encoded=encoded)
+    assert [stage for stage, _ in stages.calls].count("image_encoder") == 2  # not run again
+    np.testing.assert_array_equal(res.detections.boxes, whole.detections.boxes)
+    np.testing.assert_array_equal(res.points, whole.points)
+    assert res.timings["image_encoder"] == encoded.timings["image_encoder"]
+    assert res.timings["total"] >= sum(encoded.timings.values())
+    with pytest.raises(ValueError, match="encoded holds 2 frames, images 5"):
+        pipe.run(images, Ks, poses, encoded=pipe.encode([images[:2]]))
+    with pytest.raises(ValueError, match="no frames"):
+        pipe.encode([])

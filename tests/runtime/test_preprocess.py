@@ -1,5 +1,5 @@
 """runtime.preprocess: the shared frame pool keeps order and raises as a loop would; the image
-tensor is the plain division by 255."""
+tensor is the plain division by 255; a frame stream hands on the same tensor in chunks."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import threading
 import numpy as np
 import pytest
 
-from runtime.preprocess import images_to_tensor, map_frames
+from runtime.preprocess import FrameStream, images_to_tensor, map_frames
 
 
 def test_map_frames_keeps_the_order_of_its_items():
@@ -39,3 +39,35 @@ def test_images_to_tensor_is_channels_first_divided_by_255():
     assert out.shape == (3, 3, 5, 7) and out.dtype == np.float32 and out.flags.c_contiguous
     expected = images.transpose(0, 3, 1, 2).astype(np.float32) / 255.0
     np.testing.assert_array_equal(out, expected)
+
+
+def _frame(i):
+    rng = np.random.default_rng(i)
+    return rng.integers(0, 256, (6, 8, 3), dtype=np.uint8), i
+
+
+def test_frame_stream_hands_on_the_images_tensor_in_order_in_growing_chunks():
+    stream = FrameStream(_frame, list(range(25)), (8, 6), chunk=10, first=2)
+    chunks = [c.copy() for c in stream]
+    assert [len(c) for c in chunks] == [2, 10, 10, 3]
+    expected = images_to_tensor(np.stack([_frame(i)[0] for i in range(25)]))
+    np.testing.assert_array_equal(np.concatenate(chunks), expected)
+    np.testing.assert_array_equal(stream.images, expected)  # the chunks are views into it
+    assert [r[1] for r in stream.results] == list(range(25))
+    one = FrameStream(_frame, [4], (8, 6))
+    assert [len(c) for c in one] == [1] and one.results[0][1] == 4
+
+
+def test_frame_stream_raises_the_first_failing_frames_error_when_its_chunk_comes():
+    def fn(i):
+        if i in (13, 21):
+            raise ValueError(f"frame {i}")
+        return _frame(i)
+
+    stream = FrameStream(fn, list(range(25)), (8, 6), chunk=10, first=2)
+    it = iter(stream)
+    assert len(next(it)) == 2 and len(next(it)) == 10  # frames 0-11 come before the error
+    with pytest.raises(ValueError, match="frame 13"):
+        next(it)
+    with pytest.raises(ValueError, match="chunk and first must be >= 1"):
+        FrameStream(fn, [1, 2], (8, 6), chunk=0)

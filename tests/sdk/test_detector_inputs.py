@@ -156,3 +156,19 @@ def test_frames_given_no_2d_boxes_stay_unknown_in_the_network_inputs(tiny_bundle
     assert net.boxes[2] is None and net.labels[2] is None
     result = Detector(tiny_bundle).detect(frames, score_threshold=0.0)  # runs through
     assert result.keyframes == (0, 1, 2) and result.used_2d_boxes
+
+
+def test_streamed_and_overlapped_detect_gives_the_result_of_every_step_in_turn(tiny_bundle,
+                                                                              tiny_scene_dir):
+    """``Pipeline.overlap`` (the encoder on frames as they are decoded, the 3D frame and the
+    voxels beside the point stage) changes when steps run, not what they compute."""
+    on, off = Detector(tiny_bundle, threads=1), Detector(tiny_bundle, threads=1)
+    off.pipeline.overlap = False
+    for scene in (tiny_scene_dir, _frames()):
+        a = on.detect(scene, score_threshold=0.0)
+        b = off.detect(scene, score_threshold=0.0)
+        np.testing.assert_array_equal(a.points, b.points)
+        np.testing.assert_array_equal(a.depth, b.depth)
+        assert [(d.class_id, d.score, d.center, d.size, d.yaw) for d in a.detections] == \
+            [(d.class_id, d.score, d.center, d.size, d.yaw) for d in b.detections]
+        assert "frame_stream" in a.timings and "frame_stream" not in b.timings
