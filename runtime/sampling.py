@@ -3,15 +3,14 @@
 The KNN graph feeds the surface filter's EdgeConv (paper Sec. 3.2); farthest point sampling
 and ball query group the votes into proposals (Sec. 3.3, VoteNet). Neighbour searches use
 ``scipy.spatial.cKDTree`` (the ball query of a request's votes: a compiled pass over every
-centre-point pair, held equal to the tree query by a test); farthest point sampling uses the
-compiled ``fpsample`` package behind the validating layer here, with :func:`_fps_reference`
-(plain numpy) held equal by a test.
+centre-point pair, held equal to the tree query by a test); farthest point sampling is a
+compiled pass per sample, held equal by tests to ``fpsample.fps_sampling`` (the library, which
+cannot start its faster bucket variants where asked) and to :func:`_fps_reference` (numpy).
 All outputs are deterministic. Torch-free.
 """
 
 from __future__ import annotations
 
-import fpsample
 import numba
 import numpy as np
 from scipy.spatial import cKDTree
@@ -119,10 +118,13 @@ def farthest_point_sampling(points: np.ndarray, k: int, start: int = 0) -> np.nd
         one is the point farthest from all chosen before, the last index on ties). When ``N < k``
         all N points come in that order, padded by repeating the first index.
 
-    Uses ``fpsample.fps_sampling`` (exact, float32 squared distances). The bucket variants
-    (``bucket_fps_kdtree_sampling``, ``bucket_fps_kdline_sampling``) are exact FPS too and 5-10x
-    faster, but in fpsample 1.0.2 they read ``start_idx`` after their KD-tree build has
-    reordered the points, so they start from an arbitrary point instead of ``start``.
+    A compiled pass per sample (:func:`_fps_kernel`: float32 squared distances, the last
+    index on ties), the same indices as ``fpsample.fps_sampling`` and :func:`_fps_reference`
+    (tests hold all three equal) in 3.3 instead of 7.8 ms for 256 of 9,538 points. fpsample's
+    bucket variants (``bucket_fps_kdtree_sampling``, ``bucket_fps_kdline_sampling``) are exact
+    FPS too and faster still (1.1 ms), but in fpsample 1.0.2 they read ``start_idx`` after
+    their KD-tree build has reordered the points (``start_idx=s`` starts from the point at
+    position s of that order), so they cannot start from ``start``.
     """
     pts = as_points(points)
     kk = _check_count(k, "k")
@@ -132,9 +134,35 @@ def farthest_point_sampling(points: np.ndarray, k: int, start: int = 0) -> np.nd
     if isinstance(start, bool) or not isinstance(start, (int, np.integer)) or not 0 <= start < n:
         raise ValueError(f"start must be an int in [0, {n}) for {n} points, got {start!r}")
     m = min(kk, n)
-    pc = np.ascontiguousarray(pts, dtype=np.float32)
-    idx = np.asarray(fpsample.fps_sampling(pc, m, start_idx=int(start)), dtype=np.int64)
+    pc = pts.astype(np.float32)
+    idx = np.empty(m, dtype=np.int64)
+    _fps_kernel(np.ascontiguousarray(pc[:, 0]), np.ascontiguousarray(pc[:, 1]),
+                np.ascontiguousarray(pc[:, 2]), m, int(start), idx)
     return _pad_columns(idx[None], kk, 0)[0]
+
+
+@numba.njit(cache=True, nogil=True)
+def _fps_kernel(x: np.ndarray, y: np.ndarray, z: np.ndarray, m: int, start: int,
+                out: np.ndarray) -> None:
+    """:func:`farthest_point_sampling` of ``m`` indices into ``out`` from coordinates (N,)
+    float32 each: every pass lowers each point's squared distance to the samples by that to
+    the newest one, then takes the last point of the largest."""
+    n = x.shape[0]
+    dist = np.full(n, np.inf, dtype=np.float32)
+    cur = start
+    for i in range(m):
+        out[i] = cur
+        cx, cy, cz = x[cur], y[cur], z[cur]
+        for j in range(n):
+            dx = x[j] - cx
+            dy = y[j] - cy
+            dz = z[j] - cz
+            dist[j] = min(dx * dx + dy * dy + dz * dz, dist[j])
+        best = dist.max()
+        j = n - 1
+        while dist[j] != best:
+            j -= 1
+        cur = j
 
 
 SPREAD_CAP = 512  # spread ball query: neighbours ranked per centre at most
@@ -178,7 +206,13 @@ def ball_query(points: np.ndarray, centers: np.ndarray, radius: float, nsample: 
     if ctr.shape[0] * n <= BRUTE_FORCE_PAIRS:
         m = _ranked_neighbours(ns, n, spread)
         out = np.empty((ctr.shape[0], ns), dtype=np.int64)
-        _ball_kernel(pts, ctr, np.nextafter(rad, np.inf), m, ns, spread and m > ns, out)
+        bound = float(np.nextafter(rad, np.inf))
+        edge = bound / BALL_CELL_SPLIT
+        cells = np.prod(np.floor((pts.max(axis=0) - pts.min(axis=0)) / edge) + 1.0)
+        if cells <= CELL_GRID_CELLS:
+            _ball_cells_kernel(pts, ctr, bound, m, ns, spread and m > ns, out, edge)
+        else:
+            _ball_kernel(pts, ctr, bound, m, ns, spread and m > ns, out)
         return out
     return _ball_query_tree(pts, ctr, rad, ns, spread)
 
@@ -190,10 +224,11 @@ def _ranked_neighbours(nsample: int, n: int, spread: bool) -> int:
 
 
 BRUTE_FORCE_PAIRS = 20_000_000
-"""Centre-point pairs up to which :func:`ball_query` measures every distance (compiled, one
-pass per centre: the 256 proposals over the 5,400 votes of a val request take about half the
-time of the tree's k-nearest query of 512, 6 against 12 ms); beyond it the cKDTree query
-answers."""
+"""Centre-point pairs up to which :func:`ball_query` runs compiled: over the cells of edge
+``radius`` that each ball overlaps (:func:`_ball_cells_kernel`), or where that grid would
+exceed :data:`CELL_GRID_CELLS` cells over every centre-point pair (:func:`_ball_kernel`: the
+256 proposals over the 5,400 votes of a val request took about half the time of the tree's
+k-nearest query of 512, 6 against 12 ms); beyond it the cKDTree query answers."""
 
 
 def _ball_query_tree(pts: np.ndarray, ctr: np.ndarray, rad: float, ns: int,
@@ -247,11 +282,92 @@ def _ball_kernel(pts: np.ndarray, ctr: np.ndarray, bound: float, m: int, ns: int
             out[c, :] = best
             continue
         order = np.argsort(dist[:count], kind="mergesort")  # stable: ties by index
-        inside = min(count, m)
-        if spread:
-            step = (inside - 1) / max(ns - 1, 1)
-            for j in range(ns):
-                out[c, j] = cand[order[int(np.rint(j * step))]]
-        else:
-            for j in range(ns):
-                out[c, j] = cand[order[j]] if j < inside else cand[order[0]]
+        _pick_group(cand[order], m, ns, spread, out[c])
+
+
+@numba.njit(cache=True, nogil=True)
+def _pick_group(ranked: np.ndarray, m: int, ns: int, spread: bool, row: np.ndarray) -> None:
+    """One centre's group into ``row`` (ns,) from the points inside its ball ranked by
+    distance, ties by index: the ``m`` nearest kept, then evenly spaced ranks (``spread``) or
+    the nearest, padded with the nearest."""
+    inside = min(ranked.shape[0], m)
+    if spread:
+        step = (inside - 1) / max(ns - 1, 1)
+        for j in range(ns):
+            row[j] = ranked[int(np.rint(j * step))]
+    else:
+        for j in range(ns):
+            row[j] = ranked[j] if j < inside else ranked[0]
+
+
+BALL_CELL_SPLIT = 2
+"""The cells of the ball query's grid have edge ``radius / BALL_CELL_SPLIT``."""
+
+CELL_GRID_CELLS = 4_000_000
+"""Cells of edge ``radius`` over the points' bounding box up to which :func:`ball_query`
+searches each centre's ball cell by cell (:func:`_ball_cells_kernel`); beyond (a few points
+spread far apart) the pass over every centre-point pair does."""
+
+
+@numba.njit(cache=True, nogil=True)
+def _ball_cells_kernel(pts: np.ndarray, ctr: np.ndarray, bound: float, m: int, ns: int,
+                       spread: bool, out: np.ndarray, edge: float) -> None:
+    """:func:`_ball_kernel`'s groups, the same to the index, from the points of the cells
+    (edge ``edge``) that a centre's ball overlaps instead of from every point: the points are
+    sorted by cell, a dense table gives every cell's run, and each centre's points inside the
+    ball are ranked by distance with equal distances put in index order. A centre with an
+    empty ball measures every point for its nearest."""
+    n = pts.shape[0]
+    lo = np.empty(3)
+    dims = np.empty(3, dtype=np.int64)
+    for a in range(3):
+        lo[a] = pts[:, a].min()
+        dims[a] = int(np.floor((pts[:, a].max() - lo[a]) / edge)) + 1
+    keys = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        ix = int(np.floor((pts[i, 0] - lo[0]) / edge))
+        iy = int(np.floor((pts[i, 1] - lo[1]) / edge))
+        iz = int(np.floor((pts[i, 2] - lo[2]) / edge))
+        keys[i] = (ix * dims[1] + iy) * dims[2] + iz
+    by_cell = np.argsort(keys)
+    start = np.zeros(dims[0] * dims[1] * dims[2] + 1, dtype=np.int64)
+    for i in range(n):
+        start[keys[i] + 1] += 1
+    for c in range(start.shape[0] - 1):
+        start[c + 1] += start[c]
+    b2 = bound * bound
+    dist = np.empty(n)
+    cand = np.empty(n, dtype=np.int64)
+    span = np.empty((3, 2), dtype=np.int64)
+    for c in range(ctr.shape[0]):
+        for a in range(3):  # the cells the ball overlaps, clipped to the grid
+            span[a, 0] = max(int(np.floor((ctr[c, a] - bound - lo[a]) / edge)), 0)
+            span[a, 1] = min(int(np.floor((ctr[c, a] + bound - lo[a]) / edge)), dims[a] - 1)
+        count = 0
+        for ix in range(span[0, 0], span[0, 1] + 1):
+            for iy in range(span[1, 0], span[1, 1] + 1):
+                row = (ix * dims[1] + iy) * dims[2]
+                for r in range(start[row + span[2, 0]], start[row + span[2, 1] + 1]):
+                    i = by_cell[r]
+                    dx, dy = pts[i, 0] - ctr[c, 0], pts[i, 1] - ctr[c, 1]
+                    dz = pts[i, 2] - ctr[c, 2]
+                    d2 = dx * dx + dy * dy + dz * dz
+                    if d2 < b2:
+                        dist[count] = d2
+                        cand[count] = i
+                        count += 1
+        if count == 0:
+            _ball_kernel(pts, ctr[c:c + 1], bound, m, ns, spread, out[c:c + 1])
+            continue
+        by_dist = np.argsort(dist[:count])
+        ranked = cand[:count][by_dist]
+        d = dist[:count][by_dist]
+        j = 0
+        while j < count:  # equal distances: by index, as the stable sort of the pair pass
+            e = j + 1
+            while e < count and d[e] == d[j]:
+                e += 1
+            if e - j > 1:
+                ranked[j:e] = np.sort(ranked[j:e])
+            j = e
+        _pick_group(ranked, m, ns, spread, out[c])

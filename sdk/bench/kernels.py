@@ -207,17 +207,17 @@ def kernels_section(ctx: BenchContext) -> Section:
         "farthest point sampling", f"{len(votes):,} votes -> {k:,} samples", {
             "runtime": lambda: farthest_point_sampling(votes, k),
             "reference": lambda: fps_reference(votes, k),
-            "library": lambda: fpsample.bucket_fps_kdline_sampling(pc, min(k, len(pc)), h=7,
-                                                                   start_idx=0),
-            "library2": lambda: fpsample.bucket_fps_kdtree_sampling(pc, min(k, len(pc)),
+            "library": lambda: fpsample.fps_sampling(pc, min(k, len(pc)), start_idx=0),
+            "library2": lambda: fpsample.bucket_fps_kdline_sampling(pc, min(k, len(pc)), h=7,
                                                                     start_idx=0)},
         ctx.repeats, ctx.warmup, bool(np.array_equal(fps_rt, fps_reference(votes, k)))))
-    sec.rows[-1]["library_name"] = "fpsample bucket_fps_kdline (h=7)"
-    sec.rows[-1]["library2_name"] = "fpsample bucket_fps_kdtree"
+    sec.rows[-1]["library_name"] = "fpsample fps_sampling"
+    sec.rows[-1]["library2_name"] = "fpsample bucket_fps_kdline (h=7)"
+    exact = np.asarray(fpsample.fps_sampling(pc, min(k, len(pc)), start_idx=0), np.int64)
+    sec.rows[-1]["library_same"] = bool(np.array_equal(exact, fps_rt[: len(exact)]))
     bucket = np.asarray(fpsample.bucket_fps_kdline_sampling(pc, min(k, len(pc)), h=7,
                                                             start_idx=0), dtype=np.int64)
-    sec.rows[-1]["library_same"] = bool(np.array_equal(bucket, fps_rt[: len(bucket)]))
-    if not sec.rows[-1]["library_same"]:
+    if not np.array_equal(bucket, fps_rt[: len(bucket)]):
         sec.findings.append(
             "farthest point sampling: the bucket variants return other samples than the "
             "runtime's exact FPS from point 0 (fpsample 1.0.2 reads start_idx after its tree "

@@ -95,6 +95,22 @@ def test_fps_equals_numpy_reference(start):
     np.testing.assert_array_equal(idx, _fps_reference(pts, 256, start=start))
 
 
+@pytest.mark.parametrize("seed", range(6))
+def test_compiled_fps_equals_the_fpsample_library(seed):
+    """The compiled pass against ``fpsample.fps_sampling``, on clouds of any scale, some on a
+    coarse lattice (many equal distances: the last index wins in both)."""
+    import fpsample
+
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(2, 6000))
+    pts = (rng.random((n, 3)) * rng.uniform(0.01, 50.0)).astype(np.float32)
+    if seed % 2:
+        pts = np.round(pts * 2.0) / 2.0
+    k, start = int(rng.integers(1, min(n, 300) + 1)), int(rng.integers(0, n))
+    np.testing.assert_array_equal(farthest_point_sampling(pts, k, start=start),
+                                  fpsample.fps_sampling(pts, k, start_idx=start))
+
+
 def test_fps_reference_picks_the_farthest_point_each_step():
     pts = _cloud(300, seed=2)
     idx = _fps_reference(pts, 40)
@@ -249,10 +265,47 @@ def test_compiled_ball_query_equals_the_tree_query(spread, n, k, radius, ns):
     np.testing.assert_array_equal(got, _ball_query_tree(pts, ctr, radius, ns, spread))
 
 
+@pytest.mark.parametrize("spread", [False, True])
+@pytest.mark.parametrize("lattice", [False, True])
+def test_cell_ball_query_equals_the_pass_over_every_pair(spread, lattice):
+    """The cell grid's groups against every centre-point pair: clustered points (votes), a
+    lattice (many equal distances, ranked by index in both), centres outside the cloud
+    (empty balls: the nearest point)."""
+    rng = np.random.default_rng(3)
+    blobs = rng.random((12, 3)) * [6.0, 6.0, 2.0]
+    pts = blobs[rng.integers(0, 12, 4000)] + rng.normal(0.0, 0.15, (4000, 3))
+    if lattice:
+        pts = np.round(pts * 10.0) / 10.0
+    ctr = np.concatenate([pts[rng.integers(0, 4000, 200)], [[30.0, 0.0, 0.0], [-5.0, 3, 1]]])
+    pts, ctr = as_points(pts), as_points(ctr)
+    for radius, ns in ((0.3, 32), (0.25, 8), (1.0, 16)):
+        bound = float(np.nextafter(radius, np.inf))
+        m = sampling._ranked_neighbours(ns, len(pts), spread)
+        want = np.empty((len(ctr), ns), np.int64)
+        sampling._ball_kernel(pts, ctr, bound, m, ns, spread and m > ns, want)
+        for split in (1, 2, 3):
+            got = np.full((len(ctr), ns), -1, np.int64)
+            sampling._ball_cells_kernel(pts, ctr, bound, m, ns, spread and m > ns, got,
+                                        bound / split)
+            np.testing.assert_array_equal(got, want)
+    if not lattice:  # the tree orders equal distances its own way
+        np.testing.assert_array_equal(ball_query(pts, ctr, 0.3, 32, spread=spread),
+                                      _ball_query_tree(pts, ctr, 0.3, 32, spread))
+
+
+def test_ball_query_over_a_grid_too_large_passes_over_every_pair(monkeypatch):
+    pts, ctr = _cloud(2000, seed=1), _cloud(50, seed=2)
+    cells = ball_query(pts, ctr, 0.5, 16, spread=True)
+    monkeypatch.setattr(sampling, "CELL_GRID_CELLS", 10)
+    monkeypatch.setattr(sampling, "_ball_cells_kernel", None)  # would fail if called
+    np.testing.assert_array_equal(ball_query(pts, ctr, 0.5, 16, spread=True), cells)
+
+
 def test_ball_query_past_the_brute_force_bound_uses_the_tree(monkeypatch):
     pts, ctr = _cloud(2000, seed=1), _cloud(50, seed=2)
     small = ball_query(pts, ctr, 0.5, 16, spread=True)
     monkeypatch.setattr(sampling, "BRUTE_FORCE_PAIRS", 10)
     monkeypatch.setattr(sampling, "_ball_kernel", None)  # would fail if called
+    monkeypatch.setattr(sampling, "_ball_cells_kernel", None)
     np.testing.assert_array_equal(ball_query(pts, ctr, 0.5, 16, spread=True), small)
 
