@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 
-from runtime.scene import RIGID_TOLERANCE
+from runtime.scene import RIGID_TOLERANCE, pose_checks
 
 __all__ = ["select_keyframes", "validate_pose_array"]
 
@@ -28,22 +28,16 @@ def validate_pose_array(poses: object, name: str = "poses") -> tuple[np.ndarray,
     arr = np.asarray(poses, dtype=np.float64)
     if arr.ndim != 3 or arr.shape[1:] != (4, 4):
         raise ValueError(f"{name} must have shape (N, 4, 4), got {arr.shape}")
-    valid = np.asarray(np.isfinite(arr).all(axis=(1, 2)), dtype=bool)  # (N,)
-    if valid.any():
-        idx = np.flatnonzero(valid)
-        R = arr[idx, :3, :3]
-        err = np.abs(np.swapaxes(R, 1, 2) @ R - np.eye(3)).max(axis=(1, 2))
-        det = np.linalg.det(R)
-        bottom = np.abs(arr[idx, 3] - np.array([0.0, 0.0, 0.0, 1.0])).max(axis=1)
-        bad = (err >= RIGID_TOLERANCE) | (det <= 0) | (bottom > 1e-6)
-        if bad.any():
-            j = int(np.flatnonzero(bad)[0])
-            raise ValueError(
-                f"{name}[{int(idx[j])}] is not a rigid camera-to-world pose: "
-                f"|R^T R - I| = {err[j]:.2e}, det R = {det[j]:.3f}, "
-                f"bottom row = {arr[idx[j], 3].tolist()}"
-            )
-    return arr, valid
+    valid, err, det, bottom = pose_checks(arr)
+    bad = valid & ((err >= RIGID_TOLERANCE) | (det <= 0) | (bottom > 1e-6))
+    if bad.any():
+        j = int(np.flatnonzero(bad)[0])
+        raise ValueError(
+            f"{name}[{j}] is not a rigid camera-to-world pose: "
+            f"|R^T R - I| = {err[j]:.2e}, det R = {det[j]:.3f}, "
+            f"bottom row = {arr[j, 3].tolist()}"
+        )
+    return arr, np.asarray(valid, dtype=bool)
 
 
 def _check_threshold(value: float, name: str) -> float:

@@ -55,8 +55,9 @@ F = TypeVar("F", bound=tuple[Any, ...])
 
 class FrameStream(Generic[T, F]):
     """Per-frame work (``fn``: a frame to its (h, w, 3) uint8 network image, first, and
-    whatever else) on the shared frame pool, handed on in chunks as they finish: iterating
-    yields (n, 3, h, w) float32 views into :attr:`images` (``images_to_tensor``) of
+    whatever else) on the shared frame pool, each image converted there into its row of
+    :attr:`images` (``images_to_tensor``), handed on in chunks as they finish: iterating
+    yields (n, 3, h, w) float32 views into :attr:`images` of
     :data:`ENCODER_CHUNK` frames at most (the first :data:`FIRST_CHUNK`), in order, so that the
     image encoder runs on the first frames while the pool decodes the next. After the iteration
     :attr:`results` holds every frame's ``fn`` result in order. An exception is raised as
@@ -72,17 +73,22 @@ class FrameStream(Generic[T, F]):
         self.images = np.empty((len(items), 3, h, w), dtype=np.float32)
         self.results: list[F] = []
 
+    def _work(self, i: int) -> F:
+        """Frame i's ``fn``, its image converted into ``images[i]`` on the pool thread."""
+        res = self.fn(self.items[i])
+        images_to_tensor(res[0][None], out=self.images[i:i + 1])
+        return res
+
     def __iter__(self) -> Iterator[np.ndarray]:
-        done = (self.fn(item) for item in self.items) if len(self.items) < 2 else \
-            _frame_pool().map(self.fn, self.items)
+        index = range(len(self.items))
+        done = (self._work(i) for i in index) if len(self.items) < 2 else \
+            _frame_pool().map(self._work, index)
         start = 0
         for i, res in enumerate(done):
             self.results.append(res)
             if (i + 1 - start == (self.first if start == 0 else self.chunk)
                     or i + 1 == len(self.items)):
-                out = self.images[start:i + 1]
-                images_to_tensor(np.stack([r[0] for r in self.results[start:]]), out=out)
-                yield out
+                yield self.images[start:i + 1]
                 start = i + 1
 
 

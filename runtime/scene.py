@@ -246,6 +246,31 @@ def validate_intrinsics(matrix: Any, where: str) -> np.ndarray:
     return K
 
 
+def pose_checks(poses: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """What makes a stack of camera-to-world poses (N, 4, 4) float64 valid, per pose: finite
+    (N,) bool; ``|R^T R - I|`` (N,) and ``det R`` (N,) (0 and 1 where not finite); the bottom
+    row's largest difference from 0 0 0 1 (N,). A finite pose is rigid when the first is
+    below ``RIGID_TOLERANCE``, the determinant positive and the row within 1e-6."""
+    finite = np.isfinite(poses).all(axis=(1, 2))
+    R = np.where(finite[:, None, None], poses[:, :3, :3], np.eye(3))
+    err = np.abs(np.swapaxes(R, 1, 2) @ R - np.eye(3)).max(axis=(1, 2))
+    det = np.linalg.det(R)
+    bottom = np.abs(np.where(finite[:, None], poses[:, 3], (0.0, 0.0, 0.0, 1.0))
+                    - np.array([0.0, 0.0, 0.0, 1.0])).max(axis=1)
+    return finite, err, det, bottom
+
+
+def _pose_error(T: np.ndarray, err: float, det: float, bottom: float,
+                where: str) -> SceneError | None:
+    """The SceneError of a finite pose that :func:`pose_checks` found not rigid, else None."""
+    if err >= RIGID_TOLERANCE or det <= 0:
+        return SceneError(f"{where}: pose is not rigid: |R^T R - I| = {err:.2e}, "
+                          f"det R = {det:.3f}")
+    if bottom > 1e-6:
+        return SceneError(f"{where}: pose bottom row must be 0 0 0 1, got {T[3].tolist()}")
+    return None
+
+
 def validate_pose(matrix: Any, where: str) -> np.ndarray | None:
     """Check a camera-to-world pose; return it (4, 4) float64, or None when it is not finite.
 
@@ -256,17 +281,12 @@ def validate_pose(matrix: Any, where: str) -> np.ndarray | None:
     T = np.asarray(matrix, dtype=np.float64)
     if T.shape != (4, 4):
         raise SceneError(f"{where}: pose must be 4x4, got shape {T.shape}")
-    if not np.all(np.isfinite(T)):
+    finite, err, det, bottom = pose_checks(T[None])
+    if not finite[0]:
         return None
-    R = T[:3, :3]
-    err = float(np.abs(R.T @ R - np.eye(3)).max())
-    det = float(np.linalg.det(R))
-    if err >= RIGID_TOLERANCE or det <= 0:
-        raise SceneError(
-            f"{where}: pose is not rigid: |R^T R - I| = {err:.2e}, det R = {det:.3f}"
-        )
-    if np.abs(T[3] - np.array([0.0, 0.0, 0.0, 1.0])).max() > 1e-6:
-        raise SceneError(f"{where}: pose bottom row must be 0 0 0 1, got {T[3].tolist()}")
+    bad = _pose_error(T, float(err[0]), float(det[0]), float(bottom[0]), where)
+    if bad is not None:
+        raise bad
     return T
 
 
@@ -522,16 +542,28 @@ def read_scene(root: str | Path) -> Scene:
 
     frames: list[Frame] = []
     skipped: list[SkippedFrame] = []
-    for fid in sorted(colors):
+    ids = sorted(colors)
+    matrices = []
+    for fid in ids:
         if fid not in poses:
             raise SceneError(f"{colors[fid]}: no pose file pose/{fid}.txt for this image")
+        T = read_matrix(poses[fid])
+        if T.shape != (4, 4):
+            raise SceneError(f"{poses[fid]}: pose must be 4x4, got shape {T.shape}")
+        matrices.append(T)
+    stack = np.stack(matrices) if matrices else np.zeros((0, 4, 4))
+    finite, err, det, bottom = pose_checks(stack)  # all frames at once: validate_pose's rules
+    for k, fid in enumerate(ids):
         pose_path = poses[fid]
-        pose = validate_pose(read_matrix(pose_path), str(pose_path))
-        if pose is None:
+        if not finite[k]:
             reason = f"{pose_path}: pose holds NaN or inf; frame {fid} skipped"
             warnings.warn(reason, SceneWarning, stacklevel=2)
             skipped.append(SkippedFrame(fid, reason))
             continue
+        pose = stack[k]
+        bad = _pose_error(pose, float(err[k]), float(det[k]), float(bottom[k]), str(pose_path))
+        if bad is not None:
+            raise bad
         size = image_size_of(colors[fid])
         boxes: tuple[Box2D, ...] | None = None
         box_path = root / "boxes2d" / f"{fid}.json"
