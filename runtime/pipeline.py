@@ -149,18 +149,27 @@ class OnnxStageRunner(StageDispatch):
 
 class RecordingRunner(StageDispatch):
     """Wraps a runner and keeps the last inputs and outputs of every stage (copies), e.g. to
-    replay a real scene's stage inputs through another backend."""
+    replay a real scene's stage inputs through another backend. Image encoder runs in a row
+    are the chunks of one run's frames (:meth:`Pipeline.encode`): they are kept joined, as
+    one run on all those frames would have taken and given them."""
 
     def __init__(self, inner: StageRunner) -> None:
         self.inner = inner
         self.inputs: dict[str, Arrays] = {}
         self.outputs: dict[str, Arrays] = {}
+        self._last = ""
 
     def _run(self, stage: str, inputs: Mapping[str, np.ndarray]) -> Arrays:
         fn: Callable[..., Arrays] = getattr(self.inner, stage)
-        self.inputs[stage] = {k: np.array(v, copy=True) for k, v in inputs.items()}
+        chunk = stage == "image_encoder" and self._last == stage
+        self._last = stage
+        got = {k: np.array(v, copy=True) for k, v in inputs.items()}
         out = fn(**inputs)
-        self.outputs[stage] = {k: np.array(v, copy=True) for k, v in out.items()}
+        gave = {k: np.array(v, copy=True) for k, v in out.items()}
+        if chunk:
+            got = {k: np.concatenate([self.inputs[stage][k], v]) for k, v in got.items()}
+            gave = {k: np.concatenate([self.outputs[stage][k], v]) for k, v in gave.items()}
+        self.inputs[stage], self.outputs[stage] = got, gave
         return out
 
 

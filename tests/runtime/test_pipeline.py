@@ -15,7 +15,7 @@ import pytest
 import runtime.pipeline as pipeline_mod
 from runtime.glue import GlueParams, refine_detections
 from runtime.grid import cell_centres, grid_box, grid_points
-from runtime.pipeline import OVERLAPPED_STEPS, Pipeline, StageDispatch
+from runtime.pipeline import OVERLAPPED_STEPS, Pipeline, RecordingRunner, StageDispatch
 from runtime.refine import RefineParams
 
 GLUE = GlueParams(image_size=(64, 48), feature_stride=4, point_sampling="scatter",
@@ -186,3 +186,14 @@ def test_encoded_frames_in_chunks_replace_the_encoder_run_with_the_same_result()
         pipe.run(images, Ks, poses, encoded=pipe.encode([images[:2]]))
     with pytest.raises(ValueError, match="no frames"):
         pipe.encode([])
+
+
+def test_the_recorder_keeps_the_chunks_of_one_runs_frames_joined():
+    images, Ks, poses = _frames(5)
+    rec = RecordingRunner(FakeStages())
+    pipe = Pipeline.with_params(GLUE, 3, rec)
+    pipe.run(images, Ks, poses, encoded=pipe.encode([images[:2], images[2:]]))
+    np.testing.assert_array_equal(rec.inputs["image_encoder"]["images"], images)
+    assert rec.outputs["image_encoder"]["depth"].shape[0] == 5
+    pipe.run(images[:3], Ks[:3], poses[:3])  # a new run: recorded afresh
+    assert rec.inputs["image_encoder"]["images"].shape[0] == 3
