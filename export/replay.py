@@ -28,7 +28,7 @@ import numpy as np
 from export.parity import EXCUSE_FRACTION, EXCUSE_MIN, MATCH_IOU, SCORE_TIE, match_scene
 from runtime.boxes import move_boxes
 from runtime.glue import RawDetections, select_detections
-from runtime.pipeline import StageDispatch, StageRunner
+from runtime.pipeline import StageDispatch, StageRunner, join_chunks
 
 # for each stage, the inputs that come from an earlier stage's outputs: (stage, output)
 CHAINED: dict[str, dict[str, tuple[str, str]]] = {
@@ -66,15 +66,13 @@ class ReplayRunner(StageDispatch):
         self.results: list[RawDetections] = []
         self.errors: dict[str, dict[str, dict[str, float]]] = {}
         self._ref: dict[str, Mapping[str, np.ndarray]] = {}
-        self._last = ""
 
     def _run(self, stage: str, inputs: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
         out = dict(getattr(self.primary, stage)(**inputs))
-        chunk = stage == "image_encoder" and self._last == "image_encoder"
+        chunk = self._continues_encoding(stage)
         if stage == "image_encoder" and not chunk:  # a new pipeline run begins
             self._ref = {}
             self.results.append(_empty(self.num_classes))
-        self._last = stage
         feed = dict(inputs)
         for name, (src, key) in CHAINED.get(stage, {}).items():
             chained = np.asarray(self._ref[src][key])
@@ -86,7 +84,7 @@ class ReplayRunner(StageDispatch):
         ref = {k: np.asarray(v) for k, v in getattr(self.reference, stage)(**feed).items()}
         self._record(stage, out, ref)
         if chunk:  # the encoder runs on the frames in chunks (Pipeline.encode): join them
-            ref = {k: np.concatenate([self._ref[stage][k], v]) for k, v in ref.items()}
+            ref = join_chunks([self._ref[stage], ref])
         self._ref[stage] = ref
         if stage == "proposal":
             self.results[-1] = select_detections(ref["center"], ref["size"], ref["yaw"],

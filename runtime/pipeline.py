@@ -67,6 +67,7 @@ __all__ = [
     "StageRunner",
     "StepHook",
     "OVERLAPPED_STEPS",
+    "join_chunks",
 ]
 
 Arrays = dict[str, np.ndarray]
@@ -103,12 +104,28 @@ class StageRunner(Protocol):
     def proposal(self, **inputs: np.ndarray) -> Arrays: ...
 
 
+def join_chunks(parts: Sequence[Mapping[str, np.ndarray]]) -> Arrays:
+    """Stage arrays of consecutive chunks of frames (each (n_i, ...)) joined along the frames."""
+    if len(parts) == 1:
+        return dict(parts[0])
+    return {k: np.concatenate([p[k] for p in parts], axis=0) for k in parts[0]}
+
+
 class StageDispatch:
     """The four StageRunner methods, each forwarding to ``_run(stage, inputs)``: a runner
     subclasses this and implements ``_run`` once."""
 
+    _last_stage = ""
+
     def _run(self, stage: str, inputs: Mapping[str, np.ndarray]) -> Arrays:
         raise NotImplementedError
+
+    def _continues_encoding(self, stage: str) -> bool:
+        """Whether this call (noted as the last) is a further chunk of one run's frames: image
+        encoder runs in a row are the chunks :meth:`Pipeline.encode` makes of a run's frames."""
+        chunk = stage == "image_encoder" and self._last_stage == stage
+        self._last_stage = stage
+        return chunk
 
     def image_encoder(self, **inputs: np.ndarray) -> Arrays:
         return self._run("image_encoder", inputs)
@@ -157,18 +174,16 @@ class RecordingRunner(StageDispatch):
         self.inner = inner
         self.inputs: dict[str, Arrays] = {}
         self.outputs: dict[str, Arrays] = {}
-        self._last = ""
 
     def _run(self, stage: str, inputs: Mapping[str, np.ndarray]) -> Arrays:
         fn: Callable[..., Arrays] = getattr(self.inner, stage)
-        chunk = stage == "image_encoder" and self._last == stage
-        self._last = stage
+        chunk = self._continues_encoding(stage)
         got = {k: np.array(v, copy=True) for k, v in inputs.items()}
         out = fn(**inputs)
         gave = {k: np.array(v, copy=True) for k, v in out.items()}
         if chunk:
-            got = {k: np.concatenate([self.inputs[stage][k], v]) for k, v in got.items()}
-            gave = {k: np.concatenate([self.outputs[stage][k], v]) for k, v in gave.items()}
+            got = join_chunks([self.inputs[stage], got])
+            gave = join_chunks([self.outputs[stage], gave])
         self.inputs[stage], self.outputs[stage] = got, gave
         return out
 
@@ -328,8 +343,7 @@ class Pipeline:
             onnx_ms += (time.perf_counter() - t0) * 1e3
         if not outs:
             raise ValueError("encode() got no frames")
-        joined = outs[0] if len(outs) == 1 else {
-            k: np.concatenate([o[k] for o in outs], axis=0) for k in outs[0]}
+        joined = join_chunks(outs)
         total = (time.perf_counter() - t_start) * 1e3
         return EncodedFrames(joined, {"frame_stream": total - onnx_ms, "image_encoder": onnx_ms})
 
