@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 
-from runtime.scene import RIGID_TOLERANCE, pose_checks
+from runtime.scene import pose_checks, pose_rigid
 
 __all__ = ["select_keyframes", "validate_pose_array"]
 
@@ -29,7 +29,7 @@ def validate_pose_array(poses: object, name: str = "poses") -> tuple[np.ndarray,
     if arr.ndim != 3 or arr.shape[1:] != (4, 4):
         raise ValueError(f"{name} must have shape (N, 4, 4), got {arr.shape}")
     valid, err, det, bottom = pose_checks(arr)
-    bad = valid & ((err >= RIGID_TOLERANCE) | (det <= 0) | (bottom > 1e-6))
+    bad = valid & ~pose_rigid(err, det, bottom)
     if bad.any():
         j = int(np.flatnonzero(bad)[0])
         raise ValueError(
@@ -37,7 +37,7 @@ def validate_pose_array(poses: object, name: str = "poses") -> tuple[np.ndarray,
             f"|R^T R - I| = {err[j]:.2e}, det R = {det[j]:.3f}, "
             f"bottom row = {arr[j, 3].tolist()}"
         )
-    return arr, np.asarray(valid, dtype=bool)
+    return arr, valid
 
 
 def _check_threshold(value: float, name: str) -> float:

@@ -36,9 +36,14 @@ def map_frames(fn: Callable[[T], R], items: Sequence[T]) -> list[R]:
     """``[fn(item) for item in items]``, in order, on the shared frame pool (inline for fewer
     than two items). An exception is raised as the plain loop would raise it: that of the
     first failing item."""
+    return list(_frame_results(fn, items))
+
+
+def _frame_results(fn: Callable[[T], R], items: Sequence[T]) -> Iterator[R]:
+    """:func:`map_frames`' results as they come, in order."""
     if len(items) < 2:
-        return [fn(item) for item in items]
-    return list(_frame_pool().map(fn, items))
+        return (fn(item) for item in items)
+    return _frame_pool().map(fn, items)
 
 
 ENCODER_CHUNK = 10
@@ -80,11 +85,8 @@ class FrameStream(Generic[T, F]):
         return res
 
     def __iter__(self) -> Iterator[np.ndarray]:
-        index = range(len(self.items))
-        done = (self._work(i) for i in index) if len(self.items) < 2 else \
-            _frame_pool().map(self._work, index)
         start = 0
-        for i, res in enumerate(done):
+        for i, res in enumerate(_frame_results(self._work, range(len(self.items)))):
             self.results.append(res)
             if (i + 1 - start == (self.first if start == 0 else self.chunk)
                     or i + 1 == len(self.items)):

@@ -2,8 +2,8 @@
 
 The KNN graph feeds the surface filter's EdgeConv (paper Sec. 3.2); farthest point sampling
 and ball query group the votes into proposals (Sec. 3.3, VoteNet). Neighbour searches use
-``scipy.spatial.cKDTree`` (the ball query of a request's votes: a compiled pass over every
-centre-point pair, held equal to the tree query by a test); farthest point sampling is a
+``scipy.spatial.cKDTree`` (the ball query of a request's votes: compiled, over a grid of cells
+or every centre-point pair, held equal to the tree query by tests); farthest point sampling is a
 compiled pass per sample, held equal by tests to ``fpsample.fps_sampling`` (the library, which
 cannot start its faster bucket variants where asked) and to :func:`_fps_reference` (numpy).
 All outputs are deterministic. Torch-free.
@@ -134,10 +134,9 @@ def farthest_point_sampling(points: np.ndarray, k: int, start: int = 0) -> np.nd
     if isinstance(start, bool) or not isinstance(start, (int, np.integer)) or not 0 <= start < n:
         raise ValueError(f"start must be an int in [0, {n}) for {n} points, got {start!r}")
     m = min(kk, n)
-    pc = pts.astype(np.float32)
+    x, y, z = np.ascontiguousarray(pts.T, dtype=np.float32)  # one contiguous row per axis
     idx = np.empty(m, dtype=np.int64)
-    _fps_kernel(np.ascontiguousarray(pc[:, 0]), np.ascontiguousarray(pc[:, 1]),
-                np.ascontiguousarray(pc[:, 2]), m, int(start), idx)
+    _fps_kernel(x, y, z, m, int(start), idx)
     return _pad_columns(idx[None], kk, 0)[0]
 
 
@@ -225,10 +224,11 @@ def _ranked_neighbours(nsample: int, n: int, spread: bool) -> int:
 
 BRUTE_FORCE_PAIRS = 20_000_000
 """Centre-point pairs up to which :func:`ball_query` runs compiled: over the cells of edge
-``radius`` that each ball overlaps (:func:`_ball_cells_kernel`), or where that grid would
-exceed :data:`CELL_GRID_CELLS` cells over every centre-point pair (:func:`_ball_kernel`: the
-256 proposals over the 5,400 votes of a val request took about half the time of the tree's
-k-nearest query of 512, 6 against 12 ms); beyond it the cKDTree query answers."""
+``radius / BALL_CELL_SPLIT`` that each ball overlaps (:func:`_ball_cells_kernel`), or where
+that grid would exceed :data:`CELL_GRID_CELLS` cells over every centre-point pair
+(:func:`_ball_kernel`: the 256 proposals over the 5,400 votes of a val request took about
+half the time of the tree's k-nearest query of 512, 6 against 12 ms); beyond it the cKDTree
+query answers."""
 
 
 def _ball_query_tree(pts: np.ndarray, ctr: np.ndarray, rad: float, ns: int,
@@ -304,9 +304,9 @@ BALL_CELL_SPLIT = 2
 """The cells of the ball query's grid have edge ``radius / BALL_CELL_SPLIT``."""
 
 CELL_GRID_CELLS = 4_000_000
-"""Cells of edge ``radius`` over the points' bounding box up to which :func:`ball_query`
-searches each centre's ball cell by cell (:func:`_ball_cells_kernel`); beyond (a few points
-spread far apart) the pass over every centre-point pair does."""
+"""Cells of edge ``radius / BALL_CELL_SPLIT`` over the points' bounding box up to which
+:func:`ball_query` searches each centre's ball cell by cell (:func:`_ball_cells_kernel`);
+beyond (a few points spread far apart) the pass over every centre-point pair does."""
 
 
 @numba.njit(cache=True, nogil=True)

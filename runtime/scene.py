@@ -246,11 +246,15 @@ def validate_intrinsics(matrix: Any, where: str) -> np.ndarray:
     return K
 
 
+BOTTOM_ROW_TOLERANCE = 1e-6
+"""How far a pose's bottom row may lie from 0 0 0 1."""
+
+
 def pose_checks(poses: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """What makes a stack of camera-to-world poses (N, 4, 4) float64 valid, per pose: finite
     (N,) bool; ``|R^T R - I|`` (N,) and ``det R`` (N,) (0 and 1 where not finite); the bottom
-    row's largest difference from 0 0 0 1 (N,). A finite pose is rigid when the first is
-    below ``RIGID_TOLERANCE``, the determinant positive and the row within 1e-6."""
+    row's largest difference from 0 0 0 1 (N,). :func:`pose_rotation_ok` and the bottom row
+    within ``BOTTOM_ROW_TOLERANCE`` make a finite pose rigid."""
     finite = np.isfinite(poses).all(axis=(1, 2))
     R = np.where(finite[:, None, None], poses[:, :3, :3], np.eye(3))
     err = np.abs(np.swapaxes(R, 1, 2) @ R - np.eye(3)).max(axis=(1, 2))
@@ -260,13 +264,23 @@ def pose_checks(poses: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, 
     return finite, err, det, bottom
 
 
+def pose_rotation_ok(err: np.ndarray | float, det: np.ndarray | float) -> np.ndarray:
+    """Whether a pose's rotation block is a rotation, from :func:`pose_checks`' figures."""
+    return np.logical_and(np.less(err, RIGID_TOLERANCE), np.greater(det, 0))
+
+
+def pose_rigid(err: np.ndarray, det: np.ndarray, bottom: np.ndarray) -> np.ndarray:
+    """(N,) bool: the finite poses of :func:`pose_checks` that are rigid camera-to-world."""
+    return pose_rotation_ok(err, det) & (bottom <= BOTTOM_ROW_TOLERANCE)
+
+
 def _pose_error(T: np.ndarray, err: float, det: float, bottom: float,
                 where: str) -> SceneError | None:
     """The SceneError of a finite pose that :func:`pose_checks` found not rigid, else None."""
-    if err >= RIGID_TOLERANCE or det <= 0:
+    if not pose_rotation_ok(err, det):
         return SceneError(f"{where}: pose is not rigid: |R^T R - I| = {err:.2e}, "
                           f"det R = {det:.3f}")
-    if bottom > 1e-6:
+    if bottom > BOTTOM_ROW_TOLERANCE:
         return SceneError(f"{where}: pose bottom row must be 0 0 0 1, got {T[3].tolist()}")
     return None
 
@@ -551,7 +565,7 @@ def read_scene(root: str | Path) -> Scene:
         if T.shape != (4, 4):
             raise SceneError(f"{poses[fid]}: pose must be 4x4, got shape {T.shape}")
         matrices.append(T)
-    stack = np.stack(matrices) if matrices else np.zeros((0, 4, 4))
+    stack = np.stack(matrices)  # colors is not empty
     finite, err, det, bottom = pose_checks(stack)  # all frames at once: validate_pose's rules
     for k, fid in enumerate(ids):
         pose_path = poses[fid]
