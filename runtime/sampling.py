@@ -1,19 +1,25 @@
 """Point sampling and grouping glue: KNN graph, farthest point sampling, ball query.
 
 The KNN graph feeds the surface filter's EdgeConv (paper Sec. 3.2); farthest point sampling
-and ball query group the votes into proposals (Sec. 3.3, VoteNet). Neighbour searches use
-``scipy.spatial.cKDTree`` (the ball query of a request's votes: compiled, over a grid of cells
-or every centre-point pair, held equal to the tree query by tests); farthest point sampling is a
-compiled pass per sample, held equal by tests to ``fpsample.fps_sampling`` (the library, which
-cannot start its faster bucket variants where asked) and to :func:`_fps_reference` (numpy).
-All outputs are deterministic. Torch-free.
+and ball query group the votes into proposals (Sec. 3.3, VoteNet). The neighbour searches are
+compiled passes over a grid of cells (the KNN graph and the ball query of a request's votes),
+held equal by tests to brute force and to ``scipy.spatial.cKDTree``, which answers where the
+points are too unevenly spread for a grid; farthest point sampling is a compiled pass per
+sample, held equal by tests to ``fpsample.fps_sampling`` (the library, which cannot start its
+faster bucket variants where asked) and to :func:`_fps_reference` (numpy). All outputs are
+deterministic. Torch-free.
 """
 
 from __future__ import annotations
 
+import math
+import os
+
 import numba
 import numpy as np
 from scipy.spatial import cKDTree
+
+from runtime.parallel import shared_thread_pool
 
 __all__ = ["as_points", "ball_query", "farthest_point_sampling", "knn_graph"]
 
@@ -57,9 +63,17 @@ def knn_graph(points: np.ndarray, k: int) -> np.ndarray:
         k: neighbours per point, >= 1 (self included).
 
     Returns:
-        (P, k) int64 indices into ``points``, ascending distance, column 0 the point itself
-        (also when exact duplicates exist). When ``P < k`` each row holds all P points and is
-        padded by repeating its farthest one.
+        (P, k) int64 indices into ``points``, ascending distance (equal distances in index
+        order), column 0 the point itself (also when exact duplicates exist). When ``P < k``
+        each row holds all P points and is padded by repeating its farthest one.
+
+    Compiled (:func:`_knn_cells_kernel`): the points sorted into a grid of cells, each point's
+    neighbours searched from its own cell outwards, the queries split over
+    :data:`KNN_THREADS` threads. On the benchmark scene's 9,609 scattered points (k = 16) it
+    took 10 ms against cKDTree's 15-19 on this 2-core machine, with the same graph. Below
+    :data:`KNN_TREE_BELOW` points, and where the points are spread so unevenly that no grid
+    serves (more than :data:`CELL_GRID_CELLS` cells, or one cell over :data:`KNN_CELL_CAP`
+    points), the cKDTree query answers (:func:`_knn_tree`, which the tests hold equal).
     """
     pts = as_points(points)
     kk = _check_count(k, "k")
@@ -67,9 +81,10 @@ def knn_graph(points: np.ndarray, k: int) -> np.ndarray:
     if n == 0:
         return np.zeros((0, kk), dtype=np.int64)
     k_eff = min(kk, n)
-    tree = cKDTree(pts, leafsize=32, balanced_tree=False)  # fastest build + query measured
-    _, idx = tree.query(pts, k=k_eff, workers=-1)
-    idx = np.asarray(idx, dtype=np.int64).reshape(n, k_eff)  # (P, k_eff)
+    edge = _knn_cell_edge(pts, k_eff)
+    idx = None if edge is None else _knn_cells(pts, k_eff, edge)
+    if idx is None:
+        idx = _knn_tree(pts, k_eff)
     own = np.arange(n, dtype=np.int64)
     wrong = np.flatnonzero(idx[:, 0] != own)  # only where a duplicate point won the tie
     if wrong.size:
@@ -80,6 +95,231 @@ def knn_graph(points: np.ndarray, k: int) -> np.ndarray:
         rest = np.take_along_axis(rows, order, axis=1)
         idx[wrong] = np.concatenate([own[wrong, None], rest], axis=1)
     return _pad_columns(idx, kk, k_eff - 1)
+
+
+KNN_CELL_POINTS = 5.0
+"""Points per occupied cell that :func:`knn_graph` sizes its grid for: on scattered surface
+points 3.5 to 9 per cell were within 5% of the fastest (14.5 ms single-threaded for 9,609
+points), 1 per cell twice as slow."""
+
+KNN_THREADS = 8
+"""The most threads :func:`knn_graph` splits its queries over (never more than the cores)."""
+
+KNN_PARALLEL_POINTS = 2_000
+"""Points per thread below which :func:`knn_graph` does not start another one."""
+
+
+def _knn_cell_edge(pts: np.ndarray, k: int) -> float | None:
+    """The cell edge of :func:`knn_graph`'s grid (metres), or None where the tree answers:
+    fewer than :data:`KNN_TREE_BELOW` points, or a grid that fine would exceed
+    :data:`CELL_GRID_CELLS` cells by far.
+
+    A first edge from the bounding box (``k`` points per cell were the points spread through
+    its volume; each side counted at least a twentieth of the longest, for points on a plane
+    or a line), then one correction to :data:`KNN_CELL_POINTS` per occupied cell, scaling
+    as on surfaces (points per cell ~ edge^2)."""
+    n = pts.shape[0]
+    if n < KNN_TREE_BELOW:
+        return None
+    extent = pts.max(axis=0) - pts.min(axis=0)
+    if extent.max() <= 0:
+        return None  # every point the same
+    first = float(np.cbrt(np.prod(np.maximum(extent, extent.max() / 20)) * k / n))
+    dims = np.floor(extent / first).astype(np.int64) + 1
+    cell = np.floor((pts - pts.min(axis=0)) / first).astype(np.int64)
+    keys = np.sort((cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2])
+    occupied = int(np.count_nonzero(np.diff(keys))) + 1
+    edge = first * float(np.clip(np.sqrt(KNN_CELL_POINTS * occupied / n), 1 / 8, 8))
+    fits = float(np.cbrt(np.prod(extent / edge + 1.0) / CELL_GRID_CELLS))
+    if fits > 4.0:
+        return None
+    return edge * max(fits, 1.0)
+
+
+KNN_TREE_BELOW = 1_000
+"""Points below which :func:`knn_graph` asks cKDTree (a millisecond or less either way)."""
+
+KNN_CELL_CAP = 256
+"""Points in one cell of :func:`knn_graph`'s grid above which cKDTree answers instead."""
+
+
+def _knn_tree(pts: np.ndarray, k: int) -> np.ndarray:
+    """(N, k) int64: cKDTree's k nearest of every point (equal distances in its own order)."""
+    tree = cKDTree(pts, leafsize=32, balanced_tree=False)  # fastest build + query measured
+    _, idx = tree.query(pts, k=k, workers=-1)
+    return np.asarray(idx, dtype=np.int64).reshape(pts.shape[0], k)
+
+
+def _knn_cells(pts: np.ndarray, k: int, edge: float) -> np.ndarray | None:
+    """(N, k) int64: :func:`_knn_cells_kernel` over the grid of cells of edge ``edge``, the
+    queries (in cell order) split into runs for the threads; None where a cell holds more than
+    :data:`KNN_CELL_CAP` points (most points in a few cells, far from the rest: every query
+    there would measure them all)."""
+    n = pts.shape[0]
+    lo, dims, order, start = _cell_runs(pts, edge)
+    if np.diff(start).max() > KNN_CELL_CAP:
+        return None
+    srt = np.ascontiguousarray(pts[order].T)  # (3, N): x, y, z of the points in cell order
+    out = np.empty((n, k), dtype=np.int64)
+    parts = max(1, min(KNN_THREADS, os.cpu_count() or 1, n // KNN_PARALLEL_POINTS))
+    bounds = np.linspace(0, n, parts + 1).astype(np.int64)
+
+    def run(part: int) -> None:
+        _knn_cells_kernel(srt[0], srt[1], srt[2], order, k, edge, lo, dims, start,
+                          int(bounds[part]), int(bounds[part + 1]), out)
+
+    pool = shared_thread_pool("scatterdet-knn", KNN_THREADS) if parts > 1 else None
+    jobs = [pool.submit(run, p) for p in range(1, parts)] if pool is not None else []
+    run(0)
+    for job in jobs:
+        job.result()
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _cell_runs(pts: np.ndarray, edge: float
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The points sorted into a grid of cells of edge ``edge`` from their lowest corner:
+    ``(lo (3,), dims (3,) int64, by_cell (N,) int64 the points in cell order, start
+    (cells + 1,) int64)``; cell ``(ix, iy, iz)``'s points are
+    ``by_cell[start[c]:start[c + 1]]``, ``c = (ix * dims[1] + iy) * dims[2] + iz``."""
+    n = pts.shape[0]
+    lo = np.empty(3)
+    dims = np.empty(3, dtype=np.int64)
+    for a in range(3):
+        lo[a] = pts[:, a].min()
+        dims[a] = int(np.floor((pts[:, a].max() - lo[a]) / edge)) + 1
+    keys = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        ix = int(np.floor((pts[i, 0] - lo[0]) / edge))
+        iy = int(np.floor((pts[i, 1] - lo[1]) / edge))
+        iz = int(np.floor((pts[i, 2] - lo[2]) / edge))
+        keys[i] = (ix * dims[1] + iy) * dims[2] + iz
+    by_cell = np.argsort(keys, kind="mergesort")
+    start = np.zeros(dims[0] * dims[1] * dims[2] + 1, dtype=np.int64)
+    for i in range(n):
+        start[keys[i] + 1] += 1
+    for c in range(start.shape[0] - 1):
+        start[c + 1] += start[c]
+    return lo, dims, by_cell, start
+
+
+_NEAR_FIRST = np.array(sorted(((a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1)
+                               for c in (-1, 0, 1)), key=lambda o: sum(v * v for v in o)),
+                       dtype=np.int64)
+"""The 27 cell offsets around a cell, its own first, then by distance (faces, edges, corners):
+near cells first fill a point's k nearest with near points early."""
+
+_GAP_SLACK = 1e-9
+"""Cell-to-point gaps are shrunk by this fraction of the cell edge before pruning a cell, so
+that rounding in a point's cell index never drops a neighbour."""
+
+
+@numba.njit(cache=True, nogil=True)
+def _knn_cells_kernel(sx: np.ndarray, sy: np.ndarray, sz: np.ndarray, order: np.ndarray,
+                      k: int, edge: float, lo: np.ndarray, dims: np.ndarray,
+                      start: np.ndarray, q0: int, q1: int, out: np.ndarray) -> None:
+    """The k nearest (squared distance, then index) of the points at cell-order positions
+    ``q0:q1`` into their rows of ``out`` (N, k), from the grid of :func:`_cell_runs`.
+
+    sx, sy, sz: (N,) coordinates in cell order; order: (N,) their indices. Per point, three
+    phases over cells: the 27 around its own (:data:`_NEAR_FIRST`); while fewer than k were
+    found, a cube of cells twice as wide; then every cell the ball of the k-th distance reaches
+    beyond those. Once k are held, a cell farther than the k-th distance is skipped and the
+    k nearest are kept sorted by insertion."""
+    bd = np.empty(k)
+    bi = np.empty(k, dtype=np.int64)
+    lx, ly, lz = lo[0], lo[1], lo[2]
+    nx, ny, nz = dims[0], dims[1], dims[2]
+    slack = edge * _GAP_SLACK
+    for qi in range(q0, q1):
+        px, py, pz = sx[qi], sy[qi], sz[qi]
+        cx = int(np.floor((px - lx) / edge))
+        cy = int(np.floor((py - ly) / edge))
+        cz = int(np.floor((pz - lz) / edge))
+        cnt = 0
+        worst = np.inf
+        s = 1
+        phase = 0  # 0: the 27 cells, nearest first; 1: a further shell; 2: the ball
+        ex0, ex1, ey0, ey1, ez0, ez1 = cx - 1, cx + 1, cy - 1, cy + 1, cz - 1, cz + 1
+        while True:
+            if phase == 0:  # the three loops walk the offsets table
+                bx0, bx1, by0, by1, bz0, bz1 = 0, _NEAR_FIRST.shape[0] - 1, 0, 0, 0, 0
+            elif phase == 1:
+                bx0, bx1 = max(cx - s, 0), min(cx + s, nx - 1)
+                by0, by1 = max(cy - s, 0), min(cy + s, ny - 1)
+                bz0, bz1 = max(cz - s, 0), min(cz + s, nz - 1)
+            else:
+                rad = math.sqrt(worst) + slack
+                bx0 = max(int(np.floor((px - rad - lx) / edge)), 0)
+                bx1 = min(int(np.floor((px + rad - lx) / edge)), nx - 1)
+                by0 = max(int(np.floor((py - rad - ly) / edge)), 0)
+                by1 = min(int(np.floor((py + rad - ly) / edge)), ny - 1)
+                bz0 = max(int(np.floor((pz - rad - lz) / edge)), 0)
+                bz1 = min(int(np.floor((pz + rad - lz) / edge)), nz - 1)
+            for ix in range(bx0, bx1 + 1):
+                for iy in range(by0, by1 + 1):
+                    for iz in range(bz0, bz1 + 1):
+                        if phase == 0:
+                            gx = cx + _NEAR_FIRST[ix, 0]
+                            gy = cy + _NEAR_FIRST[ix, 1]
+                            gz = cz + _NEAR_FIRST[ix, 2]
+                            if gx < 0 or gy < 0 or gz < 0 or gx >= nx or gy >= ny or gz >= nz:
+                                continue
+                        else:
+                            gx, gy, gz = ix, iy, iz
+                            if ex0 <= ix <= ex1 and ey0 <= iy <= ey1 and ez0 <= iz <= ez1:
+                                continue  # searched before
+                        if cnt == k:  # skip a cell farther than the k-th distance
+                            b = lx + gx * edge
+                            g = max(max(b - px, px - b - edge) - slack, 0.0)
+                            g2 = g * g
+                            b = ly + gy * edge
+                            g = max(max(b - py, py - b - edge) - slack, 0.0)
+                            g2 += g * g
+                            b = lz + gz * edge
+                            g = max(max(b - pz, pz - b - edge) - slack, 0.0)
+                            if g2 + g * g > worst:
+                                continue
+                        c = (gx * ny + gy) * nz + gz
+                        for q in range(start[c], start[c + 1]):
+                            dx = sx[q] - px
+                            dy = sy[q] - py
+                            dz = sz[q] - pz
+                            d = dx * dx + dy * dy + dz * dz
+                            if d > worst:
+                                continue
+                            j = order[q]
+                            if cnt == k:
+                                if d == worst and j > bi[k - 1]:
+                                    continue
+                                m = k - 1
+                            else:
+                                m = cnt
+                                cnt += 1
+                            while m > 0 and (bd[m - 1] > d or (bd[m - 1] == d and bi[m - 1] > j)):
+                                bd[m] = bd[m - 1]
+                                bi[m] = bi[m - 1]
+                                m -= 1
+                            bd[m] = d
+                            bi[m] = j
+                            if cnt == k:
+                                worst = bd[k - 1]
+            if phase == 2:
+                break
+            if phase == 1:
+                ex0, ex1, ey0, ey1, ez0, ez1 = bx0, bx1, by0, by1, bz0, bz1
+            if ex0 <= 0 and ey0 <= 0 and ez0 <= 0 and ex1 >= nx - 1 and ey1 >= ny - 1 \
+                    and ez1 >= nz - 1:
+                break  # the whole grid was searched
+            if cnt == k:
+                phase = 2
+            else:  # cubes of 7, 15, 31 ... cells: few rounds where points are sparse
+                phase = 1
+                s = 2 * s + 1
+        row = order[qi]
+        for m in range(k):
+            out[row, m] = bi[m]
 
 
 def _fps_reference(points: np.ndarray, k: int, start: int = 0) -> np.ndarray:
@@ -318,23 +558,7 @@ def _ball_cells_kernel(pts: np.ndarray, ctr: np.ndarray, bound: float, m: int, n
     ball are ranked by distance with equal distances put in index order. A centre with an
     empty ball measures every point for its nearest."""
     n = pts.shape[0]
-    lo = np.empty(3)
-    dims = np.empty(3, dtype=np.int64)
-    for a in range(3):
-        lo[a] = pts[:, a].min()
-        dims[a] = int(np.floor((pts[:, a].max() - lo[a]) / edge)) + 1
-    keys = np.empty(n, dtype=np.int64)
-    for i in range(n):
-        ix = int(np.floor((pts[i, 0] - lo[0]) / edge))
-        iy = int(np.floor((pts[i, 1] - lo[1]) / edge))
-        iz = int(np.floor((pts[i, 2] - lo[2]) / edge))
-        keys[i] = (ix * dims[1] + iy) * dims[2] + iz
-    by_cell = np.argsort(keys)
-    start = np.zeros(dims[0] * dims[1] * dims[2] + 1, dtype=np.int64)
-    for i in range(n):
-        start[keys[i] + 1] += 1
-    for c in range(start.shape[0] - 1):
-        start[c + 1] += start[c]
+    lo, dims, by_cell, start = _cell_runs(pts, edge)
     b2 = bound * bound
     dist = np.empty(n)
     cand = np.empty(n, dtype=np.int64)

@@ -32,10 +32,12 @@ from runtime.refine import (
 )
 from runtime.sampling import (
     _ball_query_tree,
+    _knn_tree,
     _ranked_neighbours,
     as_points,
     ball_query,
     farthest_point_sampling,
+    knn_graph,
 )
 from runtime.scatter import scatter_points
 from runtime.scene import scale_intrinsics
@@ -196,6 +198,17 @@ def kernels_section(ctx: BenchContext) -> Section:
     sec.rows[-1]["library_same"] = all(
         np.array_equal(a.neighbours, b)
         for a, b in zip(got.levels, _maps_ckdtree(pts, glue.voxel_size, levels)))
+
+    # the surface filter's KNN graph of those points
+    kn = glue.knn_k
+    graph = knn_graph(pts, kn)
+    sec.rows.append(_row(
+        "KNN graph", f"{len(pts):,} points, k = {kn}", {
+            "runtime": lambda: knn_graph(pts, kn),
+            "library": lambda: _knn_tree(as_points(pts), kn)},
+        ctx.repeats, ctx.warmup, None))
+    sec.rows[-1]["library_name"] = "cKDTree query, all cores"
+    sec.rows[-1]["library_same"] = bool(np.array_equal(graph, _knn_tree(as_points(pts), kn)))
 
     # farthest point sampling of the votes of a real run
     rec = record_stage_inputs(det, ctx.scenes[0], frames)

@@ -10,6 +10,8 @@ from runtime.sampling import (
     SPREAD_CAP,
     _ball_query_tree,
     _fps_reference,
+    _knn_cell_edge,
+    _knn_tree,
     as_points,
     ball_query,
     farthest_point_sampling,
@@ -81,6 +83,80 @@ def test_knn_graph_rejects_bad_inputs():
     bad[3, 1] = np.nan
     with pytest.raises(ValueError, match=r"points\[3\]"):
         knn_graph(bad, 2)
+
+
+def _knn_brute(pts, k):
+    """The k nearest by squared float64 distance, equal distances in index order."""
+    return np.argsort(_sq_dist(pts, pts), axis=1, kind="stable")[:, :k]
+
+
+def _surfaces(n, seed=0):
+    """Points on a room's floor, two walls and a box, as scattering leaves them."""
+    rng = np.random.default_rng(seed)
+    uv = rng.random((n, 2))
+    side = rng.integers(0, 4, n)
+    pts = np.zeros((n, 3))
+    pts[side == 0] = np.c_[uv[side == 0] * [6, 5], np.zeros((side == 0).sum())]
+    pts[side == 1] = np.c_[uv[side == 1, 0] * 6, np.zeros((side == 1).sum()),
+                           uv[side == 1, 1] * 2.5]
+    pts[side == 2] = np.c_[np.zeros((side == 2).sum()), uv[side == 2] * [5, 2.5]]
+    pts[side == 3] = np.c_[2 + uv[side == 3] * 0.8, np.full((side == 3).sum(), 0.7)]
+    return pts.astype(np.float32)
+
+
+@pytest.mark.parametrize("cloud", ["volume", "surfaces", "clusters"])
+def test_knn_graph_grid_equals_brute_force_and_tree(cloud):
+    if cloud == "volume":
+        pts = _cloud(3000, seed=1)
+    elif cloud == "surfaces":
+        pts = _surfaces(3000)
+    else:  # 300 clusters of 5 points, far apart for k = 16: the search widens several times
+        rng = np.random.default_rng(2)
+        centres = rng.random((300, 3)) * np.array([40.0, 40.0, 3.0])
+        pts = (np.repeat(centres, 5, axis=0) + rng.normal(0, 0.01, (1500, 3))).astype(np.float32)
+    assert _knn_cell_edge(as_points(pts), 16) is not None  # the compiled grid answers
+    idx = knn_graph(pts, 16)
+    np.testing.assert_array_equal(idx, _knn_brute(pts, 16))
+    np.testing.assert_array_equal(idx, _knn_tree(as_points(pts), 16))
+
+
+def test_knn_graph_grid_ranks_ties_by_index_on_a_lattice():
+    g = np.arange(12, dtype=np.float32) * 0.04  # 1,728 points, many equal distances
+    pts = np.stack(np.meshgrid(g, g, g, indexing="ij"), axis=-1).reshape(-1, 3)
+    pts = pts[np.random.default_rng(3).permutation(len(pts))]
+    assert _knn_cell_edge(as_points(pts), 10) is not None
+    np.testing.assert_array_equal(knn_graph(pts, 10), _knn_brute(pts, 10))
+
+
+def test_knn_graph_grid_keeps_self_first_among_duplicates():
+    pts = np.repeat(_surfaces(700, seed=4), 2, axis=0)  # 1,400 points, each twice
+    idx = knn_graph(pts, 6)
+    np.testing.assert_array_equal(idx[:, 0], np.arange(1400))
+    np.testing.assert_array_equal(idx[:, 1], np.arange(1400) ^ 1)  # then its copy
+    d2 = _sq_dist(pts, pts)
+    np.testing.assert_array_equal(np.take_along_axis(d2, idx, 1),
+                                  np.take_along_axis(d2, _knn_brute(pts, 6), 1))
+
+
+def test_knn_graph_split_over_threads_gives_the_one_thread_graph(monkeypatch):
+    pts = _surfaces(9000, seed=5)
+    monkeypatch.setattr(sampling.os, "cpu_count", lambda: 4)
+    split = knn_graph(pts, 16)  # 4 runs of the kernel, 3 of them in the pool
+    monkeypatch.setattr(sampling, "KNN_THREADS", 1)
+    np.testing.assert_array_equal(split, knn_graph(pts, 16))
+
+
+@pytest.mark.parametrize("outlier", [1e3, 1e7])
+def test_knn_graph_far_outlier_falls_back_to_the_tree(monkeypatch, outlier):
+    pts = _surfaces(2000, seed=6)
+    pts[0] = outlier  # 1e3: the room's points crowd one cell; 1e7: no fine grid fits
+    asked = []
+    tree = sampling._knn_tree
+    monkeypatch.setattr(sampling, "_knn_tree", lambda p, k: asked.append(k) or tree(p, k))
+    idx = knn_graph(pts, 8)
+    assert asked == [8]
+    np.testing.assert_array_equal(idx[1:], _knn_brute(pts, 8)[1:])
+    assert idx[0, 0] == 0
 
 
 # ---------------------------------------------------------------- farthest point sampling
