@@ -4,6 +4,7 @@ tensor is the plain division by 255; a frame stream hands on the same tensor in 
 from __future__ import annotations
 
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -56,6 +57,26 @@ def test_frame_stream_hands_on_the_images_tensor_in_order_in_growing_chunks():
     assert [r[1] for r in stream.results] == list(range(25))
     one = FrameStream(_frame, [4], (8, 6))
     assert [len(c) for c in one] == [1] and one.results[0][1] == 4
+
+
+def test_frame_stream_queues_the_rest_once_the_first_chunk_is_in():
+    later = threading.Event()  # a frame after the first chunk has started
+    early: list[bool] = []  # per first-chunk frame: had a later one started when it ended?
+
+    def fn(i):
+        if i >= 2:
+            later.set()
+            return _frame(i)
+        time.sleep(0.05)
+        early.append(later.is_set())
+        return _frame(i)
+
+    it = iter(FrameStream(fn, list(range(25)), (8, 6), chunk=10, first=2))
+    assert len(next(it)) == 2
+    assert early == [False, False]  # the first chunk's frames ran alone
+    assert later.wait(5.0)  # and the rest decode while the caller encodes the first chunk
+    assert [len(c) for c in it] == [10, 10, 3]
+    assert list(FrameStream(_frame, [], (8, 6))) == []
 
 
 def test_frame_stream_raises_the_first_failing_frames_error_when_its_chunk_comes():
