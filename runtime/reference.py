@@ -36,11 +36,12 @@ from runtime.boxes import box_iou_3d
 from runtime.geometry import CENTROID_CELL
 from runtime.keyframes import validate_pose_array
 from runtime.sampling import _fps_reference as fps_reference
-from runtime.scatter import _back_project, _check_boxes
+from runtime.scatter import _check_boxes
 from runtime.scene import validate_depth, validate_intrinsics
 
 __all__ = [
     "VoxelMapsReference",
+    "back_project_reference",
     "centroid_offsets_reference",
     "dedup_reference",
     "fps_reference",
@@ -130,6 +131,21 @@ def frame_mask_reference(depth: np.ndarray, K: np.ndarray, boxes: np.ndarray | N
     return mask & valid
 
 
+def back_project_reference(
+    depth: np.ndarray, K: np.ndarray, pose: np.ndarray, mask: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """One frame's masked pixels as world points (n, 3) float32 and pixel centres (n, 2)
+    float32, row-major, by matrix products: the reference of ``runtime.scatter._back_project``.
+    """
+    vs, us = np.nonzero(mask)  # row-major order
+    uv = np.stack([us + 0.5, vs + 0.5], axis=1)  # (n, 2) float64 pixel centres
+    d = depth[vs, us].astype(np.float64)  # (n,)
+    rays = np.concatenate([uv, np.ones((uv.shape[0], 1))], axis=1) @ np.linalg.inv(K).T
+    cam = rays * d[:, None]  # (n, 3) camera frame, metres
+    world = cam @ pose[:3, :3].T + pose[:3, 3]  # (n, 3) world frame, metres
+    return world.astype(np.float32), uv.astype(np.float32)
+
+
 def dedup_reference(
     depths: np.ndarray,
     Ks: np.ndarray,
@@ -150,8 +166,8 @@ def dedup_reference(
     for f in range(depths.shape[0]):
         mask = frame_mask_reference(depths[f], Ks[f], None if boxes is None else boxes[f], r)
         pose, _ = validate_pose_array(np.asarray(poses[f], np.float64)[None], "pose")
-        pts, _ = _back_project(validate_depth(depths[f], "depth"),
-                               validate_intrinsics(Ks[f], "K"), pose[0], mask)
+        pts, _ = back_project_reference(validate_depth(depths[f], "depth"),
+                                        validate_intrinsics(Ks[f], "K"), pose[0], mask)
         if kept.shape[0] and pts.shape[0]:
             near = np.zeros(pts.shape[0], dtype=bool)
             p64 = pts.astype(np.float64)

@@ -170,17 +170,59 @@ def _frame_masks(depths: np.ndarray, Ks: np.ndarray, boxes: Sequence[np.ndarray 
                                np.ascontiguousarray(ranges, np.int64), starts, float(r))
 
 
-def _back_project(
-    depth: np.ndarray, K: np.ndarray, pose: np.ndarray, mask: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """World points (n, 3) float32 and pixel centres (n, 2) float32 of the masked pixels."""
-    vs, us = np.nonzero(mask)  # row-major order
-    uv = np.stack([us + 0.5, vs + 0.5], axis=1)  # (n, 2) float64 pixel centres
-    d = depth[vs, us].astype(np.float64)  # (n,)
-    rays = np.concatenate([uv, np.ones((uv.shape[0], 1))], axis=1) @ np.linalg.inv(K).T
-    cam = rays * d[:, None]  # (n, 3) camera frame, metres
-    world = cam @ pose[:3, :3].T + pose[:3, 3]  # (n, 3) world frame, metres
-    return world.astype(np.float32), uv.astype(np.float32)
+def _back_project(depths: np.ndarray, Ks: np.ndarray, poses: np.ndarray, masks: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The masked pixels of every frame as world points: ``(points (n, 3) float32 world,
+    pixels (n, 2) float32 pixel centres, frame (n,) int32)``, frame after frame, row-major
+    within a frame (:func:`_back_project_kernel`; the same bits as the per-frame matrix
+    products of ``runtime.reference.back_project_reference``, which a test holds).
+
+    depths: (F, h, w) float32 metres; Ks: (F, 3, 3) float64; poses: (F, 4, 4) float64
+    camera-to-world; masks: (F, h, w) bool."""
+    kinv = np.linalg.inv(np.asarray(Ks, np.float64).reshape(-1, 3, 3))
+    return _back_project_kernel(np.ascontiguousarray(depths, np.float32),
+                                np.ascontiguousarray(kinv),
+                                np.ascontiguousarray(poses, np.float64).reshape(-1, 4, 4),
+                                np.ascontiguousarray(masks, np.bool_))
+
+
+@numba.njit(cache=True, nogil=True)
+def _back_project_kernel(depths: np.ndarray, kinv: np.ndarray, poses: np.ndarray,
+                         masks: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`_back_project` in one pass: per pixel the ray ``K^-1 [u + .5, v + .5, 1]``
+    times the depth, then ``R x + t``, in float64 and in the order of a matrix product's
+    terms, cast to float32."""
+    nf, h, w = masks.shape
+    n = 0
+    for f in range(nf):
+        for v in range(h):
+            for u in range(w):
+                n += masks[f, v, u]
+    points = np.empty((n, 3), dtype=np.float32)
+    pixels = np.empty((n, 2), dtype=np.float32)
+    frame = np.empty(n, dtype=np.int32)
+    i = 0
+    for f in range(nf):
+        k = kinv[f]
+        pose = poses[f]
+        for v in range(h):
+            pv = v + 0.5
+            for u in range(w):
+                if not masks[f, v, u]:
+                    continue
+                pu = u + 0.5
+                d = np.float64(depths[f, v, u])
+                cx = (pu * k[0, 0] + pv * k[0, 1] + k[0, 2]) * d
+                cy = (pu * k[1, 0] + pv * k[1, 1] + k[1, 2]) * d
+                cz = (pu * k[2, 0] + pv * k[2, 1] + k[2, 2]) * d
+                for a in range(3):
+                    points[i, a] = np.float32(cx * pose[a, 0] + cy * pose[a, 1]
+                                              + cz * pose[a, 2] + pose[a, 3])
+                pixels[i, 0] = np.float32(pu)
+                pixels[i, 1] = np.float32(pv)
+                frame[i] = f
+                i += 1
+    return points, pixels, frame
 
 
 def _check_frame_pose(pose: np.ndarray, where: str) -> None:
@@ -223,8 +265,9 @@ def scatter_frame(
     _check_frame_pose(p[0], "pose")
     rr = _check_r(r)
     b = None if boxes is None else _check_boxes(boxes, (d.shape[1], d.shape[0]), "boxes")
-    mask = _frame_masks(d[None], Kd[None], [b], rr)[0]
-    return _back_project(d, Kd, p[0], mask)
+    masks = _frame_masks(d[None], Kd[None], [b], rr)
+    pts, pix, _ = _back_project(d[None], Kd[None], p[:1], masks)
+    return pts, pix
 
 
 _CELL_MARGIN = 1.0 + 1e-6
@@ -392,28 +435,15 @@ def scatter_points(
     Ks_ok = [validate_intrinsics(K_all[f], f"Ks[{f}]") for f in range(n_frames)]
     b_ok = [None if boxes is None else _check_boxes(boxes[f], (w, h), f"boxes[{f}]")
             for f in range(n_frames)]
-    masks = (_frame_masks(np.stack(checked), np.stack(Ks_ok), b_ok, rr) if n_frames
-             else np.zeros((0, h, w), bool))
-    out_pts, out_pix, out_frame = [], [], []
-    for f in range(n_frames):
-        if not masks[f].any():
-            continue
-        pts, pix = _back_project(checked[f], Ks_ok[f], p_all[f], masks[f])
-        out_pts.append(pts)
-        out_pix.append(pix)
-        out_frame.append(np.full(pts.shape[0], f, dtype=np.int32))
-    if not out_pts:
-        return ScatteredPoints(
-            points=np.zeros((0, 3), dtype=np.float32),
-            frame=np.zeros(0, dtype=np.int32),
-            pixels=np.zeros((0, 2), dtype=np.float32),
-        )
-    starts = np.concatenate([[0], np.cumsum([len(p) for p in out_pts])])
-    points = np.concatenate(out_pts)
+    d_ok = np.stack(checked) if n_frames else np.zeros((0, h, w), np.float32)
+    K_ok = np.stack(Ks_ok) if n_frames else np.zeros((0, 3, 3))
+    masks = _frame_masks(d_ok, K_ok, b_ok, rr) if n_frames else np.zeros((0, h, w), bool)
+    points, pixels, frame = _back_project(d_ok, K_ok, p_all, masks)
+    if not len(points):
+        return ScatteredPoints(points=points, frame=frame, pixels=pixels)
+    starts = np.searchsorted(frame, np.arange(n_frames + 1))  # frame f's points: a run
     sel = dedup_across_frames(points, starts, rr)
-    points = points[sel]
-    pixels = np.concatenate(out_pix)[sel]
-    frame = np.concatenate(out_frame)[sel]
+    points, pixels, frame = points[sel], pixels[sel], frame[sel]
     if points.shape[0] > p_max:
         pick = np.sort(rng.choice(points.shape[0], size=int(p_max), replace=False))
         points, pixels, frame = points[pick], pixels[pick], frame[pick]

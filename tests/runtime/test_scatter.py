@@ -8,8 +8,14 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from runtime.reference import dedup_reference, frame_mask_reference
-from runtime.scatter import ScatteredPoints, dedup_across_frames, scatter_frame, scatter_points
+from runtime.reference import back_project_reference, dedup_reference, frame_mask_reference
+from runtime.scatter import (
+    ScatteredPoints,
+    _back_project,
+    dedup_across_frames,
+    scatter_frame,
+    scatter_points,
+)
 
 H, W = 30, 40
 K = np.array([[50.0, 0.0, 20.0], [0.0, 50.0, 15.0], [0.0, 0.0, 1.0]])
@@ -68,6 +74,22 @@ def test_scatter_frame_back_projects_pixel_centres():
     np.testing.assert_allclose(uv, pix, atol=1e-3)
     u, v = pix[:, 0].astype(int), pix[:, 1].astype(int)
     np.testing.assert_allclose(z, depths[0][v, u], rtol=1e-5)
+
+
+def test_back_projection_is_the_reference_matrix_products_bit_for_bit():
+    rng = np.random.default_rng(7)
+    depths = rng.uniform(0.3, 6.0, (5, H, W)).astype(np.float32)
+    Ks = np.repeat(K[None], 5, axis=0) * rng.uniform(0.8, 1.25, (5, 1, 1))
+    Ks[:, 2] = [0.0, 0.0, 1.0]
+    poses = np.stack([_look(rng.uniform(1, 5, 3), 0.7 * f, -0.1 * f) for f in range(5)])
+    masks = rng.random((5, H, W)) < 0.3
+    masks[2] = False  # a frame with no pixel
+    pts, pix, frame = _back_project(depths, Ks, poses, masks)
+    want = [back_project_reference(depths[f], Ks[f], poses[f], masks[f]) for f in range(5)]
+    np.testing.assert_array_equal(pts, np.concatenate([w[0] for w in want]))
+    np.testing.assert_array_equal(pix, np.concatenate([w[1] for w in want]))
+    np.testing.assert_array_equal(frame, np.repeat(np.arange(5), masks.sum(axis=(1, 2))))
+    assert frame.dtype == np.int32
 
 
 def test_scatter_frame_stride_is_f_r_over_median_depth():
