@@ -118,8 +118,11 @@ def export_checkpoint(
         manifest["parity"]["scene_stage_check"] = (
             f"first scene {scenes[0].name}" if scene_stage_parity else "skipped (asked)")
 
-        ev_onnx = evaluate(Detector(load_bundle(staging), threads=threads), scenes,
-                           max_frames=frames, progress=progress)
+        det_onnx = Detector(load_bundle(staging), threads=threads)
+        ev_onnx = evaluate(det_onnx, scenes, max_frames=frames, progress=progress)
+        # whole images score lower: their own default threshold, chosen the same way
+        ev_whole = evaluate(det_onnx, scenes, max_frames=frames, use_2d_boxes=False,
+                            progress=progress)
         ev_torch = evaluate(torch_detector(model, threads), scenes, max_frames=frames,
                             progress=progress)
         glue = model.glue
@@ -133,11 +136,13 @@ def export_checkpoint(
         replay = glue_replay_parity(model, staging, scenes, frames, threads, progress)
         manifest["parity"]["glue_replay"] = replay
         manifest["metrics"] = metrics_section(ev_onnx, settings, run_metrics, "onnx fp32 bundle")
-        if ev_onnx.best_f1 is not None:  # what Detector.detect shows by default
-            manifest["decode"]["default_score_threshold"] = round(ev_onnx.best_f1["threshold"], 4)
-            manifest["decode"]["default_score_threshold_choice"] = {
-                "rule": "best F1 at 3D IoU 0.25 over all classes", "split": split,
-                "scenes": len(scenes), **ev_onnx.best_f1}
+        for ev, key in ((ev_onnx, "default_score_threshold"),
+                        (ev_whole, "default_score_threshold_no_boxes")):
+            if ev.best_f1 is not None:  # what Detector.detect shows by default
+                manifest["decode"][key] = round(ev.best_f1["threshold"], 4)
+                manifest["decode"][f"{key}_choice"] = {
+                    "rule": "best F1 at 3D IoU 0.25 over all classes", "split": split,
+                    "scenes": len(scenes), **ev.best_f1}
         failures = e2e["failures"] + replay["failures"]
         conclude(staging, out, manifest, e2e, None if not failures else (
             f"{out}: the ONNX bundle does not reproduce PyTorch end to end "

@@ -315,6 +315,14 @@ class Bundle:
         return None if t is None else float(t)
 
     @property
+    def default_score_threshold_no_boxes(self) -> float | None:
+        """:attr:`default_score_threshold` for runs without 2D boxes (whole images scattered:
+        manifest "decode", chosen the same way in that mode), or None when the manifest does
+        not say."""
+        t = self.manifest.get("decode", {}).get("default_score_threshold_no_boxes")
+        return None if t is None else float(t)
+
+    @property
     def session_settings(self) -> SessionSettings:
         """How to run the sessions (manifest ``inference.session``; defaults where absent)."""
         return SessionSettings.from_manifest(self.manifest.get("inference", {}).get("session"),

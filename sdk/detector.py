@@ -315,6 +315,7 @@ class Detector:
         self.model_info = {"name": self.bundle.model_name, "version": self.bundle.model_version}
         self.keyframes = self.bundle.keyframes or DEFAULT_KEYFRAMES
         self.default_score_threshold = self.bundle.default_score_threshold
+        self.default_score_threshold_no_boxes = self.bundle.default_score_threshold_no_boxes
 
     @classmethod
     def from_runner(cls, runner: StageRunner, glue: Any, classes: Sequence[str],
@@ -330,6 +331,7 @@ class Detector:
         self.model_info = dict(model_info or {"name": "scatterdet", "version": "torch"})
         self.keyframes = DEFAULT_KEYFRAMES
         self.default_score_threshold = None
+        self.default_score_threshold_no_boxes = None
         return self
 
     @property
@@ -417,7 +419,9 @@ class Detector:
         use_2d_boxes: scatter inside the frames' 2D boxes (when they have any); False
             scatters whole images. max_frames: keyframes used (default 50).
         score_threshold: keep detections scoring at least this; default: the bundle's
-            ``default_score_threshold`` (chosen on val), else its candidate threshold.
+            ``default_score_threshold`` (chosen on val), or where no 2D boxes are used its
+            ``default_score_threshold_no_boxes`` (chosen on val in that mode, whose scores run
+            lower) when the manifest has one; else the candidate threshold.
         oracle_depth: scatter from the frames' depth instead of the predicted depth.
         meshes: also decode each detection's mesh (``result.meshes``); a BundleError (a
             ValueError) when the bundle has no reconstruction branch.
@@ -440,7 +444,9 @@ class Detector:
                                         pipe.num_classes, pipe.runner, pipe.shape_grid)
             pipe.overlap = self.pipeline.overlap
         if score_threshold is None:
-            score_threshold = self.default_score_threshold
+            whole = not plan.with_boxes and self.default_score_threshold_no_boxes is not None
+            score_threshold = (self.default_score_threshold_no_boxes if whole
+                               else self.default_score_threshold)
         encoded = None
         if pipe.overlap:
             # the image encoder runs on the first keyframes while the frame pool decodes the

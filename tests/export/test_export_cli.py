@@ -240,6 +240,17 @@ def test_manifest_records_end_to_end_parity(exported):
 
 
 @pytest.mark.slow
+def test_manifest_default_thresholds_are_each_modes_best_f1(exported):
+    decode = _manifest(exported.out)["decode"]
+    for key, boxes in (("default_score_threshold", True),
+                       ("default_score_threshold_no_boxes", False)):
+        again = evaluate(Detector(exported.out), exported.scenes, max_frames=FRAMES,
+                         use_2d_boxes=boxes, progress=False)
+        assert decode[f"{key}_choice"]["threshold"] == again.best_f1["threshold"]
+        assert decode[key] == round(again.best_f1["threshold"], 4)
+
+
+@pytest.mark.slow
 def test_manifest_metrics_are_the_onnx_val_scores_with_their_settings(exported):
     metrics = _manifest(exported.out)["metrics"]
     ev = metrics["evaluation"]

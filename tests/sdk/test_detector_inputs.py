@@ -172,3 +172,36 @@ def test_streamed_and_overlapped_detect_gives_the_result_of_every_step_in_turn(t
         assert [(d.class_id, d.score, d.center, d.size, d.yaw) for d in a.detections] == \
             [(d.class_id, d.score, d.center, d.size, d.yaw) for d in b.detections]
         assert "frame_stream" in a.timings and "frame_stream" not in b.timings
+
+
+def _with_thresholds(bundle, out, **decode):
+    """A copy of ``bundle`` whose manifest's "decode" holds ``decode`` (None: key removed)."""
+    import json
+    import shutil
+
+    shutil.copytree(bundle, out)
+    manifest = json.loads((out / "manifest.json").read_text())
+    for key, value in decode.items():
+        manifest["decode"].pop(key, None)
+        if value is not None:
+            manifest["decode"][key] = value
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    return out
+
+
+def test_detector_default_threshold_follows_the_use_of_2d_boxes(tiny_bundle, tiny_scene_dir,
+                                                                 tmp_path):
+    # nothing passes 2.0, everything passes 0.0: which default applied shows in the counts
+    det = Detector(_with_thresholds(tiny_bundle, tmp_path / "b", default_score_threshold=2.0,
+                                    default_score_threshold_no_boxes=0.0))
+    assert det.default_score_threshold_no_boxes == 0.0
+    whole = det.detect(tiny_scene_dir, use_2d_boxes=False)
+    assert len(whole.detections) > 0
+    assert len(det.detect(tiny_scene_dir).detections) == 0  # with the boxes: 2.0
+    assert len(det.detect(tiny_scene_dir, use_2d_boxes=False, score_threshold=2.0)
+               .detections) == 0  # a given threshold wins
+    # a manifest without the no-box threshold keeps the one threshold for both modes
+    old = Detector(_with_thresholds(tiny_bundle, tmp_path / "c", default_score_threshold=2.0,
+                                    default_score_threshold_no_boxes=None))
+    assert old.default_score_threshold_no_boxes is None
+    assert len(old.detect(tiny_scene_dir, use_2d_boxes=False).detections) == 0
