@@ -311,15 +311,17 @@ class Bundle:
     def default_score_threshold(self) -> float | None:
         """The score a detection needs to be shown by default (manifest "decode", chosen on
         the val split by best F1 at IoU 0.25), or None when the manifest does not say."""
-        t = self.manifest.get("decode", {}).get("default_score_threshold")
-        return None if t is None else float(t)
+        return self._decode_value("default_score_threshold")
 
     @property
     def default_score_threshold_no_boxes(self) -> float | None:
         """:attr:`default_score_threshold` for runs without 2D boxes (whole images scattered:
         manifest "decode", chosen the same way in that mode), or None when the manifest does
         not say."""
-        t = self.manifest.get("decode", {}).get("default_score_threshold_no_boxes")
+        return self._decode_value("default_score_threshold_no_boxes")
+
+    def _decode_value(self, key: str) -> float | None:
+        t = self.manifest.get("decode", {}).get(key)
         return None if t is None else float(t)
 
     @property

@@ -125,10 +125,7 @@ def _knn_cell_edge(pts: np.ndarray, k: int) -> float | None:
     if extent.max() <= 0:
         return None  # every point the same
     first = float(np.cbrt(np.prod(np.maximum(extent, extent.max() / 20)) * k / n))
-    dims = np.floor(extent / first).astype(np.int64) + 1
-    cell = np.floor((pts - pts.min(axis=0)) / first).astype(np.int64)
-    keys = np.sort((cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2])
-    occupied = int(np.count_nonzero(np.diff(keys))) + 1
+    occupied = int(np.count_nonzero(np.diff(_cell_runs(pts, first)[3])))
     edge = first * float(np.clip(np.sqrt(KNN_CELL_POINTS * occupied / n), 1 / 8, 8))
     fits = float(np.cbrt(np.prod(extent / edge + 1.0) / CELL_GRID_CELLS))
     if fits > 4.0:
@@ -240,7 +237,7 @@ def _knn_cells_kernel(sx: np.ndarray, sy: np.ndarray, sz: np.ndarray, order: np.
         cnt = 0
         worst = np.inf
         s = 1
-        phase = 0  # 0: the 27 cells, nearest first; 1: a further shell; 2: the ball
+        phase = 0  # 0: the 27 cells, nearest first; 1: a wider cube; 2: the ball
         ex0, ex1, ey0, ey1, ez0, ez1 = cx - 1, cx + 1, cy - 1, cy + 1, cz - 1, cz + 1
         while True:
             if phase == 0:  # the three loops walk the offsets table
