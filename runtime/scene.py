@@ -439,11 +439,16 @@ def read_matrix(path: Path) -> np.ndarray:
 def decode_color(data: np.ndarray) -> np.ndarray | None:
     """Encoded JPEG/PNG bytes (a uint8 array) as (H, W, 3) uint8 RGB, or None when OpenCV
     cannot decode them. The one decoder of colour frames: files (:func:`read_color`) and the
-    service's uploads alike (OpenCV, EXIF orientation applied)."""
+    service's uploads alike.
+
+    The pixels are the stored ones: an EXIF orientation tag is ignored (OpenCV would otherwise
+    turn the image), so the decoded size is the header's (:func:`image_size_of`, which the 2D
+    boxes are checked against and the intrinsics scaled with) and K, given for the pixel grid
+    the camera wrote, stays true (FORMAT.md)."""
     import cv2
 
     try:
-        img = cv2.imdecode(data, cv2.IMREAD_COLOR)
+        img = cv2.imdecode(data, cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
     except cv2.error:
         return None
     if img is None or img.ndim != 3 or img.shape[2] != 3:

@@ -325,3 +325,34 @@ def test_turn_scene_moves_poses_and_boxes_together(tmp_path):
     want = box_corners(scene.gt_boxes()[0]) @ M[:3, :3].T + M[:3, 3]
     np.testing.assert_allclose(box_corners(turned.gt_boxes()[0]), want, atol=1e-9)
     assert turned.root is None  # world-frame files of the original are not mixed in
+
+
+def _jpeg_with_orientation(image: np.ndarray, orientation: int) -> bytes:
+    """``image`` (H, W, 3) RGB as a JPEG whose EXIF says to turn it (6: a quarter turn)."""
+    import io
+
+    from PIL import Image
+
+    exif = Image.Exif()
+    exif[0x0112] = orientation
+    buf = io.BytesIO()
+    Image.fromarray(image).save(buf, format="JPEG", quality=95, exif=exif.tobytes())
+    return buf.getvalue()
+
+
+def test_exif_orientation_is_ignored_so_decoded_size_is_the_checked_size(tmp_path):
+    # a phone JPEG stored 320x240 with orientation 6 (display: 240 wide, 320 high); OpenCV's
+    # default decode would turn it, leaving the boxes' check and K on the stored grid
+    root = _scene(tmp_path)
+    color = root / "color" / "0.jpg"
+    stored = read_scene(root).frames[0].color()
+    tagged = _jpeg_with_orientation(stored, 6)
+    assert cv2.imdecode(np.frombuffer(tagged, np.uint8), cv2.IMREAD_COLOR).shape[:2] == (320, 240)
+    color.write_bytes(tagged)
+    frame = read_scene(root).frames[0]
+    img = frame.color()
+    assert frame.image_size == (320, 240)
+    assert img.shape == (240, 320, 3)
+    untagged = cv2.imdecode(np.frombuffer(_jpeg_with_orientation(stored, 1), np.uint8),
+                            cv2.IMREAD_COLOR)[:, :, ::-1]
+    np.testing.assert_array_equal(img, untagged)

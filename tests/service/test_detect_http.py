@@ -121,6 +121,36 @@ def test_generated_scene_round_trips_equal_to_detector_detect(client, request_of
     assert r.headers["x-scatterdet-detections"] == str(len(local.detections))
 
 
+def _with_orientation(req, orientation: int):
+    """The request with each image re-saved as a JPEG whose EXIF orientation is ``orientation``
+    (the same compressed pixels whatever the tag)."""
+    from dataclasses import replace
+
+    from PIL import Image
+
+    images = []
+    for data in req.images:
+        exif = Image.Exif()
+        exif[0x0112] = orientation
+        buf = io.BytesIO()
+        with Image.open(io.BytesIO(data)) as im:
+            im.convert("RGB").save(buf, format="JPEG", quality=95, exif=exif.tobytes())
+        images.append(buf.getvalue())
+    return replace(req, images=images, fmt="jpg")
+
+
+def test_exif_orientation_is_ignored_like_the_scene_reader(client, request_of):
+    # phone JPEGs carry an orientation tag; the pixels, K and 2D boxes are those of the stored
+    # grid (the tag turned, the boxes would fall outside the 120-wide image and be refused)
+    req = request_of("jpg")
+    plain = _post(client, _with_orientation(req, 1))
+    turned = _post(client, _with_orientation(req, 6))
+    assert plain.status_code == 200, plain.text
+    assert turned.status_code == 200, turned.text
+    assert len(plain.json()["detections"]) > 0
+    assert turned.json()["detections"] == plain.json()["detections"]
+
+
 def test_options_threshold_frames_seed_and_points(client, request_of, local_detector):
     req = request_of()
     r = _post(client, req, score_threshold=0.5, max_frames=4, seed=3, return_points="true")
