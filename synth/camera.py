@@ -113,7 +113,8 @@ class Trajectory:
         return T
 
 
-def _sine(rng: np.random.Generator, amp: float, cycles: tuple[float, float]):
+def _sine(rng: np.random.Generator, amp: float,
+          cycles: tuple[float, float]) -> tuple[float, float, float]:
     return float(amp), float(rng.uniform(*cycles)), float(rng.uniform(0, 2 * np.pi))
 
 
