@@ -20,6 +20,7 @@ import platform
 import tomllib
 from collections.abc import Mapping
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -30,7 +31,13 @@ import torch
 from export.onnx_export import OPSET, PARITY_RTOL, export_stage
 from export.torch_runner import TorchStageRunner
 from export.wrappers import model_stages
-from runtime.bundle import FORMAT_VERSION, MANIFEST_NAME, SessionSettings, config_sha256
+from runtime.bundle import (
+    FORMAT_VERSION,
+    MANIFEST_NAME,
+    NO_BOX_STAGES,
+    SessionSettings,
+    config_sha256,
+)
 from runtime.meshing import DEFAULT_MESH_GRID, GRID_MARGIN
 from runtime.pipeline import Pipeline, RecordingRunner
 from train.model import ScatterDet
@@ -107,8 +114,16 @@ def export_bundle(
     keyframes: int = 50,
     opset: int = OPSET,
     rtol: float = PARITY_RTOL,
+    no_box: ScatterDet | None = None,
+    no_box_info: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Export ``model`` as a bundle in ``out_dir``; returns the manifest written.
+
+    no_box: the no-box detector (``export.no_box.no_box_model``: ``model`` with other stage-3
+    weights), exported as the stages of ``runtime.bundle.NO_BOX_STAGES`` with float16 weight
+    storage and checked as the others (its real-scene case: ``parity_scene`` without its 2D
+    boxes); no_box_info: where its weights come from, stored as the manifest's
+    ``no_box_detector``.
 
     Every stage is exported, checked and held equal to PyTorch on its example inputs at two
     sizes (and on ``parity_scene``'s real stage inputs when given, see
@@ -153,6 +168,16 @@ def export_bundle(
     for stage in model_stages(cfg):
         stages[stage] = export_stage(model, stage, out / f"{stage}.onnx", opset=opset,
                                      metadata=meta, extra_cases=extra.get(stage, ()), rtol=rtol)
+    if no_box is not None:
+        whole: dict[str, dict[str, np.ndarray]] = {}
+        if parity_scene is not None:  # the same frames, scattered whole
+            whole = scene_stage_inputs(no_box, SimpleNamespace(
+                images=parity_scene.images, K=parity_scene.K, poses=parity_scene.poses))
+        for base, alt in NO_BOX_STAGES.items():
+            cases = [("scene_no_box", whole[base])] if base in whole else []
+            stages[alt] = export_stage(no_box, base, out / f"{alt}.onnx", opset=opset,
+                                       metadata=meta, extra_cases=cases, rtol=rtol, name=alt,
+                                       weights_fp16=True)
 
     glue = model.glue
     manifest: dict[str, Any] = {
@@ -201,6 +226,13 @@ def export_bundle(
         "stages": {s: {**e.spec.to_dict(), "exporter": e.exporter, "opset": e.opset}
                    for s, e in stages.items()},
     }
+    if no_box is not None:
+        manifest["no_box_detector"] = {
+            "stages": dict(NO_BOX_STAGES),
+            "use": "run in place of backbone and proposal when no 2D boxes are used; image "
+                   "and point stages shared",
+            "weights": "stored float16 (exactly), computed float32",
+            **_jsonable(dict(no_box_info or {}))}
     tmp = manifest_path.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(manifest, indent=2, allow_nan=False) + "\n", encoding="utf-8")
     tmp.replace(manifest_path)

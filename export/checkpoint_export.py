@@ -62,9 +62,14 @@ def export_checkpoint(
     min_matched_fraction: float = 1.0,
     map_tolerance: float = MAP_TOLERANCE,
     progress: bool = True,
+    no_box_weights: str | Path | None = None,
 ) -> dict[str, Any]:
     """Export ``checkpoint`` to the bundle ``out`` (and ``<out>-int8`` with ``quantize``),
     verified end to end on the first ``parity_scenes`` scenes of ``data``/``split``.
+
+    no_box_weights: the no-box detector's stage-3 weights (``export.no_box``: a float16 file
+    of them, or a full checkpoint of a run that trained stage 3 only from ``checkpoint``);
+    the bundle then carries it, its end-to-end parity (whole images) and its no-box metrics.
 
     Returns a summary (paths, parity, metrics, int8 speed). Raises ValueError for bad
     arguments, ``export.onnx_export.ParityError`` / ``ExportError`` when a stage does not
@@ -96,6 +101,14 @@ def export_checkpoint(
 
     train_cfg = run_config(ckpt)
     model = load_model(ckpt)
+    no_box, no_box_info = None, None
+    if no_box_weights is not None:
+        from export.no_box import load_no_box_weights, no_box_model
+        from runtime.bundle import file_sha256
+
+        nb_path = Path(no_box_weights)
+        no_box = no_box_model(model, load_no_box_weights(nb_path, model))
+        no_box_info = {"weights_file": nb_path.name, "weights_sha256": file_sha256(nb_path)}
     data = Path(data)
     scenes = scene_dirs(data, split, parity_scenes)
     info = data_info(data, split, scenes, train_cfg.data)
@@ -114,7 +127,7 @@ def export_checkpoint(
         manifest = export_bundle(
             model, staging, train_config=train_cfg.to_dict(), data_info=info,
             metrics=run_metrics, parity_scene=scene, model_version=model_version,
-            keyframes=frames)
+            keyframes=frames, no_box=no_box, no_box_info=no_box_info)
         manifest["parity"]["scene_stage_check"] = (
             f"first scene {scenes[0].name}" if scene_stage_parity else "skipped (asked)")
 
@@ -133,9 +146,23 @@ def export_checkpoint(
                                 map_tolerance=map_tolerance)
         e2e["torch_median_stage_ms"] = dict(ev_torch.stage_ms)
         manifest["parity"]["end_to_end"] = e2e
+        failures = list(e2e["failures"])
+        if no_box is not None:  # whole images run the no-box detector: held equal as well
+            ev_whole_torch = evaluate(torch_detector(model, threads, no_box), scenes,
+                                      max_frames=frames, use_2d_boxes=False, progress=progress)
+            e2e_whole = end_to_end_parity(
+                ev_whole, ev_whole_torch, score_threshold=glue.score_threshold,
+                max_detections=glue.max_detections, nms_iou=glue.nms_iou,
+                names=("onnx", "torch"), min_matched_fraction=min_matched_fraction,
+                map_tolerance=map_tolerance)
+            manifest["parity"]["end_to_end_no_box"] = e2e_whole
+            failures += [f"without 2D boxes: {f}" for f in e2e_whole["failures"]]
         replay = glue_replay_parity(model, staging, scenes, frames, threads, progress)
         manifest["parity"]["glue_replay"] = replay
         manifest["metrics"] = metrics_section(ev_onnx, settings, run_metrics, "onnx fp32 bundle")
+        manifest["metrics"]["no_box"] = metrics_section(
+            ev_whole, {**settings, "use_2d_boxes": False}, None,
+            "onnx bundle, no-box detector" if no_box is not None else "onnx fp32 bundle")
         for ev, key in ((ev_onnx, "default_score_threshold"),
                         (ev_whole, "default_score_threshold_no_boxes")):
             if ev.best_f1 is not None:  # what Detector.detect shows by default
@@ -143,7 +170,7 @@ def export_checkpoint(
                 manifest["decode"][f"{key}_choice"] = {
                     "rule": "best F1 at 3D IoU 0.25 over all classes", "split": split,
                     "scenes": len(scenes), **ev.best_f1}
-        failures = e2e["failures"] + replay["failures"]
+        failures += replay["failures"]
         conclude(staging, out, manifest, e2e, None if not failures else (
             f"{out}: the ONNX bundle does not reproduce PyTorch end to end "
             f"({'; '.join(failures)})"))
@@ -153,6 +180,7 @@ def export_checkpoint(
         "end_to_end": brief(e2e),
         "glue_replay": {k: replay[k] for k in ("passed", "totals", "matched_fraction")},
         "metrics": {k: manifest["metrics"][k] for k in MAP_KEYS.values()},
+        "metrics_no_box": {k: manifest["metrics"]["no_box"][k] for k in MAP_KEYS.values()},
         "median_stage_ms": manifest["metrics"]["median_stage_ms"],
     }
     if quantize:
@@ -191,13 +219,15 @@ def glue_replay_parity(model: Any, bundle_dir: Path, scenes: list[Path], frames:
                          errors=runner.errors)
 
 
-def torch_detector(model: Any, threads: int | None = None) -> Any:
-    """An ``sdk.Detector`` running ``model`` in eager PyTorch (the parity reference)."""
+def torch_detector(model: Any, threads: int | None = None, no_box: Any = None) -> Any:
+    """An ``sdk.Detector`` running ``model`` in eager PyTorch (the parity reference), with the
+    no-box detector ``no_box`` on whole images when given."""
     from export.torch_runner import TorchStageRunner
     from sdk.detector import Detector
 
-    return Detector.from_runner(TorchStageRunner(model, threads), model.glue, model.cfg.classes,
-                                {"name": "scatterdet", "version": "torch"})
+    return Detector.from_runner(TorchStageRunner(model, threads, no_box), model.glue,
+                                model.cfg.classes, {"name": "scatterdet", "version": "torch"},
+                                no_box_detector=no_box is not None)
 
 
 def parity_inputs(model: Any, scene_dir: Path, frames: int) -> Any:

@@ -52,6 +52,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help=f"largest end-to-end mAP@0.25 / @0.5 difference of ONNX and PyTorch "
                    f"(default {MAP_TOLERANCE}); free-running runs diverge where a depth "
                    "threshold flips, and the glue replay stays exact either way")
+    p.add_argument("--no-box-weights", help="the no-box detector's stage-3 weights (a "
+                   "float16 file of `python -m export.no_box extract`, or a full checkpoint "
+                   "of a stage-3 run from CHECKPOINT), run on whole images")
     p.add_argument("--model-version", help="version recorded in the bundle (default: the "
                    "code's version)")
     p.add_argument("--threads", type=int, help="intra-op threads (onnxruntime and torch)")
@@ -78,7 +81,8 @@ def run(args: argparse.Namespace) -> int:
             model_version=args.model_version, threads=args.threads,
             timing_repeats=args.timing_repeats,
             scene_stage_parity=not args.no_scene_stage_parity,
-            min_matched_fraction=args.min_matched_fraction, map_tolerance=args.map_tolerance)
+            min_matched_fraction=args.min_matched_fraction, map_tolerance=args.map_tolerance,
+            no_box_weights=args.no_box_weights)
     except ExportParityError as e:
         print(f"scatterdet export: FAILED: {e}", file=sys.stderr)
         return 1

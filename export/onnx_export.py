@@ -68,6 +68,7 @@ __all__ = [
     "relative_error",
     "run_torch",
     "stage_spec",
+    "store_weights_fp16",
 ]
 
 OPSET = 18
@@ -361,6 +362,42 @@ def _set_metadata(model: onnx.ModelProto, metadata: Mapping[str, str]) -> None:
         model.metadata_props.add(key=str(k), value=str(v))
 
 
+FP16_MIN_ELEMENTS = 256
+"""Initializers smaller than this stay float32 in :func:`store_weights_fp16` (biases, norms:
+they weigh nothing, and a Cast node each would only add nodes)."""
+
+
+def store_weights_fp16(model: onnx.ModelProto, min_elements: int = FP16_MIN_ELEMENTS) -> int:
+    """Store ``model``'s float32 initializers in float16 where that loses nothing: each one of
+    at least ``min_elements`` values, every value exactly a float16 (weights rounded to
+    float16 beforehand, as ``export.no_box`` stores them), becomes a float16 initializer and a
+    Cast to float32 at the head of the graph, under the original name. The graph computes
+    exactly what it did (onnxruntime folds the Casts when the session is built); the file
+    holds half the bytes. Returns the number of initializers converted."""
+    from onnx import numpy_helper
+
+    graph = model.graph
+    kept: list[onnx.TensorProto] = []
+    casts: list[onnx.NodeProto] = []
+    for init in graph.initializer:
+        if init.data_type == onnx.TensorProto.FLOAT and int(np.prod(init.dims)) >= min_elements:
+            values = numpy_helper.to_array(init)
+            half = values.astype(np.float16)
+            if np.array_equal(half.astype(np.float32), values):
+                kept.append(numpy_helper.from_array(half, f"{init.name}__fp16"))
+                casts.append(onnx.helper.make_node(
+                    "Cast", [f"{init.name}__fp16"], [init.name], to=onnx.TensorProto.FLOAT,
+                    name=f"{init.name}__widen"))
+                continue
+        kept.append(init)
+    del graph.initializer[:]
+    graph.initializer.extend(kept)
+    nodes = list(graph.node)
+    del graph.node[:]
+    graph.node.extend([*casts, *nodes])
+    return len(casts)
+
+
 def ort_session(path: str | Path, threads: int | None = None) -> ort.InferenceSession:
     """A CPU session built as the runtime builds it (ORT_ENABLE_ALL)."""
     opts = ort.SessionOptions()
@@ -396,8 +433,15 @@ def export_stage(
     extra_cases: Sequence[tuple[str, Mapping[str, np.ndarray]]] = (),
     rtol: float = PARITY_RTOL,
     exporters: Sequence[str] = EXPORTERS,
+    name: str | None = None,
+    weights_fp16: bool = False,
 ) -> ExportedStage:
     """Export one stage of ``model`` (in eval mode) to ``path`` and verify it.
+
+    name: the stage's name in the bundle when it differs from ``stage`` (the no-box
+    detector's ``backbone_no_box`` is a ``backbone`` stage of another model); weights_fp16:
+    store the exactly-float16 weights in float16 (:func:`store_weights_fp16`) before the
+    checks, which then hold the stored graph to PyTorch.
 
     metadata: key/value strings written into the file's metadata_props. extra_cases: further
     (name, inputs) cases for the parity check, e.g. a real scene's stage inputs. exporters:
@@ -416,6 +460,7 @@ def export_stage(
     out.parent.mkdir(parents=True, exist_ok=True)
     cfg = model.cfg
     spec = stage_spec(cfg, stage, file=out.name)
+    label = name or stage
     cases: list[tuple[str, Mapping[str, np.ndarray]]] = [
         ("dummy", cls.dummy_inputs(cfg, scale=1, seed=0)),
         ("dummy_resized", cls.dummy_inputs(cfg, scale=2, seed=1)),
@@ -427,23 +472,26 @@ def export_stage(
         parity_failed = False
         used = ""
         parity: list[StageParity] = []
-        for name in exporters:
+        for exporter in exporters:
             try:
-                _EXPORT_FNS[name](wrapper, spec, _torch_args(spec.inputs, cases[0][1]), out,
+                _EXPORT_FNS[exporter](wrapper, spec, _torch_args(spec.inputs, cases[0][1]), out,
                                   opset)
                 graph = onnx.load(str(out))
                 _check_interface(graph, spec)
-                _set_metadata(graph, {"stage": stage, "exporter": name, **(metadata or {})})
+                _set_metadata(graph, {"stage": label, "exporter": exporter,
+                                      **(metadata or {})})
+                if weights_fp16:
+                    store_weights_fp16(graph)
                 onnx.save(graph, str(out))
                 onnx.checker.check_model(str(out), full_check=True)
                 parity = _parity(wrapper, spec, out, cases)
             except Exception as e:  # every failure is reported below
-                failures.append(f"{name}: {type(e).__name__}: {str(e)[:2000]}")
+                failures.append(f"{exporter}: {type(e).__name__}: {str(e)[:2000]}")
                 continue
             bad = [p for p in parity if p.max_rel > rtol]
             if bad:
                 parity_failed = True
-                failures.append(f"{name}: onnxruntime differs from PyTorch by more than "
+                failures.append(f"{exporter}: onnxruntime differs from PyTorch by more than "
                                 f"rtol={rtol:g}:\n" + "\n".join(
                                     f"  case {p.case!r} {p.sizes}: " + ", ".join(
                                         f"{o.name} max_rel={o.max_rel:.3g} "
@@ -451,16 +499,16 @@ def export_stage(
                                         for o in p.outputs if o.max_rel > rtol)
                                     for p in bad))
                 continue
-            used = name
+            used = exporter
             break
     if not used:
         error = ParityError if parity_failed else ExportError
-        raise error(f"stage {stage!r}: no exporter produced a graph that passes:\n"
+        raise error(f"stage {label!r}: no exporter produced a graph that passes:\n"
                     + "\n".join(failures))
     if failures:
-        warnings.warn(f"stage {stage!r}: exported with {used!r} after {'; '.join(failures)}",
+        warnings.warn(f"stage {label!r}: exported with {used!r} after {'; '.join(failures)}",
                       RuntimeWarning, stacklevel=2)
-    final = StageSpec(name=stage, file=out.name, sha256=file_sha256(out), inputs=spec.inputs,
+    final = StageSpec(name=label, file=out.name, sha256=file_sha256(out), inputs=spec.inputs,
                       outputs=spec.outputs)
     return ExportedStage(spec=final, path=out, exporter=used, opset=opset, parity=tuple(parity))
 

@@ -6,6 +6,7 @@ A bundle directory::
     <bundle>/manifest.json
              image_encoder.onnx  point_features.onnx  backbone.onnx  proposal.onnx
              [shape_decoder.onnx]   (optional: the reconstruction branch)
+             [backbone_no_box.onnx  proposal_no_box.onnx]   (optional: the no-box detector)
 
 A bundle with the reconstruction branch lists the optional stage ``shape_decoder`` (shape code
 and unit-frame points -> occupancy logits) and its proposal stage has the extra output
@@ -38,6 +39,7 @@ from runtime.refine import RefineParams
 __all__ = [
     "FORMAT_VERSION",
     "MANIFEST_NAME",
+    "NO_BOX_STAGES",
     "OPTIONAL_STAGES",
     "STAGES",
     "Bundle",
@@ -64,8 +66,13 @@ MANIFEST_NAME = "manifest.json"
 STAGES: tuple[str, ...] = ("image_encoder", "point_features", "backbone", "proposal")
 """The four learned stages, in pipeline order; each is one ``<stage>.onnx`` of the bundle."""
 
-OPTIONAL_STAGES: tuple[str, ...] = ("shape_decoder",)
-"""Stages a bundle may add: the reconstruction branch's mesh decoder."""
+NO_BOX_STAGES: dict[str, str] = {"backbone": "backbone_no_box", "proposal": "proposal_no_box"}
+"""The no-box detector: a second backbone and proposal stage, trained on whole-image
+scattering, which the pipeline runs in place of these two when no 2D boxes are used. Same
+inputs and outputs as the stages they stand in for; a bundle has both or neither."""
+
+OPTIONAL_STAGES: tuple[str, ...] = ("shape_decoder", *NO_BOX_STAGES.values())
+"""Stages a bundle may add: the reconstruction branch's mesh decoder, the no-box detector."""
 
 SHAPE_CODE = "shape_code"
 """The proposal output that carries each proposal's shape code in a reconstruction bundle."""
@@ -355,6 +362,11 @@ class Bundle:
             return min(self.shape_grid, DEFAULT_MESH_GRID)
         return int(value)
 
+    @property
+    def has_no_box_detector(self) -> bool:
+        """True when the bundle has the no-box detector (:data:`NO_BOX_STAGES`)."""
+        return all(s in self.stages for s in NO_BOX_STAGES.values())
+
     def stage_path(self, stage: str) -> Path:
         return self.root / self.stages[stage].file
 
@@ -406,6 +418,8 @@ def load_bundle(path: str | Path) -> Bundle:
             raise BundleError(f"stage {spec.name!r}: checksum mismatch for {spec.file!r}: "
                               f"manifest says sha256 {spec.sha256}, file has {digest}")
 
+    _check_no_box_stages(stages, mpath)
+
     cfg = manifest.get("model_config")
     if not isinstance(cfg, dict):
         raise BundleError(f"{mpath}: 'model_config' must be an object")
@@ -431,6 +445,23 @@ def load_bundle(path: str | Path) -> Bundle:
                                                                for c in classes):
         raise BundleError(f"{mpath}: model_config 'classes' must be a non-empty list of names")
     return Bundle(root=root, manifest=manifest, glue=glue, classes=tuple(classes), stages=stages)
+
+
+def _check_no_box_stages(stages: Mapping[str, StageSpec], where: Path) -> None:
+    """The no-box detector's stages come together, each with the interface of the stage it
+    stands in for (the pipeline feeds them the same arrays)."""
+    have = [s for s in NO_BOX_STAGES.values() if s in stages]
+    if not have:
+        return
+    if len(have) != len(NO_BOX_STAGES):
+        lacking = [s for s in NO_BOX_STAGES.values() if s not in stages]
+        raise BundleError(f"{where}: the no-box detector needs the stages "
+                          f"{list(NO_BOX_STAGES.values())}; {lacking} missing")
+    for base, alt in NO_BOX_STAGES.items():
+        a, b = stages[base], stages[alt]
+        if (a.inputs, a.outputs) != (b.inputs, b.outputs):
+            raise BundleError(f"{where}: stage {alt!r} must have the inputs and outputs of "
+                              f"{base!r} (it runs in its place without 2D boxes)")
 
 
 def _check_glue_section(section: Any, glue: GlueParams, where: Path) -> None:

@@ -28,6 +28,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from runtime.bundle import (
+    NO_BOX_STAGES,
     SHAPE_CODE,
     Bundle,
     BundleError,
@@ -142,6 +143,12 @@ class StageDispatch:
     def shape_decoder(self, **inputs: np.ndarray) -> Arrays:
         return self._run("shape_decoder", inputs)
 
+    def backbone_no_box(self, **inputs: np.ndarray) -> Arrays:
+        return self._run("backbone_no_box", inputs)
+
+    def proposal_no_box(self, **inputs: np.ndarray) -> Arrays:
+        return self._run("proposal_no_box", inputs)
+
 
 class OnnxStageRunner(StageDispatch):
     """The bundle's onnxruntime sessions as a :class:`StageRunner`; every call's inputs are
@@ -252,18 +259,32 @@ class Pipeline:
         self.runner: StageRunner = (OnnxStageRunner(bundle, runner)
                                     if isinstance(runner, Mapping) else runner)
         self.shape_grid: int | None = bundle.mesh_grid if bundle.has_reconstruction else None
+        self.no_box_detector: bool = bundle.has_no_box_detector
 
     @classmethod
     def with_params(cls, glue: GlueParams, num_classes: int, runner: StageRunner,
-                    shape_grid: int | None = None) -> Pipeline:
+                    shape_grid: int | None = None, *, no_box_detector: bool = False
+                    ) -> Pipeline:
         """shape_grid: marching-cubes cells per axis when ``runner`` has the reconstruction
-        branch (a ``shape_decoder`` stage and the proposal's ``shape_code``), else None."""
+        branch (a ``shape_decoder`` stage and the proposal's ``shape_code``), else None;
+        no_box_detector: ``runner`` has the no-box detector's stages
+        (``runtime.bundle.NO_BOX_STAGES``), run in place of backbone and proposal on whole
+        images."""
         self = cls.__new__(cls)
         self.glue = glue
         self.num_classes = int(num_classes)
         self.runner = runner
         self.shape_grid = shape_grid
+        self.no_box_detector = bool(no_box_detector)
         return self
+
+    def with_glue(self, glue: GlueParams) -> Pipeline:
+        """The same stages, reconstruction, no-box detector and overlap with other glue
+        parameters."""
+        out = Pipeline.with_params(glue, self.num_classes, self.runner, self.shape_grid,
+                                   no_box_detector=self.no_box_detector)
+        out.overlap = self.overlap
+        return out
 
     @property
     def has_reconstruction(self) -> bool:
@@ -470,8 +491,12 @@ class Pipeline:
             pf = timed("point_features", self.runner.point_features, **pf_inputs)
             frame, vin = frame_and_voxels()
             timings.update(side)
+        # without 2D boxes, the no-box detector where the bundle has one (same interface)
+        whole = boxes is None and self.no_box_detector
+        run_backbone, run_proposal = (getattr(self.runner, NO_BOX_STAGES[s] if whole else s)
+                                      for s in ("backbone", "proposal"))
         bb = timed(
-            "backbone", self.runner.backbone,
+            "backbone", run_backbone,
             point_features=frame.features(pf["point_features"]),
             point_to_voxel=vin.point_to_voxel,
             voxel_xyz=vin.voxel_xyz,
@@ -480,7 +505,7 @@ class Pipeline:
             **{f"up_index_{i}": a for i, a in enumerate(vin.up_index)},
         )
         prin = timed("build_proposal_inputs", build_proposal_inputs, bb["vote_xyz"], glue)
-        prop = timed("proposal", self.runner.proposal, vote_xyz=bb["vote_xyz"],
+        prop = timed("proposal", run_proposal, vote_xyz=bb["vote_xyz"],
                      vote_features=bb["vote_features"], center_index=prin.center_index,
                      group_index=prin.group_index)
         refine = glue.refine is not None and boxes is not None and labels is not None

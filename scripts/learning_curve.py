@@ -38,7 +38,6 @@ def evaluate_snapshots(run: Path, data: Path, limit: int | None, frames: int,
     decoding of the curve's points before it); a run's curve.jsonl holds one kind."""
     import dataclasses
 
-    from runtime.pipeline import Pipeline
     from sdk.eval_cli import load_detector
     from sdk.evaluate import evaluate, scene_dirs
 
@@ -62,8 +61,7 @@ def evaluate_snapshots(run: Path, data: Path, limit: int | None, frames: int,
         if fuse_iou is not None:
             glue = dataclasses.replace(glue, fuse_iou=float(fuse_iou))
         if glue != pipe.glue:
-            det.pipeline = Pipeline.with_params(glue, pipe.num_classes, pipe.runner,
-                                                pipe.shape_grid)
+            det.pipeline = pipe.with_glue(glue)
         key = (snap.name, det.pipeline.glue.fuse_iou)
         wanted.add(key)
         if key in done:

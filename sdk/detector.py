@@ -320,13 +320,16 @@ class Detector:
     @classmethod
     def from_runner(cls, runner: StageRunner, glue: Any, classes: Sequence[str],
                     model_info: Mapping[str, str] | None = None,
-                    shape_grid: int | None = None) -> Detector:
+                    shape_grid: int | None = None, *, no_box_detector: bool = False
+                    ) -> Detector:
         """A Detector over any StageRunner (e.g. eager PyTorch for evaluation and benchmarks);
         shape_grid: marching-cubes cells per axis when the runner has the reconstruction
-        branch (see ``Pipeline.with_params``)."""
+        branch; no_box_detector: the runner has the no-box detector's stages (see
+        ``Pipeline.with_params``)."""
         self = cls.__new__(cls)
         self.bundle = None  # type: ignore[assignment]
-        self.pipeline = Pipeline.with_params(glue, len(classes), runner, shape_grid)
+        self.pipeline = Pipeline.with_params(glue, len(classes), runner, shape_grid,
+                                             no_box_detector=no_box_detector)
         self.classes = tuple(classes)
         self.model_info = dict(model_info or {"name": "scatterdet", "version": "torch"})
         self.keyframes = DEFAULT_KEYFRAMES
@@ -440,9 +443,7 @@ class Detector:
         prep_ms = (time.perf_counter() - t0) * 1e3
         pipe = self.pipeline
         if not refine and pipe.glue.refine is not None:
-            pipe = Pipeline.with_params(dataclasses.replace(pipe.glue, refine=None),
-                                        pipe.num_classes, pipe.runner, pipe.shape_grid)
-            pipe.overlap = self.pipeline.overlap
+            pipe = pipe.with_glue(dataclasses.replace(pipe.glue, refine=None))
         if score_threshold is None:
             whole = not plan.with_boxes and self.default_score_threshold_no_boxes is not None
             score_threshold = (self.default_score_threshold_no_boxes if whole

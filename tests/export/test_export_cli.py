@@ -19,10 +19,17 @@ import pytest
 import export.bundle
 from export import cli
 from export.checkpoint_export import export_checkpoint
+from export.no_box import (
+    extract_no_box_weights,
+    load_no_box_weights,
+    merge,
+    no_box_model,
+    save_no_box_weights,
+)
 from export.onnx_export import ParityError, ort_session
 from export.parity import ExportParityError, end_to_end_parity, match_scene
 from export.quantize import MIN_SPEEDUP, gemm_as_matmul, quantize_bundle
-from runtime.bundle import STAGES, BundleError, file_sha256, load_bundle
+from runtime.bundle import NO_BOX_STAGES, STAGES, BundleError, file_sha256, load_bundle
 from runtime.pipeline import OnnxStageRunner, RecordingRunner
 from sdk.detector import Detector
 from sdk.evaluate import evaluate
@@ -54,7 +61,8 @@ def exported(tmp_path_factory, configs, model_factory):
     run = root / "run"
     run.mkdir()
     cfg = configs["default"]
-    save_checkpoint(run / "model.safetensors", model_factory(cfg))
+    model = model_factory(cfg)
+    save_checkpoint(run / "model.safetensors", model)
     TrainConfig(model=cfg).save(run / "config.json")
     run_metrics = {"note": "training-side metrics", "map25": 0.125}
     (run / "metrics.json").write_text(json.dumps(run_metrics))
@@ -67,12 +75,40 @@ def exported(tmp_path_factory, configs, model_factory):
     (data / "splits.json").write_text(json.dumps(
         {"train": [], "val": ids, "generator": "synth", "seed": 7, "frames": FRAMES,
          "size": [160, 120]}))
+    # the no-box detector: the same model with other stage-3 weights, as a stage-3 run leaves
+    # it, in the float16 file the bundle is exported from
+    nb_model = _other_stage3(model)
+    nb_run = root / "nb_run"
+    nb_run.mkdir()
+    save_checkpoint(nb_run / "model.safetensors", nb_model)
+    nb_file = root / "no_box_detector.safetensors"
+    save_no_box_weights(nb_file, extract_no_box_weights(nb_run / "model.safetensors",
+                                                        run / "model.safetensors"),
+                        run / "model.safetensors")
     out = root / "bundles" / "tiny"
     rc = _cli(_argv(run / "model.safetensors", out, data, "--quantize", "--quantize-stages",
-                    "backbone,proposal", "--timing-repeats", "3"))
+                    "backbone,proposal", "--timing-repeats", "3", "--no-box-weights",
+                    str(nb_file)))
     return SimpleNamespace(rc=rc, run=run, ckpt=run / "model.safetensors", data=data, out=out,
-                           int8=out.with_name("tiny-int8"), ids=ids,
+                           int8=out.with_name("tiny-int8"), ids=ids, model=model,
+                           nb_model=nb_model, nb_file=nb_file,
                            scenes=[data / "val" / s for s in ids], run_metrics=run_metrics)
+
+
+def _other_stage3(model):
+    """A copy of ``model`` whose backbone and proposal weights are moved (a stand-in for a
+    stage-3 run from it)."""
+    import copy
+
+    import torch
+
+    nb = copy.deepcopy(model).eval()
+    gen = torch.Generator().manual_seed(3)
+    with torch.no_grad():
+        for name, p in nb.named_parameters():
+            if name.startswith(("backbone.", "proposal.")):
+                p.mul_(1.3).add_(0.05 * torch.randn(p.shape, generator=gen))
+    return nb
 
 
 def _manifest(path: Path) -> dict:
@@ -207,7 +243,8 @@ def test_export_refuses_an_output_that_is_not_a_bundle(tmp_path):
 def test_cli_writes_a_bundle_that_loads(exported):
     assert exported.rc == 0
     bundle = load_bundle(exported.out)
-    assert set(bundle.stages) == set(STAGES) and bundle.keyframes == FRAMES
+    assert set(bundle.stages) == {*STAGES, *NO_BOX_STAGES.values()}
+    assert bundle.keyframes == FRAMES and bundle.has_no_box_detector
     assert not exported.out.with_name("tiny.partial").exists()
     assert not exported.out.with_name("tiny.failed").exists()
     m = bundle.manifest
@@ -266,6 +303,94 @@ def test_manifest_metrics_are_the_onnx_val_scores_with_their_settings(exported):
     per_scene = _manifest(exported.out)["parity"]["end_to_end"]["per_scene"]
     assert [per_scene[s]["onnx"] for s in exported.ids] == [len(r.detections)
                                                            for r in again.results]
+
+
+@pytest.mark.slow
+def test_the_no_box_detector_is_exported_stored_half_and_held_to_pytorch(exported):
+    m = _manifest(exported.out)
+    assert m["no_box_detector"]["stages"] == NO_BOX_STAGES
+    assert m["no_box_detector"]["weights_sha256"] == file_sha256(exported.nb_file)
+    for base, alt in NO_BOX_STAGES.items():
+        assert m["stages"][alt]["inputs"] == m["stages"][base]["inputs"]
+        assert m["stages"][alt]["outputs"] == m["stages"][base]["outputs"]
+        par = m["parity"]["stages"][alt]
+        assert par["max_rel"] <= 1e-4
+        assert "scene_no_box" in [c["case"] for c in par["cases"]]
+        graph = onnx.load(str(exported.out / f"{alt}.onnx"))
+        half = [t for t in graph.graph.initializer if t.data_type == onnx.TensorProto.FLOAT16]
+        assert half and all(n.op_type == "Cast" for n in graph.graph.node[:len(half)])
+        props = {p.key: p.value for p in graph.metadata_props}
+        assert props["stage"] == alt
+    # the big backbone weights are half the bytes
+    size = {f: (exported.out / f"{f}.onnx").stat().st_size for f in ("backbone", "backbone_no_box")}
+    assert size["backbone_no_box"] < 0.6 * size["backbone"]
+    e2e = m["parity"]["end_to_end_no_box"]
+    assert e2e["passed"] and e2e["totals"]["onnx"] == e2e["totals"]["matched"] > 0
+    assert m["metrics"]["no_box"]["evaluation"]["use_2d_boxes"] is False
+    assert "no-box detector" in m["metrics"]["no_box"]["source"]
+
+
+@pytest.mark.slow
+def test_whole_images_run_the_no_box_detector_and_boxes_the_main_one(exported):
+    det = Detector(exported.out)
+    assert det.pipeline.no_box_detector
+    whole = det.detect(exported.scenes[0], use_2d_boxes=False, max_frames=FRAMES,
+                       score_threshold=0.0)
+    boxed = det.detect(exported.scenes[0], max_frames=FRAMES, score_threshold=0.0)
+    # the same bundle with its no-box stages ignored gives other whole-image detections
+    det.pipeline.no_box_detector = False
+    main_whole = det.detect(exported.scenes[0], use_2d_boxes=False, max_frames=FRAMES,
+                            score_threshold=0.0)
+    again_boxed = det.detect(exported.scenes[0], max_frames=FRAMES, score_threshold=0.0)
+    assert len(whole.detections) and len(main_whole.detections)
+    np.testing.assert_array_equal(whole.points, main_whole.points)
+    assert ([d.score for d in whole.detections] != [d.score for d in main_whole.detections])
+    assert [d.score for d in boxed.detections] == [d.score for d in again_boxed.detections]
+
+
+def test_no_box_weights_are_the_stage3_tensors_in_float16_checked_against_the_base(
+        tmp_path, configs, model_factory):
+    import torch
+    from safetensors.torch import load_file
+
+    base = model_factory(configs["default"])
+    save_checkpoint(tmp_path / "base.safetensors", base)
+    nb = _other_stage3(base)
+    save_checkpoint(tmp_path / "nb.safetensors", nb)
+    tensors = extract_no_box_weights(tmp_path / "nb.safetensors", tmp_path / "base.safetensors")
+    assert tensors and all(k.startswith(("model.backbone.", "model.proposal."))
+                           for k in tensors)
+    assert {t.dtype for t in tensors.values() if t.is_floating_point()} == {torch.float16}
+    save_no_box_weights(tmp_path / "w.safetensors", tensors, tmp_path / "base.safetensors")
+    # the file and the full checkpoint give the same rounded tensors; the model takes them
+    from_file = load_no_box_weights(tmp_path / "w.safetensors", base)
+    from_ckpt = load_no_box_weights(tmp_path / "nb.safetensors", base)
+    assert from_file.keys() == from_ckpt.keys()
+    assert all(torch.equal(from_file[k], from_ckpt[k]) for k in from_file)
+    model = no_box_model(base, from_file)
+    sd, own, moved = model.state_dict(), base.state_dict(), nb.state_dict()
+    for k, v in sd.items():
+        if not k.startswith(("backbone.", "proposal.")):
+            assert torch.equal(v, own[k]), k  # the shared stages: the base's
+        elif v.is_floating_point():
+            assert torch.equal(v, moved[k].half().float()), k  # the run's, rounded
+    # merged back into the base: a full checkpoint (e.g. a run's init) of the no-box model
+    merge(tmp_path / "w.safetensors", tmp_path / "base.safetensors", tmp_path / "full.safetensors")
+    full = load_file(str(tmp_path / "full.safetensors"))
+    assert all(torch.equal(full[f"model.{k}"], v) for k, v in sd.items())
+    # a run that moved the image stage cannot share it: refused
+    moved = _other_stage3(base)
+    with torch.no_grad():
+        next(p for k, p in moved.named_parameters() if k.startswith("image.")).add_(1.0)
+    save_checkpoint(tmp_path / "moved.safetensors", moved)
+    with pytest.raises(ValueError, match="differs from"):
+        extract_no_box_weights(tmp_path / "moved.safetensors", tmp_path / "base.safetensors")
+    with pytest.raises(ValueError, match="differs from the base model"):
+        load_no_box_weights(tmp_path / "moved.safetensors", base)
+    partial = {k: v for k, v in tensors.items() if not k.startswith("model.proposal.")}
+    save_no_box_weights(tmp_path / "partial.safetensors", partial, tmp_path / "base.safetensors")
+    with pytest.raises(ValueError, match="stage-3 tensors missing"):
+        load_no_box_weights(tmp_path / "partial.safetensors", base)
 
 
 @pytest.mark.slow

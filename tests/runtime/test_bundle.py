@@ -14,6 +14,7 @@ import pytest
 
 from runtime.bundle import (
     FORMAT_VERSION,
+    NO_BOX_STAGES,
     STAGES,
     BundleError,
     SessionSettings,
@@ -312,4 +313,32 @@ def test_load_bundle_refuses_a_refine_section_that_disagrees(bundle_dir):
         load_bundle(bundle_dir)
     _with_refine(bundle_dir, {}, {"hulls": "corners"})
     with pytest.raises(BundleError, match="glue.refine.hulls must be a list per class"):
+        load_bundle(bundle_dir)
+
+
+def _add_no_box_stages(root, names, outputs=OUTPUTS):
+    def add(m):
+        for name in names:
+            shutil.copy(root / "backbone.onnx", root / f"{name}.onnx")
+            m["stages"][name] = {"file": f"{name}.onnx",
+                                 "sha256": file_sha256(root / f"{name}.onnx"),
+                                 "inputs": INPUTS, "outputs": outputs}
+    _edit_manifest(root, add)
+
+
+def test_a_bundle_has_the_no_box_detector_whole_or_not_at_all(bundle_dir):
+    assert not load_bundle(bundle_dir).has_no_box_detector
+    _add_no_box_stages(bundle_dir, ["backbone_no_box"])
+    with pytest.raises(BundleError, match=r"no-box detector needs .*'proposal_no_box'\] missing"):
+        load_bundle(bundle_dir)
+    _add_no_box_stages(bundle_dir, ["proposal_no_box"])
+    b = load_bundle(bundle_dir)
+    assert b.has_no_box_detector and set(b.stages) == {*STAGES, *NO_BOX_STAGES.values()}
+    assert set(create_sessions(b)) == set(b.stages)
+
+
+def test_a_no_box_stage_with_another_interface_is_refused(bundle_dir):
+    other = [{**OUTPUTS[0], "name": "z"}]
+    _add_no_box_stages(bundle_dir, ["backbone_no_box", "proposal_no_box"], outputs=other)
+    with pytest.raises(BundleError, match="'backbone_no_box' must have the inputs and outputs"):
         load_bundle(bundle_dir)

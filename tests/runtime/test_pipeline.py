@@ -197,3 +197,34 @@ def test_the_recorder_keeps_the_chunks_of_one_runs_frames_joined():
     assert rec.outputs["image_encoder"]["depth"].shape[0] == 5
     pipe.run(images[:3], Ks[:3], poses[:3])  # a new run: recorded afresh
     assert rec.inputs["image_encoder"]["images"].shape[0] == 3
+
+
+class NoBoxStages(FakeStages):
+    """FakeStages whose no-box detector scores every proposal 0.4 instead of 0.9."""
+
+    def _run(self, stage, inputs):
+        base = {"backbone_no_box": "backbone", "proposal_no_box": "proposal"}.get(stage, stage)
+        out = super()._run(base, inputs)
+        self.calls[-1] = (stage, self.calls[-1][1])
+        if stage == "proposal_no_box":
+            out["objectness"] = np.full_like(out["objectness"], 0.4)
+        return out
+
+
+def test_the_no_box_detector_runs_on_whole_images_only_and_only_when_there():
+    images, Ks, poses = _frames(4)
+    boxes = [np.array([[18.0, 12.0, 46.0, 36.0]], np.float32)] * 4
+    labels = [np.array([0])] * 4
+    for has_it in (True, False):
+        stages = NoBoxStages()
+        pipe = Pipeline.with_params(GLUE, 3, stages, no_box_detector=has_it)
+        boxed = pipe.run(images, Ks, poses, boxes, labels)
+        assert [s for s, _ in stages.calls][2:] == ["backbone", "proposal"]
+        stages.calls.clear()
+        whole = pipe.run(images, Ks, poses)
+        ran = [s for s, _ in stages.calls][2:]
+        assert ran == (["backbone_no_box", "proposal_no_box"] if has_it
+                       else ["backbone", "proposal"])
+        assert boxed.detections.scores.max() > 0.8
+        assert np.all(whole.detections.scores < 0.5) == has_it
+        assert pipe.with_glue(dataclasses.replace(GLUE, nms_iou=0.3)).no_box_detector == has_it
