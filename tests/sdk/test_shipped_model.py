@@ -1,6 +1,7 @@
 """The shipped bundle's quality is a tested fact: regenerate the val scenes its manifest was
 scored on (the generator is deterministic by seed), run ``sdk.Detector()`` on them, and reach
-the mAP the manifest states, within 0.02."""
+the mAP the manifest states, within 0.02, with 2D boxes and (by the bundle's no-box detector)
+without them."""
 
 from __future__ import annotations
 
@@ -25,6 +26,9 @@ def test_shipped_bundle_loads_and_verifies():
     bundle = load_bundle(default_bundle_path())
     assert bundle.classes[0] == "chair"
     assert bundle.manifest["parity"]["end_to_end"]["passed"] is True
+    # the second backbone and proposal stage, run on whole images, held to PyTorch too
+    assert bundle.has_no_box_detector
+    assert bundle.manifest["parity"]["end_to_end_no_box"]["passed"] is True
 
 
 @pytest.mark.slow
@@ -42,12 +46,14 @@ def test_shipped_model_reaches_its_manifest_map_on_freshly_generated_val_scenes(
                                frames=int(data["generator_frames"]),
                                size=tuple(data["generator_size"]))
         dirs.append(scene.write(tmp_path / sid, sid))
-    ev = evaluate(Detector(), dirs, max_frames=int(settings["frames"]), progress=False)
-    for t, key in ((0.25, "mAP@0.25"), (0.5, "mAP@0.5")):
-        got = ev.report.at(t).mean_ap
-        assert got is not None
-        assert abs(got - manifest["metrics"][key]) <= TOLERANCE, (key, got,
-                                                                  manifest["metrics"][key])
+    det = Detector()
+    for boxes, stated in ((True, manifest["metrics"]), (False, manifest["metrics"]["no_box"])):
+        ev = evaluate(det, dirs, max_frames=int(settings["frames"]), use_2d_boxes=boxes,
+                      progress=False)
+        for t, key in ((0.25, "mAP@0.25"), (0.5, "mAP@0.5")):
+            got = ev.report.at(t).mean_ap
+            assert got is not None
+            assert abs(got - stated[key]) <= TOLERANCE, (boxes, key, got, stated[key])
 
 
 def test_the_shipped_bundle_refines_with_2d_boxes_unless_asked_not_to(manifest, tmp_path):
