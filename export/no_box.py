@@ -123,12 +123,12 @@ def _read(path: Path) -> dict[str, torch.Tensor]:
 
 def merge(weights: str | Path, base: str | Path, out: str | Path) -> None:
     """A full checkpoint: ``base`` with the no-box tensors in place (float32), e.g. the
-    ``init`` of a run that continues training the no-box detector."""
-    full = {k: v.contiguous() for k, v in load_file(str(base)).items() if k.startswith(_KEY)}
-    for k, v in load_file(str(weights)).items():
-        if k not in full or full[k].shape != v.shape:
-            raise ValueError(f"{weights}: tensor {k!r} is not in {base} with that shape")
-        full[k] = v.to(full[k].dtype).contiguous()
+    ``init`` of a run that continues training the no-box detector. ``weights`` is checked as
+    :func:`load_no_box_weights` checks it."""
+    ref = _read(Path(base))
+    own = _stage3_of(_read(Path(weights)), ref, Path(weights), str(base))
+    full = {_KEY + k: (own[k].to(v.dtype) if k in own else v).contiguous()
+            for k, v in ref.items()}
     tmp = Path(out).with_suffix(".tmp")
     save_file(full, str(tmp), metadata={"format": "scatterdet-checkpoint/1"})
     tmp.replace(out)

@@ -391,6 +391,10 @@ def test_no_box_weights_are_the_stage3_tensors_in_float16_checked_against_the_ba
     save_no_box_weights(tmp_path / "partial.safetensors", partial, tmp_path / "base.safetensors")
     with pytest.raises(ValueError, match="stage-3 tensors missing"):
         load_no_box_weights(tmp_path / "partial.safetensors", base)
+    with pytest.raises(ValueError, match="stage-3 tensors missing"):  # merge checks alike
+        merge(tmp_path / "partial.safetensors", tmp_path / "base.safetensors",
+              tmp_path / "bad.safetensors")
+    assert not (tmp_path / "bad.safetensors").exists()
 
 
 @pytest.mark.slow
