@@ -66,6 +66,9 @@ class GlueParams:
     # the kept boxes fitted to the frames' 2D boxes, then the NMS again
     # (runtime.refine; :func:`refine_detections`); None = none (older bundles lack the key)
     refine: RefineParams | None = None
+    # P_max where whole images are scattered (boxes None); 0 = max_points (older bundles lack
+    # the key)
+    no_box_max_points: int = 0
 
     @classmethod
     def from_config(cls, cfg: Mapping[str, Any]) -> GlueParams:
@@ -94,10 +97,23 @@ class GlueParams:
             raise ValueError(f"vote_spread must be true or false, got {vals['vote_spread']!r}")
         if vals.get("refine") is not None:
             vals["refine"] = RefineParams.from_mapping(vals["refine"])
+        nb = vals.get("no_box_max_points", 0)
+        if isinstance(nb, bool) or not isinstance(nb, int) or nb < 0:
+            raise ValueError(f"no_box_max_points must be an integer >= 0, got {nb!r}")
         if vals["point_sampling"] not in ("scatter", "grid"):
             raise ValueError(f"point_sampling must be 'scatter' or 'grid', got "
                              f"{vals['point_sampling']!r}")
         return cls(**vals)
+
+    def point_budget(self, whole_images: bool) -> int:
+        """P_max of one run: ``no_box_max_points`` (when set) where whole images are
+        scattered, else ``max_points``."""
+        return self.no_box_max_points if whole_images and self.no_box_max_points else \
+            self.max_points
+
+    def with_point_budget(self, max_points: int) -> GlueParams:
+        """The same parameters with one P_max for both modes (the training draws')."""
+        return replace(self, max_points=max_points, no_box_max_points=0)
 
     @property
     def feature_size(self) -> tuple[int, int]:
@@ -225,7 +241,7 @@ def build_point_inputs(
         frame = np.full(len(pts), -1, dtype=np.int32)
     else:
         sp = scatter_points(depth, intrinsics, poses, boxes, params.min_spacing,
-                            params.max_points, rng)
+                            params.point_budget(boxes is None), rng)
         pts, frame = sp.points, sp.frame
     return point_index_inputs(pts, frame, poses, params, geometry=geometry)
 

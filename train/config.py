@@ -43,6 +43,10 @@ class ModelConfig:
     point_sampling: str = "scatter"  # "scatter" (PS) or "grid" (GS, the paper's baseline)
     min_spacing: float = 0.04  # r
     max_points: int = 40000  # P_max
+    # P_max where whole images are scattered (no 2D boxes); 0: max_points. Training draws
+    # use train_max_points in both modes; the bundle's is chosen on val (scatterdet export
+    # --no-box-max-points)
+    no_box_max_points: int = 0
     grid_spacing: float = 0.16  # GS
     multiview: bool = True  # False: every point sees only the frame it came from
     surface_filter: bool = True

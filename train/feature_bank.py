@@ -16,7 +16,7 @@ head (measured in the README).
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -60,7 +60,7 @@ def compute_draws(model: ScatterDet, scene: CachedScene, cfg: TrainConfig,
     t = model._t
     maps = [a.cpu() for a in model.image(t(images_to_tensor(scene.images)))]
     depth_all, _, feats_all, sfeats_all = maps  # (N, 1, h, w), ..., (N, C, h, w), (N, Cs, h, w)
-    glue = replace(model.glue, max_points=cfg.train_max_points)
+    glue = model.glue.with_point_budget(cfg.train_max_points)
     out = []
     for use_boxes in with_boxes:
         sample = make_sample(scene, cfg.keyframes, rng, cfg=cfg.model,

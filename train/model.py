@@ -168,9 +168,7 @@ class ScatterDet(nn.Module):
                          else depth.detach().squeeze(1).cpu().numpy())
         glue = self.glue
         if max_points is not None:
-            from dataclasses import replace
-
-            glue = replace(glue, max_points=max_points)
+            glue = glue.with_point_budget(max_points)
         pin, point_feats, slogit = self.point_stage(sample, scatter_depth, feats, sfeats, rng,
                                                     glue, min_points=8)
         parts["points"] = float(len(pin.points))

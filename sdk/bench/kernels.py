@@ -180,7 +180,7 @@ def kernels_section(ctx: BenchContext) -> Section:
         _dedup_one_tree(depth, intr, net.poses, fboxes, r), sp.points))
 
     # voxelisation + index maps of the scattered points (P_max applied as at inference)
-    pts = scatter_points(depth, intr, net.poses, fboxes, r, glue.max_points,
+    pts = scatter_points(depth, intr, net.poses, fboxes, r, glue.point_budget(fboxes is None),
                          np.random.default_rng(0)).points
     levels = glue.unet_levels
     ref = voxel_maps_reference(pts, glue.voxel_size, levels)

@@ -88,11 +88,14 @@ def exported(tmp_path_factory, configs, model_factory):
     out = root / "bundles" / "tiny"
     rc = _cli(_argv(run / "model.safetensors", out, data, "--quantize", "--quantize-stages",
                     "backbone,proposal", "--timing-repeats", "3", "--no-box-weights",
-                    str(nb_file)))
+                    str(nb_file), "--no-box-max-points", str(NO_BOX_MAX_POINTS)))
     return SimpleNamespace(rc=rc, run=run, ckpt=run / "model.safetensors", data=data, out=out,
                            int8=out.with_name("tiny-int8"), ids=ids, model=model,
                            nb_model=nb_model, nb_file=nb_file,
                            scenes=[data / "val" / s for s in ids], run_metrics=run_metrics)
+
+
+NO_BOX_MAX_POINTS = 150  # the whole-image P_max of the module's export (the model's is 400)
 
 
 def _other_stage3(model):
@@ -231,6 +234,8 @@ def test_export_refuses_an_output_that_is_not_a_bundle(tmp_path):
     for bad in (-0.01, 1.0, float("nan")):
         with pytest.raises(ValueError, match=r"--map-tolerance must be in \[0, 1\)"):
             export_checkpoint(ckpt, tmp_path / "b", map_tolerance=bad)
+    with pytest.raises(ValueError, match="--no-box-max-points must be >= 1"):
+        export_checkpoint(ckpt, tmp_path / "b", no_box_max_points=-1)
 
 
 # --------------------------------------------------------------------------------------------
@@ -328,6 +333,20 @@ def test_the_no_box_detector_is_exported_stored_half_and_held_to_pytorch(exporte
     assert e2e["passed"] and e2e["totals"]["onnx"] == e2e["totals"]["matched"] > 0
     assert m["metrics"]["no_box"]["evaluation"]["use_2d_boxes"] is False
     assert "no-box detector" in m["metrics"]["no_box"]["source"]
+
+
+@pytest.mark.slow
+def test_the_whole_image_point_budget_reaches_the_glue_not_the_training_record(exported):
+    m = _manifest(exported.out)
+    assert m["glue"]["no_box_max_points"] == NO_BOX_MAX_POINTS
+    assert m["glue"]["max_points"] == exported.model.cfg.max_points > NO_BOX_MAX_POINTS
+    assert m["train_config"]["model"]["no_box_max_points"] == 0  # what the run trained with
+    det = Detector(exported.out)
+    whole = det.detect(exported.scenes[0], use_2d_boxes=False, max_frames=FRAMES)
+    boxed = det.detect(exported.scenes[0], max_frames=FRAMES)
+    assert len(whole.points) == NO_BOX_MAX_POINTS < len(boxed.points)
+    # the eager model the parity held the bundle to scattered with the same budget
+    assert m["parity"]["end_to_end_no_box"]["passed"]
 
 
 @pytest.mark.slow

@@ -178,3 +178,32 @@ def test_vote_spread_is_validated_defaults_to_off_and_reaches_the_ball_query():
         return np.linalg.norm(votes[groups] - base, axis=2).max(axis=1)
 
     assert np.all(reach(spread.group_index) > reach(near.group_index))
+
+
+def test_no_box_max_points_caps_only_whole_image_scatters():
+    import pytest
+
+    from runtime.glue import build_point_inputs
+
+    cfg = {f.name: getattr(GLUE, f.name) for f in dataclasses.fields(GLUE)}
+    cfg["unet_channels"] = [8, 8]
+    del cfg["unet_levels"], cfg["no_box_max_points"]
+    old = GlueParams.from_config(cfg)  # a bundle from before the key: one P_max
+    assert old.no_box_max_points == 0
+    assert old.point_budget(True) == old.point_budget(False) == GLUE.max_points
+    for bad in (-1, 1.5, True, "100"):
+        with pytest.raises(ValueError, match="no_box_max_points"):
+            GlueParams.from_config({**cfg, "no_box_max_points": bad})
+    params = dataclasses.replace(GLUE, max_points=120, no_box_max_points=70, min_spacing=0.02)
+    assert params.with_point_budget(90).point_budget(True) == 90
+    # three frames of a wall 2 m away, side by side: far more points than either cap
+    w, h = params.feature_size
+    depth = np.full((3, h, w), 2.0, np.float32)
+    K = np.array([[10.0, 0, w / 2], [0, 10.0, h / 2], [0, 0, 1]])
+    poses = np.stack([np.eye(4)] * 3)
+    poses[:, 0, 3] = [0.0, 4.0, 8.0]
+    whole = [np.array([[0.0, 0.0, w, h]], np.float32)] * 3
+    rng = np.random.default_rng(0)
+    boxed = build_point_inputs(depth, np.stack([K] * 3), poses, whole, params, rng)
+    free = build_point_inputs(depth, np.stack([K] * 3), poses, None, params, rng)
+    assert len(boxed.points) == 120 and len(free.points) == 70
