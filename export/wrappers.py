@@ -218,7 +218,7 @@ class PointFeaturesExport(StageExport):
         rng = np.random.default_rng(seed)
         frames = 2 + scale
         depth, intr, poses = synthetic_cameras(cfg, frames, rng)
-        glue = replace(_glue(cfg), max_points=min(cfg.max_points, 150 * scale + 7))
+        glue = _glue(cfg).with_point_budget(min(cfg.max_points, 150 * scale + 7))
         if glue.point_sampling == "grid":
             glue = replace(glue, grid_spacing=max(glue.grid_spacing, 0.5 / scale))
         pin = build_point_inputs(depth, intr, poses, None, glue, rng)

@@ -226,3 +226,15 @@ def test_depth_flips_by_whole_bins_are_counted_not_failed():
     with pytest.raises(ParityError, match="a whole step apart"):
         compare_outputs("image_encoder", "x", {}, {"depth": too_many}, {"depth": ref},
                         {"depth": 7.75 / 64})
+
+
+def test_dummy_point_inputs_keep_their_cap_when_whole_images_have_a_budget(configs):
+    import dataclasses
+
+    cfg = configs["default"]
+    for scale in (1, 2):
+        cap = min(cfg.max_points, 150 * scale + 7)
+        budgeted = dataclasses.replace(cfg, no_box_max_points=cfg.max_points)
+        got = WRAPPERS["point_features"].dummy_inputs(budgeted, scale=scale, seed=3)["points"]
+        plain = WRAPPERS["point_features"].dummy_inputs(cfg, scale=scale, seed=3)["points"]
+        assert len(got) == len(plain) == cap
