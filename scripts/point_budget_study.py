@@ -2,7 +2,7 @@
 
 The final random sampling to P_max is the pipeline's only random step, so one 60-scene
 figure per budget carries that draw's luck; each budget here is evaluated with every seed
-(``Detector.detect(seed=...)``) and reported with the mean. ``--whole`` scatters whole images
+(``sdk.evaluate.evaluate(seed=...)``) and reported with the mean. ``--whole`` scatters whole images
 (no 2D boxes) and varies ``glue.no_box_max_points``; otherwise the frames' 2D boxes are used
 and ``glue.max_points`` varies. The model's own glue is used otherwise. MODEL is a bundle
 directory, or a run's .safetensors (its config.json beside it) run in eager PyTorch.
@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import functools
 import json
 import statistics
 from pathlib import Path
@@ -58,16 +57,15 @@ def main() -> int:
         det = load_torch_detector(args.model, args.threads)
     else:
         det = Detector(args.model, threads=args.threads)
-    base, plain = det.pipeline, det.detect
+    base = det.pipeline
     field = "no_box_max_points" if args.whole else "max_points"
     rows: list[dict[str, Any]] = []
     for budget in args.budgets:
         det.pipeline = base.with_glue(dataclasses.replace(base.glue, **{field: budget}))
         runs = []
         for seed in args.seeds:
-            det.detect = functools.partial(plain, seed=seed)  # type: ignore[method-assign]
             ev = evaluate(det, scenes, max_frames=args.frames, use_2d_boxes=not args.whole,
-                          progress=False)
+                          progress=False, seed=seed)
             mean = ev.report.to_dict()["mean"]
             runs.append({"seed": seed, **mean})
             print(f"{field}={budget} seed {seed}: mAP@0.25 {mean['ap@0.25']:.4f} "

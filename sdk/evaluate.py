@@ -58,13 +58,15 @@ def evaluate(
     meshes: bool = False,
     world_yaw: float | None = None,
     refine: bool = True,
+    seed: int = 0,
 ) -> Evaluation:
     """Run ``detector`` on every scene (which must have annotation.json) and score it;
     ``meshes`` also decodes every detection's mesh (for ``sdk.recon_eval``); ``world_yaw``
     (radians) evaluates every scene in a world frame turned by that angle about z (and shifted
     by a scene-dependent offset of up to 2 m), ground truth turned with it
     (``runtime.scene.turn_scene``); ``refine`` False leaves out the bundle's multi-view
-    refinement (``Detector.detect``)."""
+    refinement (``Detector.detect``); ``seed`` seeds every scene's point sampling
+    (``Detector.detect``)."""
     preds: list[SceneDetections] = []
     gts: list[SceneGroundTruth] = []
     results: list[DetectionResult] = []
@@ -79,7 +81,7 @@ def evaluate(
             scene = turn_scene(scene, world_yaw, shift)
         res = detector.detect(scene, use_2d_boxes=use_2d_boxes, max_frames=max_frames,
                               score_threshold=detector.candidate_threshold,
-                              oracle_depth=oracle_depth, refine=refine,
+                              oracle_depth=oracle_depth, refine=refine, seed=seed,
                               **({"meshes": True} if meshes else {}))
         boxes, labels = scene.gt_boxes()
         preds.append(SceneDetections(res.boxes, res.labels, res.scores))
