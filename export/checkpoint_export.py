@@ -64,6 +64,7 @@ def export_checkpoint(
     progress: bool = True,
     no_box_weights: str | Path | None = None,
     no_box_max_points: int = 0,
+    no_box_passes: int = 0,
 ) -> dict[str, Any]:
     """Export ``checkpoint`` to the bundle ``out`` (and ``<out>-int8`` with ``quantize``),
     verified end to end on the first ``parity_scenes`` scenes of ``data``/``split``.
@@ -73,6 +74,8 @@ def export_checkpoint(
     the bundle then carries it, its end-to-end parity (whole images) and its no-box metrics.
     no_box_max_points: P_max where whole images are scattered (``GlueParams.point_budget``),
     in the bundle's glue and in the eager model it is checked against; 0: the checkpoint's.
+    no_box_passes: draws of points there, their detections merged
+    (``GlueParams.no_box_passes``), likewise; 0: the checkpoint's.
 
     Returns a summary (paths, parity, metrics, int8 speed). Raises ValueError for bad
     arguments, ``export.onnx_export.ParityError`` / ``ExportError`` when a stage does not
@@ -96,6 +99,9 @@ def export_checkpoint(
     if no_box_max_points < 0:
         raise ValueError(f"--no-box-max-points must be >= 1 (or 0: the checkpoint's), got "
                          f"{no_box_max_points}")
+    if not 0 <= no_box_passes <= 16:
+        raise ValueError(f"--no-box-passes must be in [1, 16] (or 0: the checkpoint's), got "
+                         f"{no_box_passes}")
     if timing_repeats < 1:
         raise ValueError(f"--timing-repeats must be >= 1, got {timing_repeats}")
     out = Path(out)
@@ -106,9 +112,10 @@ def export_checkpoint(
         check_stages(quantize_stages)
 
     train_cfg = run_config(ckpt)
-    model = load_model(ckpt, dataclasses.replace(train_cfg.model,
-                                                 no_box_max_points=no_box_max_points)
-                       if no_box_max_points else None)
+    inference = {k: v for k, v in (("no_box_max_points", no_box_max_points),
+                                   ("no_box_passes", no_box_passes)) if v}
+    model = load_model(ckpt, dataclasses.replace(train_cfg.model, **inference)
+                       if inference else None)
     no_box, no_box_info = None, None
     if no_box_weights is not None:
         from export.no_box import load_no_box_weights, no_box_model

@@ -58,6 +58,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-box-max-points", type=int, default=0,
                    help="P_max where whole images are scattered (no 2D boxes), chosen on val; "
                    "default: the checkpoint's (its max_points unless set)")
+    p.add_argument("--no-box-passes", type=int, default=0,
+                   help="draws of points where whole images are scattered, each through the "
+                   "3D stages, their detections merged; chosen on val; default: the "
+                   "checkpoint's (1 unless set)")
     p.add_argument("--model-version", help="version recorded in the bundle (default: the "
                    "code's version)")
     p.add_argument("--threads", type=int, help="intra-op threads (onnxruntime and torch)")
@@ -85,7 +89,8 @@ def run(args: argparse.Namespace) -> int:
             timing_repeats=args.timing_repeats,
             scene_stage_parity=not args.no_scene_stage_parity,
             min_matched_fraction=args.min_matched_fraction, map_tolerance=args.map_tolerance,
-            no_box_weights=args.no_box_weights, no_box_max_points=args.no_box_max_points)
+            no_box_weights=args.no_box_weights, no_box_max_points=args.no_box_max_points,
+            no_box_passes=args.no_box_passes)
     except ExportParityError as e:
         print(f"scatterdet export: FAILED: {e}", file=sys.stderr)
         return 1

@@ -69,6 +69,9 @@ class GlueParams:
     # P_max where whole images are scattered (boxes None); 0 = max_points (older bundles lack
     # the key)
     no_box_max_points: int = 0
+    # draws of points where whole images are scattered, each through the 3D stages, their
+    # detections merged (runtime.nms.merge_passes); 1 = one (older bundles lack the key)
+    no_box_passes: int = 1
 
     @classmethod
     def from_config(cls, cfg: Mapping[str, Any]) -> GlueParams:
@@ -100,6 +103,9 @@ class GlueParams:
         nb = vals.get("no_box_max_points", 0)
         if isinstance(nb, bool) or not isinstance(nb, int) or nb < 0:
             raise ValueError(f"no_box_max_points must be an integer >= 0, got {nb!r}")
+        passes = vals.get("no_box_passes", 1)
+        if isinstance(passes, bool) or not isinstance(passes, int) or not 1 <= passes <= 16:
+            raise ValueError(f"no_box_passes must be an integer in [1, 16], got {passes!r}")
         if vals["point_sampling"] not in ("scatter", "grid"):
             raise ValueError(f"point_sampling must be 'scatter' or 'grid', got "
                              f"{vals['point_sampling']!r}")

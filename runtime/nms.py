@@ -41,7 +41,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from runtime.boxes import box_iou_3d_pairs, validate_boxes
 
-__all__ = ["fuse_centres", "rotated_nms_3d"]
+__all__ = ["fuse_centres", "merge_passes", "rotated_nms_3d"]
 
 # Positions per block of the greedy pass (128 measured fastest among 48-384 on the proposals of
 # 12 generated scenes, 1024 each: fewer blocks mean fewer calls, larger ones more pairs).
@@ -252,3 +252,66 @@ def fuse_centres(boxes: ArrayLike, scores: ArrayLike, labels: ArrayLike, kept: A
         fused = (weight @ box_array[:, :3])[ok] / total[ok, None]  # (r', 3) metres
         out[start + np.flatnonzero(ok), :3] = fused
     return out
+
+
+def merge_passes(boxes: ArrayLike, scores: ArrayLike, labels: ArrayLike, passes: ArrayLike,
+                 n_passes: int, iou_threshold: float
+                 ) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]]:
+    """The detections of ``n_passes`` runs over the same scene (each its own random draw of
+    points) merged into one set: greedy clusters of one label around the highest-scoring box
+    not yet taken, the box's 3D IoU with its cluster's head greater than ``iou_threshold``
+    (:func:`rotated_nms_3d`'s rule; each box joins the first head, by score, that would
+    suppress it). Each pass gives a cluster at most one member, its best; the merged score is
+    the sum of those members' scores over ``n_passes`` (a pass that did not see the object
+    adds 0, so what every draw finds outranks what one draw happened to find), and the merged
+    centre their score-weighted mean; size and yaw are the head's. This is weighted box fusion
+    (Solovyev et al., 2021) over the draws, which the NMS inside each pass cannot do.
+
+    boxes: (N, 7) every pass's detections, world frame; scores: (N,) >= 0; labels: (N,) int;
+    passes: (N,) int in [0, n_passes), the pass of each box; n_passes >= 1; iou_threshold
+    in [0, 1). Returns (heads (K,) int64 indices into the inputs, in descending merged
+    score; boxes (K, 7) float64, the heads with merged centres; scores (K,) float64).
+    """
+    box_array = validate_boxes(boxes)
+    n = len(box_array)
+    score_array = np.asarray(scores, dtype=np.float64).reshape(-1)
+    label_array = np.asarray(labels).reshape(-1)
+    pass_array = np.asarray(passes).reshape(-1)
+    if score_array.shape != (n,) or label_array.shape != (n,) or pass_array.shape != (n,):
+        raise ValueError(f"scores, labels and passes must hold one value per box ({n}), got "
+                         f"{score_array.shape}, {label_array.shape} and {pass_array.shape}")
+    if isinstance(n_passes, bool) or not isinstance(n_passes, (int, np.integer)) or n_passes < 1:
+        raise ValueError(f"n_passes must be an integer >= 1, got {n_passes!r}")
+    if n and not (np.issubdtype(pass_array.dtype, np.integer)
+                  and pass_array.min() >= 0 and pass_array.max() < n_passes):
+        raise ValueError(f"passes must be integers in [0, {n_passes})")
+    if not (isinstance(iou_threshold, (int, float)) and 0.0 <= float(iou_threshold) < 1.0):
+        raise ValueError(f"iou_threshold must lie in [0, 1), got {iou_threshold!r}")
+    if not (np.isfinite(score_array).all() and (score_array >= 0).all()):
+        raise ValueError("scores must be finite and >= 0")
+    if n == 0:
+        return np.zeros(0, np.int64), np.zeros((0, 7)), np.zeros(0)
+    heads = rotated_nms_3d(box_array, score_array, label_array, float(iou_threshold))  # (K,)
+    near = _suppressing(box_array, label_array, _Bounds.of(box_array), float(iou_threshold),
+                        heads, np.arange(n, dtype=np.int64), False)  # (K, N)
+    near[np.arange(heads.size), heads] = True
+    # a suppressed box joins the first head that suppresses it; the NMS kept every head
+    # because no earlier head did, so a head's first row is its own
+    cluster = np.where(near.any(axis=0), near.argmax(axis=0), -1)  # (N,) row in heads
+    order = np.argsort(-score_array, kind="stable")
+    order = order[cluster[order] >= 0]  # members, best first
+    key = cluster[order] * n_passes + pass_array[order]
+    _, first = np.unique(key, return_index=True)
+    best = order[first]  # (M,) each cluster's best member of each pass
+    rows = cluster[best]
+    k = heads.size
+    total = np.bincount(rows, weights=score_array[best], minlength=k)  # (K,)
+    merged = box_array[heads].copy()
+    ok = total > 0
+    for axis in range(3):
+        moment = np.bincount(rows, weights=score_array[best] * box_array[best, axis],
+                             minlength=k)
+        merged[ok, axis] = moment[ok] / total[ok]
+    merged_scores = total / n_passes
+    rank = np.argsort(-merged_scores, kind="stable")
+    return heads[rank], merged[rank], merged_scores[rank]

@@ -40,6 +40,7 @@ from runtime.bundle import (
 from runtime.glue import (
     BackboneFrame,
     GlueParams,
+    PointInputs,
     RawDetections,
     VoxelInputs,
     backbone_frame,
@@ -54,6 +55,7 @@ from runtime.glue import (
     select_detections,
 )
 from runtime.meshing import decode_grid, mesh_from_logits, place_mesh
+from runtime.nms import merge_passes
 from runtime.parallel import shared_thread_pool
 from runtime.preprocess import stack_class_maps
 from runtime.scene import scale_intrinsics
@@ -233,6 +235,45 @@ class EncodedFrames:
     timings: dict[str, float]
 
 
+@dataclass(frozen=True, eq=False)
+class _Pass:
+    """One draw of points through the 3D stages (:meth:`Pipeline.run`): its point inputs; the
+    rest None when it had no points. detections: world frame; shape_codes: (K, D) of every
+    proposal (reconstruction bundles)."""
+
+    points: PointInputs
+    surface_score: np.ndarray | None = None
+    frame: BackboneFrame | None = None
+    detections: RawDetections | None = None
+    shape_codes: np.ndarray | None = None
+
+
+def _merge_runs(runs: Sequence[_Pass], glue: GlueParams, threshold: float
+                ) -> tuple[RawDetections, np.ndarray | None]:
+    """The passes' detections merged (:func:`runtime.nms.merge_passes`, clusters at the NMS's
+    IoU), at most ``glue.max_detections`` scoring at least ``threshold``; with the kept
+    detections' shape codes when the passes have them. ``proposal`` is each head's index in
+    its own pass."""
+    dets = [r.detections for r in runs]  # None for a draw that found no points
+    cat = [np.concatenate([getattr(d, name) for d in dets if d is not None])
+           for name in ("boxes", "labels", "scores", "class_probs", "proposal")]
+    boxes, labels, scores, probs, proposal = cat
+    source = np.concatenate([np.full(len(d.boxes), i) for i, d in enumerate(dets)
+                             if d is not None])
+    heads, merged, merged_scores = merge_passes(boxes, scores, labels, source, len(runs),
+                                                glue.nms_iou)
+    keep = np.flatnonzero(merged_scores >= threshold)[:glue.max_detections]
+    rows = heads[keep]
+    det = RawDetections(boxes=merged[keep], labels=labels[rows],
+                        scores=merged_scores[keep].astype(np.float32), class_probs=probs[rows],
+                        proposal=proposal[rows])
+    if runs[0].shape_codes is None:
+        return det, None
+    codes = np.concatenate([r.shape_codes[d.proposal] for r, d in zip(runs, dets)
+                            if r.shape_codes is not None and d is not None])
+    return det, codes[rows]
+
+
 def _empty_detections(num_classes: int) -> RawDetections:
     return RawDetections(boxes=np.zeros((0, 7)), labels=np.zeros(0, dtype=np.int64),
                          scores=np.zeros(0, dtype=np.float32),
@@ -400,6 +441,11 @@ class Pipeline:
         the glue's candidate threshold; a higher one only drops detections); encoded: the
         image encoder's outputs for ``images`` from :meth:`encode` (the stage is then not
         run again, and its timings are those given).
+
+        Whole images (``boxes`` None) run the 3D stages on ``glue.no_box_passes`` draws of
+        points from ``rng`` and merge their detections (:func:`runtime.nms.merge_passes`); the
+        steps' timings are then the sums over the passes, ``merge_passes`` the merge's, and
+        points, point_frame, surface_score and frame_motion the first pass's.
         """
         t_start = time.perf_counter()
         imgs, K, P = self._check(images, K_net, poses, boxes, labels, oracle_depth)
@@ -435,92 +481,118 @@ class Pipeline:
             for b in boxes]
         fboxes = feature_boxes(frame_boxes, glue)
         scatter_depth = depth if oracle_depth is None else np.asarray(oracle_depth, np.float32)
-        if points is None:
-            pin = timed("build_point_inputs", build_point_inputs, scatter_depth, intr, P, fboxes,
-                        glue, rng, geometry=False)
-        else:
-            given = np.asarray(points, dtype=np.float32)
-            if given.ndim != 2 or given.shape[1] != 3:
-                raise ValueError(f"points must have shape (P, 3), got {given.shape}")
-            pin = timed("build_point_inputs", point_index_inputs, given,
-                        np.full(len(given), -1, np.int32), P, glue, geometry=False)
-        map_boxes: Sequence[np.ndarray | None] = [None] * f if fboxes is None else fboxes
-        map_labels: Sequence[np.ndarray | None] = [None] * f if labels is None else labels
-        cmaps = timed("class_maps", stack_class_maps, map_boxes, map_labels, (fh, fw),
-                      self.num_classes)  # (F, NC, h, w)
-
-        n_points = len(pin.points)
-        if n_points == 0:
-            timings["total"] = (time.perf_counter() - t_start) * 1e3 + ahead_ms
-            return PipelineResult(
-                detections=_empty_detections(self.num_classes), points=pin.points,
-                point_frame=pin.frame, surface_score=np.zeros(0, np.float32), depth=depth,
-                timings=timings)
-
-        pf_inputs = {
-            "points": pin.points, "features": enc["features"], "class_maps": cmaps,
-            "surface_features": enc["surface_features"],
-            "intrinsics": intr.astype(np.float32),
-            "world_to_camera": np.linalg.inv(P).astype(np.float32),
-            "knn": pin.knn,
-        }
-        if pin.view_mask is not None:
-            pf_inputs["view_mask"] = pin.view_mask
-
-        side: dict[str, float] = {}  # their timings, joined after point_features'
-
-        def frame_and_voxels() -> tuple[BackboneFrame, VoxelInputs]:
-            geometry = timed_in(side, "point_geometry", point_geometry_of, pin.points,
-                                pin.frame, P, pin.knn, glue)
-            frame = timed_in(side, "backbone_frame", backbone_frame, pin.points, geometry, glue)
-            return frame, timed_in(side, "build_voxel_inputs", build_voxel_inputs,
-                                   frame.points, glue)
-
-        if self.overlap and step_hook is None:
-            # they need the points, not their features: run them while onnxruntime (which
-            # leaves the GIL) computes the features; with a hook every step runs alone, so
-            # that what the hook sees (e.g. the memory of a step) is that step's
-            job = shared_thread_pool("scatterdet-overlap", OVERLAP_WORKERS).submit(
-                frame_and_voxels)
-            pf = timed("point_features", self.runner.point_features, **pf_inputs)
-            t_wait = time.perf_counter()
-            frame, vin = job.result()
-            timings.update(side)
-            timings["overlap_wait"] = (time.perf_counter() - t_wait) * 1e3
-        else:
-            pf = timed("point_features", self.runner.point_features, **pf_inputs)
-            frame, vin = frame_and_voxels()
-            timings.update(side)
         # without 2D boxes, the no-box detector where the bundle has one (same interface)
         whole = boxes is None and self.no_box_detector
         run_backbone, run_proposal = (getattr(self.runner, NO_BOX_STAGES[s] if whole else s)
                                       for s in ("backbone", "proposal"))
-        bb = timed(
-            "backbone", run_backbone,
-            point_features=frame.features(pf["point_features"]),
-            point_to_voxel=vin.point_to_voxel,
-            voxel_xyz=vin.voxel_xyz,
-            **{f"neighbours_{i}": a for i, a in enumerate(vin.neighbours)},
-            **{f"down_{i}": a for i, a in enumerate(vin.down)},
-            **{f"up_index_{i}": a for i, a in enumerate(vin.up_index)},
-        )
-        prin = timed("build_proposal_inputs", build_proposal_inputs, bb["vote_xyz"], glue)
-        prop = timed("proposal", run_proposal, vote_xyz=bb["vote_xyz"],
-                     vote_features=bb["vote_features"], center_index=prin.center_index,
-                     group_index=prin.group_index)
+        # whole images: no_box_passes draws of points, their detections merged
+        n_passes = glue.no_box_passes if boxes is None and points is None else 1
         refine = glue.refine is not None and boxes is not None and labels is not None
         thr = glue.score_threshold if score_threshold is None else float(score_threshold)
-        # the refinement rescores, so it takes every candidate and the threshold follows it
-        det = timed("select_detections", select_detections, prop["center"], prop["size"],
-                    prop["yaw"], prop["objectness"], prop["class_probs"], glue,
-                    min(thr, glue.score_threshold) if refine else thr)
-        det = detections_to_world(det, frame)
+        # the refinement rescores and the merge of passes lowers scores, so they take every
+        # candidate and the threshold follows them
+        pass_thr = min(thr, glue.score_threshold) if refine or n_passes > 1 else thr
+        class_maps: list[np.ndarray] = []  # the first pass's, for every pass
+
+        def one_pass(into: dict[str, float]) -> _Pass:
+            step = functools.partial(timed_in, into)
+            if points is None:
+                pin = step("build_point_inputs", build_point_inputs, scatter_depth, intr, P,
+                            fboxes, glue, rng, geometry=False)
+            else:
+                given = np.asarray(points, dtype=np.float32)
+                if given.ndim != 2 or given.shape[1] != 3:
+                    raise ValueError(f"points must have shape (P, 3), got {given.shape}")
+                pin = step("build_point_inputs", point_index_inputs, given,
+                            np.full(len(given), -1, np.int32), P, glue, geometry=False)
+            if not class_maps:
+                map_boxes: Sequence[np.ndarray | None] = [None] * f if fboxes is None else fboxes
+                map_labels: Sequence[np.ndarray | None] = [None] * f if labels is None else labels
+                class_maps.append(step("class_maps", stack_class_maps, map_boxes, map_labels,
+                                        (fh, fw), self.num_classes))  # (F, NC, h, w)
+            if len(pin.points) == 0:
+                return _Pass(pin)
+
+            pf_inputs = {
+                "points": pin.points, "features": enc["features"], "class_maps": class_maps[0],
+                "surface_features": enc["surface_features"],
+                "intrinsics": intr.astype(np.float32),
+                "world_to_camera": np.linalg.inv(P).astype(np.float32),
+                "knn": pin.knn,
+            }
+            if pin.view_mask is not None:
+                pf_inputs["view_mask"] = pin.view_mask
+
+            side: dict[str, float] = {}  # their timings, joined after point_features'
+
+            def frame_and_voxels() -> tuple[BackboneFrame, VoxelInputs]:
+                geometry = timed_in(side, "point_geometry", point_geometry_of, pin.points,
+                                    pin.frame, P, pin.knn, glue)
+                frame = timed_in(side, "backbone_frame", backbone_frame, pin.points, geometry,
+                                 glue)
+                return frame, timed_in(side, "build_voxel_inputs", build_voxel_inputs,
+                                       frame.points, glue)
+
+            if self.overlap and step_hook is None:
+                # they need the points, not their features: run them while onnxruntime (which
+                # leaves the GIL) computes the features; with a hook every step runs alone, so
+                # that what the hook sees (e.g. the memory of a step) is that step's
+                job = shared_thread_pool("scatterdet-overlap", OVERLAP_WORKERS).submit(
+                    frame_and_voxels)
+                pf = step("point_features", self.runner.point_features, **pf_inputs)
+                t_wait = time.perf_counter()
+                frame, vin = job.result()
+                into.update(side)
+                into["overlap_wait"] = (time.perf_counter() - t_wait) * 1e3
+            else:
+                pf = step("point_features", self.runner.point_features, **pf_inputs)
+                frame, vin = frame_and_voxels()
+                into.update(side)
+            bb = step(
+                "backbone", run_backbone,
+                point_features=frame.features(pf["point_features"]),
+                point_to_voxel=vin.point_to_voxel,
+                voxel_xyz=vin.voxel_xyz,
+                **{f"neighbours_{i}": a for i, a in enumerate(vin.neighbours)},
+                **{f"down_{i}": a for i, a in enumerate(vin.down)},
+                **{f"up_index_{i}": a for i, a in enumerate(vin.up_index)},
+            )
+            prin = step("build_proposal_inputs", build_proposal_inputs, bb["vote_xyz"], glue)
+            prop = step("proposal", run_proposal, vote_xyz=bb["vote_xyz"],
+                         vote_features=bb["vote_features"], center_index=prin.center_index,
+                         group_index=prin.group_index)
+            det = step("select_detections", select_detections, prop["center"], prop["size"],
+                        prop["yaw"], prop["objectness"], prop["class_probs"], glue, pass_thr)
+            return _Pass(pin, pf["surface_score"], frame, detections_to_world(det, frame),
+                         prop.get(SHAPE_CODE))
+
+        first = one_pass(timings)
+        if first.detections is None:  # no points: none in any draw either
+            timings["total"] = (time.perf_counter() - t_start) * 1e3 + ahead_ms
+            return PipelineResult(
+                detections=_empty_detections(self.num_classes), points=first.points.points,
+                point_frame=first.points.frame, surface_score=np.zeros(0, np.float32),
+                depth=depth, timings=timings)
+        runs = [first]
+        for _ in range(n_passes - 1):
+            into: dict[str, float] = {}
+            runs.append(one_pass(into))
+            for k, v in into.items():
+                timings[k] = timings.get(k, 0.0) + v
+        codes: np.ndarray | None = None  # of the kept detections
+        if n_passes > 1:
+            det, codes = timed("merge_passes", _merge_runs, runs, glue, thr)
+        else:
+            det = first.detections
+        frame = first.frame
+        assert frame is not None and first.surface_score is not None
+        pin = first.points
         if refine:
             det = timed("refine_detections", refine_detections, det, boxes, labels, K, P,
                         glue, thr)
-        codes = prop.get(SHAPE_CODE)
+        if n_passes == 1 and first.shape_codes is not None:
+            codes = first.shape_codes[det.proposal]
         timings["total"] = (time.perf_counter() - t_start) * 1e3 + ahead_ms
         return PipelineResult(detections=det, points=pin.points, point_frame=pin.frame,
-                              surface_score=pf["surface_score"], depth=depth, timings=timings,
-                              shape_codes=None if codes is None else codes[det.proposal],
-                              frame_motion=frame.motion)
+                              surface_score=first.surface_score, depth=depth, timings=timings,
+                              shape_codes=codes, frame_motion=frame.motion)

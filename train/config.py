@@ -47,6 +47,10 @@ class ModelConfig:
     # use train_max_points in both modes; the bundle's is chosen on val (scatterdet export
     # --no-box-max-points)
     no_box_max_points: int = 0
+    # draws of points (each through the 3D stages, detections merged) where whole images are
+    # scattered at inference; training is one draw per sample. Chosen on val (scatterdet
+    # export --no-box-passes)
+    no_box_passes: int = 1
     grid_spacing: float = 0.16  # GS
     multiview: bool = True  # False: every point sees only the frame it came from
     surface_filter: bool = True

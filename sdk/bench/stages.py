@@ -3,6 +3,8 @@ PyTorch (and the INT8 bundle) on the same inputs with the same threads."""
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 import json
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -92,6 +94,7 @@ def stages_section(ctx: BenchContext) -> Section:
                 "glue_steps_share_p50": steps_share["p50"],
                 "runs": runs, "inputs": infos}
     _mesh_row(ctx, det, sec)
+    _no_box_rows(ctx, det, sec)
     top = max((r for r in sec.rows if r["kind"] in ("onnx", "glue") and r["name"] in steps),
               key=lambda r: r["p50_ms"])
     sec.findings.append(f"The largest step is {top['name']} ({top['share']:.0f}% of the total "
@@ -131,6 +134,26 @@ def _mesh_row(ctx: BenchContext, det: Detector, sec: Section) -> None:
                                + f", {grid}^3 grid each"})
     sec.data["meshes"] = {"ms": ms, "detections": counts, "grid": grid,
                           "score_threshold": threshold}
+
+
+def _no_box_rows(ctx: BenchContext, det: Detector, sec: Section) -> None:
+    """``detect(..., use_2d_boxes=False)`` on the first scene with the bundle's draws of points
+    (``glue.no_box_passes``) and with one, interleaved; outside the total above."""
+    scene, frames = ctx.scenes[0], ctx.sizes.frames
+    glue = det.pipeline.glue
+    one = copy.copy(det)  # the same sessions and thresholds
+    one.pipeline = det.pipeline.with_glue(dataclasses.replace(glue, no_box_passes=1))
+    variants = {f"detect without 2D boxes, {glue.no_box_passes} pass(es) (the bundle's)": det}
+    if glue.no_box_passes > 1:
+        variants["detect without 2D boxes, 1 pass"] = one
+    points = len(det.detect(scene, max_frames=frames, use_2d_boxes=False).points)
+    ms = interleaved({k: _detect(d, scene, frames, use_2d_boxes=False)
+                      for k, d in variants.items()}, ctx.repeats if not ctx.quick else 1)
+    for name, values in ms.items():
+        s = summarize(values)
+        sec.rows.append({"name": name, "kind": "all", "p50_ms": s["p50"], "p95_ms": s["p95"],
+                         "inputs": f"{scene.name}: whole images, {points:,} points a pass"})
+    sec.data["no_box"] = {"passes": glue.no_box_passes, "points_per_pass": points, "ms": ms}
 
 
 def _metrics_of(bundle: Path) -> dict[str, Any]:
@@ -230,8 +253,9 @@ def _number(v: Any) -> float | None:
     return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else None
 
 
-def _detect(det: Detector, scene: Path, frames: int) -> Callable[[], Any]:
-    return lambda: det.detect(scene, max_frames=frames)
+def _detect(det: Detector, scene: Path, frames: int, use_2d_boxes: bool = True
+            ) -> Callable[[], Any]:
+    return lambda: det.detect(scene, max_frames=frames, use_2d_boxes=use_2d_boxes)
 
 
 def _stage_call(runner: Any, stage: str, inputs: dict[str, np.ndarray]) -> Callable[[], Any]:

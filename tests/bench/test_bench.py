@@ -83,6 +83,10 @@ def test_bench_quick_writes_every_section_with_well_formed_numbers(tmp_path, tin
     for name in ("select_detections", "meshes", "service memory", "point_features roofline",
                  "point_features vs eager", "detect p50"):
         assert targets[name]["status"] != "not measured", targets[name]
+    stages = report["sections"]["stages"]
+    no_box = [r for r in stages["rows"] if r["name"].startswith("detect without 2D boxes")]
+    passes = stages["data"]["no_box"]["passes"]
+    assert len(no_box) == (2 if passes > 1 else 1) and f"{passes} pass" in no_box[0]["name"]
     memory = report["sections"]["service"]["data"]["memory_load"]
     assert len(memory["after_burst_mib"]) == memory["bursts"] and memory["ok"] > 0
     assert "## Targets" in md and "## What is missing" in md

@@ -88,7 +88,8 @@ def exported(tmp_path_factory, configs, model_factory):
     out = root / "bundles" / "tiny"
     rc = _cli(_argv(run / "model.safetensors", out, data, "--quantize", "--quantize-stages",
                     "backbone,proposal", "--timing-repeats", "3", "--no-box-weights",
-                    str(nb_file), "--no-box-max-points", str(NO_BOX_MAX_POINTS)))
+                    str(nb_file), "--no-box-max-points", str(NO_BOX_MAX_POINTS),
+                    "--no-box-passes", str(NO_BOX_PASSES)))
     return SimpleNamespace(rc=rc, run=run, ckpt=run / "model.safetensors", data=data, out=out,
                            int8=out.with_name("tiny-int8"), ids=ids, model=model,
                            nb_model=nb_model, nb_file=nb_file,
@@ -96,6 +97,7 @@ def exported(tmp_path_factory, configs, model_factory):
 
 
 NO_BOX_MAX_POINTS = 150  # the whole-image P_max of the module's export (the model's is 400)
+NO_BOX_PASSES = 2  # the draws of points whole images get in the module's export (the model's 1)
 
 
 def _other_stage3(model):
@@ -236,6 +238,9 @@ def test_export_refuses_an_output_that_is_not_a_bundle(tmp_path):
             export_checkpoint(ckpt, tmp_path / "b", map_tolerance=bad)
     with pytest.raises(ValueError, match="--no-box-max-points must be >= 1"):
         export_checkpoint(ckpt, tmp_path / "b", no_box_max_points=-1)
+    for bad in (-1, 17):
+        with pytest.raises(ValueError, match=r"--no-box-passes must be in \[1, 16\]"):
+            export_checkpoint(ckpt, tmp_path / "b", no_box_passes=bad)
 
 
 # --------------------------------------------------------------------------------------------
@@ -336,15 +341,18 @@ def test_the_no_box_detector_is_exported_stored_half_and_held_to_pytorch(exporte
 
 
 @pytest.mark.slow
-def test_the_whole_image_point_budget_reaches_the_glue_not_the_training_record(exported):
+def test_the_whole_image_point_budget_and_passes_reach_the_glue_not_the_training_record(exported):
     m = _manifest(exported.out)
     assert m["glue"]["no_box_max_points"] == NO_BOX_MAX_POINTS
     assert m["glue"]["max_points"] == exported.model.cfg.max_points > NO_BOX_MAX_POINTS
     assert m["train_config"]["model"]["no_box_max_points"] == 0  # what the run trained with
+    assert m["glue"]["no_box_passes"] == NO_BOX_PASSES
+    assert m["train_config"]["model"]["no_box_passes"] == 1
     det = Detector(exported.out)
     whole = det.detect(exported.scenes[0], use_2d_boxes=False, max_frames=FRAMES)
     boxed = det.detect(exported.scenes[0], max_frames=FRAMES)
-    assert len(whole.points) == NO_BOX_MAX_POINTS < len(boxed.points)
+    assert len(whole.points) == NO_BOX_MAX_POINTS < len(boxed.points)  # the first pass's
+    assert "merge_passes" in whole.timings and "merge_passes" not in boxed.timings
     # the eager model the parity held the bundle to scattered with the same budget
     assert m["parity"]["end_to_end_no_box"]["passed"]
 

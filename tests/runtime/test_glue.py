@@ -180,16 +180,20 @@ def test_vote_spread_is_validated_defaults_to_off_and_reaches_the_ball_query():
     assert np.all(reach(spread.group_index) > reach(near.group_index))
 
 
-def test_no_box_max_points_caps_only_whole_image_scatters():
+def test_no_box_max_points_caps_only_whole_image_scatters_and_passes_are_checked():
     import pytest
 
     from runtime.glue import build_point_inputs
 
     cfg = {f.name: getattr(GLUE, f.name) for f in dataclasses.fields(GLUE)}
     cfg["unet_channels"] = [8, 8]
-    del cfg["unet_levels"], cfg["no_box_max_points"]
-    old = GlueParams.from_config(cfg)  # a bundle from before the key: one P_max
-    assert old.no_box_max_points == 0
+    del cfg["unet_levels"], cfg["no_box_max_points"], cfg["no_box_passes"]
+    old = GlueParams.from_config(cfg)  # a bundle from before the keys: one P_max, one draw
+    assert old.no_box_max_points == 0 and old.no_box_passes == 1
+    for bad in (0, 17, 2.0, True):
+        with pytest.raises(ValueError, match=r"no_box_passes must be an integer in \[1, 16\]"):
+            GlueParams.from_config({**cfg, "no_box_passes": bad})
+    assert GlueParams.from_config({**cfg, "no_box_passes": 4}).no_box_passes == 4
     assert old.point_budget(True) == old.point_budget(False) == GLUE.max_points
     for bad in (-1, 1.5, True, "100"):
         with pytest.raises(ValueError, match="no_box_max_points"):

@@ -4,7 +4,7 @@ the textbook reference and to the blocked NMS it replaced (runtime.reference).""
 import numpy as np
 import pytest
 
-from runtime.nms import rotated_nms_3d
+from runtime.nms import merge_passes, rotated_nms_3d
 from runtime.reference import nms_blocked_reference, nms_reference
 
 
@@ -199,3 +199,50 @@ def test_nms_with_more_boxes_than_a_block_suppresses_across_blocks():
     boxes = np.concatenate([boxes_at([0.0] * 400), boxes_at([9.0])])
     scores = np.linspace(1.0, 0.1, 401)
     np.testing.assert_array_equal(rotated_nms_3d(boxes, scores, None, 0.5), [0, 400])
+
+
+def test_merge_passes_averages_each_objects_scores_over_the_passes_and_fuses_its_centre():
+    # pass 0 sees objects A (x=0) and B (x=5); pass 1 sees A shifted by 0.2 m and, twice, C
+    boxes = np.concatenate([boxes_at([0.0, 5.0]), boxes_at([0.2, 10.0, 10.1])])
+    scores = np.array([0.8, 0.6, 0.4, 0.5, 0.3])
+    labels = np.zeros(5, np.int64)
+    passes = np.array([0, 0, 1, 1, 1])
+    heads, merged, merged_scores = merge_passes(boxes, scores, labels, passes, 2, 0.25)
+    np.testing.assert_array_equal(heads, [0, 1, 3])  # A, B, C by merged score
+    np.testing.assert_allclose(merged_scores, [0.6, 0.3, 0.25])  # C's second box: same pass
+    np.testing.assert_allclose(merged[0, :3], [(0.8 * 0.0 + 0.4 * 0.2) / 1.2, 0.0, 0.0])
+    np.testing.assert_array_equal(merged[1:], boxes[[1, 3]])  # one member: its own box
+    np.testing.assert_array_equal(merged[:, 3:], boxes[heads, 3:])  # size, yaw: the head's
+
+
+def test_merge_passes_keeps_labels_apart_and_one_pass_is_the_nms_with_its_scores():
+    boxes = boxes_at([0.0, 0.1, 3.0])
+    scores = np.array([0.9, 0.7, 0.5])
+    heads, _, merged_scores = merge_passes(boxes, scores, np.array([0, 1, 0]),
+                                           np.zeros(3, np.int64), 1, 0.25)
+    np.testing.assert_array_equal(heads, [0, 1, 2])
+    np.testing.assert_allclose(merged_scores, scores)
+    rng = np.random.default_rng(3)
+    crowd = np.column_stack([rng.uniform(0, 3, (60, 3)), rng.uniform(0.3, 1.0, (60, 3)),
+                             rng.uniform(-np.pi, np.pi, 60)])
+    crowd_scores = rng.uniform(0.1, 1.0, 60)
+    crowd_labels = rng.integers(0, 3, 60)
+    heads, _, merged_scores = merge_passes(crowd, crowd_scores, crowd_labels,
+                                           np.zeros(60, np.int64), 1, 0.25)
+    np.testing.assert_array_equal(heads, rotated_nms_3d(crowd, crowd_scores, crowd_labels, 0.25))
+    np.testing.assert_allclose(merged_scores, crowd_scores[heads])
+
+
+def test_merge_passes_of_nothing_and_bad_input():
+    heads, merged, merged_scores = merge_passes(np.zeros((0, 7)), [], [], [], 3, 0.25)
+    assert heads.shape == (0,) and merged.shape == (0, 7) and merged_scores.shape == (0,)
+    boxes = boxes_at([0.0, 1.0])
+    for kwargs, message in (({"passes": [0, 2]}, r"passes must be integers in \[0, 2\)"),
+                            ({"n_passes": 0}, "n_passes must be an integer >= 1"),
+                            ({"scores": [0.5, -0.1]}, "scores must be finite and >= 0"),
+                            ({"labels": [0]}, "one value per box"),
+                            ({"iou_threshold": 1.0}, r"iou_threshold must lie in \[0, 1\)")):
+        args = {"boxes": boxes, "scores": [0.5, 0.4], "labels": [0, 0], "passes": [0, 1],
+                "n_passes": 2, "iou_threshold": 0.25, **kwargs}
+        with pytest.raises(ValueError, match=message):
+            merge_passes(**args)

@@ -228,3 +228,39 @@ def test_the_no_box_detector_runs_on_whole_images_only_and_only_when_there():
         assert boxed.detections.scores.max() > 0.8
         assert np.all(whole.detections.scores < 0.5) == has_it
         assert pipe.with_glue(dataclasses.replace(GLUE, nms_iou=0.3)).no_box_detector == has_it
+
+
+def test_whole_images_run_the_3d_stages_once_per_pass_and_merge_what_the_passes_found():
+    from runtime.nms import merge_passes
+
+    images, Ks, poses = _frames(4)
+    glue = dataclasses.replace(GLUE, min_spacing=0.02, no_box_max_points=60, no_box_passes=3)
+    stages = NoBoxStages()
+    pipe = Pipeline.with_params(glue, 3, stages, no_box_detector=True)
+    merged = pipe.run(images, Ks, poses, rng=np.random.default_rng(5), score_threshold=0.1)
+    ran = [s for s, _ in stages.calls]
+    assert ran.count("point_features") == ran.count("proposal_no_box") == 3
+    assert ran.count("image_encoder") == 1
+    assert "merge_passes" in merged.timings
+    # the same three draws one at a time, from the same generator, merged by hand
+    one = Pipeline.with_params(dataclasses.replace(glue, no_box_passes=1), 3, NoBoxStages(),
+                               no_box_detector=True)
+    rng = np.random.default_rng(5)
+    runs = [one.run(images, Ks, poses, rng=rng) for _ in range(3)]
+    assert not np.array_equal(runs[0].points, runs[1].points)  # three different draws
+    np.testing.assert_array_equal(merged.points, runs[0].points)
+    boxes = np.concatenate([r.detections.boxes for r in runs])
+    scores = np.concatenate([r.detections.scores for r in runs])
+    labels = np.concatenate([r.detections.labels for r in runs])
+    source = np.concatenate([np.full(len(r.detections.boxes), i) for i, r in enumerate(runs)])
+    heads, want, want_scores = merge_passes(boxes, scores, labels, source, 3, glue.nms_iou)
+    keep = want_scores >= 0.1
+    np.testing.assert_allclose(merged.detections.boxes, want[keep][:glue.max_detections])
+    np.testing.assert_allclose(merged.detections.scores,
+                               want_scores[keep][:glue.max_detections], rtol=1e-6)
+    assert merged.detections.scores.max() <= 0.4 + 1e-6  # no box outscores its passes
+    # with 2D boxes there is one pass whatever the glue says
+    stages.calls.clear()
+    pipe.run(images, Ks, poses, [np.array([[18.0, 12.0, 46.0, 36.0]], np.float32)] * 4,
+             [np.array([0])] * 4)
+    assert [s for s, _ in stages.calls].count("proposal") == 1
