@@ -141,10 +141,10 @@ def _no_box_rows(ctx: BenchContext, det: Detector, sec: Section) -> None:
     (``glue.no_box_passes``) and with one, interleaved; outside the total above."""
     scene, frames = ctx.scenes[0], ctx.sizes.frames
     glue = det.pipeline.glue
-    one = copy.copy(det)  # the same sessions and thresholds
-    one.pipeline = det.pipeline.with_glue(dataclasses.replace(glue, no_box_passes=1))
     variants = {f"detect without 2D boxes, {glue.no_box_passes} pass(es) (the bundle's)": det}
     if glue.no_box_passes > 1:
+        one = copy.copy(det)  # the same sessions and thresholds
+        one.pipeline = det.pipeline.with_glue(dataclasses.replace(glue, no_box_passes=1))
         variants["detect without 2D boxes, 1 pass"] = one
     points = len(det.detect(scene, max_frames=frames, use_2d_boxes=False).points)
     ms = interleaved({k: _detect(d, scene, frames, use_2d_boxes=False)
