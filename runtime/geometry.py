@@ -13,8 +13,9 @@ from __future__ import annotations
 
 import math
 
-import numba
 import numpy as np
+
+from runtime._jit import kernel
 
 __all__ = ["CANONICAL_YAW_STEP", "CENTROID_CELL", "EIGEN_GAP", "GEOMETRY_CHANNELS",
            "canonical_yaw", "centroid_offsets", "frame_yaw", "least_eigenvectors",
@@ -200,7 +201,7 @@ def centroid_offsets(points: np.ndarray, radii: tuple[float, ...] | list[float],
     its own size, so no single point (nor its normal or viewing direction) tells on which side
     of the object it lies; the centroid of its neighbourhood does, and a rotation-equivariant
     linear fit on these offsets explains part of the horizontal distance to the object's
-    centre that the backbone's own features did not (``scripts/vote_errors.py``). The cube sums
+    centre that the backbone's own features did not (``studies/vote_errors.py``). The cube sums
     come from summed-area tables of a dense grid of counts and coordinate sums (float64), 8
     corners per point and radius, so the cost grows with the cloud's extent and the points, not
     with the points in each cube.
@@ -213,7 +214,7 @@ def centroid_offsets(points: np.ndarray, radii: tuple[float, ...] | list[float],
     return _centroid_kernel(p, rs, ks, float(cell))
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _centroid_kernel(p: np.ndarray, radii: np.ndarray, ks: np.ndarray,
                      cell: float) -> np.ndarray:
     """:func:`centroid_offsets` compiled: (P, 3 R) float32 from (P, 3) float64 points, the

@@ -8,14 +8,15 @@ Fibonacci product (the low bits of the product mix poorly), and collisions probe
 
 from __future__ import annotations
 
-import numba
 import numpy as np
+
+from runtime._jit import kernel
 
 EMPTY = -1  # the key of an unused slot: every key stored must be >= 0
 HASH_MUL = -7046029254386353131  # 0x9E3779B97F4A7C15 as an int64 (Fibonacci hashing)
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def table_bits(n: int) -> int:
     """Slots (as a power of two) for ``n`` keys: at least twice as many, at least 16."""
     bits = 4
@@ -24,7 +25,7 @@ def table_bits(n: int) -> int:
     return bits
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def find_slot(table: np.ndarray, key: int, bits: int) -> int:
     """The slot holding ``key`` in ``table``, or the empty slot where it would go."""
     mask = (1 << bits) - 1

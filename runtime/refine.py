@@ -42,9 +42,9 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields
 from typing import Any
 
-import numba
 import numpy as np
 
+from runtime._jit import kernel
 from runtime.boxes import UNIT_CORNERS, box_points
 
 NEAR = 0.1
@@ -187,7 +187,7 @@ def project_rects(boxes: np.ndarray, world_to_camera: np.ndarray, K: np.ndarray,
     Returns rects (N, F, 4) float64 ``[x0, y0, x1, y1]`` pixels (unclipped) and in_front
     (N, F) bool: every point at least :data:`NEAR` in front of the camera.
     """
-    boxes = np.ascontiguousarray(boxes, dtype=np.float64).reshape(-1, 7)
+    boxes = _kernel_array(boxes).reshape(-1, 7)
     w2c, Kc, pts = _kernel_views(len(boxes), world_to_camera, K, hulls)
     rects = np.empty((len(boxes), len(w2c), 4))
     in_front = np.empty((len(boxes), len(w2c)), dtype=np.bool_)
@@ -199,14 +199,21 @@ def _kernel_views(n: int, world_to_camera: np.ndarray, K: np.ndarray,
                   hulls: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The compiled kernels' camera and hull arguments for ``n`` boxes: world_to_camera
     (F, 4, 4), K (F, 3, 3) and the unit-frame points (n, T, 3) (the 8 corners without hulls),
-    contiguous float64."""
-    w2c = np.ascontiguousarray(world_to_camera, dtype=np.float64)
-    Kc = np.ascontiguousarray(np.broadcast_to(K, (len(w2c), 3, 3)), dtype=np.float64)
+    as :func:`_kernel_array`."""
+    w2c = _kernel_array(world_to_camera)
+    Kc = _kernel_array(np.broadcast_to(K, (len(w2c), 3, 3)))
     pts = np.broadcast_to(UNIT_CORNERS, (n, 8, 3)) if hulls is None else hulls
-    return w2c, Kc, np.ascontiguousarray(pts, dtype=np.float64)
+    return w2c, Kc, _kernel_array(pts)
 
 
-@numba.njit(cache=True, nogil=True)
+def _kernel_array(value: Any, dtype: Any = np.float64) -> np.ndarray:
+    """``value`` as a C-contiguous, writable array of ``dtype`` (a read-only view, such as a
+    broadcast, copied): the kernels then always see one argument type, which numba compiles
+    once (``runtime.warmup``), whatever views the caller passes."""
+    return np.require(value, dtype, ("C", "W"))
+
+
+@kernel
 def _rects_kernel(boxes: np.ndarray, pts: np.ndarray, w2c: np.ndarray, K: np.ndarray,
                   near: float, rects: np.ndarray, in_front: np.ndarray) -> None:
     """:func:`project_rects` compiled: the arithmetic of ``runtime.boxes.box_points`` and
@@ -498,15 +505,14 @@ def fit_boxes(boxes: np.ndarray, prior: np.ndarray, targets: np.ndarray, edges: 
     if len(out) == 0:
         return out
     w2c, Kc, pts = _kernel_views(len(out), world_to_camera, K, hulls)
-    _fit_kernel(out, np.ascontiguousarray(prior, dtype=np.float64),
-                np.ascontiguousarray(targets, dtype=np.float64),
-                np.ascontiguousarray(edges, dtype=np.bool_), w2c, Kc,
-                np.ascontiguousarray(reg, dtype=np.float64), float(robust_px), int(steps),
+    _fit_kernel(out, _kernel_array(prior), _kernel_array(targets),
+                _kernel_array(edges, np.bool_), w2c, Kc,
+                _kernel_array(reg), float(robust_px), int(steps),
                 pts, NEAR)
     return out
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _fit_kernel(boxes: np.ndarray, prior: np.ndarray, targets: np.ndarray, edges: np.ndarray,
                 w2c: np.ndarray, K: np.ndarray, reg: np.ndarray, robust: float, steps: int,
                 hulls: np.ndarray, near: float) -> None:

@@ -15,10 +15,10 @@ from __future__ import annotations
 import math
 import os
 
-import numba
 import numpy as np
 from scipy.spatial import cKDTree
 
+from runtime._jit import kernel
 from runtime.parallel import shared_thread_pool
 
 __all__ = ["as_points", "ball_query", "farthest_point_sampling", "knn_graph"]
@@ -173,7 +173,7 @@ def _knn_cells(pts: np.ndarray, k: int, edge: float) -> np.ndarray | None:
     return out
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _cell_runs(pts: np.ndarray, edge: float
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The points sorted into a grid of cells of edge ``edge`` from their lowest corner:
@@ -212,7 +212,7 @@ _GAP_SLACK = 1e-9
 that rounding in a point's cell index never drops a neighbour."""
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _knn_cells_kernel(sx: np.ndarray, sy: np.ndarray, sz: np.ndarray, order: np.ndarray,
                       k: int, edge: float, lo: np.ndarray, dims: np.ndarray,
                       start: np.ndarray, q0: int, q1: int, out: np.ndarray) -> None:
@@ -377,7 +377,7 @@ def farthest_point_sampling(points: np.ndarray, k: int, start: int = 0) -> np.nd
     return _pad_columns(idx[None], kk, 0)[0]
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _fps_kernel(x: np.ndarray, y: np.ndarray, z: np.ndarray, m: int, start: int,
                 out: np.ndarray) -> None:
     """:func:`farthest_point_sampling` of ``m`` indices into ``out`` from coordinates (N,)
@@ -491,7 +491,7 @@ def _ball_query_tree(pts: np.ndarray, ctr: np.ndarray, rad: float, ns: int,
     return _pad_columns(idx, ns, 0)
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _ball_kernel(pts: np.ndarray, ctr: np.ndarray, bound: float, m: int, ns: int,
                  spread: bool, out: np.ndarray) -> None:
     """:func:`ball_query` into ``out`` (k, ns), one centre at a time: the points closer than
@@ -522,7 +522,7 @@ def _ball_kernel(pts: np.ndarray, ctr: np.ndarray, bound: float, m: int, ns: int
         _pick_group(cand[order], m, ns, spread, out[c])
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _pick_group(ranked: np.ndarray, m: int, ns: int, spread: bool, row: np.ndarray) -> None:
     """One centre's group into ``row`` (ns,) from the points inside its ball ranked by
     distance, ties by index: the ``m`` nearest kept, then evenly spaced ranks (``spread``) or
@@ -546,7 +546,7 @@ CELL_GRID_CELLS = 4_000_000
 beyond (a few points spread far apart) the pass over every centre-point pair does."""
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _ball_cells_kernel(pts: np.ndarray, ctr: np.ndarray, bound: float, m: int, ns: int,
                        spread: bool, out: np.ndarray, edge: float) -> None:
     """:func:`_ball_kernel`'s groups, the same to the index, from the points of the cells

@@ -20,9 +20,9 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-import numba
 import numpy as np
 
+from runtime._jit import kernel
 from runtime.hashing import EMPTY, find_slot, table_bits
 from runtime.keyframes import validate_pose_array
 from runtime.scene import validate_depth, validate_intrinsics
@@ -81,7 +81,7 @@ def _check_boxes(boxes: object, image_size: tuple[int, int], where: str) -> np.n
     return np.clip(b, 0.0, np.array([w, h, w, h], dtype=np.float64))
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _grid_kernel(lo: int, hi: int, stride: float) -> np.ndarray:
     """Pixel indices in ``[lo, hi)`` on a grid of the given stride (>= 1), centred in the range.
 
@@ -100,7 +100,7 @@ def _grid_kernel(lo: int, hi: int, stride: float) -> np.ndarray:
     return out
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _frame_masks_kernel(depths: np.ndarray, fx: np.ndarray, fy: np.ndarray,
                         ranges: np.ndarray, starts: np.ndarray, r: float) -> np.ndarray:
     """(F, h, w) bool: each frame's pixels to back-project (see :func:`_frame_masks`).
@@ -186,7 +186,7 @@ def _back_project(depths: np.ndarray, Ks: np.ndarray, poses: np.ndarray, masks: 
                                 np.ascontiguousarray(masks, np.bool_))
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _back_project_kernel(depths: np.ndarray, kinv: np.ndarray, poses: np.ndarray,
                          masks: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """:func:`_back_project` in one pass: per pixel the ray ``K^-1 [u + .5, v + .5, 1]``
@@ -277,12 +277,12 @@ the same or adjacent cells, whatever the rounding of ``x / cell``."""
 _CELL_BITS = 21  # bits of each cell index in a hash key (three of them in an int64)
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _cell_key(cx: int, cy: int, cz: int) -> int:
     return (cx << (2 * _CELL_BITS)) | (cy << _CELL_BITS) | cz
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _near_kept(points: np.ndarray, i: int, cells: np.ndarray, keys: np.ndarray,
                heads: np.ndarray, nxt: np.ndarray, bits: int, r: float) -> bool:
     """Whether a kept point lies closer than ``r`` to ``points[i]``: the 27 cells around
@@ -305,7 +305,7 @@ def _near_kept(points: np.ndarray, i: int, cells: np.ndarray, keys: np.ndarray,
     return False
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _dedup_kernel(points: np.ndarray, starts: np.ndarray, r: float) -> np.ndarray:
     """(N,) bool: True for the points that lie at least ``r`` from every kept point of the
     earlier frames; a point is kept when it is True.

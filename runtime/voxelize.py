@@ -26,9 +26,9 @@ import itertools
 import math
 from dataclasses import dataclass
 
-import numba
 import numpy as np
 
+from runtime._jit import kernel
 from runtime.hashing import EMPTY, find_slot, table_bits
 from runtime.sampling import as_points
 
@@ -147,7 +147,7 @@ def _check_coords(coords: object) -> np.ndarray:
     return arr
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _neighbour_rows(keys: np.ndarray, rows: np.ndarray, deltas: np.ndarray,
                     missing: int) -> np.ndarray:
     """(V, D) int64: the row holding key ``keys[i] + deltas[j]``, ``missing`` where none does.

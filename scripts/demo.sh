@@ -9,6 +9,9 @@ OUT=${OUT:-out/demo}
 .venv/bin/scatterdet synth --out "$OUT/data" --scenes 1 --seed 7 --val-fraction 0
 SCENE=$(ls -d "$OUT"/data/train/*/ | head -n 1)
 .venv/bin/scatterdet show "$SCENE" --out "$OUT/sheet.png"
+# the glue's numba kernels compile once per install (about 30 s, a line per kernel); without
+# this the first detect would spend that time silently
+.venv/bin/scatterdet warmup
 # no --score-threshold: the bundle's default, chosen on val (best F1 at IoU 0.25)
 .venv/bin/scatterdet detect "$SCENE" --out "$OUT/detect"
 echo "contact sheet: $OUT/sheet.png"

@@ -38,7 +38,7 @@ def evaluate_snapshots(run: Path, data: Path, limit: int | None, frames: int,
     decoding of the curve's points before it); a run's curve.jsonl holds one kind."""
     import dataclasses
 
-    from sdk.eval_cli import load_detector
+    from export.eval_torch import load_detector
     from sdk.evaluate import evaluate, scene_dirs
 
     curve_path = run / "curve.jsonl"

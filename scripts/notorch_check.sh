@@ -1,9 +1,11 @@
 #!/usr/bin/env bash
 # The deployment path without torch, from a built wheel: builds ScatterDet's wheel, checks that
-# it carries the shipped bundle (the files its manifest names), installs it with the base
-# dependencies only (no extra: no torch, no Ray) into a throwaway venv, checks that torch
-# cannot be imported there, and then, from a folder outside the source tree with no bundle flag:
-# `Detector()` detects in Python, `scatterdet detect` writes its files, `scatterdet serve`
+# it carries the shipped bundle (the files its manifest names) and the viewer's page (setup.py
+# builds it with npm, which must be installed), installs it with the base dependencies only (no
+# extra: no torch, no Ray) into a throwaway venv, checks that torch cannot be imported there,
+# and then, from a folder outside the source tree with no bundle flag: `scatterdet warmup`
+# compiles the glue's kernels into the installed package's cache, `Detector()` detects in
+# Python, `scatterdet detect` writes its files (viewer.html among them), `scatterdet serve`
 # becomes ready, and `scatterdet batch` (local engine) detects a folder of scenes.
 #
 #   scripts/notorch_check.sh [BUNDLE_DIR]
@@ -65,6 +67,9 @@ missing = [f for f in want if f"sdk/bundles/scatterdet-synth/{f}" not in names]
 if missing:
     sys.exit(f"notorch_check: FAIL: the wheel lacks sdk/bundles/scatterdet-synth/{missing}")
 print(f"the wheel carries the shipped bundle: {', '.join(want)}")
+if "sdk/viewer_page/viewer.html" not in names:
+    sys.exit("notorch_check: FAIL: the wheel lacks the viewer's page sdk/viewer_page/viewer.html")
+print("the wheel carries the viewer's page: sdk/viewer_page/viewer.html")
 EOF
 
 step "installing the wheel with the base dependencies only (no extras)"
@@ -80,14 +85,21 @@ cd "$WORK"  # run away from the source tree so that only the installed package i
   --size "${SIZE:-320x240}" --val-fraction 0 --workers 1 --no-progress
 SCENE="$(ls -d "$WORK"/data/train/*/ | head -n 1)"
 
-step "Detector() with the installed default bundle"
+step "scatterdet warmup (the glue's kernels, compiled into the installed package's cache)"
+"$SD" warmup --quiet | tee "$WORK/warmup.log"
+grep -q "$WORK/venv/" "$WORK/warmup.log" || fail "scatterdet warmup did not cache into the venv"
+
+step "Detector() with the installed default bundle and viewer page"
 "$VPY" - "$SCENE" <<'EOF'
 import sys, sysconfig
 from pathlib import Path
 from sdk import Detector, default_bundle_path
+from sdk.viewer import viewer_template_path
 site = Path(sysconfig.get_paths()["purelib"]).resolve()
 bundle = default_bundle_path().resolve()
 assert site in bundle.parents, f"the default bundle {bundle} is not the installed package's"
+page = viewer_template_path().resolve()
+assert site in page.parents and page.is_file(), f"the viewer page {page} is not the package's"
 result = Detector().detect(sys.argv[1])
 assert "torch" not in sys.modules
 print(f"Detector(): {len(result.detections)} detections with {bundle}")
@@ -95,15 +107,18 @@ EOF
 
 step "scatterdet detect $SCENE ${BUNDLE_FLAG[*]}"
 "$SD" detect "$SCENE" --out "$WORK/out" "${BUNDLE_FLAG[@]}"
-for f in detections.json points.ply scene.glb overview.png; do
+for f in detections.json points.ply scene.glb overview.png viewer.html; do
   [ -s "$WORK/out/$f" ] || fail "$f was not written"
 done
-"$VPY" - "$WORK/out/detections.json" <<'EOF'
+"$VPY" - "$WORK/out/detections.json" "$WORK/out/viewer.html" <<'EOF'
 import json, sys
 data = json.load(open(sys.argv[1]))
 assert data["keyframes"], "no keyframes in detections.json"
 print(f"detections.json: {len(data['detections'])} detections on {len(data['keyframes'])} "
       "keyframes")
+page = open(sys.argv[2], encoding="utf-8").read()
+assert "/*SCATTERDET_DATA*/" not in page and '"mode":"result"' in page, "viewer.html is empty"
+print(f"viewer.html: {len(page) // 1024} KiB with the result")
 EOF
 
 step "scatterdet serve (default bundle) until /readyz answers 200"

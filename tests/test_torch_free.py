@@ -1,6 +1,7 @@
-"""The deployment path never loads torch: importing sdk, runtime, service (and synth) leaves
-torch out of sys.modules; nor Ray, which only ``scatterdet batch --engine ray`` imports. Run in
-a fresh interpreter so other tests cannot mask it."""
+"""The deployment path never loads torch: importing sdk, runtime, service (and synth, and the
+benchmark, whose eager-PyTorch rows import it only when they run) leaves torch out of
+sys.modules; nor Ray, which only ``scatterdet batch --engine ray`` imports. Run in a fresh
+interpreter so other tests cannot mask it."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-TORCH_FREE = ("sdk", "runtime", "service", "synth")
+TORCH_FREE = ("sdk", "runtime", "service", "synth", "bench")
 LOADED = "sorted(k for k in sys.modules if k.split('.')[0] in ('torch', 'ray'))"
 """An expression naming the torch and ray modules a fresh interpreter has loaded."""
 

@@ -9,16 +9,16 @@ import math
 import numpy as np
 import pytest
 
-from sdk.bench.context import SECTIONS
-from sdk.bench.dense import extrapolate, linear_fit
-from sdk.bench.flops import (
+from bench.context import SECTIONS
+from bench.dense import extrapolate, linear_fit
+from bench.flops import (
     count_flops,
     count_work,
     gemm_gflops,
     measure_copy_bandwidth,
     measure_gemm_peak,
 )
-from sdk.bench.scaling import classify_growth, loglog_slope
+from bench.scaling import classify_growth, loglog_slope
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 STATUSES = {"met", "not met", "not measured"}

@@ -6,7 +6,7 @@ largest difference of the two normals (up to sign) and the share of points whose
 is ill-conditioned (the two least eigenvalues within ``EIGEN_GAP`` of the largest, where the
 closed form hands the rows to ``eigh``).
 
-    .venv/bin/python scripts/normals_bench.py SCENE_DIR [SCENE_DIR ...] [--repeats 5]
+    .venv/bin/python studies/normals_bench.py SCENE_DIR [SCENE_DIR ...] [--repeats 5]
 """
 
 from __future__ import annotations

@@ -11,6 +11,11 @@ import fpsample
 import numpy as np
 from scipy.spatial import cKDTree
 
+from bench.context import BenchContext
+from bench.measure import interleaved, summarize
+from bench.plots import PLOTS_MISSING, bar_chart
+from bench.report import Section
+from bench.stages import record_stage_inputs
 from runtime.glue import feature_boxes, select_detections
 from runtime.nms import rotated_nms_3d
 from runtime.pipeline import Pipeline
@@ -42,11 +47,6 @@ from runtime.sampling import (
 from runtime.scatter import scatter_points
 from runtime.scene import scale_intrinsics
 from runtime.voxelize import NEIGHBOUR_OFFSETS, build_unet_maps, voxelize
-from sdk.bench.context import BenchContext
-from sdk.bench.measure import interleaved, summarize
-from sdk.bench.plots import PLOTS_MISSING, bar_chart
-from sdk.bench.report import Section
-from sdk.bench.stages import record_stage_inputs
 from sdk.detector import Detector
 
 __all__ = ["kernels_section"]

@@ -2,7 +2,7 @@
 overlap, and mAP with parts of each box taken from the ground truth (which part of a box keeps
 it under IoU 0.5), from one pass of the network per scene.
 
-    .venv/bin/python scripts/decode_study.py BUNDLE [--data data/synth --split val --limit N
+    .venv/bin/python studies/decode_study.py BUNDLE [--data data/synth --split val --limit N
         --frames 50 --threads 2 --iou 0.05 0.1 0.15 0.25 0.35 --fuse 0 0.01 0.02 0.05 0.1
         --out runs/decode_study.json]
 

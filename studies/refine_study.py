@@ -1,6 +1,6 @@
 """What the multi-view 2D-box refinement of the centres (``runtime.refine``) buys on val.
 
-    .venv/bin/python scripts/refine_study.py BUNDLE [--data data/synth --split val --limit N
+    .venv/bin/python studies/refine_study.py BUNDLE [--data data/synth --split val --limit N
         --frames 50 --threads 2 --cache runs/refine_cache.pkl --out runs/refine_study.json
         --library runs/shape_decoder --hull-points 16 24 48 96 192]
 
@@ -9,7 +9,7 @@ Every scene runs once through the bundle with the refinement off (the candidate 
 truth are cached (``--cache``: a second run reads them), the keyframes brought to the network's
 pixels, and each setting of :data:`GRID` is applied to the cached detections as
 ``runtime.glue.refine_detections`` applies it (fit, then the NMS at 0.25) and scored, beside
-the unrefined boxes and the ground-truth-centre oracle of ``scripts/decode_study.py``. Also
+the unrefined boxes and the ground-truth-centre oracle of ``studies/decode_study.py``. Also
 the median centre error (to the nearest same-class ground-truth box within 1 m). With
 ``--library`` (a ``scatterdet shape-decoder`` run) each ``--hull-points`` count adds a row with
 the class hulls of that many points (``train.shape_library.class_hulls``) in place of the

@@ -3,7 +3,7 @@ the same real stage inputs: the error of every output and the two graphs' times,
 The issue's suggestion beside the dynamic quantisation that ``scatterdet export --quantize``
 does; this measures whether it pays before the export learns it.
 
-    .venv/bin/python scripts/qdq_study.py [--bundle models/scatterdet-synth]
+    .venv/bin/python studies/qdq_study.py [--bundle models/scatterdet-synth]
         [--stage image_encoder] [--calibrate data/synth/train/synth_000000 ...]
         [--scene data/synth/val/synth_000301] [--rounds 9] [--threads 2]
 
@@ -32,7 +32,7 @@ from onnxruntime.quantization import (
 )
 from onnxruntime.quantization.shape_inference import quant_pre_process
 
-from sdk.bench.stages import record_stage_inputs
+from bench.stages import record_stage_inputs
 from sdk.detector import Detector, load_scene
 
 

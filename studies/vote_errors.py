@@ -4,7 +4,7 @@ feature-bank draws, in the backbone's frame; plus how much of the horizontal off
 rotation-equivariant linear fit on each point's geometry (normal, viewing direction) and on
 the offsets to its neighbours' centroids (radii 0.2-1.2 m) would explain.
 
-  .venv/bin/python scripts/vote_errors.py WEIGHTS --config RUN/config.json --bank RUN/bank
+  .venv/bin/python studies/vote_errors.py WEIGHTS --config RUN/config.json --bank RUN/bank
       [--limit 20] [--out votes.json]
 
 Seeds with a horizontal vote equal to the unmoved distance are not voting sideways at all.

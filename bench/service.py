@@ -1,7 +1,7 @@
 """Section 7: the HTTP service's overhead. Latency of ``POST /detect`` against
 ``Detector.detect`` on the same frames, side by side, and throughput at several client
 concurrencies, against a real uvicorn process on 127.0.0.1 (loopback only; the server is
-stopped at the end). ``scripts/service_latency.py`` runs :func:`measure_latency` alone.
+stopped at the end). ``studies/service_latency.py`` runs :func:`measure_latency` alone.
 
 httpx is imported lazily (the ``bench`` and ``dev`` extras install it).
 """
@@ -25,11 +25,11 @@ from typing import Any
 import cv2
 import numpy as np
 
+from bench.context import BenchContext
+from bench.measure import summarize
+from bench.plots import PLOTS_MISSING, bar_chart
+from bench.report import Section
 from runtime.scene import Scene, read_scene
-from sdk.bench.context import BenchContext
-from sdk.bench.measure import summarize
-from sdk.bench.plots import PLOTS_MISSING, bar_chart
-from sdk.bench.report import Section
 from sdk.detector import Detector
 from service.inference import serving_detector
 
@@ -37,7 +37,7 @@ __all__ = ["SceneRequest", "load_requests", "measure_latency", "measure_memory_u
            "measure_throughput", "memory_verdict", "resident_mib", "running_server",
            "running_server_process", "scene_request", "service_section"]
 
-_ROOT = Path(__file__).resolve().parents[2]
+_ROOT = Path(__file__).resolve().parents[1]
 
 
 class SceneRequest:

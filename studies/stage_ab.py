@@ -3,7 +3,7 @@
 stage's graph: run it with the bundle before (e.g. `git show REV:models/...` into a folder) and
 after.
 
-    .venv/bin/python scripts/stage_ab.py BUNDLE_A BUNDLE_B [--stage point_features]
+    .venv/bin/python studies/stage_ab.py BUNDLE_A BUNDLE_B [--stage point_features]
         [--scene data/synth/val/synth_000301 ...] [--rounds 7] [--threads 2] [--frames 50]
 """
 
@@ -16,7 +16,7 @@ import time
 import numpy as np
 import onnxruntime as ort
 
-from sdk.bench.stages import record_stage_inputs
+from bench.stages import record_stage_inputs
 from sdk.detector import Detector, load_scene
 
 

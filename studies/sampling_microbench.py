@@ -8,7 +8,7 @@ question of what an exported gather form would cost over all pairs; the shipped 
 (train/point_features.py) gathers only the pairs in view, and the bench's point_features rows
 measure it.
 
-    .venv/bin/python scripts/sampling_microbench.py [--frames 50 --channels 57 --points 9609
+    .venv/bin/python studies/sampling_microbench.py [--frames 50 --channels 57 --points 9609
         --threads 2 --repeats 5]
 """
 
@@ -68,11 +68,11 @@ def _inputs(frames: int, channels: int, points: int):
 def _onnx_child(path: str, args: argparse.Namespace) -> dict:
     """Time and peak memory of one session: the arena off and large blocks from mmap (set by
     the parent), so that each run allocates what it needs and gives it back; the peak is the
-    run's high-water mark over the resident memory before it (sdk.bench.measure.MemoryProbe),
+    run's high-water mark over the resident memory before it (bench.measure.MemoryProbe),
     after one warm-up run."""
     import onnxruntime as ort
 
-    from sdk.bench.measure import MemoryProbe
+    from bench.measure import MemoryProbe
 
     maps, grid = _inputs(args.frames, args.channels, args.points)
     opts = ort.SessionOptions()

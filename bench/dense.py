@@ -11,11 +11,11 @@ from typing import Any
 
 import numpy as np
 
+from bench.child import run_child
+from bench.context import BenchContext
+from bench.plots import PLOTS_MISSING, bar_chart
+from bench.report import Section
 from runtime.ablations import ABLATIONS
-from sdk.bench.child import run_child
-from sdk.bench.context import BenchContext
-from sdk.bench.plots import PLOTS_MISSING, bar_chart
-from sdk.bench.report import Section
 
 __all__ = ["CONFIGS", "ablation_ap", "dense_section", "extrapolate", "linear_fit"]
 

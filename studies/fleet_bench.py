@@ -1,7 +1,7 @@
 """Throughput of ``scatterdet batch``: the same generated scenes through ``--engine local``
 with one worker and ``--engine ray`` with two actors, side by side in one run.
 
-    .venv/bin/python scripts/fleet_bench.py --out runs/fleet_bench     # 20 scenes, 50 frames
+    .venv/bin/python studies/fleet_bench.py --out runs/fleet_bench     # 20 scenes, 50 frames
 
 Each engine runs as its own ``scatterdet batch`` command on a fresh output folder (Ray
 started by the command, on this machine). Reported per engine: the command's wall time, the

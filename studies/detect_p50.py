@@ -2,7 +2,7 @@
 one JSON line (with the median of every timed step): what comparing two checkouts of the code
 side by side needs.
 
-    .venv/bin/python scripts/detect_p50.py SCENE [--bundle models/scatterdet-synth]
+    .venv/bin/python studies/detect_p50.py SCENE [--bundle models/scatterdet-synth]
         [--rounds 7] [--threads 2]
 
 Run from a checkout with ``PYTHONPATH`` set to it, alternating with another checkout, e.g.

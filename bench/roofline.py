@@ -8,9 +8,9 @@ from __future__ import annotations
 
 from typing import Any
 
-from sdk.bench.child import run_child
-from sdk.bench.context import BenchContext
-from sdk.bench.report import Section
+from bench.child import run_child
+from bench.context import BenchContext
+from bench.report import Section
 
 __all__ = ["roofline_section"]
 
@@ -32,7 +32,7 @@ def roofline_section(ctx: BenchContext) -> Section:
         "images of the network size. The bandwidth is the best of the same number of numpy "
         f"copies of {copy_mib} MiB (read + write). point_features runs alone on the inputs "
         "recorded from one pipeline run on the first scene; its FLOPs and bytes are counted "
-        "from its graph at those shapes (sdk.bench.flops.count_work: every node's tensors "
+        "from its graph at those shapes (bench.flops.count_work: every node's tensors "
         "read and written once, nothing fused, no cache reuse, so the bytes are an upper "
         "estimate of the traffic) and divided by frames x points, the samples the graph "
         "takes; its bound is max(FLOPs / GEMM peak, bytes / bandwidth), and its share of the "

@@ -1,12 +1,12 @@
 """Latency of POST /detect against Detector.detect on the same scene, side by side in one run.
 
-    .venv/bin/python scripts/service_latency.py SCENE_DIR [--bundle B] [--repeats 5]
+    .venv/bin/python studies/service_latency.py SCENE_DIR [--bundle B] [--repeats 5]
 
 Starts `scatterdet serve` on a free loopback port, posts the scene's frames and cameras
 (every frame, as PNG, with its 2D boxes) REPEATS times, runs Detector.detect on the same
 decoded frames REPEATS times in this process, alternating, and prints the medians and their
 ratio. Loopback only; the server is stopped at the end. The measurement is
-``sdk.bench.service.measure_latency``, the one `scatterdet bench` reports in its section 7.
+``bench.service.measure_latency``, the one `scatterdet bench` reports in its section 7.
 """
 
 from __future__ import annotations
@@ -28,8 +28,8 @@ def main() -> int:
     ap.add_argument("--threads", type=int, help="onnxruntime threads (server and SDK alike)")
     args = ap.parse_args()
 
+    from bench.service import measure_latency, running_server, scene_request
     from sdk import Detector
-    from sdk.bench.service import measure_latency, running_server, scene_request
 
     req = scene_request(args.scene)
     with running_server(args.bundle, args.threads) as base:

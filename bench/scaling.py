@@ -9,10 +9,10 @@ from typing import Any
 
 import numpy as np
 
-from sdk.bench.child import run_child
-from sdk.bench.context import BenchContext
-from sdk.bench.plots import PLOTS_MISSING, line_chart
-from sdk.bench.report import Section
+from bench.child import run_child
+from bench.context import BenchContext
+from bench.plots import PLOTS_MISSING, line_chart
+from bench.report import Section
 
 __all__ = ["classify_growth", "loglog_slope", "scaling_section"]
 

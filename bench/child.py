@@ -1,11 +1,11 @@
-"""Measurements that need a fresh process: ``python -m sdk.bench.child`` reads one task as JSON
+"""Measurements that need a fresh process: ``python -m bench.child`` reads one task as JSON
 on stdin and prints its result as JSON on stdout.
 
 - ``pipeline``: peak memory and time of every step of one pipeline configuration (points or a
   dense grid, a number of keyframes, optionally a crop of the grid). Peak memory is measured
   in a process that has loaded nothing else: sessions with onnxruntime's CPU arena off and
   large allocations returned to the system (``MALLOC_MMAP_THRESHOLD_``), the high-water mark
-  reset around each step (:class:`~sdk.bench.measure.MemoryProbe`), all relative to the
+  reset around each step (:class:`~bench.measure.MemoryProbe`), all relative to the
   resident memory after loading the bundle and the scene and one warm-up run (onnxruntime
   and the libraries initialise lazily on the first run; that is not the run's memory).
   onnxruntime allocates outside Python's allocator, so tracemalloc would not see it.
@@ -25,7 +25,7 @@ from typing import Any
 
 __all__ = ["run_child"]
 
-_ROOT = Path(__file__).resolve().parents[2]
+_ROOT = Path(__file__).resolve().parents[1]
 
 
 def run_child(task: dict[str, Any], threads: int, timeout: float = 1800.0) -> dict[str, Any]:
@@ -37,7 +37,7 @@ def run_child(task: dict[str, Any], threads: int, timeout: float = 1800.0) -> di
     env["PYTHONPATH"] = os.pathsep.join([str(_ROOT)] + ([env["PYTHONPATH"]]
                                                          if env.get("PYTHONPATH") else []))
     try:
-        proc = subprocess.run([sys.executable, "-m", "sdk.bench.child"], input=json.dumps(task),
+        proc = subprocess.run([sys.executable, "-m", "bench.child"], input=json.dumps(task),
                               capture_output=True, text=True, env=env, timeout=timeout)
     except subprocess.TimeoutExpired:
         return {"error": f"{task['task']} task ran past {timeout:.0f} s"}
@@ -55,12 +55,12 @@ def _pipeline_task(task: dict[str, Any]) -> dict[str, Any]:
 
     import numpy as np
 
+    from bench.measure import MemoryProbe, summarize
     from runtime.bundle import create_sessions, load_bundle
     from runtime.grid import cell_centres, grid_box
     from runtime.pipeline import OnnxStageRunner, Pipeline
     from runtime.scene import scale_intrinsics
     from runtime.voxelize import voxelize
-    from sdk.bench.measure import MemoryProbe, summarize
     from sdk.detector import Detector
 
     threads = int(task["threads"])
@@ -117,14 +117,14 @@ def _roofline_task(task: dict[str, Any]) -> dict[str, Any]:
     import numpy as np
     import onnxruntime as ort
 
-    from runtime.bundle import load_bundle
-    from sdk.bench.flops import (
+    from bench.flops import (
         count_flops,
         matmul_model,
         measure_copy_bandwidth,
         measure_gemm_peak,
     )
-    from sdk.bench.measure import interleaved, summarize
+    from bench.measure import interleaved, summarize
+    from runtime.bundle import load_bundle
 
     threads, n, repeats = int(task["threads"]), int(task["gemm_n"]), int(task["repeats"])
     rng = np.random.default_rng(0)
@@ -170,9 +170,9 @@ def _point_features_work(task: dict[str, Any], bundle: Any, opts: Any,
     its p50 time alone and its FLOPs and tensor traffic counted from its graph."""
     import onnxruntime as ort
 
-    from sdk.bench.flops import count_work
-    from sdk.bench.measure import interleaved, summarize
-    from sdk.bench.stages import record_stage_inputs
+    from bench.flops import count_work
+    from bench.measure import interleaved, summarize
+    from bench.stages import record_stage_inputs
     from sdk.detector import Detector
 
     det = Detector(bundle, threads=int(task["threads"]))

@@ -10,7 +10,7 @@ count. ``--turn-world DEG`` evaluates in a world frame turned by DEG about z, as
 eval --turn-world` does. The model's own glue is used otherwise. MODEL is a bundle directory,
 or a run's .safetensors (its config.json beside it) run in eager PyTorch.
 
-  .venv/bin/python scripts/point_budget_study.py MODEL --budgets 6000,10000,40000 \\
+  .venv/bin/python studies/point_budget_study.py MODEL --budgets 6000,10000,40000 \\
       [--seeds 0,1,2 --whole --passes 1,4 --turn-world 37 --data data/synth --scenes 60
        --out runs/point_budget.json]
 """

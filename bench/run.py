@@ -9,9 +9,9 @@ import traceback
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-from sdk.bench.context import SECTIONS, BenchContext, Sizes, sizes_for
-from sdk.bench.measure import machine_info
-from sdk.bench.report import Section, Target, evaluate_targets, write_report
+from bench.context import SECTIONS, BenchContext, Sizes, sizes_for
+from bench.measure import machine_info
+from bench.report import Section, Target, evaluate_targets, write_report
 
 __all__ = ["find_scenes", "run_bench", "run_sections"]
 
@@ -25,13 +25,13 @@ TITLES = {"stages": "1. Stage breakdown of Detector.detect",
 
 
 # section key -> (module, function); imported only when the section runs
-_SECTION_FNS = {"stages": ("sdk.bench.stages", "stages_section"),
-                "backends": ("sdk.bench.stages", "backends_section"),
-                "dense": ("sdk.bench.dense", "dense_section"),
-                "scaling": ("sdk.bench.scaling", "scaling_section"),
-                "kernels": ("sdk.bench.kernels", "kernels_section"),
-                "roofline": ("sdk.bench.roofline", "roofline_section"),
-                "service": ("sdk.bench.service", "service_section")}
+_SECTION_FNS = {"stages": ("bench.stages", "stages_section"),
+                "backends": ("bench.stages", "backends_section"),
+                "dense": ("bench.dense", "dense_section"),
+                "scaling": ("bench.scaling", "scaling_section"),
+                "kernels": ("bench.kernels", "kernels_section"),
+                "roofline": ("bench.roofline", "roofline_section"),
+                "service": ("bench.service", "service_section")}
 
 
 def _section_fn(key: str) -> Callable[[BenchContext], Section]:

@@ -1,7 +1,7 @@
 """Two settings of ``Detector.detect`` side by side: the same scene through two detectors,
 alternating, on one machine in one process.
 
-    .venv/bin/python scripts/detect_ab.py {spinning,overlap} [--bundle models/scatterdet-synth]
+    .venv/bin/python studies/detect_ab.py {spinning,overlap} [--bundle models/scatterdet-synth]
         [--scene DIR] [--rounds 9] [--threads 2] [--json OUT.json]
 
 spinning: onnxruntime's intra-op threads busy-waiting after a run, on against off.

@@ -5,7 +5,7 @@ size, then the same resize for what is left). It prints the per-frame time of ea
 interleaved, one thread: the detector decodes one frame per pool thread), how far apart the
 network inputs are (mean, 99th percentile, largest absolute difference in grey levels).
 
-    .venv/bin/python scripts/jpeg_decode_study.py models/scatterdet-synth data/synth \
+    .venv/bin/python studies/jpeg_decode_study.py models/scatterdet-synth data/synth \
         [--frames 200] [--repeats 5] [--limit N]
 """
 

@@ -12,12 +12,12 @@ from typing import Any
 
 import numpy as np
 
+from bench.context import ONNX_STAGES, BenchContext
+from bench.measure import interleaved, summarize
+from bench.plots import PLOTS_MISSING, bar_chart
+from bench.report import Section
 from runtime.pipeline import OVERLAPPED_STEPS, RecordingRunner
 from runtime.voxelize import voxelize
-from sdk.bench.context import ONNX_STAGES, BenchContext
-from sdk.bench.measure import interleaved, summarize
-from sdk.bench.plots import PLOTS_MISSING, bar_chart
-from sdk.bench.report import Section
 from sdk.detector import Detector
 
 __all__ = ["backends_section", "record_stage_inputs", "scene_inputs", "stages_section"]
@@ -95,6 +95,7 @@ def stages_section(ctx: BenchContext) -> Section:
                 "runs": runs, "inputs": infos}
     _mesh_row(ctx, det, sec)
     _no_box_rows(ctx, det, sec)
+    _images_only_rows(ctx, det, sec)
     top = max((r for r in sec.rows if r["kind"] in ("onnx", "glue") and r["name"] in steps),
               key=lambda r: r["p50_ms"])
     sec.findings.append(f"The largest step is {top['name']} ({top['share']:.0f}% of the total "
@@ -154,6 +155,45 @@ def _no_box_rows(ctx: BenchContext, det: Detector, sec: Section) -> None:
         sec.rows.append({"name": name, "kind": "all", "p50_ms": s["p50"], "p95_ms": s["p95"],
                          "inputs": f"{scene.name}: whole images, {points:,} points a pass"})
     sec.data["no_box"] = {"passes": glue.no_box_passes, "points_per_pass": points, "ms": ms}
+
+
+def _images_only_rows(ctx: BenchContext, det: Detector, sec: Section) -> None:
+    """``detect`` on the first scene with its 2D boxes and without them (the bundle's 2D
+    detector finds them), interleaved; outside the total above."""
+    if not det.pipeline.has_detector2d:
+        sec.missing.append("images only: the bundle has no 2D detector")
+        return
+    from runtime.scene import read_scene
+    from sdk.evaluate import without_boxes2d
+
+    scene, frames = ctx.scenes[0], ctx.sizes.frames
+    given = read_scene(scene)
+    bare = without_boxes2d(given)
+    stage: list[float] = []
+
+    def images_only() -> Any:
+        res = det.detect(bare, max_frames=frames)
+        stage.append(res.timings["detector2d"])
+        return res
+
+    ms = interleaved({"detect with the scene's 2D boxes": lambda: det.detect(
+                          given, max_frames=frames),
+                      "detect from images only (the bundle's 2D detector)": images_only},
+                     ctx.repeats if not ctx.quick else 1)
+    for name, values in ms.items():
+        s = summarize(values)
+        sec.rows.append({"name": name, "kind": "all", "p50_ms": s["p50"], "p95_ms": s["p95"],
+                         "inputs": f"{scene.name}: {frames} keyframes"})
+    s = summarize(stage[1:] or stage)  # the warm-up's call left out
+    sec.rows.append({"name": "detector2d (images only)", "kind": "onnx", "p50_ms": s["p50"],
+                     "p95_ms": s["p95"], "inputs": f"{scene.name}: {frames} keyframes"})
+    p50 = {k: summarize(v)["p50"] for k, v in ms.items()}
+    ratio = p50["detect from images only (the bundle's 2D detector)"] / p50[
+        "detect with the scene's 2D boxes"]
+    sec.findings.append(f"From images only, `Detector.detect` takes {ratio:.2f}x the time it "
+                        f"takes with the scene's 2D boxes (p50, interleaved, {scene.name}); "
+                        f"the 2D detector itself {s['p50']:.0f} ms.")
+    sec.data["images_only"] = {"ms": ms, "detector2d_ms": stage, "ratio_p50": ratio}
 
 
 def _metrics_of(bundle: Path) -> dict[str, Any]:

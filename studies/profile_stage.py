@@ -1,6 +1,6 @@
 """onnxruntime's per-operator profile of one bundle stage on a real scene's inputs.
 
-    python scripts/profile_stage.py [--bundle models/scatterdet-synth] [--stage point_features]
+    python studies/profile_stage.py [--bundle models/scatterdet-synth] [--stage point_features]
         [--scene data/synth/val/synth_000301] [--runs 4] [--threads 2]
 """
 

@@ -23,7 +23,7 @@ def _int_list(text: str) -> tuple[int, ...]:
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    from sdk.bench.context import SECTIONS
+    from bench.context import SECTIONS
 
     p = sub.add_parser("bench", help="benchmark speed, memory and scaling (report.md/.json + "
                                      "plots)")
@@ -54,8 +54,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from sdk.bench.context import SECTIONS
-    from sdk.bench.run import run_bench
+    from bench.context import SECTIONS
+    from bench.run import run_bench
     from sdk.detector import default_bundle_path
 
     bundle = Path(args.bundle) if args.bundle else default_bundle_path()

@@ -1,7 +1,7 @@
 """How noisy a val figure is: the same bundle evaluated with the backbone's frame turned by a
 few tenths of a degree more than the canonical yaw, once per offset.
 
-    .venv/bin/python scripts/frame_noise.py [--bundle models/scatterdet-synth]
+    .venv/bin/python studies/frame_noise.py [--bundle models/scatterdet-synth]
         [--offsets 0 0.1 0.2 0.4 -0.2 -0.4] [--limit N] [--threads 2]
 
 A turn that small changes nothing a detector should care about, but every scene's points land

@@ -2,7 +2,7 @@
 backbone, head and their backward over 32 keyframes) against the cached step of the shipped
 recipe (``train.feature_bank``: backbone and head only), side by side in one process.
 
-    .venv/bin/python scripts/step_time.py [--config models/scatterdet-synth-train/config.json]
+    .venv/bin/python studies/step_time.py [--config models/scatterdet-synth-train/config.json]
         [--data data/synth] [--repeats 10] [--threads 2]
 
 Both use the same model config, scenes and 2D-box augmentation; the steps alternate so that

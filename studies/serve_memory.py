@@ -1,11 +1,11 @@
 """The benchmark's memory load against a fresh ``scatterdet serve``, with the server's resident
 memory read 1, 2, 3 and 4 s after each burst (the benchmark reads once, after 1 s).
 
-    .venv/bin/python scripts/serve_memory.py [--bundle models/scatterdet-synth] [--bursts 6]
+    .venv/bin/python studies/serve_memory.py [--bundle models/scatterdet-synth] [--bursts 6]
 
 The scenes are the benchmark's (synth seeds 7100-7102, 50 frames of 320x240, generated once
 into /tmp/serve_memory_scenes); bursts of 4 clients x 4 requests of 30 frames, as
-``scatterdet bench`` (``sdk.bench.service.measure_memory_under_load``). While the server
+``scatterdet bench`` (``bench.service.measure_memory_under_load``). While the server
 shrank its onnxruntime arena after every run, the readings after bursts 3 and 6 were ~490-514
 MiB in 7 of 8 runs (a 384 MiB arena region that a run's outputs still held when it shrank),
 ~235 otherwise. The server now runs without the arena
@@ -25,8 +25,8 @@ def main() -> None:
     ap.add_argument("--bursts", type=int, default=6)
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
-    from sdk.bench import service as bench_service
-    from sdk.bench.run import _generate
+    from bench import service as bench_service
+    from bench.run import _generate
 
     root = Path("/tmp/serve_memory_scenes")
     root.mkdir(exist_ok=True)
