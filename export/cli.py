@@ -62,6 +62,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="draws of points where whole images are scattered, each through the "
                    "3D stages, their detections merged; chosen on val; default: the "
                    "checkpoint's (1 unless set)")
+    p.add_argument("--detector2d-weights", metavar="PATH",
+                   help="the 2D detector's float16 weights (`scatterdet train-2d` on this "
+                   "checkpoint's image stage; its detector2d_config.json beside them): added "
+                   "to the bundle after the export, held equal and scored (export.detector2d)")
+    p.add_argument("--detector2d-threshold", type=float, default=None,
+                   help="least score of the 2D detector's boxes handed to the 3D stages "
+                   "(chosen on val; default 0.3)")
     p.add_argument("--model-version", help="version recorded in the bundle (default: the "
                    "code's version)")
     p.add_argument("--threads", type=int, help="intra-op threads (onnxruntime and torch)")
@@ -102,5 +109,15 @@ def run(args: argparse.Namespace) -> int:
         print(f"scatterdet export: FAILED: {e}\n(the stages were left in "
               f"{Path(args.out).name}.failed/, without a manifest)", file=sys.stderr)
         return 1
+    if args.detector2d_weights:
+        from export.detector2d import add_detector2d
+        from runtime.bundle import Detector2DParams
+
+        thr = (Detector2DParams.score_threshold if args.detector2d_threshold is None
+               else args.detector2d_threshold)
+        summary["detector2d"] = add_detector2d(
+            args.out, args.detector2d_weights, data=args.data, split=args.split,
+            scenes=args.parity_scenes, frames=args.frames, score_threshold=thr,
+            threads=args.threads)
     print(json.dumps(summary, indent=1))
     return 0

@@ -64,6 +64,7 @@ __all__ = [
     "eval_mode",
     "export_stage",
     "export_stages",
+    "export_wrapper",
     "ort_session",
     "relative_error",
     "run_torch",
@@ -467,40 +468,60 @@ def export_stage(
         *extra_cases,
     ]
     with eval_mode(model):
-        wrapper = make_wrapper(model, stage)
-        failures: list[str] = []
-        parity_failed = False
-        used = ""
-        parity: list[StageParity] = []
-        for exporter in exporters:
-            try:
-                _EXPORT_FNS[exporter](wrapper, spec, _torch_args(spec.inputs, cases[0][1]), out,
-                                  opset)
-                graph = onnx.load(str(out))
-                _check_interface(graph, spec)
-                _set_metadata(graph, {"stage": label, "exporter": exporter,
-                                      **(metadata or {})})
-                if weights_fp16:
-                    store_weights_fp16(graph)
-                onnx.save(graph, str(out))
-                onnx.checker.check_model(str(out), full_check=True)
-                parity = _parity(wrapper, spec, out, cases)
-            except Exception as e:  # every failure is reported below
-                failures.append(f"{exporter}: {type(e).__name__}: {str(e)[:2000]}")
-                continue
-            bad = [p for p in parity if p.max_rel > rtol]
-            if bad:
-                parity_failed = True
-                failures.append(f"{exporter}: onnxruntime differs from PyTorch by more than "
-                                f"rtol={rtol:g}:\n" + "\n".join(
-                                    f"  case {p.case!r} {p.sizes}: " + ", ".join(
-                                        f"{o.name} max_rel={o.max_rel:.3g} "
-                                        f"max_abs={o.max_abs:.3g}"
-                                        for o in p.outputs if o.max_rel > rtol)
-                                    for p in bad))
-                continue
-            used = exporter
-            break
+        return export_wrapper(make_wrapper(model, stage), spec, cases, out, label=label,
+                              opset=opset, metadata=metadata, rtol=rtol, exporters=exporters,
+                              weights_fp16=weights_fp16)
+
+
+def export_wrapper(
+    wrapper: nn.Module,
+    spec: StageSpec,
+    cases: Sequence[tuple[str, Mapping[str, np.ndarray]]],
+    out: Path,
+    *,
+    label: str,
+    opset: int = OPSET,
+    metadata: Mapping[str, str] | None = None,
+    rtol: float = PARITY_RTOL,
+    exporters: Sequence[str] = EXPORTERS,
+    weights_fp16: bool = False,
+) -> ExportedStage:
+    """Export an eval-mode export wrapper of the interface ``spec`` to ``out`` and verify it
+    on ``cases`` (the first one is traced): :func:`export_stage`'s exporters, checks and
+    parity, for a stage of any module (e.g. the 2D detector, ``export.detector2d``)."""
+    failures: list[str] = []
+    parity_failed = False
+    used = ""
+    parity: list[StageParity] = []
+    for exporter in exporters:
+        try:
+            _EXPORT_FNS[exporter](wrapper, spec, _torch_args(spec.inputs, cases[0][1]), out,
+                              opset)
+            graph = onnx.load(str(out))
+            _check_interface(graph, spec)
+            _set_metadata(graph, {"stage": label, "exporter": exporter,
+                                  **(metadata or {})})
+            if weights_fp16:
+                store_weights_fp16(graph)
+            onnx.save(graph, str(out))
+            onnx.checker.check_model(str(out), full_check=True)
+            parity = _parity(wrapper, spec, out, cases)
+        except Exception as e:  # every failure is reported below
+            failures.append(f"{exporter}: {type(e).__name__}: {str(e)[:2000]}")
+            continue
+        bad = [p for p in parity if p.max_rel > rtol]
+        if bad:
+            parity_failed = True
+            failures.append(f"{exporter}: onnxruntime differs from PyTorch by more than "
+                            f"rtol={rtol:g}:\n" + "\n".join(
+                                f"  case {p.case!r} {p.sizes}: " + ", ".join(
+                                    f"{o.name} max_rel={o.max_rel:.3g} "
+                                    f"max_abs={o.max_abs:.3g}"
+                                    for o in p.outputs if o.max_rel > rtol)
+                                for p in bad))
+            continue
+        used = exporter
+        break
     if not used:
         error = ParityError if parity_failed else ExportError
         raise error(f"stage {label!r}: no exporter produced a graph that passes:\n"

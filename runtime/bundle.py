@@ -7,6 +7,7 @@ A bundle directory::
              image_encoder.onnx  point_features.onnx  backbone.onnx  proposal.onnx
              [shape_decoder.onnx]   (optional: the reconstruction branch)
              [backbone_no_box.onnx  proposal_no_box.onnx]   (optional: the no-box detector)
+             [detector2d.onnx]      (optional: the 2D detector, for frames without 2D boxes)
 
 A bundle with the reconstruction branch lists the optional stage ``shape_decoder`` (shape code
 and unit-frame points -> occupancy logits) and its proposal stage has the extra output
@@ -44,6 +45,8 @@ __all__ = [
     "STAGES",
     "Bundle",
     "BundleError",
+    "DETECTOR2D",
+    "Detector2DParams",
     "SessionSettings",
     "StageSpec",
     "TensorSpec",
@@ -71,8 +74,55 @@ NO_BOX_STAGES: dict[str, str] = {"backbone": "backbone_no_box", "proposal": "pro
 scattering, which the pipeline runs in place of these two when no 2D boxes are used. Same
 inputs and outputs as the stages they stand in for; a bundle has both or neither."""
 
-OPTIONAL_STAGES: tuple[str, ...] = ("shape_decoder", *NO_BOX_STAGES.values())
-"""Stages a bundle may add: the reconstruction branch's mesh decoder, the no-box detector."""
+DETECTOR2D = "detector2d"
+"""The bundle's 2D detector (``train.detector2d``): images (F, 3, H, W) and the image
+encoder's features in, peak class heatmaps and per-cell boxes out; the runtime runs it on
+keyframes that come without 2D boxes, and its boxes feed the box mode. Its decoding
+parameters are the manifest's ``detector2d`` section (:class:`Detector2DParams`)."""
+
+OPTIONAL_STAGES: tuple[str, ...] = ("shape_decoder", *NO_BOX_STAGES.values(), DETECTOR2D)
+"""Stages a bundle may add: the reconstruction branch's mesh decoder, the no-box detector,
+the 2D detector."""
+
+
+@dataclass(frozen=True)
+class Detector2DParams:
+    """How the runtime decodes the ``detector2d`` stage (manifest ``detector2d``):
+    score_threshold: the least score of a box handed to the 3D stages (chosen on val);
+    max_per_frame: at most this many boxes per keyframe; nms_iou: class-wise NMS over the
+    heatmap's peaks (1: none)."""
+
+    score_threshold: float = 0.3
+    max_per_frame: int = 16
+    nms_iou: float = 0.7
+
+    @classmethod
+    def from_manifest(cls, section: Any, where: str) -> Detector2DParams:
+        if not isinstance(section, Mapping):
+            raise BundleError(f"{where}: a bundle with the {DETECTOR2D!r} stage needs a "
+                              f"'{DETECTOR2D}' object of its decoding parameters")
+        out = {}
+        for f in fields(cls):
+            value = section.get(f.name, f.default)
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise BundleError(f"{where}: '{DETECTOR2D}.{f.name}' must be a number, got "
+                                  f"{value!r}")
+            out[f.name] = value
+        params = cls(score_threshold=float(out["score_threshold"]),
+                     max_per_frame=int(out["max_per_frame"]), nms_iou=float(out["nms_iou"]))
+        if not 0.0 <= params.score_threshold <= 1.0:
+            raise BundleError(f"{where}: '{DETECTOR2D}.score_threshold' must be in [0, 1], got "
+                              f"{params.score_threshold}")
+        if not 0.0 < params.nms_iou <= 1.0:
+            raise BundleError(f"{where}: '{DETECTOR2D}.nms_iou' must be in (0, 1], got "
+                              f"{params.nms_iou}")
+        if params.max_per_frame < 1 or params.max_per_frame != out["max_per_frame"]:
+            raise BundleError(f"{where}: '{DETECTOR2D}.max_per_frame' must be an int >= 1, got "
+                              f"{out['max_per_frame']!r}")
+        return params
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
 
 SHAPE_CODE = "shape_code"
 """The proposal output that carries each proposal's shape code in a reconstruction bundle."""
@@ -327,6 +377,12 @@ class Bundle:
         not say."""
         return self._decode_value("default_score_threshold_no_boxes")
 
+    @property
+    def default_score_threshold_detector2d(self) -> float | None:
+        """:attr:`default_score_threshold` for runs on the bundle's own 2D boxes (manifest
+        "decode", chosen on val in that mode), or None when the manifest does not say."""
+        return self._decode_value("default_score_threshold_detector2d")
+
     def _decode_value(self, key: str) -> float | None:
         t = self.manifest.get("decode", {}).get(key)
         return None if t is None else float(t)
@@ -366,6 +422,19 @@ class Bundle:
     def has_no_box_detector(self) -> bool:
         """True when the bundle has the no-box detector (:data:`NO_BOX_STAGES`)."""
         return all(s in self.stages for s in NO_BOX_STAGES.values())
+
+    @property
+    def has_detector2d(self) -> bool:
+        """True when the bundle has the 2D detector (:data:`DETECTOR2D`)."""
+        return DETECTOR2D in self.stages
+
+    @property
+    def detector2d_params(self) -> Detector2DParams:
+        """The 2D detector's decoding (manifest ``detector2d``); BundleError without one."""
+        if not self.has_detector2d:
+            raise BundleError(f"bundle {str(self.root)!r} has no {DETECTOR2D!r} stage")
+        return Detector2DParams.from_manifest(self.manifest.get(DETECTOR2D),
+                                              str(self.root / MANIFEST_NAME))
 
     def stage_path(self, stage: str) -> Path:
         return self.root / self.stages[stage].file
@@ -419,6 +488,8 @@ def load_bundle(path: str | Path) -> Bundle:
                               f"manifest says sha256 {spec.sha256}, file has {digest}")
 
     _check_no_box_stages(stages, mpath)
+    if DETECTOR2D in stages:
+        Detector2DParams.from_manifest(manifest.get(DETECTOR2D), str(mpath))
 
     cfg = manifest.get("model_config")
     if not isinstance(cfg, dict):

@@ -42,6 +42,7 @@ __all__ = [
     "DepthErrors",
     "best_f1_threshold",
     "chamfer_distance",
+    "evaluate_boxes2d",
     "evaluate_detections",
     "f_score",
 ]
@@ -263,8 +264,59 @@ def evaluate_detections(
                     f"{num_classes} classes"
                 )
 
+    return _report(predictions, ground_truth, class_names, thresholds, box_iou_3d)
+
+
+def evaluate_boxes2d(
+    predictions: Sequence[Any],
+    ground_truth: Sequence[tuple[ArrayLike, ArrayLike]],
+    classes: Sequence[str],
+    iou_thresholds: Sequence[float] = (0.5,),
+) -> DetectionReport:
+    """VOC 11-point AP and recall per class of 2D detections at 2D IoU thresholds, over frames.
+
+    The rule of :func:`evaluate_detections` with 2D IoU (``runtime.boxes2d.box_iou_2d``) and
+    frames in place of scenes. predictions: per frame an object with ``boxes`` (N, 4)
+    ``[x0, y0, x1, y1]``, ``labels`` (N,) and ``scores`` (N,) (a
+    ``runtime.boxes2d.FrameBoxes``); ground_truth: per frame (boxes (M, 4), labels (M,)), in
+    the same pixels.
+    """
+    from runtime.boxes2d import box_iou_2d
+
+    if len(predictions) != len(ground_truth):
+        raise ValueError(f"predictions has {len(predictions)} frames but ground_truth has "
+                         f"{len(ground_truth)}")
+    preds = [_Frame2D(np.asarray(p.boxes, np.float64).reshape(-1, 4),
+                      np.asarray(p.labels, np.int64).reshape(-1),
+                      np.asarray(p.scores, np.float64).reshape(-1)) for p in predictions]
+    gts = [_Frame2D(np.asarray(b, np.float64).reshape(-1, 4), np.asarray(lab, np.int64).reshape(-1),
+                    np.zeros(0)) for b, lab in ground_truth]
+    thresholds = tuple(float(t) for t in iou_thresholds)
+    class_names = tuple(str(name) for name in classes)
+    for t in thresholds:
+        if not (math.isfinite(t) and 0.0 <= t < 1.0):
+            raise ValueError(f"IoU thresholds must be in [0, 1), got {t}")
+    for i, (pred, gt) in enumerate(zip(preds, gts)):
+        for what, labels in (("predictions", pred.labels), ("ground_truth", gt.labels)):
+            if len(labels) and (int(labels.max()) >= len(class_names) or int(labels.min()) < 0):
+                raise ValueError(f"{what}[{i}] has a label outside the {len(class_names)} "
+                                 "classes")
+    return _report(preds, gts, class_names, thresholds, box_iou_2d)
+
+
+@dataclass(frozen=True)
+class _Frame2D:
+    boxes: NDArray[np.float64]
+    labels: NDArray[np.int64]
+    scores: NDArray[np.float64]
+
+
+def _report(predictions: Sequence[Any], ground_truth: Sequence[Any], class_names: tuple[str, ...],
+            thresholds: tuple[float, ...], iou_fn: Any) -> DetectionReport:
+    """The report of :func:`evaluate_detections` under any pairwise IoU function."""
+    num_classes = len(class_names)
     labels_all, scores_all, best_iou_all, best_gt_all, gt_labels_all = _best_matches(
-        predictions, ground_truth)
+        predictions, ground_truth, iou_fn)
     num_gt = np.bincount(gt_labels_all, minlength=num_classes)  # (C,)
     num_det = np.bincount(labels_all, minlength=num_classes)  # (C,)
 
@@ -302,7 +354,7 @@ def evaluate_detections(
 
 
 def _best_matches(
-    predictions: Sequence[SceneDetections], ground_truth: Sequence[SceneGroundTruth]
+    predictions: Sequence[Any], ground_truth: Sequence[Any], iou_fn: Any = box_iou_3d
 ) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64], NDArray[np.int64],
            NDArray[np.int64]]:
     """Every detection's label (D,), score (D,), best IoU with a GT box of its class in its scene
@@ -314,7 +366,7 @@ def _best_matches(
     gt_labels = []
     gt_offset = 0
     for pred, gt in zip(predictions, ground_truth, strict=True):
-        iou = box_iou_3d(pred.boxes, gt.boxes)  # (N, M)
+        iou = iou_fn(pred.boxes, gt.boxes)  # (N, M)
         iou[pred.labels[:, None] != gt.labels[None, :]] = -np.inf  # other classes never match
         if gt.labels.size:
             best = np.argmax(iou, axis=1)  # (N,) first best on ties

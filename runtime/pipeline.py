@@ -27,11 +27,13 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from runtime.boxes2d import FrameBoxes, decode_boxes2d
 from runtime.bundle import (
     NO_BOX_STAGES,
     SHAPE_CODE,
     Bundle,
     BundleError,
+    Detector2DParams,
     SessionSettings,
     create_sessions,
     run_stage,
@@ -150,6 +152,9 @@ class StageDispatch:
 
     def proposal_no_box(self, **inputs: np.ndarray) -> Arrays:
         return self._run("proposal_no_box", inputs)
+
+    def detector2d(self, **inputs: np.ndarray) -> Arrays:
+        return self._run("detector2d", inputs)
 
 
 class OnnxStageRunner(StageDispatch):
@@ -301,35 +306,69 @@ class Pipeline:
                                     if isinstance(runner, Mapping) else runner)
         self.shape_grid: int | None = bundle.mesh_grid if bundle.has_reconstruction else None
         self.no_box_detector: bool = bundle.has_no_box_detector
+        self.detector2d: Detector2DParams | None = (bundle.detector2d_params
+                                                    if bundle.has_detector2d else None)
 
     @classmethod
     def with_params(cls, glue: GlueParams, num_classes: int, runner: StageRunner,
-                    shape_grid: int | None = None, *, no_box_detector: bool = False
-                    ) -> Pipeline:
+                    shape_grid: int | None = None, *, no_box_detector: bool = False,
+                    detector2d: Detector2DParams | None = None) -> Pipeline:
         """shape_grid: marching-cubes cells per axis when ``runner`` has the reconstruction
         branch (a ``shape_decoder`` stage and the proposal's ``shape_code``), else None;
         no_box_detector: ``runner`` has the no-box detector's stages
         (``runtime.bundle.NO_BOX_STAGES``), run in place of backbone and proposal on whole
-        images."""
+        images; detector2d: ``runner`` has the 2D detector's stage, decoded with these
+        parameters (:meth:`detect_boxes2d`)."""
         self = cls.__new__(cls)
         self.glue = glue
         self.num_classes = int(num_classes)
         self.runner = runner
         self.shape_grid = shape_grid
         self.no_box_detector = bool(no_box_detector)
+        self.detector2d = detector2d
         return self
 
     def with_glue(self, glue: GlueParams) -> Pipeline:
         """The same stages, reconstruction, no-box detector and overlap with other glue
         parameters."""
         out = Pipeline.with_params(glue, self.num_classes, self.runner, self.shape_grid,
-                                   no_box_detector=self.no_box_detector)
+                                   no_box_detector=self.no_box_detector,
+                                   detector2d=self.detector2d)
         out.overlap = self.overlap
         return out
 
     @property
     def has_reconstruction(self) -> bool:
         return self.shape_grid is not None
+
+    @property
+    def has_detector2d(self) -> bool:
+        return self.detector2d is not None
+
+    def detect_boxes2d(self, images: np.ndarray, encoded: EncodedFrames,
+                       score_threshold: float | None = None, max_per_frame: int | None = None
+                       ) -> tuple[list[FrameBoxes], float]:
+        """The 2D detector on F keyframes the image encoder has encoded.
+
+        images: (F, 3, H, W) float32 RGB in [0, 1] at the network size; encoded: their
+        :meth:`encode` outputs; score_threshold: the least score of a box kept (default the
+        bundle's); max_per_frame: at most this many per frame (default the bundle's).
+        Returns per frame its boxes (network pixels, best first) and the milliseconds it
+        took. BundleError without the stage.
+        """
+        if self.detector2d is None:
+            raise BundleError("this bundle has no 2D detector (no 'detector2d' stage): give "
+                              "the frames 2D boxes, or Detector(detector2d=...) a detector")
+        p = self.detector2d
+        thr = p.score_threshold if score_threshold is None else float(score_threshold)
+        t0 = time.perf_counter()
+        out = self.runner.detector2d(  # type: ignore[attr-defined]
+            images=np.ascontiguousarray(images, dtype=np.float32),
+            features=encoded.outputs["features"])
+        top = p.max_per_frame if max_per_frame is None else int(max_per_frame)
+        boxes = decode_boxes2d(out["heatmap"], out["boxes"], thr, top,
+                               image_size=self.glue.image_size, iou_threshold=p.nms_iou)
+        return boxes, (time.perf_counter() - t0) * 1e3
 
     def meshes(self, codes: np.ndarray, boxes: np.ndarray) -> list[Any]:
         """World-frame meshes of shape codes placed by their boxes.

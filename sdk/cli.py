@@ -18,12 +18,14 @@ _COMMANDS: tuple[tuple[str, str], ...] = (
     ("sdk.show_cli", "show"),
     ("train.cli", "train"),
     ("train.shape_cli", "shape-decoder"),
-    ("sdk.eval_cli", "eval"),
+    ("train.detector2d_cli", "train-2d"),
+    ("export.eval_torch", "eval"),  # sdk.eval_cli's command, checkpoints too
     ("sdk.detect_cli", "detect"),
+    ("sdk.warmup_cli", "warmup"),
     ("sdk.batch_cli", "batch"),
     ("export.cli", "export"),
     ("service.cli", "serve"),
-    ("sdk.bench_cli", "bench"),
+    ("bench.cli", "bench"),
 )
 
 

@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from runtime.boxes import box_corners
+from runtime.boxes2d import FrameBoxes
 from runtime.bundle import Bundle, BundleError, load_bundle
 from runtime.keyframes import select_keyframes
 from runtime.pipeline import OnnxStageRunner, Pipeline, StageRunner
@@ -40,6 +41,7 @@ from runtime.preprocess import (
     scale_boxes,
 )
 from runtime.scene import (
+    Box2D,
     Frame,
     Scene,
     SceneError,
@@ -54,6 +56,11 @@ from runtime.scene import (
 )
 
 DEFAULT_KEYFRAMES = 50  # the paper's evaluation setting
+
+BOX_SOURCES = ("given", "bundle", "user", "none")
+"""Where a detection run's 2D boxes came from (``DetectionResult.box_source``): given with the
+frames, the bundle's 2D detector, the user's 2D detector (``Detector(detector2d=...)``), or
+none (whole images scattered)."""
 
 
 BUNDLE_ENV = "SCATTERDET_BUNDLE"
@@ -120,7 +127,10 @@ class DetectionResult:
     decoded shape had no surface), else None; shape_codes: (N, D) float32 of the detections
     when the bundle has the reconstruction branch, else None; depth: (F, h, w) float32 metres,
     the predicted depth of each keyframe at the network's feature resolution; frame_motion:
-    (4, 4) world -> the frame the 3D stages worked in (the scene's canonical yaw, or identity).
+    (4, 4) world -> the frame the 3D stages worked in (the scene's canonical yaw, or identity);
+    box_source: where the 2D boxes came from (:data:`BOX_SOURCES`); boxes2d: per keyframe
+    the 2D boxes the run used, in pixels of that frame's image (None: the frame had none, or
+    whole images were scattered).
     """
 
     detections: tuple[Detection, ...]
@@ -136,6 +146,8 @@ class DetectionResult:
     shape_codes: np.ndarray | None = None
     depth: np.ndarray | None = None
     frame_motion: np.ndarray | None = None
+    box_source: str = "none"
+    boxes2d: tuple[tuple[Box2D, ...] | None, ...] | None = None
 
     @property
     def boxes(self) -> np.ndarray:
@@ -156,9 +168,15 @@ class DetectionResult:
             "detections": [d.to_dict() for d in self.detections],
             "keyframes": list(self.keyframes),
             "used_2d_boxes": self.used_2d_boxes,
+            "box_source": self.box_source,
             "warnings": list(self.skipped),
             "timings_ms": {k: round(v, 3) for k, v in self.timings.items()},
         }
+        if self.box_source in ("bundle", "user") and self.boxes2d is not None:
+            out["boxes2d"] = {
+                str(k): [{"label": b.label, "bbox": [round(v, 2) for v in b.bbox],
+                          "score": round(b.score, 4)} for b in (bs or ())]
+                for k, bs in zip(self.keyframes, self.boxes2d)}
         if include_points:
             out["points"] = np.round(self.points, 4).tolist()
             out["surface_scores"] = np.round(self.surface_scores, 4).tolist()
@@ -287,13 +305,26 @@ class Detector:
     arena's free memory back after every stage run (slower: each run faults its tensors in
     again); intra_op_spinning: onnxruntime's intra-op threads busy-wait after a run; all three
     default to the bundle's setting (``SessionSettings``).
+
+    detector2d: what finds 2D boxes in frames that come without them. "bundle" (the
+    default): the bundle's own 2D detector where it has one (else whole images); None or
+    "none": none, whole images are scattered; a path to an ONNX 2D detector (the YOLO family's
+    ``(1, 4 + C, N)`` export or torchvision-style ``boxes / labels / scores``), a callable
+    (RGB image -> list of ``{label, bbox, score}``) or an adapter of ``sdk.detector2d``.
+    detector2d_classes: the user detector's label -> class-name map (a mapping, a JSON file
+    or string, or "coco"; default: the COCO names, or the ONNX file's ``names``);
+    detector2d_threshold: the least score of the user detector's boxes (default 0.3).
+    2D boxes given with the frames always win.
     """
 
     def __init__(self, bundle: str | Path | Bundle | None = None, *,
                  providers: Sequence[str] | None = None, threads: int | None = None,
                  cpu_mem_arena: bool | None = None,
                  arena_shrinkage: bool | None = None,
-                 intra_op_spinning: bool | None = None) -> None:
+                 intra_op_spinning: bool | None = None,
+                 detector2d: Any = "bundle",
+                 detector2d_classes: Any = None,
+                 detector2d_threshold: float | None = None) -> None:
         if bundle is None:
             bundle = default_bundle_path()
             if not bundle.is_dir():
@@ -316,6 +347,12 @@ class Detector:
         self.keyframes = self.bundle.keyframes or DEFAULT_KEYFRAMES
         self.default_score_threshold = self.bundle.default_score_threshold
         self.default_score_threshold_no_boxes = self.bundle.default_score_threshold_no_boxes
+        self.default_score_threshold_detector2d = (
+            self.bundle.default_score_threshold_detector2d)
+        self.user_detector2d = _user_detector2d(detector2d, detector2d_classes,
+                                                detector2d_threshold)
+        self.bundle_detector2d = (isinstance(detector2d, str) and detector2d == "bundle"
+                                  and self.pipeline.has_detector2d)
 
     @classmethod
     def from_runner(cls, runner: StageRunner, glue: Any, classes: Sequence[str],
@@ -335,7 +372,17 @@ class Detector:
         self.keyframes = DEFAULT_KEYFRAMES
         self.default_score_threshold = None
         self.default_score_threshold_no_boxes = None
+        self.default_score_threshold_detector2d = None
+        self.user_detector2d = None
+        self.bundle_detector2d = self.pipeline.has_detector2d
         return self
+
+    @property
+    def detector2d_source(self) -> str:
+        """What finds 2D boxes in frames without them: "user", "bundle" or "none"."""
+        if self.user_detector2d is not None:
+            return "user"
+        return "bundle" if self.bundle_detector2d else "none"
 
     @property
     def candidate_threshold(self) -> float:
@@ -440,14 +487,20 @@ class Detector:
         t0 = time.perf_counter()
         plan = self._plan(scene, use_2d_boxes=use_2d_boxes, max_frames=max_frames,
                           oracle_depth=oracle_depth)
-        prep_ms = (time.perf_counter() - t0) * 1e3
+        source = "given" if plan.with_boxes else "none"
+        extra_ms: dict[str, float] = {}
+        if use_2d_boxes and not plan.with_boxes and self.detector2d_source != "none":
+            source = self.detector2d_source
+            if source == "user":
+                t_user = time.perf_counter()
+                plan = self._user_boxes(plan)
+                extra_ms["detector2d"] = (time.perf_counter() - t_user) * 1e3
+        prep_ms = (time.perf_counter() - t0) * 1e3 - sum(extra_ms.values())
         pipe = self.pipeline
         if not refine and pipe.glue.refine is not None:
             pipe = pipe.with_glue(dataclasses.replace(pipe.glue, refine=None))
         if score_threshold is None:
-            whole = not plan.with_boxes and self.default_score_threshold_no_boxes is not None
-            score_threshold = (self.default_score_threshold_no_boxes if whole
-                               else self.default_score_threshold)
+            score_threshold = self._default_threshold(source)
         encoded = None
         if pipe.overlap:
             # the image encoder runs on the first keyframes while the frame pool decodes the
@@ -457,8 +510,18 @@ class Detector:
             net = plan.inputs(stream.results, images=stream.images)
         else:
             net = plan.inputs(map_frames(plan.to_network, plan.frames))
-            prep_ms = (time.perf_counter() - t0) * 1e3
-        res = pipe.run(net.images, net.K_net, net.poses, net.boxes, net.labels,
+            prep_ms = (time.perf_counter() - t0) * 1e3 - sum(extra_ms.values())
+        boxes, labels = net.boxes, net.labels
+        used: tuple[tuple[Box2D, ...] | None, ...] | None = (
+            tuple(f.boxes2d for f in net.frames) if plan.with_boxes else None)
+        if source == "bundle":
+            if encoded is None:
+                encoded = pipe.encode([net.images])
+            found, extra_ms["detector2d"] = pipe.detect_boxes2d(net.images, encoded)
+            boxes = [fb.boxes for fb in found]
+            labels = [fb.labels for fb in found]
+            used = tuple(self._image_boxes(fb, f, plan.size) for fb, f in zip(found, net.frames))
+        res = pipe.run(net.images, net.K_net, net.poses, boxes, labels,
                        rng=np.random.default_rng(seed), oracle_depth=net.oracle_depth,
                        score_threshold=score_threshold, encoded=encoded)
         det = res.detections
@@ -469,7 +532,7 @@ class Detector:
                       size=tuple(float(v) for v in b[3:6]),  # type: ignore[arg-type]
                       yaw=float(b[6]), corners=c)
             for b, lab, sc, c in zip(det.boxes, det.labels, det.scores, corners))
-        timings = {"preprocess": prep_ms, **res.timings}
+        timings = {"preprocess": prep_ms, **extra_ms, **res.timings}
         codes = res.shape_codes
         mesh_map: dict[int, Any] | None = None
         if meshes:
@@ -484,5 +547,54 @@ class Detector:
             detections=detections, points=res.points, surface_scores=res.surface_score,
             keyframes=tuple(int(f.frame_id) for f in net.frames), frames=net.frames,
             skipped=net.skipped, timings=timings, model=dict(self.model_info),
-            used_2d_boxes=net.used_2d_boxes, meshes=mesh_map, shape_codes=codes, depth=res.depth,
-            frame_motion=res.frame_motion)
+            used_2d_boxes=source != "none", meshes=mesh_map, shape_codes=codes,
+            depth=res.depth, frame_motion=res.frame_motion, box_source=source, boxes2d=used)
+
+    def _default_threshold(self, source: str) -> float | None:
+        """The bundle's default score threshold for a run whose boxes came from ``source``."""
+        if source == "none" and self.default_score_threshold_no_boxes is not None:
+            return self.default_score_threshold_no_boxes
+        if source == "bundle" and self.default_score_threshold_detector2d is not None:
+            return self.default_score_threshold_detector2d
+        return self.default_score_threshold
+
+    def _user_boxes(self, plan: _KeyframePlan) -> _KeyframePlan:
+        """The plan's keyframes with the user's 2D detector's boxes (each image decoded once:
+        the frame keeps it for the network input)."""
+        assert self.user_detector2d is not None
+        frames = []
+        for f in plan.frames:
+            image = f.color()
+            found = self.user_detector2d(image)
+            frames.append(dataclasses.replace(f, image=image, boxes2d=tuple(found)))
+        return dataclasses.replace(plan, frames=tuple(frames), with_boxes=True)
+
+    def _image_boxes(self, found: FrameBoxes, frame: Frame, size: tuple[int, int]
+                     ) -> tuple[Box2D, ...]:
+        """The bundle detector's boxes of one keyframe (network pixels) in the frame's own
+        image pixels."""
+        w, h = frame.image_size
+        fb = found.scaled(w / size[0], h / size[1])
+        out = []
+        for b, lab, sc in zip(fb.boxes, fb.labels, fb.scores):
+            x0, x1 = float(np.clip(b[0], 0, w)), float(np.clip(b[2], 0, w))
+            y0, y1 = float(np.clip(b[1], 0, h)), float(np.clip(b[3], 0, h))
+            if x1 > x0 and y1 > y0:
+                out.append(Box2D(label=self.classes[int(lab)], bbox=(x0, y0, x1, y1),
+                                 score=float(sc)))
+        return tuple(out)
+
+
+def _user_detector2d(spec: Any, classes: Any, threshold: float | None) -> Any:
+    """The user's 2D detector adapter of ``Detector(detector2d=...)``; None for "bundle"
+    or None."""
+    if spec is None or spec is False or (isinstance(spec, str) and spec in ("bundle", "none")):
+        if classes is not None:
+            raise ValueError("detector2d_classes is given but detector2d names no detector "
+                             "of your own (a path to an ONNX file or a callable)")
+        return None
+    from sdk.detector2d import as_detector2d, load_class_map
+
+    class_map = load_class_map(classes) if isinstance(classes, (str, Path)) else classes
+    kwargs = {} if threshold is None else {"score_threshold": float(threshold)}
+    return as_detector2d(spec, class_map=class_map, **kwargs)

@@ -21,6 +21,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--limit", type=int, help="evaluate only the first N scenes")
     p.add_argument("--frames", type=int, default=50, help="keyframes per scene (default 50)")
     p.add_argument("--no-2d-boxes", action="store_true", help="scatter whole images")
+    p.add_argument("--images-only", action="store_true",
+                   help="drop the scenes' 2D boxes, as a scan without boxes2d/ comes: the "
+                   "bundle's 2D detector finds them (and its own 2D AP is scored too)")
     p.add_argument("--no-refine", action="store_true",
                    help="leave out the multi-view refinement of the detections (the boxes as "
                         "the detection head decoded them)")
@@ -35,38 +38,48 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    "with the reconstruction branch and scenes with meshes/)")
     p.add_argument("--out", help="folder for metrics.json and metrics.md (and recon.json, "
                    "recon.md with --recon)")
-    p.set_defaults(run=run)
+    p.set_defaults(run=run, load_detector=load_detector)
 
 
 def load_detector(model: str, threads: int | None = None):
-    """A Detector for a bundle directory or a training checkpoint."""
+    """A Detector for a bundle directory (``scatterdet eval`` runs
+    ``export.eval_torch.load_detector``, which loads training checkpoints too)."""
     from sdk.detector import Detector
 
     path = Path(model)
     if path.is_dir() and (path / "manifest.json").exists():
         return Detector(path, threads=threads)
-    if path.is_dir() and (path / "model.safetensors").exists():
-        path = path / "model.safetensors"
-    if path.suffix == ".safetensors":
-        from export.checkpoint import load_torch_detector
-
-        return load_torch_detector(path, threads=threads)
-    raise ValueError(f"{model}: neither a bundle directory (manifest.json) nor a .safetensors "
-                     "checkpoint")
+    raise ValueError(f"{model}: not a bundle directory (no manifest.json)")
 
 
 def run(args: argparse.Namespace) -> int:
     from sdk.evaluate import evaluate, scene_dirs
 
-    detector = load_detector(args.model, args.threads)
+    detector = args.load_detector(args.model, args.threads)
     if args.recon and not detector.has_reconstruction:
         raise ValueError(f"{args.model}: --recon needs a model with the reconstruction branch "
                          "(train the recon stage and export it)")
     scenes = scene_dirs(Path(args.data), args.split, args.limit)
+    if args.images_only and args.no_2d_boxes:
+        raise ValueError("--images-only and --no-2d-boxes exclude each other: --no-2d-boxes "
+                         "already scatters whole images")
     ev = evaluate(detector, scenes, max_frames=args.frames, use_2d_boxes=not args.no_2d_boxes,
                   oracle_depth=args.oracle_depth, meshes=args.recon, refine=not args.no_refine,
-                  world_yaw=None if args.turn_world is None else math.radians(args.turn_world))
+                  world_yaw=None if args.turn_world is None else math.radians(args.turn_world),
+                  images_only=args.images_only)
+    sources = sorted({r.box_source for r in ev.results})
     table = ev.report.to_markdown()
+    table += f"\n\n2D boxes: {', '.join(sources)}"
+    ap2d = None
+    if args.images_only and detector.pipeline.has_detector2d:
+        from sdk.evaluate import evaluate_detector2d
+
+        ap2d = evaluate_detector2d(detector, scenes, max_frames=args.frames)
+        per = ", ".join(f"{c} {a:.3f}" for c, a in ap2d["per_class_ap@0.5"].items()
+                        if a is not None)
+        table += (f"\n\nthe 2D detector on the keyframes ({ap2d['frames']} frames): "
+                  f"mAP@0.5 {ap2d['mAP@0.5']:.3f}, mAP@0.75 {ap2d['mAP@0.75']:.3f}, recall@0.5 "
+                  f"{ap2d['recall@0.5']:.3f}; AP@0.5 {per}")
     if ev.depth["pixels"]:
         d = ev.depth
         table += (f"\n\ndepth on the keyframes ({d['pixels']} pixels at feature resolution): "
@@ -89,7 +102,9 @@ def run(args: argparse.Namespace) -> int:
         out.mkdir(parents=True, exist_ok=True)
         record = {"model": str(args.model), "data": str(args.data), "split": args.split,
                   "scenes": len(scenes), "frames": args.frames,
-                  "use_2d_boxes": not args.no_2d_boxes, "oracle_depth": args.oracle_depth,
+                  "use_2d_boxes": not args.no_2d_boxes, "images_only": args.images_only,
+                  "box_sources": sources, "detector2d_ap": ap2d,
+                  "oracle_depth": args.oracle_depth,
                   "refine": not args.no_refine,
                   "turn_world_degrees": args.turn_world,
                   "metrics": ev.report.to_dict(), "depth": ev.depth,

@@ -3,9 +3,11 @@ at 3D IoU 0.25 and 0.5, VOC 11-point) with the torch-free metrics of ``runtime.m
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from tqdm import tqdm
@@ -19,7 +21,7 @@ from runtime.metrics import (
     evaluate_detections,
 )
 from runtime.preprocess import resize_depth
-from runtime.scene import read_scene, turn_scene
+from runtime.scene import Scene, read_scene, turn_scene
 from sdk.detector import DetectionResult, Detector
 
 
@@ -59,6 +61,7 @@ def evaluate(
     world_yaw: float | None = None,
     refine: bool = True,
     seed: int = 0,
+    images_only: bool = False,
 ) -> Evaluation:
     """Run ``detector`` on every scene (which must have annotation.json) and score it;
     ``meshes`` also decodes every detection's mesh (for ``sdk.recon_eval``); ``world_yaw``
@@ -66,7 +69,9 @@ def evaluate(
     by a scene-dependent offset of up to 2 m), ground truth turned with it
     (``runtime.scene.turn_scene``); ``refine`` False leaves out the bundle's multi-view
     refinement (``Detector.detect``); ``seed`` seeds every scene's point sampling
-    (``Detector.detect``)."""
+    (``Detector.detect``); ``images_only`` drops the scenes' 2D boxes, as a scan without
+    ``boxes2d/`` comes: the detector's own 2D detector (``Detector(detector2d=...)``) finds
+    them, or whole images are scattered."""
     preds: list[SceneDetections] = []
     gts: list[SceneGroundTruth] = []
     results: list[DetectionResult] = []
@@ -76,6 +81,8 @@ def evaluate(
         scene = read_scene(path)
         if scene.objects is None:
             raise ValueError(f"{path}: no annotation.json, nothing to evaluate against")
+        if images_only:
+            scene = without_boxes2d(scene)
         if world_yaw is not None:
             shift = np.random.default_rng(len(ids)).uniform(-2.0, 2.0, 3) * [1.0, 1.0, 0.0]
             scene = turn_scene(scene, world_yaw, shift)
@@ -95,6 +102,46 @@ def evaluate(
     stage_ms = {k: float(np.median([r.timings.get(k, 0.0) for r in results])) for k in keys}
     return Evaluation(report=report, results=tuple(results), scenes=tuple(ids),
                       stage_ms=stage_ms, depth=depth.summary(), best_f1=best_f1)
+
+
+def without_boxes2d(scene: Scene) -> Scene:
+    """The scene as it would come without ``boxes2d/``: every frame's 2D boxes dropped."""
+    return dataclasses.replace(scene, frames=tuple(dataclasses.replace(f, boxes2d=None)
+                                                   for f in scene.frames))
+
+
+def evaluate_detector2d(detector: Detector, scenes: Sequence[Path], *, max_frames: int = 50,
+                        score_threshold: float = 0.02, max_per_frame: int = 32,
+                        progress: bool = True) -> dict[str, Any]:
+    """The bundle's 2D detector alone on the scenes' keyframes, against their 2D boxes: VOC AP
+    per class at 2D IoU 0.5 and 0.75 (``runtime.metrics.evaluate_boxes2d``), in network
+    pixels, with the median milliseconds of the stage per scene."""
+    from runtime.metrics import evaluate_boxes2d
+
+    pipe = detector.pipeline
+    preds: list[Any] = []
+    gts: list[tuple[np.ndarray, np.ndarray]] = []
+    ms: list[float] = []
+    for path in tqdm(scenes, desc="eval 2D", unit="scene", disable=not progress):
+        net = detector.prepare(read_scene(path), max_frames=max_frames)
+        if net.boxes is None or net.labels is None:
+            raise ValueError(f"{path}: no boxes2d/, nothing to score a 2D detector against")
+        found, took = pipe.detect_boxes2d(net.images, pipe.encode([net.images]),
+                                          score_threshold=score_threshold,
+                                          max_per_frame=max_per_frame)
+        ms.append(took)
+        for fb, b, lab in zip(found, net.boxes, net.labels):
+            if b is None or lab is None:
+                continue
+            preds.append(fb)
+            gts.append((b, lab))
+    rep = evaluate_boxes2d(preds, gts, detector.classes, iou_thresholds=(0.5, 0.75))
+    r50, r75 = rep.results
+    return {"mAP@0.5": r50.mean_ap, "mAP@0.75": r75.mean_ap, "recall@0.5": r50.mean_recall,
+            "per_class_ap@0.5": dict(zip(detector.classes, r50.ap)),
+            "num_ground_truth": dict(zip(detector.classes, rep.num_ground_truth)),
+            "frames": len(preds), "scenes": len(scenes),
+            "median_ms_per_scene": float(np.median(ms)) if ms else None}
 
 
 def _add_depth(errors: DepthErrors, result: DetectionResult) -> None:

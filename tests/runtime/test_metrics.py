@@ -383,3 +383,27 @@ def test_best_f1_threshold_without_any_match_is_zero():
     pred = SceneDetections(gt + [5, 0, 0, 0, 0, 0, 0], np.zeros(1, np.int64), np.array([0.5]))
     best = best_f1_threshold([pred], [SceneGroundTruth(gt, np.zeros(1, np.int64))])
     assert best["threshold"] == 0.0 and best["f1"] == 0.0
+
+
+def test_evaluate_boxes2d_scores_frames_by_2d_iou():
+    from runtime.boxes2d import FrameBoxes
+    from runtime.metrics import evaluate_boxes2d
+
+    gt = [(np.array([[0, 0, 10, 10], [20, 20, 30, 30]]), np.array([0, 1])),
+          (np.array([[5, 5, 15, 15]]), np.array([0]))]
+    perfect = [FrameBoxes(g[0].astype(np.float32), g[1], np.ones(len(g[1]), np.float32))
+               for g in gt]
+    rep = evaluate_boxes2d(perfect, gt, ["a", "b"], iou_thresholds=(0.5,))
+    assert rep.results[0].ap == (1.0, 1.0)
+    # a duplicate of frame 0's class-0 box ranks above the second frame's true one: a false
+    # positive at precision 1/2 before recall reaches 1; a box in the wrong frame never matches
+    dup = [FrameBoxes(np.array([[0, 0, 10, 10], [0, 0, 10, 10]], np.float32), np.array([0, 0]),
+                      np.array([0.9, 0.8], np.float32)),
+           FrameBoxes(np.array([[5, 5, 15, 15], [20, 20, 30, 30]], np.float32),
+                      np.array([0, 1]), np.array([0.7, 0.6], np.float32))]
+    rep = evaluate_boxes2d(dup, gt, ["a", "b"], iou_thresholds=(0.5,))
+    ap_a, ap_b = rep.results[0].ap
+    assert ap_a == pytest.approx((6 * 1.0 + 5 * (2 / 3)) / 11)
+    assert ap_b == 0.0  # frame 1 has no class-1 box
+    with pytest.raises(ValueError, match="outside"):
+        evaluate_boxes2d(perfect, [(gt[0][0], np.array([0, 5])), gt[1]], ["a", "b"])
