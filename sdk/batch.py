@@ -29,6 +29,7 @@ from typing import Any, NamedTuple
 
 from runtime.bundle import MANIFEST_NAME, file_sha256, load_bundle
 from runtime.scene import SceneWarning
+from sdk.detector2d_choice import Detector2DChoice
 
 PARQUET_PATH_COLUMN = "path"
 """Column of a Parquet listing that holds the scene paths (a one-column table may name it
@@ -53,15 +54,21 @@ class BatchOptions:
     use_2d_boxes: scatter inside the scenes' 2D boxes (False: whole images); max_frames:
     keyframes per scene (None: the bundle's); glb: also write ``scene.glb``; meshes: decode
     each detection's mesh into that GLB (needs ``glb`` and a bundle with the reconstruction
-    branch). A scene's result is reused on a re-run only when it was made with equal options.
+    branch); detector2d: what finds 2D boxes in scenes without them (plain values: each
+    worker builds the detector). A scene's result is reused on a re-run only when it was made
+    with equal options.
     """
 
     use_2d_boxes: bool = True
     max_frames: int | None = None
     meshes: bool = False
     glb: bool = False
+    detector2d: Detector2DChoice = Detector2DChoice()
 
     def __post_init__(self) -> None:
+        if not isinstance(self.detector2d, Detector2DChoice):
+            raise TypeError(f"detector2d must be a Detector2DChoice, got "
+                            f"{type(self.detector2d).__name__}")
         if self.max_frames is not None and (isinstance(self.max_frames, bool)
                                             or int(self.max_frames) < 1):
             raise ValueError(f"max_frames must be >= 1, got {self.max_frames}")
@@ -100,6 +107,7 @@ class SceneOutcome:
 
     ok: whether it was detected; result_json: the ``scatterdet detect`` JSON when ok;
     glb: ``scene.glb`` bytes when ok and asked for, else empty; detections: how many;
+    box_source: where its 2D boxes came from (``DetectionResult.box_source``) when ok;
     error / error_type: the reason and the exception's class when not ok; seconds: the
     worker's time on the scene (reading, detecting, encoding); worker: ``host:pid``;
     peak_rss_mib: that worker process's peak resident memory so far, MiB.
@@ -111,6 +119,7 @@ class SceneOutcome:
     result_json: str = ""
     glb: bytes = b""
     detections: int = 0
+    box_source: str = ""
     error: str = ""
     error_type: str = ""
     seconds: float = 0.0
@@ -164,7 +173,7 @@ class SceneProcessor:
                  threads: int | None = None) -> None:
         from sdk.detector import Detector
 
-        self.detector = Detector(bundle, threads=threads)
+        self.detector = Detector(bundle, threads=threads, **options.detector2d.detector_kwargs())
         self.options = options
         if options.meshes and not self.detector.has_reconstruction:
             raise ValueError("--meshes needs a bundle with the reconstruction branch; "
@@ -191,6 +200,7 @@ class SceneProcessor:
                                 peak_rss_mib=peak_rss_mib())
         return SceneOutcome(scene_id=task.scene_id, path=task.path, ok=True, result_json=text,
                             glb=glb, detections=len(result.detections),
+                            box_source=result.box_source,
                             seconds=time.perf_counter() - t0, worker=worker_name(),
                             peak_rss_mib=peak_rss_mib())
 

@@ -2,13 +2,16 @@
 process / a process pool (``--engine local``) or on a Ray cluster (``--engine ray``), and
 write one result per scene plus a Parquet table of all detections (docs/FLEET.md).
 
-Parses and dispatches only; the work is in ``sdk.batch*``. Imports argparse only until run,
-and Ray only with ``--engine ray``.
+Parses and dispatches only; the work is in ``sdk.batch*``. Imports argparse (and the 2D
+detector flags of ``sdk.detector2d_choice``) only until run, and Ray only with
+``--engine ray``.
 """
 
 from __future__ import annotations
 
 import argparse
+
+from sdk.detector2d_choice import add_detector2d_arguments
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -43,6 +46,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                        default=True, help="scatter inside the scenes' 2D boxes (default)")
     boxes.add_argument("--no-2d-boxes", dest="use_2d_boxes", action="store_false",
                        help="scatter whole images")
+    add_detector2d_arguments(p)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(run=run)
 
@@ -54,11 +58,14 @@ def run(args: argparse.Namespace) -> int:
     from sdk.batch_run import local_engine, run_batch
     from sdk.batch_store import ResultStore
     from sdk.detector import default_bundle_path
+    from sdk.detector2d_choice import choice_of_args
 
     if args.address and args.engine != "ray":
         raise ValueError("--address joins a Ray cluster: it needs --engine ray")
+    choice = choice_of_args(args)
+    choice.check()  # a bad 2D detector fails here, before any worker starts
     options = BatchOptions(use_2d_boxes=args.use_2d_boxes, max_frames=args.max_frames,
-                           meshes=args.meshes, glb=args.glb)
+                           meshes=args.meshes, glb=args.glb, detector2d=choice)
     bundle = Path(args.bundle) if args.bundle else default_bundle_path()
     store = ResultStore(args.out, bundle_info(bundle), options)
     tasks = list_scenes(args.input, exclude=store.out)

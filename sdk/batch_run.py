@@ -14,8 +14,9 @@ never answers for (its worker died) gets an error record like a bad scene. Torch
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass
+from collections import Counter
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -36,7 +37,9 @@ class BatchSummary:
     scenes: scenes listed; processed: detected in this run; skipped: already done before;
     failed: scenes with an error record, with (scene_id, reason) in ``failures``;
     seconds: wall time of this run's processing (engine start-up included); table_rows:
-    rows of detections.parquet, or None when it was not written (no pyarrow).
+    rows of detections.parquet, or None when it was not written (no pyarrow);
+    box_sources: scenes processed in this run per source of their 2D boxes
+    (``DetectionResult.box_source``: given, bundle, user, none).
     """
 
     engine: str
@@ -48,6 +51,7 @@ class BatchSummary:
     seconds: float
     failures: tuple[tuple[str, str], ...]
     table_rows: int | None
+    box_sources: Mapping[str, int] = field(default_factory=dict)
 
     @property
     def scenes_per_minute(self) -> float:
@@ -63,9 +67,11 @@ class BatchSummary:
         """The one-line summary."""
         table = ("no detections.parquet (pyarrow is not installed)" if self.table_rows is None
                  else f"detections.parquet: {self.table_rows} rows")
+        sources = ", ".join(f"{k} {n}" for k, n in self.box_sources.items())
         return (f"batch ({self.engine}): {self.scenes} scenes: {self.processed} processed, "
                 f"{self.skipped} already done, {self.failed} failed; "
-                f"{self.processed + self.failed} in {self.seconds:.1f} s = "
+                + (f"2D boxes: {sources}; " if sources else "")
+                + f"{self.processed + self.failed} in {self.seconds:.1f} s = "
                 f"{self.scenes_per_minute:.1f} scenes/min; results in {self.out}, {table}")
 
     def to_dict(self) -> dict[str, Any]:
@@ -74,7 +80,7 @@ class BatchSummary:
                 "seconds": round(self.seconds, 3),
                 "scenes_per_minute": round(self.scenes_per_minute, 3),
                 "failures": [{"scene_id": s, "error": e} for s, e in self.failures],
-                "table_rows": self.table_rows}
+                "table_rows": self.table_rows, "box_sources": dict(self.box_sources)}
 
 
 def run_batch(tasks: Sequence[SceneTask], store: ResultStore, engine: Engine, *,
@@ -86,6 +92,7 @@ def run_batch(tasks: Sequence[SceneTask], store: ResultStore, engine: Engine, *,
     todo = [t for t in tasks if not store.is_done(t)]
     skipped = len(tasks) - len(todo)
     failures: list[tuple[str, str]] = []
+    sources: Counter[str] = Counter()
     answered: set[str] = set()
     start = time.perf_counter()
     with tqdm(total=len(todo), unit="scene", desc=f"batch ({engine_name})",
@@ -99,6 +106,8 @@ def run_batch(tasks: Sequence[SceneTask], store: ResultStore, engine: Engine, *,
             store.write(outcome)
             if not outcome.ok:
                 failures.append((outcome.scene_id, outcome.error))
+            else:
+                sources[outcome.box_source] += 1
             minutes = (time.perf_counter() - start) / 60.0
             bar.set_postfix_str(f"failed {len(failures)}, "
                                 f"{len(answered) / minutes if minutes else 0.0:.1f} scenes/min",
@@ -117,7 +126,8 @@ def run_batch(tasks: Sequence[SceneTask], store: ResultStore, engine: Engine, *,
     summary = BatchSummary(engine=engine_name, out=store.out, scenes=len(tasks),
                            processed=len(todo) - len(failures), skipped=skipped,
                            failed=len(failures), seconds=seconds, failures=tuple(failures),
-                           table_rows=store.write_table(tasks))
+                           table_rows=store.write_table(tasks),
+                           box_sources=dict(sorted(sources.items())))
     store.write_summary({**summary.to_dict(), "bundle": store.bundle.to_dict(),
                          "options": store.options.to_dict()})
     return summary

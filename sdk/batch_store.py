@@ -3,7 +3,8 @@
     OUT/scenes/<scene_id>/detections.json   the ``scatterdet detect`` JSON of the scene
                          /scene.glb         with --glb (and its meshes with --meshes)
                          /batch.json        written last: bundle (name, version, sha256),
-                                            options, seconds, worker, peak memory
+                                            options, box source, seconds, worker, peak
+                                            memory
     OUT/errors/<scene_id>.json              a scene that failed: its path and the reason
     OUT/detections.parquet                  one row per detection of every done scene
     OUT/summary.json                        the counts of the latest run
@@ -34,13 +35,15 @@ SUMMARY = "summary.json"
 
 TABLE_COLUMNS: tuple[tuple[str, str], ...] = (
     ("scene_id", "string"), ("scene_path", "string"), ("bundle_name", "string"),
-    ("bundle_version", "string"), ("bundle_sha256", "string"), ("detection", "int32"),
+    ("bundle_version", "string"), ("bundle_sha256", "string"), ("box_source", "string"),
+    ("detection", "int32"),
     ("label", "string"), ("class_id", "int32"), ("score", "float64"),
     ("x", "float64"), ("y", "float64"), ("z", "float64"),
     ("dx", "float64"), ("dy", "float64"), ("dz", "float64"), ("yaw", "float64"),
 )
-"""Columns of ``detections.parquet`` and their Arrow types: one row per detection, its index
-in the scene's JSON (highest score first), the box centre (x, y, z) and full size
+"""Columns of ``detections.parquet`` and their Arrow types: one row per detection, where its
+scene's 2D boxes came from (``box_source``: given, bundle, user or none), its index in the
+scene's JSON (highest score first), the box centre (x, y, z) and full size
 (dx, dy, dz) in the scene's world frame, metres, yaw in radians about +z; the values of the
 JSON (rounded to 5 decimals)."""
 
@@ -117,7 +120,8 @@ class ResultStore:
         _write_atomic(folder / RECORD, _json_bytes({
             "scene_id": outcome.scene_id, "scene": outcome.path,
             "bundle": self.bundle.to_dict(), "options": self.options.to_dict(),
-            "detections": outcome.detections, "seconds": round(outcome.seconds, 3),
+            "detections": outcome.detections, "box_source": outcome.box_source,
+            "seconds": round(outcome.seconds, 3),
             "worker": outcome.worker, "peak_rss_mib": round(outcome.peak_rss_mib, 1),
             "finished": _now()}))
         self.error_path(outcome.scene_id).unlink(missing_ok=True)
@@ -137,7 +141,8 @@ class ResultStore:
                 rows.append({"scene_id": task.scene_id, "scene_path": task.path,
                              "bundle_name": self.bundle.name,
                              "bundle_version": self.bundle.version,
-                             "bundle_sha256": self.bundle.sha256, "detection": i,
+                             "bundle_sha256": self.bundle.sha256,
+                             "box_source": data.get("box_source"), "detection": i,
                              "label": det["label"], "class_id": class_ids[det["label"]],
                              "score": det["score"], "x": x, "y": y, "z": z,
                              "dx": dx, "dy": dy, "dz": dz, "yaw": det["yaw"]})

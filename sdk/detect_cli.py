@@ -10,10 +10,20 @@ from __future__ import annotations
 import argparse
 from typing import TYPE_CHECKING
 
+from sdk.detector2d_choice import add_detector2d_arguments
+
 if TYPE_CHECKING:
     from collections.abc import Sequence
 
-    from sdk.detector import Detection
+    from sdk.detector import Detection, DetectionResult
+
+BOX_SOURCE_TEXT = {
+    "given": "inside the 2D boxes given with the scene",
+    "bundle": "inside the 2D boxes of the bundle's 2D detector",
+    "user": "inside the 2D boxes of your 2D detector",
+    "none": "whole images",
+}
+"""How the summary names each ``DetectionResult.box_source``."""
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -33,6 +43,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                         "branch); they go into scene.glb and viewer.html")
     p.add_argument("--threads", type=int, help="intra-op threads per session")
     p.add_argument("--providers", help="onnxruntime providers in order, e.g. cpu or cuda,cpu")
+    add_detector2d_arguments(p)
     p.set_defaults(run=run)
 
 
@@ -41,6 +52,7 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from sdk.detector import Detector, default_bundle_path, load_scene
+    from sdk.detector2d_choice import choice_of_args
     from sdk.io import save_outputs
     from sdk.viewer import ViewerNotBuilt, save_viewer
 
@@ -55,8 +67,10 @@ def run(args: argparse.Namespace) -> int:
     if args.providers:
         providers = [p.strip() for p in args.providers.split(",") if p.strip()]
     bundle = Path(args.bundle) if args.bundle else default_bundle_path()
+    choice = choice_of_args(args)
     scene = load_scene(args.scene)  # a bad scene fails before the sessions are built
-    detector = Detector(bundle, providers=providers, threads=args.threads)
+    detector = Detector(bundle, providers=providers, threads=args.threads,
+                        **choice.detector_kwargs(choice.check()))
     result = detector.detect(scene, use_2d_boxes=not args.no_2d_boxes, max_frames=args.frames,
                              score_threshold=args.score_threshold, meshes=args.meshes,
                              refine=not args.no_refine)
@@ -75,9 +89,10 @@ def run(args: argparse.Namespace) -> int:
         print(f"warning: {reason}")
     print(f"{scene.scene_id}: {len(result.detections)} detections on "
           f"{len(result.keyframes)} keyframes"
-          f" ({'inside 2D boxes' if result.used_2d_boxes else 'whole images'}),"
+          f" ({BOX_SOURCE_TEXT[result.box_source]}),"
           f" {len(result.points)} points, model {result.model.get('name')} "
           f"{result.model.get('version')}")
+    print(format_box_source(result, detector.user_detector2d))
     print(format_detections(result.detections))
     print()
     print(format_timings(result.timings))
@@ -98,6 +113,20 @@ def format_detections(detections: Sequence[Detection]) -> str:
     if not detections:
         lines.append("  (no detections)")
     return "\n".join(lines)
+
+
+def format_box_source(result: DetectionResult, user_detector: object = None) -> str:
+    """One line: where the 2D boxes came from (``result.box_source``), and how many a 2D
+    detector found (the user's named by its ``describe()``)."""
+    line = f"2D boxes: {result.box_source}"
+    if result.box_source == "user" and user_detector is not None:
+        describe = getattr(user_detector, "describe", None)
+        name = describe().get("name") if callable(describe) else None
+        line += f" ({name})" if name else ""
+    if result.box_source in ("bundle", "user") and result.boxes2d is not None:
+        found = sum(len(b or ()) for b in result.boxes2d)
+        line += f", {found} found on {len(result.boxes2d)} keyframes"
+    return line
 
 
 def format_timings(timings: dict[str, float]) -> str:

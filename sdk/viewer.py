@@ -22,7 +22,8 @@ this module fills the slot with a JSON document (:data:`VIEWER_FORMAT`):
   (4, 4) camera-to-world, ``width``/``height`` of that image and ``image`` (a JPEG data URL,
   at most :data:`FRAME_WIDTH` pixels wide); ``meshes``: per reconstructed detection its
   ``vertices`` (V, 3) uint16 base64, world frame ``origin + vertices * step`` (metres), and
-  ``faces`` (T, 3) base64 uint16 or uint32 (``index_bytes`` 2 or 4).
+  ``faces`` (T, 3) base64 uint16 or uint32 (``index_bytes`` 2 or 4); ``box_source``: where
+  the 2D boxes came from (``DetectionResult.box_source``: given, bundle, user or none).
 
 Torch-free.
 """
@@ -204,6 +205,7 @@ def result_payload(
         "frames": [_frame_entry(f, frame_width) for f in result.frames],
         "meshes": _mesh_entries(result, result.meshes if meshes is None else meshes),
         "used_2d_boxes": bool(result.used_2d_boxes),
+        "box_source": str(result.box_source),
         "warnings": list(result.skipped),
     }
     return doc

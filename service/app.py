@@ -39,7 +39,8 @@ log = logging.getLogger("scatterdet.service")
 
 ENV_CONFIG = "SCATTERDET_SERVICE_CONFIG"
 """Environment variable with the JSON config of :func:`create_app_from_env` (bundle path,
-threads, providers, settings): how ``scatterdet serve --workers N`` configures its workers."""
+threads, providers, settings, the 2D detector): how ``scatterdet serve --workers N``
+configures its workers."""
 
 DEFAULT_IMAGE_SIZE = (64, 48)
 
@@ -156,11 +157,16 @@ def create_app(detector: DetectorLike, settings: ServiceSettings | None = None) 
 
 def create_app_from_env() -> FastAPI:
     """:func:`create_app` configured by the JSON of :data:`ENV_CONFIG` (``bundle``,
-    ``threads``, ``providers``, ``settings``); the uvicorn factory of multi-worker serving."""
+    ``threads``, ``providers``, ``settings``, ``detector2d``: a
+    ``Detector2DChoice.to_dict()``); the uvicorn factory of multi-worker serving."""
+    from sdk.detector2d_choice import Detector2DChoice
+
     raw = os.environ.get(ENV_CONFIG)
     if not raw:
         raise RuntimeError(f"{ENV_CONFIG} is not set (use `scatterdet serve`)")
     config = json.loads(raw)
     detector = serving_detector(config["bundle"], providers=config.get("providers"),
-                                threads=config.get("threads"))
+                                threads=config.get("threads"),
+                                detector2d=Detector2DChoice.from_dict(
+                                    config.get("detector2d") or {}))
     return create_app(detector, ServiceSettings.from_dict(config.get("settings", {})))

@@ -6,8 +6,10 @@
 The bundle is loaded and verified once at start-up (``load_bundle``: manifest, checksums,
 config hash); a bad bundle stops the command with its error before anything listens. Binds
 127.0.0.1 unless told otherwise. Every :class:`~service.limits.ServiceSettings` field is a
-flag (``--max-body-bytes``, ``--max-concurrency``, ``--queue``, ``--timeout``, ...).
-Imports only argparse until run.
+flag (``--max-body-bytes``, ``--max-concurrency``, ``--queue``, ``--timeout``, ...), and
+``--detector2d`` / ``--detector2d-classes`` / ``--detector2d-threshold`` choose what finds 2D
+boxes in requests without them (``sdk.detector2d_choice``). Imports only argparse (and those
+flags' light module) until run.
 """
 
 from __future__ import annotations
@@ -17,6 +19,8 @@ import dataclasses
 import sys
 from collections.abc import Sequence
 from typing import Any
+
+from sdk.detector2d_choice import add_detector2d_arguments
 
 LOOPBACK = ("127.0.0.1", "localhost", "::1")
 
@@ -50,6 +54,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--log-level", default="info",
                    choices=("critical", "error", "warning", "info", "debug"))
     p.add_argument("--no-access-log", action="store_true", help="no per-request log lines")
+    add_detector2d_arguments(p.add_argument_group("2D detector (requests without 2D boxes)"))
     group = p.add_argument_group("limits and scheduling (docs/SERVICE.md)")
     for name, default in _settings_fields():
         kind: Any = _bool if isinstance(default, bool) else type(default)
@@ -74,12 +79,14 @@ def run(args: argparse.Namespace) -> int:
 
     from runtime.bundle import load_bundle
     from sdk.detector import default_bundle_path
+    from sdk.detector2d_choice import choice_of_args
     from service.app import ENV_CONFIG, create_app
     from service.inference import serving_detector
     from service.limits import ServiceSettings
 
     settings = ServiceSettings(**{name: getattr(args, name) for name, _ in _settings_fields()})
     bundle = Path(args.bundle) if args.bundle else default_bundle_path()
+    choice = choice_of_args(args)
     if args.host not in LOOPBACK:
         logging.getLogger("scatterdet.service").warning(
             "binding %s: the service is reachable beyond this machine", args.host)
@@ -89,14 +96,17 @@ def run(args: argparse.Namespace) -> int:
                               "log_level": args.log_level, "access_log": not args.no_access_log,
                               "server_header": False}
     if args.workers == 1:
-        detector = serving_detector(bundle, providers=args.providers, threads=args.threads)
+        detector = serving_detector(bundle, providers=args.providers, threads=args.threads,
+                                    detector2d=choice)
         uvicorn.run(create_app(detector, settings), **common)
         return 0
     load_bundle(bundle)  # verify once here, for a clear error before the workers start
+    choice.check()  # and the user's 2D detector
     os.environ[ENV_CONFIG] = json.dumps({"bundle": str(bundle.resolve()),
                                          "threads": args.threads,
                                          "providers": args.providers,
-                                         "settings": settings.to_dict()})
+                                         "settings": settings.to_dict(),
+                                         "detector2d": choice.to_dict()})
     uvicorn.run("service.app:create_app_from_env", factory=True, workers=args.workers,
                 **common)
     return 0

@@ -39,6 +39,7 @@ from service.problems import DeadlineExceeded, Overloaded
 if TYPE_CHECKING:
     from runtime.bundle import Bundle
     from sdk.detector import Detector
+    from sdk.detector2d_choice import Detector2DChoice
 
 T = TypeVar("T")
 
@@ -60,13 +61,16 @@ SERVICE_CPU_MEM_ARENA = False
 
 
 def serving_detector(bundle: str | Path | Bundle, *, providers: Sequence[str] | None = None,
-                     threads: int | None = None) -> Detector:
+                     threads: int | None = None, detector2d: Detector2DChoice | None = None
+                     ) -> Detector:
     """The ``sdk.Detector`` that ``scatterdet serve`` runs over ``bundle`` (a directory or a
-    loaded Bundle): the caller's providers and threads, the service's memory settings."""
+    loaded Bundle): the caller's providers and threads, the service's memory settings, and
+    the 2D detector of ``detector2d`` (default: the bundle's, when it has one)."""
     from sdk.detector import Detector
 
+    kwargs = {} if detector2d is None else detector2d.detector_kwargs(detector2d.check())
     return Detector(bundle, providers=providers, threads=threads,
-                    cpu_mem_arena=SERVICE_CPU_MEM_ARENA)
+                    cpu_mem_arena=SERVICE_CPU_MEM_ARENA, **kwargs)
 
 
 @functools.cache

@@ -97,13 +97,15 @@ def negotiate(accept: str | None) -> str:
 
 @dataclass(frozen=True)
 class DetectionOutcome:
-    """A served detection: the encoded body, its media type, the stage timings (ms)."""
+    """A served detection: the encoded body, its media type, the stage timings (ms), where
+    its 2D boxes came from (``DetectionResult.box_source``)."""
 
     body: bytes
     media_type: str
     timings_ms: dict[str, float]
     detections: int
     warnings: int
+    box_source: str
 
 
 def serve_detection(detector: DetectorLike, req: DetectRequest, media_type: str,
@@ -138,7 +140,8 @@ def serve_detection(detector: DetectorLike, req: DetectRequest, media_type: str,
             exclude_none=True).encode()
     timings["encode"] = (time.perf_counter() - t1) * 1e3
     return DetectionOutcome(body=body, media_type=media_type, timings_ms=timings,
-                            detections=len(result.detections), warnings=len(warnings))
+                            detections=len(result.detections), warnings=len(warnings),
+                            box_source=result.box_source)
 
 
 def _server_timing(timings: dict[str, float]) -> str:
@@ -196,7 +199,8 @@ async def detect(request: Request) -> Response:
     state.metrics.observe_stages(outcome.timings_ms)
     headers = {"Server-Timing": _server_timing(outcome.timings_ms),
                "X-ScatterDet-Detections": str(outcome.detections),
-               "X-ScatterDet-Warnings": str(outcome.warnings)}
+               "X-ScatterDet-Warnings": str(outcome.warnings),
+               "X-ScatterDet-Box-Source": outcome.box_source}
     # after the answer has gone out: the heap's free memory back to the system when idle
     return Response(content=outcome.body, media_type=outcome.media_type, headers=headers,
                     background=BackgroundTask(state.limiter.trim_if_idle))

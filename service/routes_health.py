@@ -9,7 +9,12 @@ from typing import Any
 from fastapi import APIRouter, Request, Response
 from fastapi.responses import JSONResponse, PlainTextResponse
 
-from service.schemas import HealthStatus, ModelManifestSummary, ReadinessStatus
+from service.schemas import (
+    Detector2DSummary,
+    HealthStatus,
+    ModelManifestSummary,
+    ReadinessStatus,
+)
 from service.state import DetectorLike, service_state
 
 router = APIRouter(tags=["health"])
@@ -68,8 +73,9 @@ _DROP = object()
 
 def summarize_manifest(detector: DetectorLike) -> ModelManifestSummary:
     """The public part of the detector's bundle manifest: name, version, format, producer,
-    classes, sizes, keyframes, glue and decode parameters, and the numeric metrics. Stage
-    files, checksums, configs, the training record and data paths stay private."""
+    classes, sizes, keyframes, glue and decode parameters, and the numeric metrics; and its
+    2D detector (:func:`summarize_detector2d`). Stage files, checksums, configs, the training
+    record and data paths stay private."""
     info = detector.model_info
     bundle = getattr(detector, "bundle", None)
     manifest: Mapping[str, Any] = getattr(bundle, "manifest", None) or {}
@@ -93,4 +99,17 @@ def summarize_manifest(detector: DetectorLike) -> ModelManifestSummary:
         glue=dict(glue) if isinstance(glue, Mapping) else {},
         decode=dict(decode) if isinstance(decode, Mapping) else {},
         metrics=_numbers_only(metrics) if isinstance(metrics, Mapping) else None,
+        detector2d=summarize_detector2d(detector),
     )
+
+
+def summarize_detector2d(detector: DetectorLike) -> Detector2DSummary:
+    """Which 2D detector the served detector runs on requests without 2D boxes
+    (``Detector.detector2d_source``; a detector that does not say has none) and, for the
+    user's, its ``describe()`` (file name, not path)."""
+    source = getattr(detector, "detector2d_source", "none")
+    user = getattr(detector, "user_detector2d", None)
+    describe = getattr(user, "describe", None)
+    return Detector2DSummary.model_validate(
+        {"source": source,
+         "user": dict(describe()) if source == "user" and callable(describe) else None})

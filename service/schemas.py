@@ -54,6 +54,19 @@ class DetectedObject3D(BaseModel):
     corners: Annotated[list[Vector3], Field(min_length=8, max_length=8)]
 
 
+BoxSource = Literal["given", "bundle", "user", "none"]
+"""Where a detection's 2D boxes came from (``sdk.detector.BOX_SOURCES``)."""
+
+
+class DetectedBox2D(BaseModel):
+    """One 2D box a 2D detector found in a keyframe (pixels of that image)."""
+
+    label: str = Field(description="one of the model's classes")
+    bbox: Annotated[list[float], Field(min_length=4, max_length=4)] = Field(
+        description="[x0, y0, x1, y1] pixels of the image")
+    score: float = Field(ge=0.0, le=1.0)
+
+
 class DetectionResponse(BaseModel):
     """What ``POST /detect`` answers in JSON."""
 
@@ -61,6 +74,13 @@ class DetectionResponse(BaseModel):
     detections: list[DetectedObject3D] = Field(description="highest score first")
     keyframes: list[int] = Field(description="indices of the images used")
     used_2d_boxes: bool
+    box_source: BoxSource = Field(
+        description="where the 2D boxes came from: given with the request, the bundle's 2D "
+                    "detector, the 2D detector the server was started with (--detector2d), "
+                    "or none (whole images scattered)")
+    boxes2d: dict[str, list[DetectedBox2D]] | None = Field(
+        None, description="when box_source is bundle or user: per keyframe (its image index "
+                          "as a string) the 2D boxes the detector found and the run used")
     warnings: list[str] = Field(description="frames skipped (NaN/inf poses) and why")
     timings_ms: dict[str, float] = Field(description="milliseconds per stage, in order")
     points: list[Vector3] | None = Field(
@@ -98,6 +118,17 @@ class ReadinessStatus(BaseModel):
     reason: str | None = None
 
 
+class Detector2DSummary(BaseModel):
+    """What finds 2D boxes in requests that come without them."""
+
+    source: Literal["user", "bundle", "none"] = Field(
+        description="user: the 2D detector the server was started with (--detector2d); "
+                    "bundle: the bundle's own 2D detector stage; none: whole images")
+    user: dict[str, Any] | None = Field(
+        default=None, description="the user's 2D detector (kind, file name, layout, class map "
+                                  "size, thresholds) when source is user")
+
+
 class ModelManifestSummary(BaseModel):
     """The served bundle's manifest without internals (no files, paths or hashes)."""
 
@@ -113,6 +144,9 @@ class ModelManifestSummary(BaseModel):
     glue: dict[str, Any] = Field(default_factory=dict)
     decode: dict[str, Any] = Field(default_factory=dict)
     metrics: dict[str, Any] | None = None
+    detector2d: Detector2DSummary = Field(
+        default_factory=lambda: Detector2DSummary(source="none"),
+        description="the 2D detector of requests without 2D boxes")
 
 
 DETECT_FORM_FIELDS = ("frames", "cameras", "score_threshold", "max_frames", "return_points",

@@ -79,6 +79,70 @@ def tiny_scene_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 # --------------------------------------------------------------------------------------------
+# A 2D detector of the user's own: a tiny torchvision-style ONNX graph
+
+CHAIR_BOX = (40.0, 30.0, 120.0, 90.0)
+"""The one box (x0, y0, x1, y1 image pixels) the chair detector finds in every image."""
+CHAIR_COCO_ID = 62  # COCO's 1-based category id of "chair", as torchvision labels it
+CHAIR_SCORE = 0.9
+
+
+def write_chair_detector2d(path: Path) -> Path:
+    """An ONNX detector in torchvision's layout (image (1, 3, H, W) in; boxes (1, 4),
+    labels (1,), scores (1,) out) that finds :data:`CHAIR_BOX`, label 62 ("chair" in COCO),
+    score 0.9, in any image (the input's mean times 0 is added, so the input is used)."""
+    import numpy as np
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    nodes = [helper.make_node("ReduceMean", ["images"], ["mean"], axes=[1, 2, 3], keepdims=0),
+             helper.make_node("Mul", ["mean", "zero"], ["nil"]),
+             helper.make_node("Add", ["box", "nil"], ["boxes"]),
+             helper.make_node("Identity", ["label"], ["labels"]),
+             helper.make_node("Identity", ["score"], ["scores"])]
+    graph = helper.make_graph(
+        nodes, "chair_detector",
+        [helper.make_tensor_value_info("images", TensorProto.FLOAT, [1, 3, "h", "w"])],
+        [helper.make_tensor_value_info("boxes", TensorProto.FLOAT, ["n", 4]),
+         helper.make_tensor_value_info("labels", TensorProto.INT64, ["n"]),
+         helper.make_tensor_value_info("scores", TensorProto.FLOAT, ["n"])],
+        initializer=[numpy_helper.from_array(np.zeros((), np.float32), "zero"),
+                     numpy_helper.from_array(np.array([CHAIR_BOX], np.float32), "box"),
+                     numpy_helper.from_array(np.array([CHAIR_COCO_ID], np.int64), "label"),
+                     numpy_helper.from_array(np.array([CHAIR_SCORE], np.float32), "score")])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    onnx.checker.check_model(model)
+    onnx.save(model, str(path))
+    return path
+
+
+@pytest.fixture(scope="session")
+def chair_detector2d(tmp_path_factory: pytest.TempPathFactory):
+    """:func:`write_chair_detector2d`'s ONNX file (``path``) and what it finds in any image:
+    ``label`` (ours), ``bbox`` (image pixels) and ``score``."""
+    from types import SimpleNamespace
+
+    path = write_chair_detector2d(tmp_path_factory.mktemp("detector2d") / "chairs.onnx")
+    return SimpleNamespace(path=path, label="chair", bbox=CHAIR_BOX, score=CHAIR_SCORE)
+
+
+@pytest.fixture(scope="session")
+def scene_without_boxes2d(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A generated scene directory of 4 frames of 160x120 (the shipped bundle's size) with no
+    boxes2d files."""
+    import dataclasses
+
+    from runtime.scene import write_scene
+    from synth.generate import generate_scene
+
+    scene = generate_scene(7, frames=4, size=SCENE_SIZE)
+    frames = [dataclasses.replace(f, boxes2d=None) for f in scene.frames]
+    root = tmp_path_factory.mktemp("no_boxes") / "no_boxes"
+    return write_scene(root, "no_boxes", frames)
+
+
+# --------------------------------------------------------------------------------------------
 # A real browser for the viewer's tests: Debian's chromium driven by Playwright.
 
 CHROMIUM = Path("/usr/bin/chromium")

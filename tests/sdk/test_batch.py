@@ -171,3 +171,56 @@ def test_process_pool_gives_the_same_detections_and_writes_glb(batch_scenes, bat
         same_detections(data["detections"], batch_reference[t.scene_id])
         glb = trimesh.load(folder / "scene.glb")
         assert len(glb.geometry) == 1 + len(data["detections"])  # points + one box each
+
+
+def test_local_batch_with_a_detector2d_records_each_scenes_box_source(
+        scene_without_boxes2d, chair_detector2d, tmp_path, capsys):
+    pq = pytest.importorskip("pyarrow.parquet")
+    from synth.generate import generate_scene
+
+    scenes = tmp_path / "scenes"
+    shutil.copytree(scene_without_boxes2d, scenes / "a_no_boxes")
+    generate_scene(8, frames=4, size=(160, 120)).write(scenes / "b_boxes", "b_boxes")
+    out = tmp_path / "out"
+    flags = ["--detector2d", str(chair_detector2d.path), "--detector2d-threshold", "0.5"]
+    rc = sdk.cli.main(["batch", str(scenes), "--out", str(out), "--no-progress", *flags])
+    line = _summary_line(capsys.readouterr().out)
+    assert rc == 0 and "2 processed" in line and "2D boxes: given 1, user 1;" in line
+    expected = {"a_no_boxes": "user", "b_boxes": "given"}
+    for scene_id, source in expected.items():
+        folder = out / "scenes" / scene_id
+        data = json.loads((folder / "detections.json").read_text())
+        assert data["box_source"] == source
+        assert ("boxes2d" in data) == (source == "user")
+        record = json.loads((folder / "batch.json").read_text())
+        assert record["box_source"] == source
+        assert record["options"]["detector2d"] == {
+            "detector": str(chair_detector2d.path.resolve()), "classes": None, "threshold": 0.5}
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["box_sources"] == {"given": 1, "user": 1}
+    rows = pq.read_table(out / "detections.parquet").to_pylist()
+    assert all(r["box_source"] == expected[r["scene_id"]] for r in rows)
+
+    # another 2D detector is another job: nothing counts as done, the scene without boxes
+    # is scattered whole
+    rc = sdk.cli.main(["batch", str(scenes), "--out", str(out), "--no-progress",
+                       "--detector2d", "none"])
+    assert rc == 0 and "2D boxes: given 1, none 1;" in _summary_line(capsys.readouterr().out)
+    data = json.loads((out / "scenes" / "a_no_boxes" / "detections.json").read_text())
+    assert data["box_source"] == "none"
+
+
+@pytest.mark.parametrize("argv, says", [
+    (["--detector2d", "/nowhere/d.onnx"], "--detector2d /nowhere/d.onnx: no such file"),
+    (["--detector2d-classes", "coco"], "--detector2d-classes configures a 2D detector"),
+    (["--detector2d", "{not_onnx}"], "--detector2d: detector2d model"),
+])
+def test_batch_refuses_bad_detector2d_flags_before_any_scene_runs(tmp_path, capsys, argv, says):
+    not_onnx = tmp_path / "d.onnx"
+    not_onnx.write_text("not a model")
+    argv = [a.replace("{not_onnx}", str(not_onnx)) for a in argv]
+    (tmp_path / "scenes" / "s").mkdir(parents=True)
+    rc = sdk.cli.main(["batch", str(tmp_path / "scenes"), "--out", str(tmp_path / "out"),
+                       "--no-progress", *argv])
+    assert rc == 2 and says in capsys.readouterr().err
+    assert not (tmp_path / "out" / "errors").exists()

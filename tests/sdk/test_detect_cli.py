@@ -2,7 +2,8 @@
 and the deployment path running with torch blocked.
 
 The fixture bundle is a tiny random model exported once per session (torch builds it; what is
-tested is torch-free), run on a tiny generated scene.
+tested is torch-free), run on a tiny generated scene; the --detector2d cases run the shipped
+bundle with a tiny ONNX 2D detector (tests/conftest.py) on a scene without 2D boxes.
 """
 
 from __future__ import annotations
@@ -13,10 +14,12 @@ import sys
 from pathlib import Path
 
 import cv2
+import numpy as np
 import pytest
 import trimesh
 
 import sdk.cli
+from runtime.scene import read_scene
 from sdk.detector import default_bundle_path
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -124,6 +127,71 @@ def test_detect_refuses_an_out_path_that_is_a_file(main, bundle_dir, scene_dir, 
     rc = main(["detect", str(scene_dir), "--out", str(out), "--bundle", str(bundle_dir)])
     assert rc == 2
     assert str(out) in capsys.readouterr().err
+
+
+def _share_inside(points: np.ndarray, scene_dir: Path, bbox, margin_px: float = 4.0) -> float:
+    """The share of points (P, 3) world frame that project into ``bbox`` (pixels, widened by
+    margin_px) of at least one frame of the scene, in front of its camera."""
+    scene = read_scene(scene_dir)
+    x0, y0, x1, y1 = np.asarray(bbox, dtype=np.float64) + [-margin_px, -margin_px,
+                                                           margin_px, margin_px]
+    inside = np.zeros(len(points), bool)
+    for f in scene.frames:
+        world_to_cam = np.linalg.inv(f.pose)
+        cam = points @ world_to_cam[:3, :3].T + world_to_cam[:3, 3]  # (P, 3) camera frame, m
+        uv = cam @ f.K.T
+        uv = uv[:, :2] / np.maximum(uv[:, 2:3], 1e-9)  # (P, 2) pixels
+        inside |= ((cam[:, 2] > 0) & (uv[:, 0] >= x0) & (uv[:, 0] <= x1) & (uv[:, 1] >= y0)
+                   & (uv[:, 1] <= y1))
+    return float(inside.mean()) if len(points) else 0.0
+
+
+def test_detect_with_an_onnx_detector2d_scatters_inside_its_boxes(
+        main, scene_without_boxes2d, chair_detector2d, tmp_path, capsys):
+    chairs = chair_detector2d
+    common = ["--bundle", str(default_bundle_path()), "--threads", "1"]
+    out = tmp_path / "user"
+    rc = main(["detect", str(scene_without_boxes2d), "--out", str(out), *common,
+               "--detector2d", str(chairs.path), "--detector2d-classes", "coco",
+               "--detector2d-threshold", "0.5"])
+    assert rc == 0
+    data = json.loads((out / "detections.json").read_text())
+    assert data["box_source"] == "user" and data["used_2d_boxes"] is True
+    assert sorted(data["boxes2d"]) == sorted(str(k) for k in data["keyframes"])
+    for boxes in data["boxes2d"].values():
+        assert [(b["label"], b["bbox"], b["score"]) for b in boxes] == [
+            (chairs.label, list(chairs.bbox), chairs.score)]
+    printed = capsys.readouterr().out
+    assert "inside the 2D boxes of your 2D detector" in printed
+    assert f"2D boxes: user ({chairs.path.name}), {len(data['keyframes'])} found" in printed
+    points = np.asarray(trimesh.load(out / "points.ply").vertices)
+    assert len(points) and _share_inside(points, scene_without_boxes2d, chairs.bbox) == 1.0
+
+    # the same scene with no 2D detector: whole images, many points outside the box
+    rc = main(["detect", str(scene_without_boxes2d), "--out", str(tmp_path / "none"), *common,
+               "--detector2d", "none"])
+    assert rc == 0
+    data = json.loads((tmp_path / "none" / "detections.json").read_text())
+    assert data["box_source"] == "none" and "boxes2d" not in data
+    assert "2D boxes: none" in capsys.readouterr().out
+    points = np.asarray(trimesh.load(tmp_path / "none" / "points.ply").vertices)
+    assert _share_inside(points, scene_without_boxes2d, chairs.bbox) < 0.9
+
+
+@pytest.mark.parametrize("argv, says", [
+    (["--detector2d", "/nowhere/d.onnx"], "--detector2d /nowhere/d.onnx: no such file"),
+    (["--detector2d-threshold", "0.5"], "--detector2d-threshold configures a 2D detector"),
+    (["--detector2d", "{not_onnx}"], "--detector2d: detector2d model"),
+])
+def test_detect_reports_bad_detector2d_flags_with_exit_2(main, scene_without_boxes2d, tmp_path,
+                                                         capsys, argv, says):
+    not_onnx = tmp_path / "d.onnx"
+    not_onnx.write_text("not a model")
+    argv = [a.replace("{not_onnx}", str(not_onnx)) for a in argv]
+    rc = main(["detect", str(scene_without_boxes2d), "--out", str(tmp_path / "out"), *argv])
+    assert rc == 2
+    assert says in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
 
 
 # Blocks torch (any `import torch` raises ImportError), then runs `scatterdet detect`.

@@ -5,6 +5,7 @@ its embedding in the built template, bad input refused with its reason, and what
 from __future__ import annotations
 
 import base64
+import dataclasses
 import json
 import re
 from types import SimpleNamespace
@@ -16,7 +17,7 @@ import pytest
 import sdk.cli
 from runtime.boxes import box_corners
 from runtime.scene import CLASSES, Frame
-from sdk.detector import Detection, DetectionResult
+from sdk.detector import BOX_SOURCES, Detection, DetectionResult
 from sdk.viewer import (
     DATA_SLOT,
     VIEWER_FORMAT,
@@ -89,6 +90,12 @@ def test_payload_holds_detections_points_and_frames():
     img = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
     assert img.shape == (120, 320, 3)  # scaled to FRAME_WIDTH, aspect kept
     assert r["warnings"] == ["frame 3 skipped"] and r["meshes"] == []
+
+
+@pytest.mark.parametrize("source", BOX_SOURCES)
+def test_payload_says_where_the_2d_boxes_came_from(source):
+    doc = result_payload(dataclasses.replace(make_result(), box_source=source))
+    assert doc["result"]["box_source"] == source
 
 
 def test_meshes_are_quantised_to_within_a_step():

@@ -212,6 +212,36 @@ def test_detect_viewer_click_in_a_frame_or_in_3d_selects_the_box(viewer, detecte
     assert page.get_attribute("body", "data-selected") == ""
 
 
+def test_detect_viewer_says_the_scenes_2d_boxes_were_given(viewer, detected):
+    assert detected[1]["box_source"] == "given"  # the generated scene has boxes2d
+    assert viewer.page.text_content("#box-source") == "2D boxes: given"
+
+
+def test_viewer_says_where_the_2d_boxes_came_from(new_browser_page, tmp_path):
+    import dataclasses
+
+    from sdk.detector import BOX_SOURCES, DetectionResult
+    from sdk.viewer import save_viewer
+
+    empty = DetectionResult(detections=(), points=np.zeros((0, 3), np.float32),
+                            surface_scores=np.zeros(0, np.float32), keyframes=(), frames=(),
+                            skipped=(), timings={}, model={}, used_2d_boxes=False)
+    expected = {"given": "2D boxes: given", "bundle": "2D boxes: the bundle's 2D detector",
+                "user": "2D boxes: your 2D detector", "none": "2D boxes: none (whole images)"}
+    assert set(expected) == set(BOX_SOURCES)
+    viewer = new_browser_page()
+    try:
+        for source, text in expected.items():
+            path = save_viewer(dataclasses.replace(empty, box_source=source),
+                               tmp_path / f"{source}.html")
+            viewer.page.goto(path.as_uri())
+            viewer.page.wait_for_selector("body[data-ready='true']", timeout=30_000)
+            assert viewer.page.text_content("#box-source") == text
+        assert viewer.errors == []
+    finally:
+        viewer.close()
+
+
 def test_viewer_of_an_empty_result_and_a_broken_page_say_so(new_browser_page, tmp_path):
     from sdk.detector import DetectionResult
     from sdk.viewer import DATA_SLOT, save_viewer, viewer_template_path

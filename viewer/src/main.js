@@ -1,7 +1,7 @@
 // The viewer page: reads the data it was served with, then either draws the embedded result
 // (viewer.html of `scatterdet detect`) or offers the upload form (GET /viewer of the service).
 
-import { readEmbedded, resultOfEmbedded } from "./payload.js";
+import { boxSourceLine, readEmbedded, resultOfEmbedded } from "./payload.js";
 import { createSceneView } from "./scene3d.js";
 import { FrameStrip } from "./frames.js";
 import { ViewState } from "./state.js";
@@ -88,6 +88,7 @@ function start() {
     result = r;
     $("title").textContent = r.title ? `ScatterDet: ${r.title}` : "ScatterDet";
     $("meshes-toggle").hidden = r.meshes.length === 0;
+    $("box-source").textContent = boxSourceLine(r.boxSource);
     state.selected = null;
     if (view) view.setResult(r);
     strip.setResult(r).then(() => strip.update(state));

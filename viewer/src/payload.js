@@ -8,9 +8,24 @@
 //   frames: [{id, K[3][3] pixels, pose[4][4] camera-to-world, width, height, src}],
 //   meshes: [{detection, vertices: Float32Array (3V) world frame, faces: Uint32Array (3T)}],
 //   title, warnings: [string],
+//   boxSource: where the 2D boxes came from, "given" | "bundle" | "user" | "none" | "" (unknown),
 // }
 
 export const FORMAT = "scatterdet-viewer/1";
+
+/** How the page names each box source (DetectionResult.box_source of sdk/detector.py). */
+export const BOX_SOURCE_TEXT = {
+  given: "given",
+  bundle: "the bundle's 2D detector",
+  user: "your 2D detector",
+  none: "none (whole images)",
+};
+
+/** The line that says where a result's 2D boxes came from ("" when the result does not say). */
+export function boxSourceLine(source) {
+  const text = BOX_SOURCE_TEXT[source];
+  return text ? `2D boxes: ${text}` : "";
+}
 
 /** Reads the JSON the page was served with; throws with a reason when it is unusable. */
 export function readEmbedded(doc) {
@@ -115,6 +130,7 @@ export function resultOfEmbedded(data) {
     meshes: (r.meshes || []).map(meshOf),
     title: data.title || "",
     warnings: r.warnings || [],
+    boxSource: r.box_source || "",
   };
 }
 
@@ -144,5 +160,6 @@ export function resultOfResponse(answer, classes, uploads, cameras) {
     meshes: [],
     title: [model.name, model.version].filter(Boolean).join(" "),
     warnings: answer.warnings || [],
+    boxSource: answer.box_source || "",
   };
 }
