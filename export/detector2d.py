@@ -33,7 +33,7 @@ from torch import nn
 from runtime.bundle import DETECTOR2D, Detector2DParams, TensorSpec, file_sha256, load_bundle
 from train.detector2d import Detector2DConfig, Detector2DHead
 
-__all__ = ["Detector2DExport", "add_detector2d", "head_config"]
+__all__ = ["Detector2DExport", "add_detector2d", "fused_fp16", "head_config"]
 
 Arrays = dict[str, np.ndarray]
 
@@ -88,6 +88,29 @@ class Detector2DExport(nn.Module):
                                      + rng.normal(0, 0.05, size=u.shape), 0, 1)
         feats = rng.normal(0, 1, (frames, cfg.feature_channels, fh, fw)).astype(np.float32)
         return {"images": imgs, "features": feats}
+
+
+def fused_fp16(head: Detector2DHead) -> Detector2DHead:
+    """An eval-mode copy of ``head`` with every BatchNorm folded into the conv before it and
+    every weight rounded to float16, so that the graph stores its weights in float16 (the
+    exporter would fold the norms itself, into values float16 cannot hold exactly)."""
+    import copy
+
+    from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+    out = copy.deepcopy(head).eval()
+    for module in out.modules():
+        if not isinstance(module, nn.Sequential):
+            continue
+        for i in range(len(module) - 1):
+            conv, bn = module[i], module[i + 1]
+            if isinstance(conv, nn.Conv2d) and isinstance(bn, nn.BatchNorm2d):
+                module[i] = fuse_conv_bn_eval(conv, bn)
+                module[i + 1] = nn.Identity()
+    with torch.no_grad():
+        for param in out.parameters():
+            param.copy_(param.to(torch.float16).to(torch.float32))
+    return out
 
 
 def head_config(weights: Path) -> Detector2DConfig:
@@ -151,7 +174,7 @@ def add_detector2d(
     base = load_bundle(src)
     cfg = head_config(wpath)
     _check_fits(cfg, base)
-    head = load_head(wpath, cfg)  # float16 values in float32: what the graph stores
+    head = fused_fp16(load_head(wpath, cfg))  # float16 values in float32: what the graph stores
     val = scene_dirs(Path(data), split, scenes)
 
     # the real case: the first val scene's keyframes through the bundle's own encoder
@@ -182,6 +205,7 @@ def add_detector2d(
                        if (run_dir / "detector2d_metrics.json").is_file() else None)
         manifest[DETECTOR2D] = {
             **params.to_dict(), "head": cfg.to_dict(), "weights_file": wpath.name,
+            "graph_weights": "BatchNorm folded into the convs, then rounded to float16",
             "weights_sha256": file_sha256(wpath), "exporter": exported.exporter,
             "training_run": run_metrics}
         manifest.setdefault("parity", {})[DETECTOR2D] = [p.to_dict() for p in exported.parity]

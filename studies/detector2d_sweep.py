@@ -26,6 +26,7 @@ def main() -> int:
     p.add_argument("--frames", type=int, default=50)
     p.add_argument("--thresholds", default="0.2,0.3,0.4,0.5")
     p.add_argument("--max-per-frame", default="16", help="comma-separated values")
+    p.add_argument("--nms-iou", default="", help="comma-separated values (default the bundle's)")
     p.add_argument("--refine", default="on", help="on, off or on,off")
     p.add_argument("--out", help="write the rows as JSON here")
     args = p.parse_args()
@@ -35,20 +36,24 @@ def main() -> int:
     scenes = scene_dirs(Path(args.data), "val", args.scenes)
     base = det.pipeline
     rows = []
-    print("| score threshold | boxes / frame | refine | mAP@0.25 | mAP@0.5 |")
-    print("| --- | --- | --- | --- | --- |")
+    nms = [float(v) for v in args.nms_iou.split(",")] if args.nms_iou else [
+        base.detector2d.nms_iou]
+    print("| score threshold | boxes / frame | NMS IoU | refine | mAP@0.25 | mAP@0.5 |")
+    print("| --- | --- | --- | --- | --- | --- |")
     for refine in args.refine.split(","):
         for top in (int(v) for v in args.max_per_frame.split(",")):
-            for thr in (float(v) for v in args.thresholds.split(",")):
-                det.pipeline = base.with_glue(base.glue)
-                det.pipeline.detector2d = dataclasses.replace(
-                    base.detector2d, score_threshold=thr, max_per_frame=top)
-                ev = evaluate(det, scenes, max_frames=args.frames, images_only=True,
-                              refine=refine == "on", progress=False)
-                m25, m50 = (ev.report.at(t).mean_ap for t in (0.25, 0.5))
-                rows.append({"score_threshold": thr, "max_per_frame": top, "refine": refine,
-                             "mAP@0.25": m25, "mAP@0.5": m50})
-                print(f"| {thr:g} | {top} | {refine} | {m25:.3f} | {m50:.3f} |", flush=True)
+            for iou in nms:
+                for thr in (float(v) for v in args.thresholds.split(",")):
+                    det.pipeline = base.with_glue(base.glue)
+                    det.pipeline.detector2d = dataclasses.replace(
+                        base.detector2d, score_threshold=thr, max_per_frame=top, nms_iou=iou)
+                    ev = evaluate(det, scenes, max_frames=args.frames, images_only=True,
+                                  refine=refine == "on", progress=False)
+                    m25, m50 = (ev.report.at(t).mean_ap for t in (0.25, 0.5))
+                    rows.append({"score_threshold": thr, "max_per_frame": top, "nms_iou": iou,
+                                 "refine": refine, "mAP@0.25": m25, "mAP@0.5": m50})
+                    print(f"| {thr:g} | {top} | {iou:g} | {refine} | {m25:.3f} | {m50:.3f} |",
+                          flush=True)
     if args.out:
         Path(args.out).write_text(json.dumps({"bundle": args.bundle, "scenes": len(scenes),
                                               "rows": rows}, indent=2))

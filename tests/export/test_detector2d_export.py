@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from export.detector2d import CONFIG_NAME, add_detector2d
+from export.detector2d import CONFIG_NAME, add_detector2d, fused_fp16
 from runtime.bundle import DETECTOR2D, BundleError, load_bundle
 from train.detector2d import Detector2DConfig, Detector2DHead
 from train.detector2d_fit import save_fp16
@@ -121,7 +121,8 @@ def test_decoded_boxes_match_between_onnx_and_torch(bundle_2d, tiny_scene_dir):
     net = det.prepare(tiny_scene_dir, max_frames=6)
     enc = det.pipeline.encode([net.images])
     onnx_boxes, _ = det.pipeline.detect_boxes2d(net.images, enc, score_threshold=0.1)
-    head = load_head(Path(bundle_2d["out"]).parent / "detector2d.safetensors", bundle_2d["cfg"])
+    head = fused_fp16(load_head(Path(bundle_2d["out"]).parent / "detector2d.safetensors",
+                                bundle_2d["cfg"]))
     with torch.no_grad():
         heat, cells = head(torch.from_numpy(net.images),
                            torch.from_numpy(enc.outputs["features"]))
