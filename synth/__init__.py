@@ -6,12 +6,18 @@ through ``runtime.scene.write_scene``.
 
 Modules, one per stage: ``materials`` (colours, procedural textures), ``shapes`` (the mesh
 family of each class), ``room`` (shell and fittings), ``camera`` (intrinsics, scan path),
-``layout`` (placement without interpenetration), ``render`` (colour, depth, instance mask),
+``layout`` (placement without interpenetration), ``render`` (ray casting, colour, depth,
+instance mask), ``assemble`` (2D and 3D boxes, surface samples: the scene in memory),
 ``generate`` (scenes and datasets), ``cli`` (``scatterdet synth``).
+
+Two styles: ``classic`` (the default; what every existing dataset holds, frozen bit for bit)
+and ``broad`` (the package ``synth.broad``: many furniture grammars, materials, lights,
+cameras and sensors, clutter that is no class, L-shaped rooms). See docs/SYNTH.md.
 
     from synth import generate_scene, generate_dataset
     scene = generate_scene(seed=0, frames=50, size=(320, 240))
-    summary = generate_dataset(Path("data/synth"), scenes=300, seed=0)
+    broad = generate_scene(seed=0, style="broad")
+    summary = generate_dataset(Path("data/synth"), scenes=300, seed=0, style="broad")
 """
 
 from __future__ import annotations

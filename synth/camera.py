@@ -10,6 +10,7 @@ sweep, a slight downward pitch and a little roll, as a person scanning a room do
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
@@ -60,6 +61,18 @@ def look_rotation(yaw: np.ndarray, pitch: np.ndarray, roll: np.ndarray) -> np.nd
     right = cr * right0 + sr * down0
     down = -sr * right0 + cr * down0
     return np.stack([right, down, fwd], axis=-1)  # (N, 3, 3), columns
+
+
+class CameraPath(Protocol):
+    """A scan path evaluated at progress ``s`` in [0, 1] (what every style's path provides)."""
+
+    def positions(self, s: np.ndarray) -> np.ndarray:
+        """Camera centres at progress s (N,): (N, 3) float64, world frame, metres."""
+        ...
+
+    def poses(self, s: np.ndarray) -> np.ndarray:
+        """Camera-to-world poses at progress s (N,): (N, 4, 4) float64, OpenCV camera axes."""
+        ...
 
 
 @dataclass(frozen=True)

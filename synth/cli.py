@@ -3,7 +3,8 @@
 Light at import time (argparse only); the generator is imported when the command runs.
 
     scatterdet synth --out data/synth --scenes 300 --seed 0 [--frames 50 --size 320x240
-                     --workers 2 --val-fraction 0.2]
+                     --workers 2 --val-fraction 0.2 --style classic]
+    scatterdet synth --out data/broad --scenes 300 --seed 0 --style broad
     scatterdet synth --out data/synth --scenes 600 --extend   # 600 more train scenes
 """
 
@@ -14,6 +15,7 @@ import re
 import sys
 from pathlib import Path
 
+STYLES = ("classic", "broad")  # synth.assemble.STYLES; a test holds the two equal
 _SIZE = re.compile(r"^\s*(\d+)\s*[xX]\s*(\d+)\s*$")
 
 
@@ -72,9 +74,14 @@ def configure_parser(parser: argparse.ArgumentParser) -> argparse.ArgumentParser
         "--val-fraction", type=_fraction, help="share of scenes in val (0.2)"
     )
     parser.add_argument(
+        "--style", choices=STYLES,
+        help="generator: classic (the original look; default) or broad (varied furniture, "
+        "materials, lights, camera, clutter, L-shaped rooms)",
+    )
+    parser.add_argument(
         "--extend", action="store_true",
-        help="add --scenes train scenes to the dataset at --out (its seed, frames and size; "
-        "val unchanged)",
+        help="add --scenes train scenes to the dataset at --out (its seed, frames, size and "
+        "style; val unchanged)",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(run=run, func=run)
@@ -100,10 +107,11 @@ def run(args: argparse.Namespace) -> int:
     from synth.generate import extend_dataset, generate_dataset
 
     if args.extend:
-        given = [f"--{k.replace('_', '-')}" for k in ("seed", "frames", "size", "val_fraction")
+        given = [f"--{k.replace('_', '-')}"
+                 for k in ("seed", "frames", "size", "val_fraction", "style")
                  if getattr(args, k) is not None]
         if given:
-            raise ValueError(f"--extend takes the seed, frames and size from "
+            raise ValueError(f"--extend takes the seed, frames, size and style from "
                              f"{args.out / 'splits.json'} and adds train scenes only: drop "
                              f"{', '.join(given)}")
         summary = extend_dataset(args.out, args.scenes, workers=args.workers,
@@ -111,7 +119,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         if args.seed is None:
             raise ValueError("--seed is required (unless --extend)")
-        given = {k: getattr(args, k) for k in ("frames", "size", "val_fraction")
+        given = {k: getattr(args, k) for k in ("frames", "size", "val_fraction", "style")
                  if getattr(args, k) is not None}  # the others keep generate_dataset's defaults
         summary = generate_dataset(out=args.out, scenes=args.scenes, seed=args.seed,
                                    workers=args.workers, progress=not args.no_progress, **given)
@@ -119,7 +127,8 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"wrote {summary.scenes} scenes ({len(summary.train)} train, {len(summary.val)} val) "
         f"to {summary.out} in {summary.seconds:.1f} s "
-        f"({summary.scenes_per_minute:.1f} scenes/min with {summary.workers} workers)\n"
+        f"({summary.scenes_per_minute:.1f} scenes/min with {summary.workers} workers, "
+        f"style {summary.style})\n"
         f"objects: {per_class}; 2D boxes: {summary.boxes2d}",
         file=sys.stdout,
     )

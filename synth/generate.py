@@ -6,12 +6,16 @@ the visible objects; plus the oriented 3D boxes, world-frame meshes and surface 
 ``generate_dataset(out, scenes, seed)`` writes ``out/train/<id>/``, ``out/val/<id>/`` and
 ``out/splits.json`` in parallel worker processes. Everything is deterministic by seed: scene
 ``i`` of split ``s`` gets its own seed from (seed, s, i) whatever the worker count.
+
+``style`` picks the generator: ``"classic"`` (this module's rooms, furniture, lights and
+camera; unchanged since the first datasets) or ``"broad"`` (``synth.broad``: more furniture
+grammars, materials, lights, camera paths and sensors, clutter, L-shaped rooms). A dataset
+records its style in ``splits.json``, and ``extend_dataset`` keeps it.
 """
 
 from __future__ import annotations
 
 import json
-import math
 import os
 import shutil
 import time
@@ -21,10 +25,19 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
-import trimesh
 
 from runtime.parallel import process_map
-from runtime.scene import Box2D, Frame, Object3D, write_scene
+from synth.assemble import (
+    STYLES,
+    GeneratedScene,
+    annotations_of,
+    check_size,
+    check_style,
+    make_frame,
+    min_visible_pixels,
+    sample_surface,
+)
+from synth.broad.scene import generate_broad_scene
 from synth.camera import (
     HFOV_RANGE_DEG,
     Trajectory,
@@ -40,65 +53,13 @@ from synth.render import (
     noise_buffer,
     render_frame,
     sample_lighting,
-    visible_boxes,
 )
 from synth.room import Room, make_room
 
 DEFAULT_FRAMES = 50
 DEFAULT_SIZE = (320, 240)
 DEFAULT_SCENE_POINTS = 100_000
-MIN_VISIBLE_FRACTION = 0.005
-"""A 2D box is kept when the object covers at least this fraction of the image..."""
-MIN_VISIBLE_PIXELS = 50
-"""...and at least this many pixels."""
 SPLITS = ("train", "val")
-
-
-@dataclass(frozen=True, eq=False)
-class GeneratedScene:
-    """One synthetic scene in memory.
-
-    frames: posed frames with ``image`` (H, W, 3) uint8 RGB, ``depth`` (H, W) float32 metres
-        (camera z), ``boxes2d`` of the visible objects; K (3, 3) and pose (4, 4) float64.
-    annotations: the oriented 3D boxes (world frame, z up, metres), one per object, ids 1..N.
-    instance_masks: (F, H, W) int16 object id seen at each pixel (0 = room, -1 = nothing).
-    scene_points: (N, 3) float32 samples of every surface (objects and room), world, metres.
-    """
-
-    seed: int
-    room: Room
-    objects: tuple[PlacedObject, ...]
-    annotations: tuple[Object3D, ...]
-    frames: tuple[Frame, ...]
-    instance_masks: np.ndarray
-    scene_points: np.ndarray
-    trajectory: Trajectory
-
-    @property
-    def boxes(self) -> np.ndarray:
-        """(N, 7) float64 ``[x, y, z, dx, dy, dz, yaw]`` of the objects, world frame."""
-        return np.array([o.box for o in self.objects], dtype=np.float64).reshape(-1, 7)
-
-    @property
-    def poses(self) -> np.ndarray:
-        """(F, 4, 4) float64 camera-to-world poses of the frames."""
-        return np.stack([f.pose for f in self.frames])
-
-    def meshes(self) -> dict[int, trimesh.Trimesh]:
-        """Object id -> its mesh in the world frame."""
-        return {o.id: o.world_mesh() for o in self.objects}
-
-    def write(self, root: str | Path, scene_id: str, color_format: str = "jpg") -> Path:
-        """Write the scene directory (the FORMAT.md layout) with ``runtime.scene.write_scene``."""
-        return write_scene(
-            Path(root),
-            scene_id,
-            self.frames,
-            objects=self.annotations,
-            scene_points=self.scene_points,
-            meshes=self.meshes(),
-            color_format=color_format,
-        )
 
 
 @dataclass(frozen=True)
@@ -106,7 +67,7 @@ class DatasetSummary:
     """What generate_dataset wrote and how fast.
 
     train, val: scene ids per split; objects_per_class: total objects of each class;
-    seconds: wall time; scenes_per_minute: scenes / (seconds / 60).
+    seconds: wall time; scenes_per_minute: scenes / (seconds / 60); style: the generator.
     """
 
     out: Path
@@ -119,6 +80,7 @@ class DatasetSummary:
     seconds: float
     objects_per_class: dict[str, int] = field(default_factory=dict)
     boxes2d: int = 0
+    style: str = "classic"
 
     @property
     def scenes(self) -> int:
@@ -129,16 +91,6 @@ class DatasetSummary:
         return 60.0 * self.scenes / max(self.seconds, 1e-9)
 
 
-def _check_size(size: tuple[int, int]) -> tuple[int, int]:
-    try:
-        width, height = (int(v) for v in size)
-    except (TypeError, ValueError):
-        raise ValueError(f"size must be (width, height) integers, got {size!r}") from None
-    if width < 16 or height < 16 or width > 4096 or height > 4096:
-        raise ValueError(f"size must lie within 16..4096 pixels per side, got {width}x{height}")
-    return width, height
-
-
 def scene_seed(seed: int, split: str, index: int) -> int:
     """The seed of scene ``index`` of ``split``: a 63-bit integer derived from all three."""
     if split not in SPLITS:
@@ -147,26 +99,6 @@ def scene_seed(seed: int, split: str, index: int) -> int:
         raise ValueError(f"seed and index must be non-negative, got {seed}, {index}")
     ss = np.random.SeedSequence([seed, SPLITS.index(split), index])
     return int(ss.generate_state(1, dtype=np.uint64)[0] >> np.uint64(1))
-
-
-def sample_surface(
-    vertices: np.ndarray, faces: np.ndarray, count: int, rng: np.random.Generator
-) -> np.ndarray:
-    """Area-uniform points on a triangle mesh.
-
-    vertices: (V, 3) float64 world frame; faces: (F, 3) int. Returns (count, 3) float32.
-    """
-    tri = vertices[faces]  # (F, 3, 3)
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    cdf = np.cumsum(area)
-    pick = np.searchsorted(cdf, rng.random(count) * cdf[-1], side="right")
-    pick = np.minimum(pick, len(faces) - 1)
-    r1, r2 = rng.random(count), rng.random(count)
-    flip = r1 + r2 > 1
-    r1[flip], r2[flip] = 1 - r1[flip], 1 - r2[flip]
-    t = tri[pick]
-    pts = t[:, 0] + r1[:, None] * (t[:, 1] - t[:, 0]) + r2[:, None] * (t[:, 2] - t[:, 0])
-    return pts.astype(np.float32)
 
 
 @dataclass(frozen=True, eq=False)
@@ -185,7 +117,7 @@ class SceneLayout:
 
     def intrinsics(self, size: tuple[int, int]) -> np.ndarray:
         """(3, 3) float64 K of a (width, height) image."""
-        width, height = _check_size(size)
+        width, height = check_size(size)
         off = (self.principal_offset[0] * width / 320, self.principal_offset[1] * width / 320)
         return make_intrinsics((width, height), self.hfov_deg, off)
 
@@ -219,17 +151,24 @@ def generate_scene(
     *,
     scene_points: int = DEFAULT_SCENE_POINTS,
     shadows: bool = True,
+    style: str = "classic",
 ) -> GeneratedScene:
     """Generate one scene in memory, deterministically from ``seed`` (a non-negative int).
 
     frames: number of frames along the camera path; size: (width, height) pixels;
-    scene_points: number of surface samples; shadows: cast shadow rays for the first light.
+    scene_points: number of surface samples; shadows: cast shadow rays (for the first light;
+    the broad style for its key light); style: one of STYLES (the same seed gives unrelated
+    scenes in different styles).
     """
     if frames < 1:
         raise ValueError(f"frames must be at least 1, got {frames}")
     if scene_points < 0:
         raise ValueError(f"scene_points must be non-negative, got {scene_points}")
-    width, height = _check_size(size)
+    width, height = check_size(size)
+    if check_style(style) == "broad":
+        return generate_broad_scene(
+            seed, frames, (width, height), scene_points=scene_points, shadows=shadows
+        )
     layout = scene_layout(seed)
     room, objects, trajectory = layout.room, layout.objects, layout.trajectory
     K = layout.intrinsics((width, height))
@@ -243,37 +182,13 @@ def generate_scene(
     camera = CameraModel.create(K, (width, height))
     noise = noise_buffer(rng_noise, camera)
     labels = {o.id: o.label for o in objects}
-    min_pixels = max(MIN_VISIBLE_PIXELS, math.ceil(MIN_VISIBLE_FRACTION * width * height))
+    min_pixels = min_visible_pixels((width, height))
     out_frames = []
     masks = np.zeros((frames, height, width), dtype=np.int16)
     for i, pose in enumerate(poses):
         view = render_frame(geom, textures, lighting, camera, pose, rng_noise, noise)
-        ids, boxes, _ = visible_boxes(view.instance, min_pixels)
         masks[i] = view.instance
-        out_frames.append(
-            Frame(
-                frame_id=i,
-                K=K,
-                pose=pose,
-                image_size=(width, height),
-                image=view.image,
-                depth=view.depth,
-                boxes2d=tuple(
-                    Box2D(labels[int(k)], (float(b[0]), float(b[1]), float(b[2]), float(b[3])))
-                    for k, b in zip(ids, boxes)
-                ),
-            )
-        )
-    annotations = tuple(
-        Object3D(
-            id=o.id,
-            label=o.label,
-            center=(float(box[0]), float(box[1]), float(box[2])),
-            size=(float(box[3]), float(box[4]), float(box[5])),
-            yaw=float(box[6]),
-        )
-        for o, box in ((o, o.box) for o in objects)
-    )
+        out_frames.append(make_frame(i, K, pose, (width, height), view, labels, min_pixels))
     points = (
         sample_surface(geom.vertices, geom.faces, scene_points, rng_pts)
         if scene_points
@@ -283,7 +198,7 @@ def generate_scene(
         seed=int(seed),
         room=room,
         objects=objects,
-        annotations=annotations,
+        annotations=annotations_of(objects),
         frames=tuple(out_frames),
         instance_masks=masks,
         scene_points=points,
@@ -299,6 +214,7 @@ class _Job:
     seed: int
     frames: int
     size: tuple[int, int]
+    style: str = "classic"
 
 
 @dataclass(frozen=True)
@@ -312,7 +228,7 @@ class _Done:
 
 def _run_job(job: _Job) -> _Done:
     start = time.perf_counter()
-    scene = generate_scene(job.seed, job.frames, job.size)
+    scene = generate_scene(job.seed, job.frames, job.size, style=job.style)
     root = job.out / job.split / job.scene_id
     if root.exists():
         shutil.rmtree(root)  # no stale frames from an earlier, longer run
@@ -335,13 +251,15 @@ def generate_dataset(
     val_fraction: float = 0.2,
     workers: int = 2,
     progress: bool = True,
+    style: str = "classic",
 ) -> DatasetSummary:
     """Generate ``scenes`` scenes into ``out/train/<id>/`` and ``out/val/<id>/``.
 
     The last ``round(scenes * val_fraction)`` scene ids go to val. Scene ids are
     ``synth_000000`` upwards across both splits; scene ``i`` of a split is seeded by
-    ``scene_seed(seed, split, i)``. ``out/splits.json`` lists the ids of each split.
-    workers: processes (1 = in this process); progress: a tqdm bar on stderr.
+    ``scene_seed(seed, split, i)``. ``out/splits.json`` lists the ids of each split and the
+    generator's settings (seed, frames, size, style). workers: processes (1 = in this
+    process); progress: a tqdm bar on stderr; style: one of STYLES.
     """
     out = Path(out)
     if scenes < 1:
@@ -354,22 +272,24 @@ def generate_dataset(
         raise ValueError(f"val_fraction must lie in [0, 1), got {val_fraction}")
     if workers < 1:
         raise ValueError(f"workers must be at least 1, got {workers}")
-    size = _check_size(size)
+    size = check_size(size)
+    style = check_style(style)
     n_val = int(round(scenes * val_fraction))
     n_train = scenes - n_val
     jobs = [
-        _Job(out, "train", f"synth_{i:06d}", scene_seed(seed, "train", i), frames, size)
+        _Job(out, "train", f"synth_{i:06d}", scene_seed(seed, "train", i), frames, size, style)
         for i in range(n_train)
     ] + [
-        _Job(out, "val", f"synth_{n_train + j:06d}", scene_seed(seed, "val", j), frames, size)
+        _Job(out, "val", f"synth_{n_train + j:06d}", scene_seed(seed, "val", j), frames, size,
+             style)
         for j in range(n_val)
     ]
-    return _run_jobs(out, jobs, (), (), seed, frames, size, workers, progress)
+    return _run_jobs(out, jobs, (), (), seed, frames, size, workers, progress, style)
 
 
 def _run_jobs(out: Path, jobs: list[_Job], train_before: Sequence[str],
               val_before: Sequence[str], seed: int, frames: int, size: tuple[int, int],
-              workers: int, progress: bool) -> DatasetSummary:
+              workers: int, progress: bool, style: str) -> DatasetSummary:
     """Render ``jobs`` into ``out`` and write ``out/splits.json``: the ids of each split that
     were there before, then the new ones. The summary counts the new scenes only."""
     out.mkdir(parents=True, exist_ok=True)
@@ -392,6 +312,7 @@ def _run_jobs(out: Path, jobs: list[_Job], train_before: Sequence[str],
         "seed": seed,
         "frames": frames,
         "size": list(size),
+        "style": style,
     }
     tmp = out / f".splits.json.{os.getpid()}"
     tmp.write_text(json.dumps(splits, indent=1))
@@ -409,6 +330,7 @@ def _run_jobs(out: Path, jobs: list[_Job], train_before: Sequence[str],
         seconds=seconds,
         objects_per_class={c: counts.get(c, 0) for c in CLASSES},
         boxes2d=sum(d.boxes2d for d in done),
+        style=style,
     )
 
 
@@ -416,7 +338,8 @@ def extend_dataset(out: Path, scenes: int, workers: int = 2,
                    progress: bool = True) -> DatasetSummary:
     """Add ``scenes`` train scenes to the dataset that :func:`generate_dataset` wrote at ``out``.
 
-    The seed, frame count and image size come from ``out/splits.json``; the k-th new scene is
+    The seed, frame count, image size and style come from ``out/splits.json`` (a dataset
+    written before styles existed is ``classic``); the k-th new scene is
     train scene ``n + k`` of that seed (``n`` the train scenes already there), so extending is
     deterministic, and its id continues after the highest id in either split. The val split
     is left as it is, which keeps every figure measured on it comparable.
@@ -449,12 +372,17 @@ def extend_dataset(out: Path, scenes: int, workers: int = 2,
     size_v = meta.get("size")
     if not isinstance(size_v, list) or len(size_v) != 2:
         raise ValueError(f"{path}: field 'size' must be [width, height], got {size_v!r}")
-    size = _check_size((size_v[0], size_v[1]))
+    size = check_size((size_v[0], size_v[1]))
+    style = meta.get("style", "classic")
+    if style not in STYLES:
+        raise ValueError(f"{path}: field 'style' must be one of {', '.join(STYLES)}, "
+                         f"got {style!r}")
     seed, frames = int(meta["seed"]), int(meta["frames"])
     numbers = [int(x[len("synth_"):]) for x in ids["train"] + ids["val"]
                if x.startswith("synth_") and x[len("synth_"):].isdigit()]
     first_id = max(numbers, default=-1) + 1
     n = len(ids["train"])
     jobs = [_Job(out, "train", f"synth_{first_id + k:06d}", scene_seed(seed, "train", n + k),
-                 frames, size) for k in range(scenes)]
-    return _run_jobs(out, jobs, ids["train"], ids["val"], seed, frames, size, workers, progress)
+                 frames, size, style) for k in range(scenes)]
+    return _run_jobs(out, jobs, ids["train"], ids["val"], seed, frames, size, workers, progress,
+                     style)

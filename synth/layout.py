@@ -10,6 +10,7 @@ Monitors are the one exception: their footprint lies inside their table's top.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -178,9 +179,20 @@ def draw_classes(rng: np.random.Generator, kind: str, area: float) -> list[str]:
     return sorted(labels, key=lambda name: order.get(name, len(order)))
 
 
-class _Layout:
-    def __init__(self, room: Room, path_xy: np.ndarray, rng: np.random.Generator) -> None:
+class Layout:
+    """Places objects one at a time in a rectangular room; ``make`` draws an object of a class
+    (``make_shape`` here; another style passes its own). Subclasses may change where an object
+    may stand (``fits``) and how a pose against a wall is drawn (``_wall_pose``)."""
+
+    def __init__(
+        self,
+        room: Room,
+        path_xy: np.ndarray,
+        rng: np.random.Generator,
+        make: Callable[[str, np.random.Generator], ShapeMesh] = make_shape,
+    ) -> None:
         self.room = room
+        self.make = make
         self.path_xy = path_xy
         self.rng = rng
         self.placed: list[PlacedObject] = []
@@ -256,7 +268,7 @@ class _Layout:
 
     def place_floor(self, label: str, tries: int = 60) -> bool:
         rng = self.rng
-        shape = make_shape(label, rng)
+        shape = self.make(label, rng)
         wall_p = _WALL_PROB.get(label, 0.0)
         if label == "table" and shape.variant.startswith("desk"):
             wall_p = 0.7
@@ -275,7 +287,7 @@ class _Layout:
                 self.at_wall[obj.id] = at_wall
                 return True
             if attempt % 20 == 19:  # this one may just be too large: try another of its class
-                shape = make_shape(label, rng)
+                shape = self.make(label, rng)
         return False
 
     def place_monitor(self, tries: int = 40) -> bool:
@@ -283,7 +295,7 @@ class _Layout:
         tables = [p for p in self.placed if p.label == "table" and p.shape.top is not None]
         if not tables:
             return False
-        shape = make_shape("monitor", rng)
+        shape = self.make("monitor", rng)
         mhx, mhy = shape.extents[:2] / 2
         for _ in range(tries):
             t = tables[int(rng.integers(len(tables)))]
@@ -327,7 +339,7 @@ def furnish(room: Room, path_xy: np.ndarray, rng: np.random.Generator) -> tuple[
     cramped room, in which case the caller draws a new path or layout.
     """
     Lx, Ly, _ = room.size
-    layout = _Layout(room, np.asarray(path_xy, dtype=np.float64).reshape(-1, 2), rng)
+    layout = Layout(room, np.asarray(path_xy, dtype=np.float64).reshape(-1, 2), rng)
     labels = draw_classes(rng, room.kind, Lx * Ly)
     for label in labels:
         if label == "monitor":

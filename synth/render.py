@@ -6,6 +6,10 @@ procedural texture looked up in the object's own frame, Lambertian shading from 
 under one or two point lights (with hard shadows from the first) plus ambient, a vignette, and
 Gaussian sensor noise. No OpenGL.
 
+The stages are public so that another style can shade and expose differently and reuse the
+rest: ``trace_view`` (rays, hits, per-pixel face attributes), ``shadow_mask``, ``albedo``;
+``render_frame`` is the classic shading and sensor on top of them.
+
 Depth is the z coordinate in the camera frame (what a depth sensor reports), metres.
 """
 
@@ -268,26 +272,35 @@ def noise_buffer(rng: np.random.Generator, camera: CameraModel) -> np.ndarray:
     return rng.standard_normal(4 * width * height * 3, dtype=np.float32)
 
 
-def render_frame(
-    geom: SceneGeometry,
-    textures: np.ndarray,
-    lighting: Lighting,
-    camera: CameraModel,
-    pose: np.ndarray,
-    rng: np.random.Generator,
-    noise: np.ndarray | None = None,
-) -> RenderedFrame:
-    """Render one view.
+@dataclass(frozen=True, eq=False)
+class SurfaceHits:
+    """What the primary rays of one view hit: one entry per pixel, row-major (P = H * W).
 
-    textures: (T, S, S) float32 bank of make_texture_bank (S a power of two);
-    camera: intrinsics and image size; pose: (4, 4) float64 camera-to-world (OpenCV axes);
-    rng: draws the sensor noise, or its window in ``noise`` (a noise_buffer) when given.
+    hit: (P,) bool; tri: (P,) int64 hit triangle (0 where nothing is hit); depth: (P,) float32
+    camera z, metres (0 = nothing hit); direction: three (P,) float32 world-frame ray
+    directions (camera-z component 1); point: three (P,) float32 world-frame hit points;
+    normal: three (P,) float32 unit face normals turned to face the camera; rows: (18, P)
+    float32 the hit faces' ``face_shading`` columns.
     """
-    if textures.shape[-1] != geom.texture_size:
-        raise ValueError(
-            f"texture bank of {textures.shape[-1]} texels, geometry built for {geom.texture_size}"
-        )
-    width, height = camera.size
+
+    hit: np.ndarray
+    tri: np.ndarray
+    depth: np.ndarray
+    direction: tuple[np.ndarray, np.ndarray, np.ndarray]
+    point: tuple[np.ndarray, np.ndarray, np.ndarray]
+    normal: tuple[np.ndarray, np.ndarray, np.ndarray]
+    rows: np.ndarray
+
+    def instance(self, geom: SceneGeometry, size: tuple[int, int]) -> np.ndarray:
+        """(H, W) int16 owner id seen at each pixel (``geom.face_object``; -1 = nothing)."""
+        width, height = size
+        ids = np.where(self.hit, geom.face_object[self.tri], np.int16(-1)).astype(np.int16)
+        return ids.reshape(height, width)
+
+
+def trace_view(geom: SceneGeometry, camera: CameraModel, pose: np.ndarray) -> SurfaceHits:
+    """Cast one primary ray per pixel centre of ``camera`` from ``pose`` (4, 4) float64
+    camera-to-world (OpenCV axes) and gather the hit faces' shading attributes."""
     R = pose[:3, :3].astype(np.float32)
     origin = pose[:3, 3]
     # World directions of the pixel rays (camera-z component 1), one row per axis. Written out
@@ -305,6 +318,48 @@ def render_frame(
     nx, ny, nz = rows[0], rows[1], rows[2]
     flip = np.where(nx * dx + ny * dy + nz * dz > 0, np.float32(-1.0), np.float32(1.0))
     nx, ny, nz = nx * flip, ny * flip, nz * flip  # now facing the camera
+    return SurfaceHits(hit, ti, t, (dx, dy, dz), (px, py, pz), (nx, ny, nz), rows)
+
+
+def shadow_mask(
+    geom: SceneGeometry, hits: SurfaceHits, light: np.ndarray, select: np.ndarray | None = None
+) -> np.ndarray:
+    """Whether the segment from each hit point (lifted 1 mm off its surface) to the point
+    ``light`` (3,) world frame, metres, is blocked: (P,) bool, or (len(select),) bool for the
+    pixel indices ``select`` only."""
+    px, py, pz = hits.point
+    nx, ny, nz = hits.normal
+    if select is not None:
+        px, py, pz, nx, ny, nz = (a[select] for a in (px, py, pz, nx, ny, nz))
+    lp = np.asarray(light, dtype=np.float32)
+    lx, ly, lz = lp[0] - px, lp[1] - py, lp[2] - pz
+    eps = np.float32(1e-3)
+    start = np.stack([px + eps * nx, py + eps * ny, pz + eps * nz], axis=1)
+    seg = np.stack([lx, ly, lz], axis=1)
+    return geom.caster.occluded(start, seg)
+
+
+def render_frame(
+    geom: SceneGeometry,
+    textures: np.ndarray,
+    lighting: Lighting,
+    camera: CameraModel,
+    pose: np.ndarray,
+    rng: np.random.Generator,
+    noise: np.ndarray | None = None,
+) -> RenderedFrame:
+    """Render one view.
+
+    textures: (T, S, S) float32 bank of make_texture_bank (S a power of two);
+    camera: intrinsics and image size; pose: (4, 4) float64 camera-to-world (OpenCV axes);
+    rng: draws the sensor noise, or its window in ``noise`` (a noise_buffer) when given.
+    """
+    check_bank(geom, textures)
+    width, height = camera.size
+    hits = trace_view(geom, camera, pose)
+    hit, t = hits.hit, hits.depth
+    px, py, pz = hits.point
+    nx, ny, nz = hits.normal
 
     light = np.float32(lighting.ambient) * (np.float32(0.8) + np.float32(0.2) * nz)
     inv_f2 = np.float32(1.0 / lighting.falloff**2)
@@ -313,15 +368,12 @@ def render_frame(
         dist2 = lx * lx + ly * ly + lz * lz
         lit = np.maximum((nx * lx + ny * ly + nz * lz) / np.sqrt(dist2), np.float32(0.0))
         if k == 0 and lighting.shadows:
-            eps = np.float32(1e-3)
-            start = np.stack([px + eps * nx, py + eps * ny, pz + eps * nz], axis=1)
-            seg = np.stack([lx, ly, lz], axis=1)
-            lit[geom.caster.occluded(start, seg)] = 0.0
+            lit[shadow_mask(geom, hits, lp)] = 0.0
         light += np.float32(li) * lit / (np.float32(1.0) + dist2 * inv_f2)
     if lighting.vignette > 0:
         light *= np.float32(1.0) - np.float32(lighting.vignette * 0.5) * camera.radius2
     light *= hit
-    color = _albedo(rows, textures, px, py, pz)  # (3, P)
+    color = albedo(hits.rows, textures, px, py, pz)  # (3, P)
     color *= light * np.asarray(lighting.tint, dtype=np.float32)[:, None]
     if lighting.noise_sigma > 0:
         n = color.size
@@ -333,15 +385,22 @@ def render_frame(
         color += sample * np.float32(lighting.noise_sigma)
     idx = np.clip(color.T * np.float32(_GAMMA_STEPS - 1), 0, _GAMMA_STEPS - 1).astype(np.int32)
     image = _GAMMA_LUT[idx].reshape(height, width, 3)
-    instance = np.where(hit, geom.face_object[ti], np.int16(-1)).astype(np.int16)
     return RenderedFrame(
         image=image,
         depth=t.reshape(height, width),
-        instance=instance.reshape(height, width),
+        instance=hits.instance(geom, camera.size),
     )
 
 
-def _albedo(
+def check_bank(geom: SceneGeometry, textures: np.ndarray) -> None:
+    """ValueError unless ``textures`` (T, S, S) has the texel size ``geom`` was built for."""
+    if textures.shape[-1] != geom.texture_size:
+        raise ValueError(
+            f"texture bank of {textures.shape[-1]} texels, geometry built for {geom.texture_size}"
+        )
+
+
+def albedo(
     rows: np.ndarray, textures: np.ndarray, px: np.ndarray, py: np.ndarray, pz: np.ndarray
 ) -> np.ndarray:
     """Textured albedo (3, n) float32 of hit points (px, py, pz) (n,) on faces whose

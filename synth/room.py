@@ -38,6 +38,9 @@ class Room:
     lights: (L, 3) float64 positions of the ceiling lamps, world frame, metres.
     door: (4,) float64 keep-out rectangle in front of the door, ``[x0, y0, x1, y1]`` metres.
     kind: the room type that drives which classes furnish it.
+    outline: (N, 2) float64 floor polygon, counter-clockwise seen from above, world frame,
+        metres, for a room that is not the whole rectangle (an L-shaped one); None = the
+        rectangle. The room is the prism of this polygon from 0 to H.
     """
 
     size: tuple[float, float, float]
@@ -48,11 +51,20 @@ class Room:
     lights: np.ndarray
     door: np.ndarray
     kind: str
+    outline: np.ndarray | None = None
 
     @property
     def center(self) -> np.ndarray:
-        """(3,) float64 centre of the room volume, world frame, metres."""
+        """(3,) float64 centre of the room's bounding box, world frame, metres."""
         return np.asarray(self.size, dtype=np.float64) / 2
+
+    @property
+    def floor_polygon(self) -> np.ndarray:
+        """(N, 2) float64 counter-clockwise floor outline, world frame, metres."""
+        if self.outline is not None:
+            return self.outline
+        Lx, Ly, _ = self.size
+        return np.array([[0.0, 0.0], [Lx, 0.0], [Lx, Ly], [0.0, Ly]])
 
 
 ROOM_KINDS: tuple[str, ...] = ("office", "living", "bedroom", "bathroom", "mixed")

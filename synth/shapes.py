@@ -154,6 +154,10 @@ class MeshBuilder:
             v = v @ rot.T
         self._add(v + np.asarray(center, dtype=np.float64), tf, mat)
 
+    def add(self, vertices: np.ndarray, faces: np.ndarray, mat: int) -> None:
+        """Any triangle mesh: vertices (V, 3) metres, faces (F, 3) int, outward-facing."""
+        self._add(np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64), mat)
+
     def quad(self, corners: np.ndarray | list, mat: int) -> None:
         """A single-sided quad over ``corners`` (4, 3), counter-clockwise seen from its front."""
         self._add(np.asarray(corners, dtype=np.float64), np.array([[0, 1, 2], [0, 2, 3]]), mat)

@@ -18,3 +18,18 @@ def small_scene() -> GeneratedScene:
 @pytest.fixture(scope="session")
 def small_scenes() -> list[GeneratedScene]:
     return [generate_scene(s, frames=6, size=SMALL_SIZE, scene_points=5_000) for s in (1, 2, 3)]
+
+
+@pytest.fixture(scope="session")
+def broad_scene() -> GeneratedScene:
+    return generate_scene(
+        3, frames=SMALL_FRAMES, size=SMALL_SIZE, scene_points=20_000, style="broad"
+    )
+
+
+@pytest.fixture(scope="session")
+def broad_layouts():
+    """Broad layouts (no rendering) of seeds 0..39."""
+    from synth.broad.scene import broad_layout
+
+    return [broad_layout(s) for s in range(40)]

@@ -1,0 +1,166 @@
+"""From rendered views to a scene: the 2D boxes of the visible objects, the 3D boxes, the
+surface samples, and :class:`GeneratedScene` that holds them -- shared by every style.
+
+Only the objects of the nine classes (ids >= 1 in the instance masks) get boxes; the room
+(id 0) and the clutter of the broad style (ids <= -2) are seen, occlude and have depth, but are
+never annotated.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+from runtime.scene import Box2D, Frame, Object3D, write_scene
+from synth.camera import CameraPath
+from synth.layout import PlacedObject
+from synth.render import RenderedFrame, visible_boxes
+from synth.room import Room
+
+MIN_VISIBLE_FRACTION = 0.005
+"""A 2D box is kept when the object covers at least this fraction of the image..."""
+MIN_VISIBLE_PIXELS = 50
+"""...and at least this many pixels."""
+STYLES = ("classic", "broad")
+"""The generators: ``classic`` (the original look) and ``broad`` (much more variety)."""
+
+
+def check_size(size: tuple[int, int]) -> tuple[int, int]:
+    """(width, height) as ints; ValueError unless both lie within 16..4096 pixels."""
+    try:
+        width, height = (int(v) for v in size)
+    except (TypeError, ValueError):
+        raise ValueError(f"size must be (width, height) integers, got {size!r}") from None
+    if width < 16 or height < 16 or width > 4096 or height > 4096:
+        raise ValueError(f"size must lie within 16..4096 pixels per side, got {width}x{height}")
+    return width, height
+
+
+def check_style(style: str) -> str:
+    """``style`` itself; ValueError unless it is one of STYLES."""
+    if style not in STYLES:
+        raise ValueError(f"style must be one of {', '.join(STYLES)}, got {style!r}")
+    return style
+
+
+@dataclass(frozen=True, eq=False)
+class GeneratedScene:
+    """One synthetic scene in memory.
+
+    frames: posed frames with ``image`` (H, W, 3) uint8 RGB, ``depth`` (H, W) float32 metres
+        (camera z), ``boxes2d`` of the visible objects; K (3, 3) and pose (4, 4) float64.
+    annotations: the oriented 3D boxes (world frame, z up, metres), one per object, ids 1..N.
+    instance_masks: (F, H, W) int16 owner seen at each pixel: object id >= 1, 0 = room,
+        <= -2 = clutter (never annotated), -1 = nothing.
+    scene_points: (N, 3) float32 samples of every surface (objects, clutter and room), world,
+        metres.
+    clutter: things that are no class (broad style), ids -2, -3, ...; style: the generator.
+    """
+
+    seed: int
+    room: Room
+    objects: tuple[PlacedObject, ...]
+    annotations: tuple[Object3D, ...]
+    frames: tuple[Frame, ...]
+    instance_masks: np.ndarray
+    scene_points: np.ndarray
+    trajectory: CameraPath
+    clutter: tuple[PlacedObject, ...] = ()
+    style: str = "classic"
+
+    @property
+    def boxes(self) -> np.ndarray:
+        """(N, 7) float64 ``[x, y, z, dx, dy, dz, yaw]`` of the objects, world frame."""
+        return np.array([o.box for o in self.objects], dtype=np.float64).reshape(-1, 7)
+
+    @property
+    def poses(self) -> np.ndarray:
+        """(F, 4, 4) float64 camera-to-world poses of the frames."""
+        return np.stack([f.pose for f in self.frames])
+
+    def meshes(self) -> dict[int, trimesh.Trimesh]:
+        """Object id -> its mesh in the world frame (objects of the classes only)."""
+        return {o.id: o.world_mesh() for o in self.objects}
+
+    def write(self, root: str | Path, scene_id: str, color_format: str = "jpg") -> Path:
+        """Write the scene directory (the FORMAT.md layout) with ``runtime.scene.write_scene``."""
+        return write_scene(
+            Path(root),
+            scene_id,
+            self.frames,
+            objects=self.annotations,
+            scene_points=self.scene_points,
+            meshes=self.meshes(),
+            color_format=color_format,
+        )
+
+
+def min_visible_pixels(size: tuple[int, int]) -> int:
+    """Least visible pixels of an object that gets a 2D box in a (width, height) image."""
+    width, height = size
+    return max(MIN_VISIBLE_PIXELS, math.ceil(MIN_VISIBLE_FRACTION * width * height))
+
+
+def make_frame(
+    index: int,
+    K: np.ndarray,
+    pose: np.ndarray,
+    size: tuple[int, int],
+    view: RenderedFrame,
+    labels: dict[int, str],
+    min_pixels: int,
+) -> Frame:
+    """Frame ``index`` of a scene: the view's image and depth, and a 2D box (the extent of its
+    visible pixels) per object id of ``labels`` seen on at least ``min_pixels`` pixels."""
+    ids, boxes, _ = visible_boxes(view.instance, min_pixels)
+    return Frame(
+        frame_id=index,
+        K=K,
+        pose=pose,
+        image_size=size,
+        image=view.image,
+        depth=view.depth,
+        boxes2d=tuple(
+            Box2D(labels[int(k)], (float(b[0]), float(b[1]), float(b[2]), float(b[3])))
+            for k, b in zip(ids, boxes)
+        ),
+    )
+
+
+def annotations_of(objects: Sequence[PlacedObject]) -> tuple[Object3D, ...]:
+    """The contract's 3D boxes of placed objects (world frame, metres, radians)."""
+    return tuple(
+        Object3D(
+            id=o.id,
+            label=o.label,
+            center=(float(box[0]), float(box[1]), float(box[2])),
+            size=(float(box[3]), float(box[4]), float(box[5])),
+            yaw=float(box[6]),
+        )
+        for o, box in ((o, o.box) for o in objects)
+    )
+
+
+def sample_surface(
+    vertices: np.ndarray, faces: np.ndarray, count: int, rng: np.random.Generator
+) -> np.ndarray:
+    """Area-uniform points on a triangle mesh.
+
+    vertices: (V, 3) float64 world frame; faces: (F, 3) int. Returns (count, 3) float32.
+    """
+    tri = vertices[faces]  # (F, 3, 3)
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    cdf = np.cumsum(area)
+    pick = np.searchsorted(cdf, rng.random(count) * cdf[-1], side="right")
+    pick = np.minimum(pick, len(faces) - 1)
+    r1, r2 = rng.random(count), rng.random(count)
+    flip = r1 + r2 > 1
+    r1[flip], r2[flip] = 1 - r1[flip], 1 - r2[flip]
+    t = tri[pick]
+    pts = t[:, 0] + r1[:, None] * (t[:, 1] - t[:, 0]) + r2[:, None] * (t[:, 2] - t[:, 0])
+    return pts.astype(np.float32)
