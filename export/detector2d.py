@@ -76,16 +76,12 @@ class Detector2DExport(nn.Module):
     @staticmethod
     def dummy_inputs(cfg: Detector2DConfig, *, scale: int = 1, seed: int = 0) -> Arrays:
         """Smooth random images and features of 2 + scale frames."""
+        from export.wrappers import smooth_images
+
         rng = np.random.default_rng(seed)
-        (w, h), (fw, fh) = cfg.image_size, cfg.feature_size
+        fw, fh = cfg.feature_size
         frames = 2 + scale
-        u, v = np.meshgrid(np.linspace(0, 1, w), np.linspace(0, 1, h))
-        imgs = np.empty((frames, 3, h, w), dtype=np.float32)
-        for i in range(frames):
-            for c in range(3):
-                ph = rng.uniform(0, 2 * np.pi, size=2)
-                imgs[i, c] = np.clip(0.5 + 0.3 * np.sin(6 * u + ph[0]) * np.cos(4 * v + ph[1])
-                                     + rng.normal(0, 0.05, size=u.shape), 0, 1)
+        imgs = smooth_images(cfg.image_size, frames, rng)
         feats = rng.normal(0, 1, (frames, cfg.feature_channels, fh, fw)).astype(np.float32)
         return {"images": imgs, "features": feats}
 

@@ -42,6 +42,7 @@ __all__ = [
     "StageExport",
     "make_wrapper",
     "model_stages",
+    "smooth_images",
     "synthetic_cameras",
     "wrapper_class",
 ]
@@ -143,17 +144,21 @@ class ImageEncoderExport(StageExport):
     @staticmethod
     def dummy_inputs(cfg: ModelConfig, *, scale: int = 1, seed: int = 0) -> Arrays:
         """Smooth random images of 2 + scale frames."""
-        rng = np.random.default_rng(seed)
-        w, h = cfg.image_size
-        frames = 2 + scale
-        u, v = np.meshgrid(np.linspace(0, 1, w), np.linspace(0, 1, h))
-        imgs = np.empty((frames, 3, h, w), dtype=np.float32)
-        for i in range(frames):
-            for c in range(3):
-                ph = rng.uniform(0, 2 * np.pi, size=2)
-                smooth = 0.5 + 0.3 * np.sin(6 * u + ph[0]) * np.cos(4 * v + ph[1])
-                imgs[i, c] = np.clip(smooth + rng.normal(0, 0.05, size=u.shape), 0, 1)
-        return {"images": imgs}
+        return {"images": smooth_images(cfg.image_size, 2 + scale, np.random.default_rng(seed))}
+
+
+def smooth_images(size: tuple[int, int], frames: int, rng: np.random.Generator) -> np.ndarray:
+    """(frames, 3, H, W) float32 in [0, 1]: smooth random waves with a little noise, example
+    images of the stages that take images; size: (W, H)."""
+    w, h = size
+    u, v = np.meshgrid(np.linspace(0, 1, w), np.linspace(0, 1, h))
+    imgs = np.empty((frames, 3, h, w), dtype=np.float32)
+    for i in range(frames):
+        for c in range(3):
+            ph = rng.uniform(0, 2 * np.pi, size=2)
+            smooth = 0.5 + 0.3 * np.sin(6 * u + ph[0]) * np.cos(4 * v + ph[1])
+            imgs[i, c] = np.clip(smooth + rng.normal(0, 0.05, size=u.shape), 0, 1)
+    return imgs
 
 
 class PointFeaturesExport(StageExport):
