@@ -126,7 +126,8 @@ def test_decoded_boxes_match_between_onnx_and_torch(bundle_2d, tiny_scene_dir):
     with torch.no_grad():
         heat, cells = head(torch.from_numpy(net.images),
                            torch.from_numpy(enc.outputs["features"]))
-    ref = decode_boxes2d(heat.numpy(), cells.numpy(), 0.1, 3, image_size=bundle_2d["cfg"].image_size)
+    ref = decode_boxes2d(heat.numpy(), cells.numpy(), 0.1, 3,
+                         image_size=bundle_2d["cfg"].image_size)
     for a, b in zip(onnx_boxes, ref):
         np.testing.assert_array_equal(a.labels, b.labels)
         np.testing.assert_allclose(a.boxes, b.boxes, atol=1e-3)
