@@ -17,13 +17,6 @@ if TYPE_CHECKING:
 
     from sdk.detector import Detection, DetectionResult
 
-BOX_SOURCE_TEXT = {
-    "given": "inside the 2D boxes given with the scene",
-    "bundle": "inside the 2D boxes of the bundle's 2D detector",
-    "user": "inside the 2D boxes of your 2D detector",
-    "none": "whole images",
-}
-"""How the summary names each ``DetectionResult.box_source``."""
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -51,7 +44,7 @@ def run(args: argparse.Namespace) -> int:
     import time
     from pathlib import Path
 
-    from sdk.detector import Detector, default_bundle_path, load_scene
+    from sdk.detector import BOX_SOURCE_TEXT, Detector, default_bundle_path, load_scene
     from sdk.detector2d_choice import choice_of_args
     from sdk.io import save_outputs
     from sdk.viewer import ViewerNotBuilt, save_viewer

@@ -62,6 +62,14 @@ BOX_SOURCES = ("given", "bundle", "user", "none")
 frames, the bundle's 2D detector, the user's 2D detector (``Detector(detector2d=...)``), or
 none (whole images scattered)."""
 
+BOX_SOURCE_TEXT = {
+    "given": "inside the 2D boxes given with the scene",
+    "bundle": "inside the 2D boxes of the bundle's 2D detector",
+    "user": "inside the 2D boxes of your 2D detector",
+    "none": "whole images",
+}
+"""How summaries and pictures name each :data:`BOX_SOURCES` entry."""
+
 
 BUNDLE_ENV = "SCATTERDET_BUNDLE"
 """Environment variable naming the default bundle directory (overrides the shipped one)."""

@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 
 from runtime.scene import Frame, scale_intrinsics
-from sdk.detector import DetectionResult
+from sdk.detector import BOX_SOURCE_TEXT, DetectionResult
 from sdk.visualize import draw_boxes2d, draw_boxes3d, draw_top_down, legend_strip, tile_grid
 
 __all__ = ["detection_sheet", "frame_overlay", "pick_frames"]
@@ -119,7 +119,7 @@ def detection_sheet(
            else "top-down: predictions")
     header = np.full((24, sheet.shape[1], 3), 255, np.uint8)
     _text(header, f"{name}: {len(result.detections)} detections on {len(frames)} keyframes"
-          f" ({'inside 2D boxes' if result.used_2d_boxes else 'whole images'}); {key}",
+          f" ({BOX_SOURCE_TEXT.get(result.box_source, result.box_source)}); {key}",
           (6, 17), (0, 0, 0))
     return np.concatenate([header, sheet, legend_strip(sheet.shape[1])], axis=0)
 
