@@ -30,7 +30,14 @@ import onnx
 import torch
 from torch import nn
 
-from runtime.bundle import DETECTOR2D, Detector2DParams, TensorSpec, file_sha256, load_bundle
+from runtime.bundle import (
+    DETECTOR2D,
+    Detector2DParams,
+    StageSpec,
+    TensorSpec,
+    file_sha256,
+    load_bundle,
+)
 from train.detector2d import Detector2DConfig, Detector2DHead
 
 __all__ = ["Detector2DExport", "add_detector2d", "fused_fp16", "head_config"]
@@ -231,9 +238,7 @@ def add_detector2d(
             "default_score_threshold_detector2d": manifest.get("decode", {}).get(key)}
 
 
-def _stage_spec(cfg: Detector2DConfig) -> Any:
-    from runtime.bundle import StageSpec
-
+def _stage_spec(cfg: Detector2DConfig) -> StageSpec:
     return StageSpec(name=DETECTOR2D, file=f"{DETECTOR2D}.onnx", sha256="",
                      inputs=Detector2DExport.input_specs(cfg),
                      outputs=Detector2DExport.output_specs(cfg))
