@@ -181,6 +181,11 @@ class TrainConfig:
     # (-1: every cached draw equally likely, i.e. no_box_fraction of them); a fine-tune for the
     # no-box mode raises it without rebuilding the bank
     bank_no_box_share: float = -1.0
+    # the last bank_predicted_draws of each scene's draws with 2D boxes scatter inside the
+    # boxes a bundle's 2D detector found on its frames (a folder of
+    # `python -m train.predicted_boxes`), unaugmented: the boxes the images-only mode sees
+    bank_predicted_boxes: str = ""
+    bank_predicted_draws: int = 0
     bank_dir: str = ""  # where the cached draws live (default: the run's bank/; the recon
     # stage of another run directory may reuse its detector run's bank)
     log_every: int = 20

@@ -29,6 +29,7 @@ from runtime.preprocess import images_to_tensor
 from train.config import TrainConfig
 from train.data import CachedScene, make_sample, world_augmentation
 from train.model import ScatterDet
+from train.predicted_boxes import with_predicted
 
 BANK_VERSION = 1
 
@@ -48,24 +49,38 @@ class BankDraw:
     gt_boxes: np.ndarray
     gt_labels: np.ndarray
     boxes: bool
+    predicted: bool = False  # scattered inside the bundle's predicted 2D boxes
 
 
 @torch.no_grad()
 def compute_draws(model: ScatterDet, scene: CachedScene, cfg: TrainConfig,
-                  rng: np.random.Generator, with_boxes: Sequence[bool]) -> list[BankDraw]:
+                  rng: np.random.Generator, with_boxes: Sequence[bool],
+                  predicted: CachedScene | None = None,
+                  use_predicted: Sequence[bool] = ()) -> list[BankDraw]:
     """Keyframe and 2D-box draws of ``scene`` through the frozen image and point stages, with
     the trainer's box augmentation (or no 2D boxes, where ``with_boxes`` says False) and no
-    world motion. The image stage runs once over all of the scene's frames; each draw takes
+    world motion. Where ``use_predicted`` says True the draw takes ``predicted``'s boxes (the
+    scene with a 2D detector's boxes, ``train.predicted_boxes.with_predicted``) as they are,
+    unaugmented. The image stage runs once over all of the scene's frames; each draw takes
     its keyframes' maps from that."""
     t = model._t
     maps = [a.cpu() for a in model.image(t(images_to_tensor(scene.images)))]
     depth_all, _, feats_all, sfeats_all = maps  # (N, 1, h, w), ..., (N, C, h, w), (N, Cs, h, w)
     glue = model.glue.with_point_budget(cfg.train_max_points)
     out = []
-    for use_boxes in with_boxes:
-        sample = make_sample(scene, cfg.keyframes, rng, cfg=cfg.model,
-                             no_box_fraction=0.0 if use_boxes else 1.0, jitter=cfg.box_jitter,
-                             drop=cfg.box_drop, spurious=cfg.box_spurious, rotation=0.0)
+    flags = list(use_predicted) or [False] * len(with_boxes)
+    for use_boxes, pred in zip(with_boxes, flags, strict=True):
+        if pred and (predicted is None or not use_boxes):
+            raise ValueError(f"{scene.scene_id}: a predicted-box draw needs 2D boxes and the "
+                             "scene's predicted ones")
+        if pred:
+            sample = make_sample(predicted, cfg.keyframes, rng,  # type: ignore[arg-type]
+                                 cfg=cfg.model, rotation=0.0)
+        else:
+            sample = make_sample(scene, cfg.keyframes, rng, cfg=cfg.model,
+                                 no_box_fraction=0.0 if use_boxes else 1.0,
+                                 jitter=cfg.box_jitter, drop=cfg.box_drop,
+                                 spurious=cfg.box_spurious, rotation=0.0)
         keys = torch.from_numpy(sample.frames)
         scatter = (sample.depth if cfg.oracle_depth
                    else depth_all[keys].squeeze(1).numpy())
@@ -76,7 +91,7 @@ def compute_draws(model: ScatterDet, scene: CachedScene, cfg: TrainConfig,
         geom = None if pin.geometry is None else pin.geometry.astype(np.float16)
         out.append(BankDraw(points=pin.points, features=pf_np, geometry=geom,
                             gt_boxes=sample.gt_boxes, gt_labels=sample.gt_labels,
-                            boxes=sample.boxes is not None))
+                            boxes=sample.boxes is not None, predicted=pred))
     return out
 
 
@@ -90,14 +105,17 @@ def _save(path: Path, draws: Sequence[BankDraw]) -> None:
         arrays[f"{i}_gt_boxes"] = d.gt_boxes
         arrays[f"{i}_gt_labels"] = d.gt_labels
         arrays[f"{i}_boxes"] = np.array(d.boxes)
+        if d.predicted:
+            arrays[f"{i}_predicted"] = np.array(True)
     tmp = path.with_name(path.name + ".tmp.npz")
     np.savez(tmp, **arrays)
     tmp.replace(path)
 
 
-def _load(path: Path, with_boxes: Sequence[bool]) -> list[BankDraw] | None:
-    """The draws stored at ``path`` when they are the ones asked for (their count and which
-    of them scatter inside 2D boxes), else None."""
+def _load(path: Path, with_boxes: Sequence[bool], use_predicted: Sequence[bool] = ()
+          ) -> list[BankDraw] | None:
+    """The draws stored at ``path`` when they are the ones asked for (their count, which of
+    them scatter inside 2D boxes and which inside predicted ones), else None."""
     draws = len(with_boxes)
     try:
         z = np.load(path)
@@ -107,13 +125,16 @@ def _load(path: Path, with_boxes: Sequence[bool]) -> list[BankDraw] | None:
         return None
     if [bool(z[f"{i}_boxes"]) for i in range(draws)] != list(with_boxes):
         return None
+    stored = [f"{i}_predicted" in z for i in range(draws)]
+    if stored != (list(use_predicted) or [False] * draws):
+        return None
     out = []
     for i in range(draws):
         out.append(BankDraw(
             points=z[f"{i}_points"], features=z[f"{i}_features"],
             geometry=z[f"{i}_geometry"] if f"{i}_geometry" in z else None,
             gt_boxes=z[f"{i}_gt_boxes"], gt_labels=z[f"{i}_gt_labels"],
-            boxes=bool(z[f"{i}_boxes"])))
+            boxes=bool(z[f"{i}_boxes"]), predicted=stored[i]))
     return out
 
 
@@ -128,7 +149,8 @@ def read_draws(path: Path) -> list[BankDraw]:
     with np.load(path) as z:
         n = sum(1 for k in z.files if k.endswith("_points"))
         with_boxes = [bool(z[f"{i}_boxes"]) for i in range(n)]
-    return _load(path, with_boxes) or []
+        predicted = [f"{i}_predicted" in z for i in range(n)]
+    return _load(path, with_boxes, predicted) or []
 
 
 def build_bank(model: ScatterDet, scenes: Sequence[CachedScene], cfg: TrainConfig,
@@ -139,9 +161,16 @@ def build_bank(model: ScatterDet, scenes: Sequence[CachedScene], cfg: TrainConfi
     weights the run's stage 3 starts from). The last ``round(draws * no_box_fraction)`` draws
     of every scene scatter whole images (no 2D boxes), the others use the augmented boxes.
     ``shard=(k, n)`` computes only scenes ``i % n == k`` (the others are left out of the
-    answer): n processes fill one folder side by side, each file the same as one run's."""
+    answer): n processes fill one folder side by side, each file the same as one run's.
+    The last ``cfg.bank_predicted_draws`` of the draws with boxes take the 2D detector's
+    boxes stored in ``cfg.bank_predicted_boxes`` (``train.predicted_boxes``)."""
     n_boxes = cfg.cache_draws - int(round(cfg.cache_draws * cfg.no_box_fraction))
     with_boxes = [k < n_boxes for k in range(cfg.cache_draws)]
+    n_pred = cfg.bank_predicted_draws
+    if n_pred and (n_pred > n_boxes or not cfg.bank_predicted_boxes):
+        raise ValueError(f"bank_predicted_draws {n_pred} needs bank_predicted_boxes and at "
+                         f"most the {n_boxes} draws with boxes")
+    use_predicted = [n_boxes - n_pred <= k < n_boxes for k in range(cfg.cache_draws)]
     folder.mkdir(parents=True, exist_ok=True)
     was_training = model.training
     model.eval()
@@ -152,10 +181,13 @@ def build_bank(model: ScatterDet, scenes: Sequence[CachedScene], cfg: TrainConfi
             if i % shard[1] != shard[0]:
                 continue
             path = folder / f"{scene.scene_id}.npz"
-            draws = _load(path, with_boxes) if path.exists() else None
+            draws = _load(path, with_boxes, use_predicted) if path.exists() else None
             if draws is None:
                 rng = np.random.default_rng([cfg.seed, 7, i])
-                draws = compute_draws(model, scene, cfg, rng, with_boxes)
+                predicted = (with_predicted(scene, Path(cfg.bank_predicted_boxes))
+                             if n_pred else None)
+                draws = compute_draws(model, scene, cfg, rng, with_boxes, predicted,
+                                      use_predicted)
                 _save(path, draws)
             bank.append(draws)
     finally:

@@ -131,3 +131,30 @@ def test_decoded_boxes_match_between_onnx_and_torch(bundle_2d, tiny_scene_dir):
     for a, b in zip(onnx_boxes, ref):
         np.testing.assert_array_equal(a.labels, b.labels)
         np.testing.assert_allclose(a.boxes, b.boxes, atol=1e-3)
+
+
+def test_predicted_boxes_of_a_split_are_the_bundles_own(bundle_2d, tmp_path: Path):
+    """train.predicted_boxes stores, per cached frame, what the bundle's detector finds at its
+    own threshold, and reads them back in place of a scene's 2D boxes."""
+    from sdk import Detector
+    from train.config import ModelConfig
+    from train.data import build_cache, load_split
+    from train.predicted_boxes import main, with_predicted
+
+    out = tmp_path / "pred"
+    main([str(bundle_2d["out"]), "--data", str(bundle_2d["data"]), "--split", "val",
+          "--out", str(out), "--workers", "1"])
+    size = tuple(load_bundle(bundle_2d["out"]).glue.image_size)
+    cache = build_cache(bundle_2d["data"], "val", ModelConfig(image_size=size))
+    scene = load_split(cache)[0]
+    moved = with_predicted(scene, out)
+    det = Detector(bundle_2d["out"])
+    images = (scene.images.transpose(0, 3, 1, 2) / np.float32(255.0)).astype(np.float32)
+    found, _ = det.pipeline.detect_boxes2d(images, det.pipeline.encode([images]))
+    assert len(moved.boxes) == scene.num_frames == len(found)
+    assert sum(len(b) for b in moved.boxes) > 0  # the confident head finds boxes
+    for fb, b, lab in zip(found, moved.boxes, moved.labels):
+        np.testing.assert_allclose(b, fb.boxes, atol=1e-4)
+        np.testing.assert_array_equal(lab, fb.labels)
+    with np.load(out / f"{scene.scene_id}.npz") as z:
+        assert float(z["threshold"]) == pytest.approx(0.4)

@@ -206,3 +206,40 @@ def test_pick_draw_follows_the_no_box_share():
     assert all(pick_draw(only_boxes, 1.0, rng).boxes for _ in range(20))  # falls back
     with pytest.raises(ValueError, match="bank_no_box_share"):
         pick_draw(draws, 1.5, rng)
+
+
+def test_predicted_box_draws_scatter_inside_the_detectors_boxes(tiny, tmp_path):
+    """The last bank_predicted_draws of the draws with boxes take the stored 2D detector's
+    boxes as they are: one small box a frame gives far fewer points than the ground truth's;
+    the flag survives the reload, and a bank laid out otherwise is recomputed."""
+    import dataclasses
+
+    from train.predicted_boxes import save_predicted, with_predicted
+
+    w, h = SIZE
+    box = np.array([[w / 2 - 4, h / 2 - 4, w / 2 + 4, h / 2 + 4]], np.float32)
+    n = tiny.num_frames
+    save_predicted(tmp_path / f"{tiny.scene_id}.npz", [box] * n, [np.array([3])] * n,
+                   [np.array([0.9], np.float32)] * n, threshold=0.3)
+    moved = with_predicted(tiny, tmp_path)
+    assert all(lab.tolist() == [3] for lab in moved.labels)
+    np.testing.assert_array_equal(moved.boxes[0], box)
+    cfg = dataclasses.replace(_cfg(), bank_predicted_boxes=str(tmp_path),
+                              bank_predicted_draws=1)
+    torch.manual_seed(0)
+    model = ScatterDet(cfg.model)
+    draws = build_bank(model, [tiny], cfg, tmp_path / "bank", progress=False)[0]
+    assert [(d.boxes, d.predicted) for d in draws] == [(True, False), (True, True),
+                                                        (False, False)]
+    assert 0 < len(draws[1].points) < len(draws[0].points) / 4
+    again = build_bank(ScatterDet(cfg.model), [tiny], cfg, tmp_path / "bank",
+                       progress=False)[0]
+    assert again[1].predicted
+    np.testing.assert_array_equal(again[1].points, draws[1].points)
+    plain = build_bank(model, [tiny], _cfg(), tmp_path / "bank", progress=False)[0]
+    assert not any(d.predicted for d in plain)
+    with pytest.raises(ValueError, match="bank_predicted_boxes"):
+        build_bank(model, [tiny], dataclasses.replace(cfg, bank_predicted_boxes=""),
+                   tmp_path / "other", progress=False)
+    with pytest.raises(ValueError, match="no predicted 2D boxes"):
+        with_predicted(dataclasses.replace(tiny, scene_id="absent"), tmp_path)
