@@ -2,7 +2,7 @@
 
 Without 2D boxes the points cover walls and floor and carry no class maps; one set of
 stage-3 weights trained on both kinds of draws served the box mode worse the longer it
-trained on the no-box draws (README, "A longer no-box fine-tune"). So a bundle may carry a
+trained on the no-box draws (docs/HISTORY.md, "a longer no-box fine-tune"). So a bundle may carry a
 second backbone and proposal stage, trained on whole-image draws only from the shipped
 weights, which the runtime runs in place of the two when no 2D boxes are used
 (``runtime.bundle.NO_BOX_STAGES``). The image and point stages are shared: the no-box weights

@@ -98,7 +98,7 @@ def least_eigenvectors(cov6: np.ndarray) -> np.ndarray:
     ball, all-equal points), the eigenvector is ill-conditioned and ``numpy.linalg.eigh``
     answers for those rows, so that they get exactly its choice. Elsewhere the two agree to
     about 1e-12 (a test holds them to 1e-9); the closed form takes the batched LAPACK calls
-    out of the glue (measured in the README, issue 13).
+    out of the glue (measured by studies/normals_bench.py, docs/HISTORY.md, issue 13).
     """
     c = np.asarray(cov6, dtype=np.float64).reshape(-1, 6)
     a, b, cc, d, e, f = c.T

@@ -22,7 +22,8 @@ which for most classes is far from its 3D box's (a chair's back and seat leave t
 front empty, a monitor is a thin panel on a foot): the hull is the Minkowski mean of the
 training objects' convex hulls in their unit box frame (``train.shape_library.class_hulls``),
 so the extent of its projection in any direction is about the mean silhouette's. On val it
-moved the refined chairs' AP@0.25 / @0.5 from 0.65 / 0.35 to 0.78 / 0.51 (README).
+moved the refined chairs' AP@0.25 / @0.5 from 0.65 / 0.35 to 0.78 / 0.51 (docs/MODEL.md, "How
+the decoding was chosen").
 
 A hull with a back makes the heading matter: fitted from a wrong heading, the back lands on the
 wrong side and drags the centre. The detections of ``flip_classes`` are also fitted from half

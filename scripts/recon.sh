@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Reconstruction branch from the synth data, end to end (README "Reconstruction"):
+# Reconstruction branch from the synth data, end to end (docs/MODEL.md, "Reconstruction"):
 #   1. the mesh decoder on the shape library + the training objects' shape codes,
 #   2. the fourth training stage `recon` (shape-code head) on the frozen shipped detector,
 #   3. the export (the bundle gains the shape_code output and the shape_decoder stage),

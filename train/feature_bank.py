@@ -10,7 +10,7 @@ moves each into a random world (:func:`train.data.world_augmentation`: the aggre
 features do not depend on the world frame, the points, the geometry vectors and the boxes
 turn with it) and runs :meth:`train.model.ScatterDet.forward_points`. That turns a stage-3 step
 from an image encoder, a point stage and their backward over 32 frames into a backbone and a
-head (measured in the README).
+head (measured in docs/MODEL.md, "The recipe").
 """
 
 from __future__ import annotations
