@@ -504,10 +504,14 @@ def test_int8_bundle_loads_runs_and_records_parity_and_speed(exported):
         assert spec["quantized"] == (stage in q["stages"])
         ops = {n.op_type for n in onnx.load(str(bundle.stage_path(stage))).graph.node}
         assert ("DynamicQuantizeLinear" in ops) == (stage in q["stages"])
+        # the scene runs all four stages and each holds weights to quantise, so each was
+        # timed and compared: a skip here would be a defect, not a case to pass over
         speed = q["speed"][stage]
-        if "skipped" not in speed:
-            assert speed["fp32_ms"] > 0 and speed["int8_ms"] > 0 and speed["repeats"] == 3
-            assert speed["speedup"] > 0 and speed["max_rel_vs_fp32"] >= 0
+        assert "skipped" not in speed, (stage, speed.get("skipped"))
+        assert speed["ops"]["integer_ops"], stage
+        assert speed["fp32_ms"] > 0 and speed["int8_ms"] > 0 and speed["repeats"] == 3
+        assert speed["speedup"] > 0 and speed["max_rel_vs_fp32"] >= 0
+        assert set(speed["outputs_vs_fp32"]) == set(bundle.stages[stage].output_names), stage
     assert "Conv" in q["speed"]["image_encoder"]["ops"]["quantized_ops"]
     e2e = q["end_to_end"]
     assert e2e == m["parity"]["end_to_end"] and e2e["compared"] == "int8 vs fp32"

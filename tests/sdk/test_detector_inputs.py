@@ -1,7 +1,9 @@
-"""Detector on a scene in real ScanNet layout, and its refusals of bad caller frames."""
+"""Detector on a generated scene written in ScanNet's layout, and its refusals of bad caller
+frames."""
 
 from __future__ import annotations
 
+import json
 import warnings
 
 import cv2
@@ -21,41 +23,104 @@ def _pose(yaw: float) -> np.ndarray:
     return T
 
 
+SCANNET_COLOR = (1296, 968)  # (width, height) of ScanNet SensReader's colour frames
+SCANNET_DEPTH = (640, 480)  # and of its depth frames, from a camera of its own intrinsics
+
+
 def _scannet_scene(root):
-    """ScanNet SensReader layout: 1296x968 colour, 640x480 depth, 4x4 intrinsics for both,
-    a frame with a -inf pose, and boxes2d for the valid frames."""
-    rng = np.random.default_rng(0)
+    """A generated room written as ScanNet's SensReader exports a scan: 1296x968 JPEG colour,
+    640x480 uint16 PNG depth in millimetres, 4x4 ``intrinsic_color.txt`` and
+    ``intrinsic_depth.txt`` (each camera its own), a frame whose pose is -inf (as ScanNet has
+    them), and boxes2d for the others. The colour is rendered at a quarter of its size and
+    enlarged (the network sees 64x48 of it), the depth at half size and enlarged by nearest
+    neighbour; the intrinsics are scaled with them.
+
+    Returns the depth frames as written: (4, 480, 640) float32 metres, and their (3, 3) K.
+    """
+    from synth.generate import generate_scene
+
+    seed, frames = 5, 4
+    colour = generate_scene(seed, frames=frames, size=(SCANNET_COLOR[0] // 4,
+                                                        SCANNET_COLOR[1] // 4),
+                            scene_points=0, shadows=False)
+    depth = generate_scene(seed, frames=frames, size=(SCANNET_DEPTH[0] // 2,
+                                                       SCANNET_DEPTH[1] // 2),
+                           scene_points=0, shadows=False)  # the same room and path
     for sub in ("color", "depth", "pose", "intrinsic", "boxes2d"):
         (root / sub).mkdir(parents=True)
-    kc = np.array([[1170.19, 0, 647.75, 0], [0, 1170.19, 483.75, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
-    kd = np.array([[577.59, 0, 318.91, 0], [0, 578.73, 242.68, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
+    kc, kd = np.eye(4), np.eye(4)
+    kc[:3, :3] = np.diag([4.0, 4.0, 1.0]) @ colour.frames[0].K
+    kd[:3, :3] = np.diag([2.0, 2.0, 1.0]) @ depth.frames[0].K
     np.savetxt(root / "intrinsic" / "intrinsic_color.txt", kc)
     np.savetxt(root / "intrinsic" / "intrinsic_depth.txt", kd)
-    for i in range(4):
-        img = cv2.GaussianBlur(rng.integers(0, 255, (968, 1296, 3), dtype=np.uint8), (0, 0), 9)
-        cv2.imwrite(str(root / "color" / f"{i}.jpg"), img)
-        cv2.imwrite(str(root / "depth" / f"{i}.png"),
-                    rng.integers(1500, 3000, (480, 640)).astype(np.uint16))
-        T = _pose(0.15 * i)
-        if i == 2:
-            T[:] = -np.inf
+    written = []
+    for i, (fc, fd) in enumerate(zip(colour.frames, depth.frames)):
+        img = cv2.resize(fc.image, SCANNET_COLOR, interpolation=cv2.INTER_LINEAR)
+        cv2.imwrite(str(root / "color" / f"{i}.jpg"), img[:, :, ::-1])
+        mm = np.round(fd.depth.repeat(2, axis=0).repeat(2, axis=1) * 1000.0).astype(np.uint16)
+        cv2.imwrite(str(root / "depth" / f"{i}.png"), mm)
+        written.append(mm / np.float32(1000.0))
+        T = -np.full((4, 4), np.inf) if i == 2 else fc.pose
         np.savetxt(root / "pose" / f"{i}.txt", T)
-        (root / "boxes2d" / f"{i}.json").write_text(
-            '[{"label": "chair", "bbox": [300, 200, 900, 800], "score": 0.9}]')
-    return root
+        boxes = [{"label": b.label, "bbox": [4.0 * v for v in b.bbox], "score": 0.9}
+                 for b in fc.boxes2d]
+        (root / "boxes2d" / f"{i}.json").write_text(json.dumps(boxes))
+    poses = np.stack([f.pose for f in colour.frames])
+    return np.stack(written).astype(np.float32), kd[:3, :3], poses
+
+
+def _scattered_from_depth(points, depths, K, poses, cell, tol_px, tol_m):
+    """Per point (N, 3) world frame: whether it is the back-projection of one cell of some
+    frame's depth (F, h, w) metres, seen with intrinsics K (3, 3) from that frame's
+    camera-to-world pose (F, 4, 4). The network scatters from the depth cut into cells of
+    ``cell`` x ``cell`` pixels (its feature grid), each at the median of its valid pixels, so
+    such a point projects within ``tol_px`` pixels of a cell's centre, at a camera z between
+    the cell's lower and upper median (``tol_m`` metres)."""
+    h, w = depths.shape[1:]
+    ok = np.zeros(len(points), dtype=bool)
+    for depth, pose in zip(depths, poses):
+        cam = (points - pose[:3, 3]) @ pose[:3, :3]  # (N, 3) camera frame
+        z = cam[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = (cam @ K.T)[:, :2] / z[:, None]  # (N, 2) continuous pixel coordinates
+            c = np.floor(uv / cell)  # (N, 2) the cell it falls in
+            near = ((z > 0) & (np.abs(uv - (c + 0.5) * cell) <= tol_px).all(axis=1)
+                    & (c[:, 0] >= 0) & (c[:, 0] < w // cell) & (c[:, 1] >= 0)
+                    & (c[:, 1] < h // cell))
+        for n in np.flatnonzero(near & ~ok):
+            cx, cy = c[n].astype(int)
+            block = depth[cy * cell:(cy + 1) * cell, cx * cell:(cx + 1) * cell]
+            valid = np.sort(block[block > 0])
+            if valid.size:
+                lo, hi = valid[(valid.size - 1) // 2], valid[valid.size // 2]
+                ok[n] = lo - tol_m <= z[n] <= hi + tol_m
+    return ok
 
 
 def test_detector_runs_on_a_scannet_layout_scene(tiny_bundle, tmp_path):
-    root = _scannet_scene(tmp_path / "scene0000_00")
+    root = tmp_path / "scene0000_00"
+    depths, kd, poses = _scannet_scene(root)
     detector = Detector(tiny_bundle)
     with pytest.warns(SceneWarning, match=r"pose/2\.txt"):
         result = detector.detect(root, score_threshold=0.0)
     assert result.keyframes == (0, 1, 3)
     assert result.used_2d_boxes
     assert any("pose/2.txt" in w for w in result.skipped)
-    assert len(result.points) > 0
-    oracle = detector.detect(root, oracle_depth=True, score_threshold=0.0)
-    assert len(oracle.points) > 0
+    assert len(result.points) > 0 and np.isfinite(result.points).all()
+    with pytest.warns(SceneWarning, match=r"pose/2\.txt"):
+        oracle = detector.detect(root, oracle_depth=True, score_threshold=0.0)
+    assert oracle.keyframes == (0, 1, 3)
+    # Scattered from the measured depth, each point is where a keyframe's depth frame puts it:
+    # projected into that frame with the depth camera's intrinsics, it falls on the centre of
+    # one feature cell (640 / feature width pixels across; 3 pixels for the colour camera's
+    # slightly other intrinsics) at that cell's median depth to 1 mm. A wrong depth unit,
+    # intrinsics file, frame size or pose convention moves the points off.
+    keep = [0, 1, 3]
+    cell = SCANNET_DEPTH[0] // detector.pipeline.glue.feature_size[0]
+    assert len(oracle.points) >= 50
+    ok = _scattered_from_depth(oracle.points.astype(np.float64), depths[keep], kd,
+                               poses[keep], cell, tol_px=3.0, tol_m=1e-3)
+    assert ok.all(), f"{(~ok).sum()} of {len(ok)} points are not where the depth says"
 
 
 def _frames(n=3):
