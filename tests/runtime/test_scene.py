@@ -39,9 +39,10 @@ def _pose(yaw: float, t=(1.0, 2.0, 1.5)) -> np.ndarray:
     return T
 
 
-def _scene(tmp_path: Path, n: int = 3) -> Path:
+def _frames(n: int = 3) -> list[Frame]:
+    """n frames of 320x240 with random images, random depth in 0.5-4 m and a 2D box."""
     rng = np.random.default_rng(0)
-    frames = [
+    return [
         Frame(
             frame_id=i * 10,
             K=K,
@@ -53,9 +54,14 @@ def _scene(tmp_path: Path, n: int = 3) -> Path:
         )
         for i in range(n)
     ]
+
+
+def _scene(tmp_path: Path, n: int = 3, frames: list[Frame] | None = None) -> Path:
+    rng = np.random.default_rng(1)
     objects = [Object3D(3, "chair", (1.2, 0.45, 0.43), (0.52, 0.55, 0.86), 0.61)]
     root = tmp_path / "scene"
-    write_scene(root, "synth_000001", frames, objects, rng.random((50, 3)).astype(np.float32))
+    write_scene(root, "synth_000001", frames if frames is not None else _frames(n), objects,
+                rng.random((50, 3)).astype(np.float32))
     return root
 
 
@@ -80,10 +86,17 @@ def test_write_then_read_round_trips_every_field(tmp_path):
 
 
 def test_depth_round_trip_is_millimetre_exact(tmp_path):
-    root = _scene(tmp_path)
+    frames = _frames()
+    frames[1].depth[:2, :3] = 0.0  # no measurement
+    root = _scene(tmp_path, frames=frames)
     mm = cv2.imread(str(root / "depth" / "0.png"), cv2.IMREAD_UNCHANGED)
-    assert mm.dtype == np.uint16
-    np.testing.assert_allclose(read_scene(root).frames[0].depth_m(), mm / 1000.0, atol=1e-6)
+    assert mm.dtype == np.uint16  # millimetres, as FORMAT.md has it
+    for given, read in zip(frames, read_scene(root).frames):
+        depth = read.depth_m()
+        assert depth.dtype == np.float32 and depth.shape == given.depth.shape
+        # the nearest millimetre of the depth given: half a millimetre, and float32's rounding
+        np.testing.assert_allclose(depth, given.depth, rtol=0, atol=0.5e-3 + 1e-6)
+    assert (read_scene(root).frames[1].depth_m()[:2, :3] == 0).all()
 
 
 def test_frames_sort_numerically_not_lexically(tmp_path):

@@ -58,9 +58,12 @@ def test_layout_does_not_depend_on_image_size_or_frames():
 
 def test_scene_seed_separates_splits_and_indices():
     seeds = {scene_seed(0, split, i) for split in ("train", "val") for i in range(100)}
-    assert len(seeds) == 200
-    assert scene_seed(0, "train", 3) == scene_seed(0, "train", 3)
-    assert scene_seed(0, "train", 3) != scene_seed(1, "train", 3)
+    assert len(seeds) == 200 and all(0 <= s < 2**63 for s in seeds)
+    # pinned: a dataset is regenerated and extended from the seed in its splits.json, so the
+    # same (seed, split, index) must give the same scene in every process and every version
+    assert scene_seed(0, "train", 3) == 5418397405620618563
+    assert scene_seed(0, "val", 0) == 2918264622725855778
+    assert scene_seed(1, "train", 3) == 2337072513691244622
     with pytest.raises(ValueError, match="split"):
         scene_seed(0, "test", 0)
 
