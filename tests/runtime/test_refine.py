@@ -51,22 +51,25 @@ GT = np.array([[0.0, 0.0, 0.45, 0.5, 0.5, 0.9, 0.3],  # chair
 GT_LABELS = np.array([0, 1, 0])
 
 
-def frame_boxes(poses: np.ndarray, shrink: float = 0.9, hull: np.ndarray | None = None
-                ) -> tuple[list, list]:
+def frame_boxes(poses: np.ndarray, shrink: float = 0.9, hull: np.ndarray | None = None,
+                Ks: np.ndarray | None = None, objects: np.ndarray = GT,
+                object_labels: np.ndarray = GT_LABELS) -> tuple[list, list]:
     """The 2D boxes a detector would give: each object's projected box a little smaller than
     the box itself (a silhouette inside its box), clipped to the image, dropped when off it;
-    with ``hull`` (T, 3) the projections of that unit-frame shape in every object instead."""
-    small = GT.copy()
+    with ``hull`` (T, 3) the projections of that unit-frame shape in every object instead.
+    Ks: (F, 3, 3) each frame's intrinsics (default: K in every frame); objects (N, 7) and
+    object_labels (N,): what the frames see (default: GT)."""
+    small = objects.copy()
     small[:, 3:6] *= shrink
-    Ks = np.broadcast_to(K, (len(poses), 3, 3))
-    hulls = None if hull is None else np.broadcast_to(hull, (len(GT), len(hull), 3))
+    Ks = np.broadcast_to(K, (len(poses), 3, 3)) if Ks is None else Ks
+    hulls = None if hull is None else np.broadcast_to(hull, (len(objects), len(hull), 3))
     rects, front = project_rects(small, np.linalg.inv(poses), Ks, hulls)
     boxes, labels = [], []
     for j in range(len(poses)):
         r = np.clip(rects[:, j], 0.0, [SIZE[0], SIZE[1], SIZE[0], SIZE[1]])
         ok = front[:, j] & (r[:, 2] - r[:, 0] > 2) & (r[:, 3] - r[:, 1] > 2)
         boxes.append(r[ok])
-        labels.append(GT_LABELS[ok])
+        labels.append(object_labels[ok])
     return boxes, labels
 
 
@@ -150,6 +153,126 @@ def test_refine_boxes_ignores_clipped_edges():
     assert moved.any()
     err = np.linalg.norm(fitted[moved, :3] - GT[moved, :3], axis=1)
     assert (err < 0.08).all(), err
+
+
+def centre_errors(boxes: np.ndarray, truth: np.ndarray = GT) -> np.ndarray:
+    """(N,) metres between the boxes' centres and the true ones."""
+    return np.linalg.norm(boxes[:, :3] - truth[:, :3], axis=1)
+
+
+def test_refine_boxes_holds_up_to_pixel_noise_on_the_2d_boxes():
+    """Every edge of every 2D box off by N(0, 1 px): a pixel is 3 cm across at the objects'
+    3.5 m, and the fit spreads it over the ~48 edges of 12 frames, so the centres still land
+    within a few centimetres of the objects (0.25 m off before)."""
+    poses = ring()
+    fb, fl = frame_boxes(poses)
+    rng = np.random.default_rng(0)
+    noisy = [b + rng.normal(0.0, 1.0, b.shape) for b in fb]
+    det = detected()
+    fitted, views, _ = refine_boxes(det, GT_LABELS, noisy, fl, K, poses, SIZE, RefineParams())
+    assert (views >= 3).all()
+    assert centre_errors(fitted).max() < 0.06, centre_errors(fitted)
+    assert (np.diag(box_iou_3d(fitted, GT)) > np.diag(box_iou_3d(det, GT)) + 0.1).all()
+
+
+def test_refine_boxes_discounts_outlier_2d_boxes():
+    """In 3 of the 12 frames every 2D box is 25 px to one side (another object's, a bad
+    detection): the Cauchy weights leave those frames' edges out of the fit, which lands as
+    near as from the good frames alone; plain least squares (robust_px huge) is dragged off.
+    A spurious box of the same class in every frame, away from the objects, changes nothing."""
+    poses = ring()
+    fb, fl = frame_boxes(poses)
+    bad = [b + [25.0, 0.0, 25.0, 0.0] if j in (1, 5, 9) else b for j, b in enumerate(fb)]
+    det = detected()
+    robust, views, _ = refine_boxes(det, GT_LABELS, bad, fl, K, poses, SIZE, RefineParams())
+    plain, _, _ = refine_boxes(det, GT_LABELS, bad, fl, K, poses, SIZE,
+                               RefineParams(robust_px=1e6))
+    assert (views >= 3).all()
+    assert centre_errors(robust).max() < 0.02, centre_errors(robust)
+    assert centre_errors(plain).max() > 0.1, centre_errors(plain)
+    clean, _, clean_support = refine_boxes(det, GT_LABELS, fb, fl, K, poses, SIZE,
+                                           RefineParams())
+    spurious = np.array([[2.0, 2.0, 14.0, 12.0]])  # a corner of the image no object reaches
+    rects = project_rects(GT, np.linalg.inv(poses), np.broadcast_to(K, (len(poses), 3, 3)))[0]
+    assert ((rects[..., 0] > spurious[0, 2]) | (rects[..., 1] > spurious[0, 3])).all()
+    extra_b = [np.vstack([b, spurious]) for b in fb]
+    extra_l = [np.append(lab, 0) for lab in fl]
+    again, _, support = refine_boxes(det, GT_LABELS, extra_b, extra_l, K, poses, SIZE,
+                                     RefineParams())
+    np.testing.assert_array_equal(again, clean)
+    np.testing.assert_array_equal(support, clean_support)
+
+
+# two chairs side by side, 0.7 m apart, and their detections pulled towards each other (the
+# scattered points of both smeared between them), 10% too large
+PAIR = np.array([[0.0, -0.35, 0.45, 0.5, 0.5, 0.9, 0.0], [0.0, 0.35, 0.45, 0.5, 0.5, 0.9, 0.0]])
+PAIR_LABELS = np.array([0, 0])
+PAIR_DETECTED = PAIR + [[0.0, 0.2, 0.0, 0.05, 0.05, 0.09, 0.0],
+                        [0.0, -0.2, 0.0, 0.05, 0.05, 0.09, 0.0]]
+
+
+def test_two_chairs_side_by_side_each_fit_their_own_2d_box():
+    """Two detections of one class whose projections overlap both chairs' 2D boxes: each is
+    matched to the box it overlaps most and fitted onto its own chair; where one chair's
+    box is missing (every other frame) the other's box, the only one left to compete for,
+    does not pull its detection over, and both survive the NMS after the fit."""
+    poses = ring()
+    fb, fl = frame_boxes(poses, objects=PAIR, object_labels=PAIR_LABELS)
+    assert all(len(b) == 2 for b in fb)
+    fitted, views, support = refine_boxes(PAIR_DETECTED, PAIR_LABELS, fb, fl, K, poses, SIZE,
+                                          RefineParams())
+    assert (views == len(poses)).all()
+    assert centre_errors(fitted, PAIR).max() < 0.01, centre_errors(fitted, PAIR)
+    missing = [b[:1] if j % 2 == 0 else b for j, b in enumerate(fb)]  # chair 1 unseen
+    missing_l = [lab[:1] if j % 2 == 0 else lab for j, lab in enumerate(fl)]
+    half, _, half_support = refine_boxes(PAIR_DETECTED, PAIR_LABELS, missing, missing_l, K,
+                                         poses, SIZE, RefineParams())
+    assert centre_errors(half, PAIR).max() < 0.02, centre_errors(half, PAIR)
+    assert half_support[1] < support[1] and half_support[0] == pytest.approx(support[0])
+    raw = RawDetections(boxes=PAIR_DETECTED, labels=PAIR_LABELS,
+                        scores=np.array([0.9, 0.8], np.float32),
+                        class_probs=np.eye(9, dtype=np.float32)[PAIR_LABELS],
+                        proposal=np.array([3, 4]))
+    Ks = np.broadcast_to(K, (len(poses), 3, 3))
+    out = refine_detections(raw, missing, missing_l, Ks, poses,
+                            glue_params(refine=RefineParams()))
+    np.testing.assert_array_equal(np.sort(out.proposal), [3, 4])
+    np.testing.assert_allclose(out.boxes[np.argsort(out.proposal)], half, rtol=0, atol=1e-12)
+
+
+def zoom_intrinsics(n: int, seed: int = 5) -> np.ndarray:
+    """(n, 3, 3) intrinsics of a camera that zooms along the path (focal 90 to 170 px) with
+    its principal point a few pixels off the centre, another in every frame."""
+    rng = np.random.default_rng(seed)
+    Ks = np.repeat(K[None], n, axis=0)
+    Ks[:, 0, 0] = Ks[:, 1, 1] = np.linspace(90.0, 170.0, n)
+    Ks[:, 0, 2] += rng.uniform(-8.0, 8.0, n)
+    Ks[:, 1, 2] += rng.uniform(-6.0, 6.0, n)
+    return Ks
+
+
+def test_refine_boxes_projects_each_frame_with_its_own_intrinsics():
+    """2D boxes of a zooming camera: fitted with each frame's K the centres land as near as
+    with one fixed camera; with one K for all frames they land decimetres off."""
+    poses = ring()
+    Ks = zoom_intrinsics(len(poses))
+    fb, fl = frame_boxes(poses, Ks=Ks)
+    det = detected()
+    fitted, views, _ = refine_boxes(det, GT_LABELS, fb, fl, Ks, poses, SIZE, RefineParams())
+    assert (views >= 3).all()
+    assert centre_errors(fitted).max() < 0.006, centre_errors(fitted)
+    one_k, _, _ = refine_boxes(det, GT_LABELS, fb, fl, K, poses, SIZE, RefineParams())
+    assert centre_errors(one_k).min() > 0.1, centre_errors(one_k)
+    # the glue leaves out frames of unknown boxes and keeps each other frame's own K
+    raw = RawDetections(boxes=det, labels=GT_LABELS, scores=np.array([0.9, 0.8, 0.7], np.float32),
+                        class_probs=np.eye(9, dtype=np.float32)[GT_LABELS],
+                        proposal=np.arange(3))
+    unknown = [None if j % 4 == 1 else b for j, b in enumerate(fb)]
+    kept = [j for j in range(len(poses)) if j % 4 != 1]
+    out = refine_detections(raw, unknown, fl, Ks, poses, glue_params(refine=RefineParams()))
+    want, _, _ = refine_boxes(det, GT_LABELS, [fb[j] for j in kept], [fl[j] for j in kept],
+                              Ks[kept], poses[kept], SIZE, RefineParams())
+    np.testing.assert_array_equal(out.boxes[np.argsort(out.proposal)], want)
 
 
 def test_refine_boxes_of_nothing_is_nothing():
