@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import NoReturn
 
 import pytest
 
@@ -158,10 +159,12 @@ SCREENSHOTS_ENV = "SCATTERDET_SCREENSHOTS"
 ``SCATTERDET_SCREENSHOTS=docs/img pytest tests -k browser``)."""
 
 
-def _no_browser(reason: str):
-    # CI must run the browser tests (scripts/setup.sh installs both); elsewhere they may skip
+def missing_prerequisite(reason: str) -> NoReturn:
+    """Skip the test for want of ``reason`` (chromium, the built viewer page, a scene the
+    shipped model detects enough in); in CI (``CI`` set) fail it instead: CI installs and
+    builds everything (scripts/setup.sh), so a test that cannot run there is a defect."""
     if os.environ.get("CI"):
-        pytest.fail(f"browser tests cannot run in CI: {reason}")
+        pytest.fail(f"cannot run in CI: {reason}")
     pytest.skip(reason)
 
 
@@ -172,9 +175,9 @@ def chromium(tmp_path_factory: pytest.TempPathFactory):
     try:
         from playwright.sync_api import sync_playwright
     except ImportError:
-        _no_browser("the python package playwright is not installed (scripts/setup.sh)")
+        missing_prerequisite("the python package playwright is not installed (scripts/setup.sh)")
     if not CHROMIUM.exists():
-        _no_browser(f"{CHROMIUM} is missing (apt-get install chromium; scripts/setup.sh)")
+        missing_prerequisite(f"{CHROMIUM} is missing (apt-get install chromium; scripts/setup.sh)")
     profile = tmp_path_factory.mktemp("chromium-profile")
     with sync_playwright() as pw:
         context = pw.chromium.launch_persistent_context(

@@ -29,6 +29,7 @@ from sdk.viewer import (
     upload_page,
     viewer_template_path,
 )
+from tests.conftest import missing_prerequisite
 
 TEMPLATE = f"<html><script id='scatterdet-data' type='application/json'>{DATA_SLOT}</script>"
 
@@ -172,7 +173,7 @@ def test_missing_or_broken_template_says_how_to_build_it(tmp_path):
 def test_built_template_has_one_data_slot_and_no_remote_script():
     path = viewer_template_path()
     if not path.is_file():
-        pytest.skip(f"{path} is not built (scripts/setup.sh builds it)")
+        missing_prerequisite(f"{path} is not built (scripts/setup.sh builds it)")
     text = path.read_text()
     assert text.count(DATA_SLOT) == 1
     assert not re.search(r"""<(script|link|img)[^>]+(src|href)=["']?https?:""", text)
@@ -189,7 +190,7 @@ def test_page_constants_match_the_pictures_colours():
 
 def test_detect_writes_viewer_html(tiny_bundle, tiny_scene_dir, tmp_path):
     if not viewer_template_path().is_file():
-        pytest.skip("the viewer page is not built (scripts/setup.sh builds it)")
+        missing_prerequisite(f"{viewer_template_path()} is not built (scripts/setup.sh builds it)")
     out = tmp_path / "out"
     rc = sdk.cli.main(["detect", str(tiny_scene_dir), "--out", str(out), "--bundle",
                        str(tiny_bundle), "--score-threshold", "0", "--threads", "1"])

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 import sdk.cli
+from tests.conftest import missing_prerequisite
 
 SCENE_SEED = 7
 SCENE_FRAMES = 10
@@ -36,10 +37,13 @@ def detected(tmp_path_factory):
 
 
 def detections_of(detected, at_least: int = 1) -> list[dict]:
-    """detections.json's detections, or a skip when the model found fewer than at_least."""
+    """detections.json's detections; fewer than at_least is a missing prerequisite (a skip
+    here, a failure in CI: the scene and the shipped bundle are fixed, so a change to either
+    that leaves the page too little to show must not pass unnoticed)."""
     detections = detected[1]["detections"]
     if len(detections) < at_least:
-        pytest.skip(f"the shipped bundle finds fewer than {at_least} objects in this scene")
+        missing_prerequisite(f"the shipped bundle finds {len(detections)} objects in this scene,"
+                             f" fewer than the {at_least} the test needs")
     return detections
 
 
@@ -194,7 +198,7 @@ def test_detect_viewer_click_in_a_frame_or_in_3d_selects_the_box(viewer, detecte
         if inside:
             break
     else:
-        pytest.skip("no keyframe sees the best box whole")
+        missing_prerequisite("no keyframe sees the best box whole")
     a, b = max(inside, key=lambda s: np.linalg.norm(s[1] - s[0]))
     canvas = page.locator("#frames canvas").nth(k)
     canvas.scroll_into_view_if_needed()
