@@ -46,7 +46,7 @@ CLASS_TO_ID: dict[str, int] = {name: i for i, name in enumerate(CLASSES)}
 COLOR_EXTENSIONS = (".jpg", ".jpeg", ".png")
 RIGID_TOLERANCE = 1e-3
 BOX_TOLERANCE_PX = 0.5
-_ID_PATTERN = re.compile(r"^\d+$")
+_ID_PATTERN = re.compile(r"[0-9]+")  # fullmatch: ASCII digits only (\d takes any script's)
 
 
 class SceneError(ValueError):
@@ -178,7 +178,7 @@ class Scene:
         if self.root is None:
             return None
         path = self.root / "scene_points.ply"
-        if not path.exists():
+        if not _present(path):
             return None
         return read_points(path)
 
@@ -257,8 +257,9 @@ def pose_checks(poses: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, 
     within ``BOTTOM_ROW_TOLERANCE`` make a finite pose rigid."""
     finite = np.isfinite(poses).all(axis=(1, 2))
     R = np.where(finite[:, None, None], poses[:, :3, :3], np.eye(3))
-    err = np.abs(np.swapaxes(R, 1, 2) @ R - np.eye(3)).max(axis=(1, 2))
-    det = np.linalg.det(R)
+    with np.errstate(over="ignore", invalid="ignore"):  # huge entries: err and det go inf
+        err = np.abs(np.swapaxes(R, 1, 2) @ R - np.eye(3)).max(axis=(1, 2))
+        det = np.linalg.det(R)
     bottom = np.abs(np.where(finite[:, None], poses[:, 3], (0.0, 0.0, 0.0, 1.0))
                     - np.array([0.0, 0.0, 0.0, 1.0])).max(axis=1)
     return finite, err, det, bottom
@@ -324,12 +325,12 @@ def validate_boxes2d(items: Any, image_size: tuple[int, int], where: str) -> tup
             label, bbox, score = item["label"], item["bbox"], item.get("score", 1.0)
         else:
             raise SceneError(f"{at}: expected an object with label and bbox")
-        if label not in CLASS_TO_ID:
+        if not isinstance(label, str) or label not in CLASS_TO_ID:
             raise SceneError(f"{at}: label {label!r} is not one of {', '.join(CLASSES)}")
         try:
-            x0, y0, x1, y1 = (float(v) for v in bbox)
+            x0, y0, x1, y1 = _numbers(bbox)
             score = float(score)
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):
             raise SceneError(f"{at}: bbox must be 4 numbers and score a number") from None
         if not all(math.isfinite(v) for v in (x0, y0, x1, y1, score)):
             raise SceneError(f"{at}: bbox or score is not finite")
@@ -384,7 +385,7 @@ def validate_annotation(data: Any, where: str) -> tuple[str | None, tuple[Object
     if not isinstance(data, Mapping):
         raise SceneError(f"{where}: expected a JSON object")
     classes = data.get("classes")
-    if classes is not None and tuple(classes) != CLASSES:
+    if classes is not None and (not isinstance(classes, list) or tuple(classes) != CLASSES):
         raise SceneError(f"{where}: 'classes' must be {list(CLASSES)}, got {classes}")
     objects = data.get("objects", [])
     if not isinstance(objects, list):
@@ -398,14 +399,14 @@ def validate_annotation(data: Any, where: str) -> tuple[str | None, tuple[Object
         for key in ("id", "label", "center", "size", "yaw"):
             if key not in obj:
                 raise SceneError(f"{at}: missing '{key}'")
-        if obj["label"] not in CLASS_TO_ID:
+        if not isinstance(obj["label"], str) or obj["label"] not in CLASS_TO_ID:
             raise SceneError(f"{at}: label {obj['label']!r} is not one of {', '.join(CLASSES)}")
         try:
             oid = int(obj["id"])
-            center = tuple(float(v) for v in obj["center"])
-            size = tuple(float(v) for v in obj["size"])
+            center = _numbers(obj["center"])
+            size = _numbers(obj["size"])
             yaw = float(obj["yaw"])
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):
             raise SceneError(f"{at}: id, center, size and yaw must be numbers") from None
         if len(center) != 3 or len(size) != 3:
             raise SceneError(f"{at}: center and size need 3 numbers each")
@@ -418,15 +419,49 @@ def validate_annotation(data: Any, where: str) -> tuple[str | None, tuple[Object
         seen.add(oid)
         out.append(Object3D(oid, obj["label"], center, size, yaw))  # type: ignore[arg-type]
     scene_id = data.get("scene_id")
+    if scene_id is not None and (isinstance(scene_id, bool)
+                                 or not isinstance(scene_id, (str, int)) or scene_id == ""):
+        raise SceneError(f"{where}: 'scene_id' must be a name, got {scene_id!r}")
     return (str(scene_id) if scene_id is not None else None), tuple(out)
+
+
+def _numbers(values: Any) -> tuple[float, ...]:
+    """A list (tuple, array) of numbers as floats; TypeError for a string or a mapping (whose
+    characters or keys would otherwise pass for numbers), ValueError / OverflowError as
+    ``float`` gives them."""
+    if isinstance(values, (str, bytes, Mapping)):
+        raise TypeError(f"expected a list of numbers, got {type(values).__name__}")
+    return tuple(float(v) for v in values)
 
 
 # --------------------------------------------------------------------------------------------
 # Reading.
 
 
+def check_regular_file(path: Path) -> None:
+    """SceneError unless ``path`` is a regular file or a symbolic link to one (which may lie
+    outside the scene). Every reader here checks first: opening a pipe blocks until someone
+    writes to it and a device such as /dev/zero never ends."""
+    if path.is_file():
+        return
+    if path.is_symlink():
+        what = "a symbolic link to a missing file" if not path.exists() else (
+            "a symbolic link to something that is not a regular file")
+    else:
+        what = "missing" if not path.exists() else (
+            "not a regular file (a directory, pipe or device)")
+    raise SceneError(f"{path}: {what}")
+
+
+def _present(path: Path) -> bool:
+    """Whether an optional file is there: a symbolic link to nothing counts (the reader then
+    says it is broken) rather than passing for an absent file."""
+    return path.exists() or path.is_symlink()
+
+
 def read_matrix(path: Path) -> np.ndarray:
     """A whitespace-separated matrix text file as float64; SceneError when unreadable."""
+    check_regular_file(path)
     try:
         rows = [line.split() for line in path.read_text().splitlines() if line.strip()]
         return np.array([[float(v) for v in row] for row in rows], dtype=np.float64)
@@ -458,9 +493,13 @@ def decode_color(data: np.ndarray) -> np.ndarray | None:
 
 def read_color(path: Path) -> np.ndarray:
     """A colour frame as (H, W, 3) uint8 RGB."""
-    data = np.fromfile(path, dtype=np.uint8) if path.exists() else None
-    if data is None or data.size == 0:
-        raise SceneError(f"{path}: missing or empty image file")
+    check_regular_file(path)
+    try:
+        data = np.fromfile(path, dtype=np.uint8)
+    except OSError as exc:
+        raise SceneError(f"{path}: cannot read ({exc})") from None
+    if data.size == 0:
+        raise SceneError(f"{path}: empty image file")
     img = decode_color(data)
     if img is None:
         raise SceneError(f"{path}: cannot decode image (corrupt or not JPEG/PNG)")
@@ -471,6 +510,7 @@ def read_depth(path: Path) -> np.ndarray:
     """A depth frame (uint16 PNG, millimetres) as (h, w) float32 metres, 0 = no measurement."""
     import cv2
 
+    check_regular_file(path)
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise SceneError(f"{path}: cannot decode depth image")
@@ -491,6 +531,7 @@ def read_points(path: Path) -> np.ndarray:
     """Vertices of a PLY point cloud or mesh as (N, 3) float32."""
     import trimesh
 
+    check_regular_file(path)
     with path.open("rb") as fh:
         if fh.read(len(_EMPTY_PLY) + 1) == _EMPTY_PLY:
             return np.zeros((0, 3), np.float32)
@@ -510,6 +551,7 @@ def image_size_of(path: Path) -> tuple[int, int]:
     stored one, as Pillow gives it: no EXIF rotation."""
     import imagesize
 
+    check_regular_file(path)
     try:
         w, h = imagesize.get(path, exif_rotation=False)
     except (OSError, ValueError):
@@ -524,7 +566,7 @@ def _frame_files(folder: Path, extensions: Sequence[str]) -> dict[int, Path]:
     if not folder.is_dir():
         return files
     for p in folder.iterdir():
-        if p.suffix.lower() in extensions and _ID_PATTERN.match(p.stem):
+        if p.suffix.lower() in extensions and _ID_PATTERN.fullmatch(p.stem):
             fid = int(p.stem)
             if fid in files:
                 raise SceneError(
@@ -535,12 +577,15 @@ def _frame_files(folder: Path, extensions: Sequence[str]) -> dict[int, Path]:
 
 
 def _read_json(path: Path) -> Any:
+    check_regular_file(path)
     try:
         return json.loads(path.read_text())
     except (OSError, UnicodeDecodeError) as exc:
         raise SceneError(f"{path}: cannot read ({exc})") from None
     except json.JSONDecodeError as exc:
         raise SceneError(f"{path}: invalid JSON ({exc.msg} at line {exc.lineno})") from None
+    except (ValueError, RecursionError) as exc:  # a number of over 4300 digits; deep nesting
+        raise SceneError(f"{path}: invalid JSON ({exc})") from None
 
 
 def read_scene(root: str | Path) -> Scene:
@@ -551,7 +596,11 @@ def read_scene(root: str | Path) -> Scene:
     for anything outside the contract; frames with NaN/inf poses are skipped with a warning.
     """
     root = Path(root)
-    if not root.is_dir():
+    try:
+        is_dir = root.is_dir()
+    except OSError as exc:  # a name too long for the file system
+        raise SceneError(f"{root}: cannot read ({exc.strerror})") from None
+    if not is_dir:
         raise SceneError(f"{root}: not a directory")
     colors = _frame_files(root / "color", COLOR_EXTENSIONS)
     if not colors:
@@ -559,11 +608,11 @@ def read_scene(root: str | Path) -> Scene:
     poses = _frame_files(root / "pose", (".txt",))
     depths = _frame_files(root / "depth", (".png",))
     k_path = root / "intrinsic" / "intrinsic_color.txt"
-    if not k_path.exists():
+    if not _present(k_path):
         raise SceneError(f"{k_path}: missing (the colour intrinsics)")
     K = validate_intrinsics(read_matrix(k_path), str(k_path))
     kd_path = root / "intrinsic" / "intrinsic_depth.txt"
-    depth_K = validate_intrinsics(read_matrix(kd_path), str(kd_path)) if kd_path.exists() else None
+    depth_K = validate_intrinsics(read_matrix(kd_path), str(kd_path)) if _present(kd_path) else None
 
     frames: list[Frame] = []
     skipped: list[SkippedFrame] = []
@@ -592,7 +641,7 @@ def read_scene(root: str | Path) -> Scene:
         size = image_size_of(colors[fid])
         boxes: tuple[Box2D, ...] | None = None
         box_path = root / "boxes2d" / f"{fid}.json"
-        if box_path.exists():
+        if _present(box_path):
             boxes = validate_boxes2d(_read_json(box_path), size, str(box_path))
         frames.append(
             Frame(
@@ -612,7 +661,7 @@ def read_scene(root: str | Path) -> Scene:
     objects: tuple[Object3D, ...] | None = None
     scene_id = root.name
     ann_path = root / "annotation.json"
-    if ann_path.exists():
+    if _present(ann_path):
         ann_id, objects = validate_annotation(_read_json(ann_path), str(ann_path))
         scene_id = ann_id or scene_id
     mesh_dir = root / "meshes"
