@@ -205,8 +205,8 @@ class InferenceLimiter:
                   ) -> Timed[T]:
         """Run ``fn`` in the pool and await it until ``deadline`` (``time.monotonic()``).
 
-        Raises Overloaded when the queue is full, DeadlineExceeded when the deadline passes
-        first, and whatever ``fn`` raised.
+        Raises Overloaded when the queue is full or the pool shuts down (before the job ran),
+        DeadlineExceeded when the deadline passes first, and whatever ``fn`` raised.
         """
         future = self.submit(fn)
         wrapped = asyncio.wrap_future(future)
@@ -221,6 +221,10 @@ class InferenceLimiter:
                 f"request deadline passed while {'running' if started else 'waiting for'} "
                 f"{what}") from None
         except asyncio.CancelledError:
+            task = asyncio.current_task()
+            if future.cancelled() and not (task is not None and task.cancelling()):
+                # not this request cancelled: the pool's shutdown dropped its waiting job
+                raise Overloaded("the service is shutting down", retry_after=1) from None
             future.cancel()
             raise
 

@@ -1,19 +1,25 @@
 """Scheduling and failure paths in process, with fake detectors whose timing the tests
-control: the wait queue (503 + Retry-After), the deadline (504), readiness during and after
-the warm-up, and the 500 handler that only genuine bugs reach."""
+control: the wait queue (503 + Retry-After), the deadline (504), the shutdown (503), a request
+cancelled or its client gone while its job waits, readiness during and after the warm-up, and
+the 500 handler that only genuine bugs reach. No test times the service: each holds the order
+of events (an answer given while a job is still held) instead."""
 
 from __future__ import annotations
 
+import asyncio
 import json
 import logging
 import os
+import socket
 import sys
 import threading
 import time
 import warnings
 
+import httpx
 import numpy as np
 import pytest
+import uvicorn
 
 from runtime.scene import CLASSES
 from sdk.detector import DetectionResult
@@ -108,22 +114,133 @@ def test_full_wait_queue_answers_503_with_retry_after(tiny_request):
 
 
 def test_deadline_answers_504_and_the_slot_is_held_until_the_work_ends(tiny_request):
-    detector = FakeDetector(lambda n: time.sleep(0.6))
+    release = threading.Event()
+    detector = FakeDetector(lambda n: release.wait(10))
     with _client(detector, max_concurrency=1, queue=1, timeout=0.2, warmup=False) as client:
         state = client.app.state.service
         files, data = tiny_request
-        t0 = time.monotonic()
-        running = client.post("/detect", files=files, data=data)
-        assert running.status_code == 504
-        assert time.monotonic() - t0 < 0.55
-        assert running.headers["content-type"] == PROBLEM
-        assert "while running inference" in running.json()["detail"]
-        assert state.limiter.running == 1  # the abandoned job keeps its slot
-        waiting = client.post("/detect", files=files, data=data)
-        assert waiting.status_code == 504
-        assert "waiting for inference" in waiting.json()["detail"]
+        try:
+            running = client.post("/detect", files=files, data=data)
+            # answered at the deadline, not when the work ends: the job waits for `release`,
+            # which nothing has set yet
+            assert running.status_code == 504
+            assert running.headers["content-type"] == PROBLEM
+            assert "while running inference" in running.json()["detail"]
+            assert state.limiter.running == 1  # the abandoned job keeps its slot
+            waiting = client.post("/detect", files=files, data=data)
+            assert waiting.status_code == 504
+            assert "waiting for inference" in waiting.json()["detail"]
+            assert detector.calls == 1 and state.limiter.running == 1
+        finally:
+            release.set()
         _wait_for(lambda: state.limiter.running == 0 and state.limiter.waiting == 0)
         assert detector.calls == 1  # the job that never started was dropped
+
+
+def test_shutdown_answers_503_to_the_waiting_and_the_new_requests(tiny_request):
+    """While the app shuts down (the end of its lifespan waits for the running job), the
+    request whose job waits for a slot and one that arrives meanwhile are answered 503 with
+    Retry-After, and the waiting job is dropped, never run."""
+    release = threading.Event()
+    detector = FakeDetector()
+    client = _client(detector, max_concurrency=1, queue=1, warmup=False)
+    files, data = tiny_request
+    results: dict[str, object] = {}
+
+    def post(name):
+        results[name] = client.post("/detect", files=files, data=data)
+
+    client.__enter__()
+    limiter = client.app.state.service.limiter
+    closer = threading.Thread(target=client.__exit__, args=(None, None, None))
+    try:
+        running = limiter.submit(lambda: release.wait(10))  # the one slot, busy
+        waiter = threading.Thread(target=post, args=("waiting",))
+        waiter.start()
+        _wait_for(lambda: limiter.waiting == 1)
+        closer.start()
+        waiter.join(10)
+        post("new")  # the shutdown still waits for the running job: the app still answers
+        for name in ("waiting", "new"):
+            r = results[name]
+            assert r.status_code == 503, (name, r.text)
+            assert r.headers["content-type"] == PROBLEM and r.headers["retry-after"] == "1"
+            assert r.json()["detail"] == "the service is shutting down"
+        assert not running.done()
+    finally:
+        release.set()
+        if closer.ident is None:  # failed before the shutdown began
+            closer.start()
+        closer.join(10)
+    assert running.result().value is True and detector.calls == 0
+
+
+def test_a_request_cancelled_while_its_job_waits_drops_the_job():
+    """The request's task cancelled (its client gone, the server stopping) while its job
+    waits for a slot: the job is dropped, never run, and frees its place in the queue at
+    once; the cancellation reaches the request as such, not as an answer."""
+    from service.inference import InferenceLimiter
+
+    limiter = InferenceLimiter(1, 1)
+    gate = threading.Event()
+    ran: list[int] = []
+
+    async def scenario():
+        running = limiter.submit(lambda: gate.wait(10))
+        task = asyncio.ensure_future(limiter.run(lambda: ran.append(1), time.monotonic() + 30))
+        while limiter.waiting != 1:
+            await asyncio.sleep(0.01)
+        task.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await task
+        assert limiter.waiting == 0 and not limiter.full
+        gate.set()
+        await asyncio.wrap_future(running)
+
+    try:
+        asyncio.run(scenario())
+    finally:
+        gate.set()
+        limiter.shutdown()
+    assert ran == []
+
+
+@pytest.mark.xfail(strict=True, reason="nothing watches the client while its job waits: "
+                   "neither uvicorn nor starlette cancels a handler whose client has gone, "
+                   "and the service does not listen for http.disconnect")
+def test_a_client_that_disconnects_while_queued_has_its_job_dropped(tiny_request):
+    """A real uvicorn server (in this process, over loopback) with its one slot busy: a client
+    sends a whole request, waits until its job is queued, and closes the connection. Its job
+    must not run once the slot frees (no CPU spent on an answer nobody reads)."""
+    detector = FakeDetector()
+    app = create_app(detector, ServiceSettings(max_concurrency=1, queue=1, warmup=False))
+    limiter = app.state.service.limiter
+    listener = socket.create_server(("127.0.0.1", 0))
+    port = listener.getsockname()[1]
+    server = uvicorn.Server(uvicorn.Config(app, log_level="warning"))
+    serving = threading.Thread(target=server.run, kwargs={"sockets": [listener]})
+    serving.start()
+    gate = threading.Event()
+    try:
+        _wait_for(lambda: server.started)
+        busy = limiter.submit(lambda: gate.wait(10))  # the one slot
+        files, data = tiny_request
+        req = httpx.Request("POST", f"http://127.0.0.1:{port}/detect", files=files, data=data)
+        body = req.read()
+        head = (f"POST /detect HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: "
+                f"{req.headers['content-type']}\r\nContent-Length: {len(body)}\r\n\r\n")
+        with socket.create_connection(("127.0.0.1", port)) as client:
+            client.sendall(head.encode() + body)
+            _wait_for(lambda: limiter.waiting == 1)
+        _wait_for(lambda: not server.server_state.connections)  # the server saw it go
+        gate.set()
+        busy.result(10)
+        _wait_for(lambda: limiter.running == 0 and limiter.waiting == 0)
+        assert detector.calls == 0
+    finally:
+        gate.set()
+        server.should_exit = True
+        serving.join(20)
 
 
 def test_genuine_bug_is_a_logged_problem_500(tiny_request, caplog):
