@@ -109,11 +109,10 @@ def scene_request(scene, fmt: str = "png") -> SceneRequest:
 @pytest.fixture(scope="session")
 def svc():
     """Helpers of the service tests (pytest's importlib mode lets tests import no conftest):
-    settings (SERVER_SETTINGS), encode_image, scene_request, rss_bytes, start_server,
-    stop_server."""
+    settings (SERVER_SETTINGS), encode_image, scene_request, start_server, stop_server."""
     return SimpleNamespace(settings=dict(SERVER_SETTINGS), encode_image=encode_image,
-                           scene_request=scene_request, rss_bytes=rss_bytes,
-                           start_server=start_server, stop_server=stop_server)
+                           scene_request=scene_request, start_server=start_server,
+                           stop_server=stop_server)
 
 
 @pytest.fixture
@@ -126,14 +125,6 @@ def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
-
-
-def rss_bytes(pid: int) -> int:
-    """Resident set size of a process (VmRSS of /proc/<pid>/status), bytes."""
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) * 1024
-    raise RuntimeError(f"no VmRSS for pid {pid}")
 
 
 @dataclass
