@@ -11,13 +11,15 @@ import re
 import select
 import socket
 import struct
-import time
 import zlib
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+import trimesh
+
+from sdk.io import BOX_LINE_WIDTH
 
 PROBLEM = "application/problem+json"
 NAN_POSE = [[math.nan] * 4 for _ in range(4)]
@@ -200,18 +202,43 @@ def test_nan_pose_frames_are_skipped_with_a_warning(client, request_of, local_de
     _assert_same_detections(body, local)
 
 
-def test_single_frame_request_is_served(client, request_of):
+def test_single_frame_request_is_served(client, request_of, local_detector):
     req = request_of()
     req.images, req.cameras = req.images[:1], req.cameras[:1]
-    assert _post(client, req).status_code == 200
+    r = _post(client, req)
+    assert r.status_code == 200, r.text
+    assert r.json()["keyframes"] == [0]
+    _assert_same_detections(r.json(), local_detector.detect(_local_frames(req)))
 
 
-def test_glb_is_returned_when_accepted(client, request_of):
-    r = _post(client, request_of(), headers={"Accept": "model/gltf-binary"})
+def test_glb_is_returned_when_accepted_and_holds_the_json_answers_scene(client, request_of):
+    """The GLB of a request holds what its JSON answer says: the scattered points, and per
+    detection (in order) a wireframe named by its index and label, carrying its label, score
+    and box, whose beams sit on the detection's corners."""
+    req = request_of()
+    r = _post(client, req, headers={"Accept": "model/gltf-binary"})
     assert r.status_code == 200, r.text
     assert r.headers["content-type"] == "model/gltf-binary"
     magic, version, length = struct.unpack("<4sII", r.content[:12])
     assert magic == b"glTF" and version == 2 and length == len(r.content)
+    answer = _post(client, req, return_points="true").json()
+    detections = answer["detections"]
+    assert detections, "nothing to compare: the request detects no object"
+    scene = trimesh.load(trimesh.util.wrap_as_stream(r.content), file_type="glb")
+    names = [f"box_{i:03d}_{d['label']}" for i, d in enumerate(detections)]
+    assert set(scene.geometry) == {"points", *names}
+    np.testing.assert_allclose(scene.geometry["points"].vertices, answer["points"], rtol=0,
+                               atol=1e-4)  # the JSON's 4 decimals
+    for name, d in zip(names, detections):
+        beams = scene.geometry[name]
+        assert beams.metadata["label"] == d["label"]
+        assert beams.metadata["score"] == pytest.approx(d["score"], abs=1e-5)
+        np.testing.assert_allclose(beams.metadata["box"], [*d["center"], *d["size"], d["yaw"]],
+                                   rtol=0, atol=2e-5)
+        # each corner of the box is the centre of 8 beam corners, half a beam away per axis
+        gap = np.linalg.norm(np.asarray(d["corners"])[:, None] - beams.vertices[None], axis=2)
+        np.testing.assert_allclose(np.sort(gap, axis=1)[:, :8], np.sqrt(3) * BOX_LINE_WIDTH / 2,
+                                   rtol=0, atol=1e-4)
 
 
 def test_accept_that_allows_neither_json_nor_glb_is_406(client, request_of):
@@ -282,6 +309,10 @@ def _mutate(name: str, req, svc) -> dict:
         c[2]["pose"] = pose.tolist()
     elif name == "pose_not_4x4":
         c[1]["pose"] = np.eye(3).tolist()
+    elif name == "camera_beyond_reach":  # 100 km out: the tiny bundle's grid spans 83.9 km
+        c[2]["pose"][0][3] = 1e5
+    elif name == "focal_beyond_reach":  # a 1e-3 px focal length: rays ~1e5 wide per metre
+        c[1]["K"] = [[1e-3, 0.0, 80.0], [0.0, 1e-3, 60.0], [0.0, 0.0, 1.0]]
     elif name == "singular_intrinsics":
         c[0]["K"][0][0] = 0.0
     elif name == "intrinsics_not_a_matrix":
@@ -376,6 +407,8 @@ BAD_INPUTS = {
     "non_rigid_pose": (422, {"frame": 3, "field": "pose"}, ["frame 3.pose", "not rigid"]),
     "reflection_pose": (422, {"frame": 2, "field": "pose"}, ["frame 2.pose", "det R"]),
     "pose_not_4x4": (422, {"frame": 1, "field": "pose"}, ["4x4"]),
+    "camera_beyond_reach": (422, {"frame": 2, "field": "pose"}, ["frame 2", "voxel grid"]),
+    "focal_beyond_reach": (422, {"frame": 1, "field": "pose"}, ["frame 1", "voxel grid"]),
     "singular_intrinsics": (422, {"frame": 0, "field": "K"}, ["frame 0.K", "focal"]),
     "intrinsics_not_a_matrix": (422, {"frame": 0, "field": "K"}, ["frame 0.K", "3x3 or 4x4"]),
     "intrinsics_strings": (422, {"frame": 0, "field": "K"}, ["frame 0.K"]),
@@ -434,6 +467,27 @@ def test_bad_input_gets_its_status_and_message(client, server, request_of, svc, 
     new_log = server.log()[log_before:]
     assert "unhandled error" not in new_log and "Traceback" not in new_log
     assert client.get("/healthz").status_code == 200
+
+
+def test_cameras_just_inside_the_models_reach_are_served(client, request_of, local_detector):
+    """The whole scene moved to 99% of the voxel grid's reach from the world origin: no
+    camera's frustum leaves the grid, so the request is served (as Detector.detect serves it)
+    rather than refused; 101% is refused, naming the first frame."""
+    from runtime.voxelize import COORD_LIMIT
+
+    reach = COORD_LIMIT * local_detector.bundle.glue.voxel_size  # metres
+    answers = {}
+    for share in (0.99, 1.01):
+        req = request_of()
+        for cam in req.cameras:
+            cam["pose"][0][3] += share * reach
+        answers[share] = (req, _post(client, req))
+    req, served = answers[0.99]
+    assert served.status_code == 200, served.text
+    _assert_same_detections(served.json(), local_detector.detect(_local_frames(req)))
+    refused = answers[1.01][1]
+    assert refused.status_code == 422 and refused.json()["frame"] == 0, refused.text
+    assert "voxel grid" in refused.json()["detail"]
 
 
 def test_non_multipart_body_is_415(client):
@@ -501,18 +555,17 @@ def test_oversize_content_length_is_refused_before_the_body_is_sent(server):
     head = (f"POST /detect HTTP/1.1\r\nHost: 127.0.0.1\r\n"
             f"Content-Type: multipart/form-data; boundary=b\r\n"
             f"Content-Length: {declared}\r\n\r\n").encode()
-    t0 = time.monotonic()
     with socket.create_connection(("127.0.0.1", server.port), timeout=10) as sock:
         sock.sendall(head + _PART_HEAD + b"\0" * 16384)
+        # answered (within the socket's timeout) and closed with 1 GiB - 16 KiB still unsent:
+        # the server did not wait for the body
         status, headers, body = _read_response(sock)
-        elapsed = time.monotonic() - t0
-        assert _closed(sock)  # the server does not wait for the rest
+        assert _closed(sock)
     assert status == 413 and headers["connection"] == "close"
     problem = json.loads(body)
     assert problem["limit"] == "max_body_bytes"
     assert problem["limit_value"] == server.settings["max_body_bytes"]
     assert problem["actual"] == declared
-    assert elapsed < 5.0
 
 
 def test_oversize_content_length_with_expect_continue_never_gets_100(server):
