@@ -26,15 +26,16 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import re
 import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import MISSING, dataclass, fields
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeGuard
 
 import numpy as np
 
-from runtime.glue import GlueParams
+from runtime.glue import GlueParams, is_finite_number
 from runtime.refine import RefineParams
 
 __all__ = [
@@ -54,6 +55,7 @@ __all__ = [
     "config_sha256",
     "create_sessions",
     "file_sha256",
+    "is_plain_file_name",
     "load_bundle",
     "run_stage",
     "stage_run_options",
@@ -128,6 +130,7 @@ SHAPE_CODE = "shape_code"
 """The proposal output that carries each proposal's shape code in a reconstruction bundle."""
 
 _DTYPES = ("float32", "int64")
+_SHA256 = re.compile(r"[0-9a-fA-F]{64}")
 
 # Short provider names accepted by create_sessions, besides onnxruntime's full names.
 _PROVIDER_ALIASES = {
@@ -141,6 +144,14 @@ _PROVIDER_ALIASES = {
 class BundleError(ValueError):
     """A bundle that cannot be used, or a stage fed the wrong arrays; the message says which
     file, stage or input and what was expected."""
+
+
+def is_plain_file_name(name: Any) -> TypeGuard[str]:
+    """Whether ``name`` names a file inside a folder and nothing more: a non-empty string with
+    no folder part (``/`` or ``\\``), not ``.`` or ``..``, no NUL. What the manifest's stage
+    files must be, so that a bundle cannot point outside its own directory."""
+    return (isinstance(name, str) and name not in ("", ".", "..") and Path(name).name == name
+            and not any(c in name for c in "\\\0"))
 
 
 def file_sha256(path: str | Path) -> str:
@@ -237,9 +248,9 @@ class StageSpec:
         if not isinstance(data, Mapping):
             raise BundleError(f"{where} must be an object, got {type(data).__name__}")
         file, sha = data.get("file"), data.get("sha256")
-        if not isinstance(file, str) or not file or Path(file).name != file:
+        if not is_plain_file_name(file):
             raise BundleError(f"{where}: 'file' must be a plain file name, got {file!r}")
-        if not isinstance(sha, str) or len(sha) != 64:
+        if not isinstance(sha, str) or not _SHA256.fullmatch(sha):
             raise BundleError(f"{where}: 'sha256' must be 64 hex digits, got {sha!r}")
         ins, outs = data.get("inputs"), data.get("outputs")
         if not isinstance(ins, list) or not ins or not isinstance(outs, list) or not outs:
@@ -444,9 +455,11 @@ def load_bundle(path: str | Path) -> Bundle:
     """Read and verify a bundle directory (or its manifest.json).
 
     Checks, in order: the manifest exists and is a JSON object; its format version is one this
-    code reads; every stage of :data:`STAGES` is listed and its file exists with the listed
-    sha256; the model config parses into :class:`GlueParams`, its hash matches the manifest's
-    ``config_sha256`` and the manifest's ``glue`` section agrees with it.
+    code reads; every stage of :data:`STAGES` is listed, its file a plain name inside the
+    bundle (:func:`is_plain_file_name`), its sha256 64 hex digits, and the file exists with
+    that sha256; the model config parses into :class:`GlueParams` (each parameter of its
+    type), its hash matches the manifest's ``config_sha256`` and the manifest's ``glue``
+    section agrees with it; the sections the properties read have their types.
     Raises :class:`BundleError` naming what failed.
     """
     root = Path(path)
@@ -459,7 +472,9 @@ def load_bundle(path: str | Path) -> Bundle:
         raise BundleError(f"bundle {str(root)!r} has no {MANIFEST_NAME}")
     try:
         manifest = json.loads(mpath.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+    except OSError as e:
+        raise BundleError(f"{mpath}: cannot read ({e})") from e
+    except (UnicodeDecodeError, ValueError, RecursionError) as e:  # JSONDecodeError among them
         raise BundleError(f"{mpath}: not valid JSON ({e})") from e
     if not isinstance(manifest, dict):
         raise BundleError(f"{mpath}: the manifest must be a JSON object, got "
@@ -476,7 +491,10 @@ def load_bundle(path: str | Path) -> Bundle:
     if missing:
         raise BundleError(f"{mpath}: bundle misses stage(s) {missing}")
     present = (*STAGES, *(s for s in OPTIONAL_STAGES if s in stages_raw))
-    stages = {s: StageSpec.from_dict(s, stages_raw[s]) for s in present}
+    try:
+        stages = {s: StageSpec.from_dict(s, stages_raw[s]) for s in present}
+    except BundleError as e:
+        raise BundleError(f"{mpath}: {e}") from None
     for spec in stages.values():
         fpath = root / spec.file
         if not fpath.is_file():
@@ -494,7 +512,12 @@ def load_bundle(path: str | Path) -> Bundle:
     cfg = manifest.get("model_config")
     if not isinstance(cfg, dict):
         raise BundleError(f"{mpath}: 'model_config' must be an object")
-    if manifest.get("config_sha256") != config_sha256(cfg):
+    try:
+        cfg_sha = config_sha256(cfg)
+    except ValueError as e:  # NaN or inf, which strict JSON has no words for
+        raise BundleError(f"{mpath}: 'model_config' holds a number that is not finite ({e})"
+                          ) from None
+    if manifest.get("config_sha256") != cfg_sha:
         raise BundleError(f"{mpath}: 'config_sha256' does not match the model_config it "
                           "describes (was the manifest edited?)")
     try:
@@ -507,15 +530,50 @@ def load_bundle(path: str | Path) -> Bundle:
         raise BundleError(f"{mpath}: 'inference' must be an object")
     SessionSettings.from_manifest(inference.get("session"), str(mpath))
     mesh_grid = inference.get("mesh_grid")
-    if mesh_grid is not None and (isinstance(mesh_grid, bool) or not isinstance(mesh_grid, int)
-                                  or mesh_grid < 2):
+    if mesh_grid is not None and not _is_int(mesh_grid, 2):
         raise BundleError(f"{mpath}: 'inference.mesh_grid' must be an int >= 2, got "
                           f"{mesh_grid!r}")
     classes = cfg.get("classes")
     if not isinstance(classes, list) or not classes or not all(isinstance(c, str)
                                                                for c in classes):
         raise BundleError(f"{mpath}: model_config 'classes' must be a non-empty list of names")
+    _check_described_sections(manifest, mpath)
     return Bundle(root=root, manifest=manifest, glue=glue, classes=tuple(classes), stages=stages)
+
+
+_DECODE_THRESHOLDS = ("default_score_threshold", "default_score_threshold_no_boxes",
+                      "default_score_threshold_detector2d")
+
+
+def _check_described_sections(manifest: Mapping[str, Any], where: Path) -> None:
+    """What :class:`Bundle`'s properties read besides the checked sections: ``model`` (name
+    and version), ``inference.keyframes``, the ``decode`` thresholds and ``model_config``'s
+    ``shape_grid``; each may be absent, and is refused here when it has the wrong type (the
+    properties would raise later, far from the manifest)."""
+    model = manifest.get("model", {})
+    if not isinstance(model, Mapping) or any(
+            not isinstance(model.get(k, ""), str) for k in ("name", "version")):
+        raise BundleError(f"{where}: 'model' must be an object whose 'name' and 'version' are "
+                          f"strings, got {model!r}")
+    keyframes = manifest.get("inference", {}).get("keyframes")
+    if keyframes is not None and not _is_int(keyframes, 1):
+        raise BundleError(f"{where}: 'inference.keyframes' must be an int >= 1, got "
+                          f"{keyframes!r}")
+    decode = manifest.get("decode", {})
+    if not isinstance(decode, Mapping):
+        raise BundleError(f"{where}: 'decode' must be an object, got {type(decode).__name__}")
+    for key in _DECODE_THRESHOLDS:
+        t = decode.get(key)
+        if t is not None and not is_finite_number(t):
+            raise BundleError(f"{where}: 'decode.{key}' must be a number, got {t!r}")
+    grid = manifest["model_config"].get("shape_grid")
+    if grid is not None and not _is_int(grid, 2):
+        raise BundleError(f"{where}: model_config 'shape_grid' must be an int >= 2, got "
+                          f"{grid!r}")
+
+
+def _is_int(value: Any, least: int) -> bool:
+    return not isinstance(value, bool) and isinstance(value, int) and value >= least
 
 
 def _check_no_box_stages(stages: Mapping[str, StageSpec], where: Path) -> None:
@@ -614,7 +672,9 @@ def create_sessions(
     providers: see :func:`resolve_providers` (default CPU only; CUDA / TensorRT when asked,
     with CPU last; an unavailable one raises unless ``fallback``). threads: intra-op threads
     per session (None: onnxruntime's default, one per physical core). Graph optimisation is
-    ORT_ENABLE_ALL. Each graph's ``config_sha256`` metadata must match the manifest's.
+    ORT_ENABLE_ALL. Each graph must load, its ``config_sha256`` metadata match the
+    manifest's, and its inputs and outputs be the manifest's (names, dtypes, ranks, fixed
+    sizes); BundleError naming the stage and file otherwise.
     settings: the memory settings (default the bundle's :attr:`Bundle.session_settings`);
     cpu_mem_arena overrides theirs, e.g. False so that memory a stage frees goes back to the
     allocator (the benchmark's peak-memory runs). Run the sessions with
@@ -639,19 +699,48 @@ def create_sessions(
         opts.enable_mem_pattern = base.mem_pattern
         opts.add_session_config_entry("session.intra_op.allow_spinning",
                                       "1" if base.intra_op_spinning else "0")
-        sess = ort.InferenceSession(str(bundle.stage_path(stage)), sess_options=opts,
-                                    providers=chosen)
+        file = bundle.stages[stage].file
+        try:
+            sess = ort.InferenceSession(str(bundle.stage_path(stage)), sess_options=opts,
+                                        providers=chosen)
+        except Exception as e:  # onnxruntime's InvalidProtobuf, Fail, ... share no base class
+            raise BundleError(f"stage {stage!r}: onnxruntime cannot load {file!r} "
+                              f"({type(e).__name__}: {e})") from None
         meta = sess.get_modelmeta().custom_metadata_map
         if meta.get("config_sha256") != bundle.config_sha256:
-            raise BundleError(f"stage {stage!r}: {bundle.stages[stage].file!r} was exported "
+            raise BundleError(f"stage {stage!r}: {file!r} was exported "
                               f"with config {meta.get('config_sha256')!r}, the manifest has "
                               f"{bundle.config_sha256!r}")
-        names = tuple(i.name for i in sess.get_inputs())
-        if set(names) != set(bundle.stages[stage].input_names):
-            raise BundleError(f"stage {stage!r}: graph inputs {list(names)} differ from the "
-                              f"manifest's {list(bundle.stages[stage].input_names)}")
+        _check_graph_interface(bundle.stages[stage], sess)
         sessions[stage] = sess
     return sessions
+
+
+_ORT_DTYPES = {"tensor(float)": "float32", "tensor(int64)": "int64"}
+
+
+def _check_graph_interface(spec: StageSpec, session: Any) -> None:
+    """The stage's graph takes exactly the manifest's inputs and gives its outputs, each of the
+    manifest's dtype and rank, and of its size on every axis the graph fixes (what
+    :func:`check_stage_inputs` holds the arrays to, so that onnxruntime never sees others)."""
+    names = [a.name for a in session.get_inputs()]
+    if set(names) != set(spec.input_names):
+        raise BundleError(f"stage {spec.name!r}: graph inputs {names} of {spec.file!r} differ "
+                          f"from the manifest's {list(spec.input_names)}")
+    outputs = {a.name: a for a in session.get_outputs()}
+    lacking = [n for n in spec.output_names if n not in outputs]
+    if lacking:
+        raise BundleError(f"stage {spec.name!r}: {spec.file!r} has no output(s) {lacking} "
+                          f"(its outputs: {list(outputs)})")
+    graph = {a.name: a for a in session.get_inputs()} | outputs
+    for t in (*spec.inputs, *spec.outputs):
+        arg = graph[t.name]
+        dtype, dims = _ORT_DTYPES.get(arg.type, arg.type), list(arg.shape)
+        if dtype != t.dtype or len(dims) != t.rank or any(
+                isinstance(g, int) and g != d for g, d in zip(dims, t.shape)):
+            raise BundleError(f"stage {spec.name!r}: {t.name!r} is {dtype} of shape "
+                              f"{tuple(dims)} in {spec.file!r} but {t.dtype} of shape "
+                              f"{t.shape_str()} in the manifest")
 
 
 def stage_run_options(session: Any, settings: SessionSettings) -> Any:

@@ -8,6 +8,9 @@ parameters and returns a typed record of exactly the arrays the next learned sta
 
 from __future__ import annotations
 
+import functools
+import math
+import typing
 from collections.abc import Mapping, Sequence
 from dataclasses import MISSING, dataclass, fields, replace
 from typing import Any
@@ -109,6 +112,12 @@ class GlueParams:
         if vals["point_sampling"] not in ("scatter", "grid"):
             raise ValueError(f"point_sampling must be 'scatter' or 'grid', got "
                              f"{vals['point_sampling']!r}")
+        size = vals["image_size"]
+        if len(size) != 2 or not all(isinstance(v, int) and not isinstance(v, bool) and v > 0
+                                     for v in size):
+            raise ValueError(f"image_size must be two positive ints (width, height), got "
+                             f"{list(size)!r}")
+        _check_plain_types(cls, vals)
         return cls(**vals)
 
     def point_budget(self, whole_images: bool) -> int:
@@ -125,6 +134,46 @@ class GlueParams:
     def feature_size(self) -> tuple[int, int]:
         s = self.feature_stride
         return (self.image_size[0] // s, self.image_size[1] // s)
+
+
+def is_finite_number(value: Any) -> bool:
+    """Whether a value read from JSON is a finite number: an int (not a bool) or a float
+    that is neither NaN nor infinite, and an int within float's range."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return False
+    try:
+        return math.isfinite(value)
+    except OverflowError:  # an int of more than 308 digits
+        return False
+
+
+def _check_plain_types(cls: type, vals: Mapping[str, Any]) -> None:
+    """ValueError naming the first of ``vals`` whose field of ``cls`` is a bool, int, float
+    (finite) or str and whose value is not one (an int passes for a float; a bool for nothing
+    else). Fields of other types are checked where they are parsed."""
+    hints = _field_types(cls)
+    for name, value in vals.items():
+        kind = hints.get(name)
+        if kind is bool:
+            ok = isinstance(value, bool)
+        elif kind is int:
+            ok = isinstance(value, int) and not isinstance(value, bool)
+        elif kind is float:
+            ok = is_finite_number(value)
+        elif kind is str:
+            ok = isinstance(value, str)
+        else:
+            continue
+        if not ok:
+            raise ValueError(f"{name} must be {'an' if kind is int else 'a'} "
+                             f"{getattr(kind, '__name__', kind)}, got {value!r}")
+
+
+@functools.cache
+def _field_types(cls: type) -> dict[str, Any]:
+    """The resolved annotations of a dataclass (``from __future__ import annotations`` leaves
+    strings, which ``get_type_hints`` compiles: once per class here)."""
+    return typing.get_type_hints(cls)
 
 
 @dataclass(frozen=True, eq=False)

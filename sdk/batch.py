@@ -27,7 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
 
-from runtime.bundle import MANIFEST_NAME, file_sha256, load_bundle
+from runtime.bundle import MANIFEST_NAME, file_sha256, is_plain_file_name, load_bundle
 from runtime.scene import SceneWarning
 from sdk.detector2d_choice import Detector2DChoice
 
@@ -306,7 +306,7 @@ def write_bundle_files(files: Mapping[str, bytes], directory: str | Path) -> Pat
     out = Path(directory)
     out.mkdir(parents=True, exist_ok=True)
     for name, data in files.items():
-        if Path(name).name != name or name in ("", ".", ".."):
+        if not is_plain_file_name(name):
             raise ValueError(f"bundle file name {name!r} is not a plain file name")
         (out / name).write_bytes(data)
     return out

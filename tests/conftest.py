@@ -7,12 +7,22 @@ onnxruntime alone."""
 from __future__ import annotations
 
 import os
+from datetime import timedelta
 from pathlib import Path
 from typing import NoReturn
 
 import pytest
+from hypothesis import HealthCheck, settings
 
 SCENE_SIZE = (160, 120)  # (width, height) of the small generated scene
+
+settings.register_profile("property", max_examples=1000, derandomize=True, database=None,
+                          deadline=timedelta(seconds=5),
+                          suppress_health_check=[HealthCheck.too_slow])
+"""The property tests' settings (``@settings(settings.get_profile("property"))``): 1,000
+examples, fixed so that CI is deterministic, none remembered between runs; the deadline only
+flags an example far too slow (a hang is a watchdog's to stop). Registered, never loaded: the
+other users of hypothesis (schemathesis) keep their own."""
 
 
 SMALL = dict(image_size=(64, 48), min_spacing=0.08, max_points=400, voxel_size=0.08,

@@ -1,7 +1,8 @@
 """Loading and verifying a bundle, building its sessions and checking stage inputs.
 
-The bundle here is hand-made (tiny onnx graphs from onnx.helper, no torch), so these tests
-exercise runtime/bundle.py alone; tests/export covers real exported bundles."""
+The bundle here is hand-made (``bundle_dir``: tiny onnx graphs from onnx.helper, no torch, in
+tests/runtime/conftest.py), so these tests exercise runtime/bundle.py alone; tests/export
+covers real exported bundles."""
 
 from __future__ import annotations
 
@@ -26,57 +27,7 @@ from runtime.bundle import (
     run_stage,
     stage_run_options,
 )
-from runtime.glue import GlueParams
 from runtime.pipeline import OnnxStageRunner
-from train.config import ModelConfig
-
-onnx = pytest.importorskip("onnx")
-helper = onnx.helper
-
-INPUTS = [
-    {"name": "x", "dtype": "float32", "shape": ["points", 3], "dynamic_axes": {"0": "points"}},
-    {"name": "idx", "dtype": "int64", "shape": ["points"], "dynamic_axes": {"0": "points"}},
-]
-OUTPUTS = [{"name": "y", "dtype": "float32", "shape": ["points"], "dynamic_axes": {"0": "points"}}]
-
-
-def _tiny_graph(path, config_sha):
-    """y = sum(x, axis=1) + float(idx), with the metadata an export writes."""
-    x = helper.make_tensor_value_info("x", onnx.TensorProto.FLOAT, ["points", 3])
-    idx = helper.make_tensor_value_info("idx", onnx.TensorProto.INT64, ["points"])
-    y = helper.make_tensor_value_info("y", onnx.TensorProto.FLOAT, ["points"])
-    axes = helper.make_tensor("axes", onnx.TensorProto.INT64, [1], [1])
-    nodes = [
-        helper.make_node("ReduceSum", ["x", "axes"], ["s"], keepdims=0),
-        helper.make_node("Cast", ["idx"], ["f"], to=onnx.TensorProto.FLOAT),
-        helper.make_node("Add", ["s", "f"], ["y"]),
-    ]
-    graph = helper.make_graph(nodes, "tiny", [x, idx], [y], initializer=[axes])
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
-    model.ir_version = 10
-    helper.set_model_props(model, {"format_version": FORMAT_VERSION,
-                                   "config_sha256": config_sha})
-    onnx.checker.check_model(model)
-    onnx.save(model, str(path))
-
-
-@pytest.fixture()
-def bundle_dir(tmp_path):
-    cfg = json.loads(json.dumps(ModelConfig(image_size=(64, 48)).to_dict()))
-    sha = config_sha256(cfg)
-    glue = GlueParams.from_config(cfg)
-    stages = {}
-    for stage in STAGES:
-        _tiny_graph(tmp_path / f"{stage}.onnx", sha)
-        stages[stage] = {"file": f"{stage}.onnx",
-                         "sha256": file_sha256(tmp_path / f"{stage}.onnx"),
-                         "inputs": INPUTS, "outputs": OUTPUTS}
-    glue_section = {k: (list(v) if isinstance(v, tuple) else v)
-                    for k, v in glue.__dict__.items()}
-    manifest = {"format_version": FORMAT_VERSION, "model_config": cfg, "config_sha256": sha,
-                "glue": glue_section, "classes": cfg["classes"], "stages": stages}
-    (tmp_path / "manifest.json").write_text(json.dumps(manifest, indent=2))
-    return tmp_path
 
 
 def _edit_manifest(root, fn):
@@ -173,8 +124,8 @@ def test_create_sessions_builds_one_cpu_session_per_stage(bundle_dir):
     np.testing.assert_allclose(out["y"], 3.0 + np.arange(5), rtol=0, atol=0)
 
 
-def test_create_sessions_refuses_a_graph_of_another_config(bundle_dir, tmp_path):
-    _tiny_graph(tmp_path / "other.onnx", "0" * 64)
+def test_create_sessions_refuses_a_graph_of_another_config(bundle_dir, tiny_graph, tmp_path):
+    tiny_graph(tmp_path / "other.onnx", "0" * 64)
     shutil.copy(tmp_path / "other.onnx", bundle_dir / "backbone.onnx")
     _edit_manifest(bundle_dir, lambda m: m["stages"]["backbone"].update(
         sha256=file_sha256(bundle_dir / "backbone.onnx")))
@@ -316,13 +267,15 @@ def test_load_bundle_refuses_a_refine_section_that_disagrees(bundle_dir):
         load_bundle(bundle_dir)
 
 
-def _add_no_box_stages(root, names, outputs=OUTPUTS):
+def _add_no_box_stages(root, names, outputs=None):
     def add(m):
+        backbone = m["stages"]["backbone"]
         for name in names:
             shutil.copy(root / "backbone.onnx", root / f"{name}.onnx")
             m["stages"][name] = {"file": f"{name}.onnx",
                                  "sha256": file_sha256(root / f"{name}.onnx"),
-                                 "inputs": INPUTS, "outputs": outputs}
+                                 "inputs": backbone["inputs"],
+                                 "outputs": outputs or backbone["outputs"]}
     _edit_manifest(root, add)
 
 
@@ -338,7 +291,93 @@ def test_a_bundle_has_the_no_box_detector_whole_or_not_at_all(bundle_dir):
 
 
 def test_a_no_box_stage_with_another_interface_is_refused(bundle_dir):
-    other = [{**OUTPUTS[0], "name": "z"}]
+    spec = json.loads((bundle_dir / "manifest.json").read_text())["stages"]["backbone"]
+    other = [{**spec["outputs"][0], "name": "z"}]
     _add_no_box_stages(bundle_dir, ["backbone_no_box", "proposal_no_box"], outputs=other)
     with pytest.raises(BundleError, match="'backbone_no_box' must have the inputs and outputs"):
         load_bundle(bundle_dir)
+
+
+# --------------------------------------------------------------------------------------------
+# The manifest's guards: stage files inside the bundle, checksums in their format, graph
+# inputs under the manifest's names
+
+
+@pytest.mark.parametrize("file", [
+    "../{dir}/backbone.onnx", "{abs}", "sub/backbone.onnx", "./backbone.onnx", "..", ".", "",
+    "backbone.onnx/", "..\\backbone.onnx", "backbone\0.onnx", 7, None,
+])
+def test_a_stage_file_outside_the_bundle_is_refused_even_with_the_right_checksum(bundle_dir,
+                                                                                 file):
+    if isinstance(file, str):  # each names the real backbone.onnx, or nothing
+        file = file.format(dir=bundle_dir.name, abs=bundle_dir.resolve() / "backbone.onnx")
+    _edit_manifest(bundle_dir, lambda m: m["stages"]["backbone"].update(file=file))
+    with pytest.raises(BundleError) as info:
+        load_bundle(bundle_dir)
+    assert str(info.value) == (f"{bundle_dir / 'manifest.json'}: manifest stage 'backbone': "
+                               f"'file' must be a plain file name, got {file!r}")
+
+
+@pytest.mark.parametrize("sha", [
+    "0" * 63, "0" * 65, "g" * 64, " " + "0" * 63, "0" * 63 + "\n", "sha256:" + "0" * 57,
+    123, None, ["0" * 64],
+])
+def test_a_checksum_that_is_not_64_hex_digits_is_refused_before_any_file_is_read(bundle_dir,
+                                                                                 sha):
+    (bundle_dir / "backbone.onnx").unlink()  # the format is checked first
+    _edit_manifest(bundle_dir, lambda m: m["stages"]["backbone"].update(sha256=sha))
+    with pytest.raises(BundleError, match=r"manifest.json: manifest stage 'backbone': "
+                                          r"'sha256' must be 64 hex digits, got "):
+        load_bundle(bundle_dir)
+
+
+def test_a_checksum_in_capitals_is_the_same_checksum(bundle_dir):
+    _edit_manifest(bundle_dir, lambda m: m["stages"]["proposal"].update(
+        sha256=m["stages"]["proposal"]["sha256"].upper()))
+    assert load_bundle(bundle_dir).stages["proposal"].sha256 == file_sha256(
+        bundle_dir / "proposal.onnx")
+
+
+def _replace_graph(root, stage, write):
+    write(root / f"{stage}.onnx")
+    _edit_manifest(root, lambda m: m["stages"][stage].update(
+        sha256=file_sha256(root / f"{stage}.onnx")))
+
+
+def test_a_graph_whose_inputs_the_manifest_names_otherwise_is_refused(bundle_dir, tiny_graph):
+    sha = load_bundle(bundle_dir).config_sha256
+    _replace_graph(bundle_dir, "backbone", lambda p: tiny_graph(p, sha, ("x", "points")))
+    with pytest.raises(BundleError) as info:
+        create_sessions(load_bundle(bundle_dir), threads=1)
+    assert str(info.value) == ("stage 'backbone': graph inputs ['x', 'points'] of "
+                               "'backbone.onnx' differ from the manifest's ['x', 'idx']")
+    # the manifest naming the graph's inputs makes it a bundle again
+    _edit_manifest(bundle_dir, lambda m: m["stages"]["backbone"]["inputs"][1].update(
+        name="points"))
+    sessions = create_sessions(load_bundle(bundle_dir), threads=1)
+    assert [i.name for i in sessions["backbone"].get_inputs()] == ["x", "points"]
+
+
+def test_a_graph_onnxruntime_cannot_load_is_a_bundle_error_naming_the_file(bundle_dir):
+    _replace_graph(bundle_dir, "point_features", lambda p: p.write_bytes(b"\x08\x07garbage"))
+    b = load_bundle(bundle_dir)  # its checksum matches: only onnxruntime can tell
+    with pytest.raises(BundleError, match=r"stage 'point_features': onnxruntime cannot load "
+                                          r"'point_features.onnx' \(InvalidProtobuf: "):
+        create_sessions(b, threads=1)
+
+
+@pytest.mark.parametrize(("edit", "says"), [
+    (lambda spec: spec["inputs"][1].update(dtype="float32"),
+     r"'idx' is int64 of shape \('points',\) in 'backbone.onnx' but float32 of shape \(points\)"),
+    (lambda spec: spec["inputs"][0].update(shape=["points", 4]),
+     r"'x' is float32 of shape \('points', 3\) in 'backbone.onnx' but float32 of shape "
+     r"\(points, 4\)"),
+    (lambda spec: spec["outputs"][0].update(name="z"),
+     r"'backbone.onnx' has no output\(s\) \['z'\]"),
+])
+def test_a_manifest_that_describes_a_graph_otherwise_is_refused_with_its_sessions(bundle_dir,
+                                                                                  edit, says):
+    _edit_manifest(bundle_dir, lambda m: edit(m["stages"]["backbone"]))
+    b = load_bundle(bundle_dir)  # the manifest alone is consistent
+    with pytest.raises(BundleError, match=r"stage 'backbone': " + says):
+        create_sessions(b, threads=1)

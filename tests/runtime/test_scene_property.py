@@ -31,14 +31,13 @@ import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
-from datetime import timedelta
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, event, given, settings
+from hypothesis import event, given, settings
 from hypothesis import strategies as st
 
 from runtime.scene import (
@@ -53,10 +52,7 @@ from runtime.scene import (
     write_scene,
 )
 
-PROPERTY = settings(max_examples=1000, derandomize=True, database=None,
-                    deadline=timedelta(seconds=5), suppress_health_check=[HealthCheck.too_slow])
-"""Fixed examples (CI is deterministic); the deadline only flags a read that is far too slow,
-the watchdog below stops one that blocks."""
+PROPERTY = settings(settings.get_profile("property"))  # tests/conftest.py
 
 HANG_SECONDS = 20.0
 SIZE = (16, 12)  # (width, height) of the colour frames
