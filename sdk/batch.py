@@ -38,6 +38,10 @@ otherwise)."""
 FLEET_HINT = "pip install 'scatterdet[fleet]'"
 """What to install for Ray and pyarrow (the ``fleet`` extra)."""
 
+MAX_SCENE_ID_BYTES = 230
+"""The longest scene id (its directory name), UTF-8 bytes: its error record's temporary name
+``.<id>.json.<pid>.tmp`` must fit the 255 bytes of a file name."""
+
 
 class SceneTask(NamedTuple):
     """One scene of a job: ``scene_id`` (its directory name, the name of its results) and
@@ -217,9 +221,15 @@ def list_scenes(source: str | Path, exclude: str | Path | None = None) -> list[S
     ``path`` column (or a single column) of scene paths, or a text file of one path per line
     (blank lines and ``#`` comments skipped). Relative paths in a listing are taken from the
     listing's folder. Each scene's id is its directory name; two scenes of one name are an
-    error (their results would collide).
+    error (their results would collide), and so are a path holding NUL, a name that is not
+    UTF-8 and one longer than :data:`MAX_SCENE_ID_BYTES` (no result file could carry it).
+    Raises ValueError naming the source and the entry.
     """
     src = Path(source)
+    try:
+        src.stat()
+    except (OSError, ValueError) as exc:  # missing, a name too long, a NUL in it
+        raise ValueError(f"{src}: no such directory or listing file ({exc})") from None
     if src.is_dir():
         if (src / "color").is_dir():
             raise ValueError(f"{src}: is a scene itself (it has color/); give the folder of "
@@ -277,9 +287,20 @@ def _tasks(paths: Sequence[str], where: Path) -> list[SceneTask]:
     tasks: list[SceneTask] = []
     seen: dict[str, str] = {}
     for p in paths:
+        if "\0" in p:
+            raise ValueError(f"{where}: {p!r} holds a NUL character, which no path can")
         scene_id = Path(p).name
         if scene_id in ("", ".", ".."):
             raise ValueError(f"{where}: {p!r} does not name a scene directory")
+        try:
+            size = len(scene_id.encode("utf-8"))
+        except UnicodeEncodeError:  # a directory name that is not UTF-8 (surrogate escapes)
+            raise ValueError(f"{where}: the scene name {scene_id!r} is not UTF-8, which the "
+                             "results table stores names in") from None
+        if size > MAX_SCENE_ID_BYTES:
+            raise ValueError(f"{where}: the scene name {scene_id[:40]!r}... is {size} bytes "
+                             f"long; its result files need names of at most "
+                             f"{MAX_SCENE_ID_BYTES}")
         if scene_id in seen:
             raise ValueError(f"{where}: two scenes are named {scene_id!r} ({seen[scene_id]} and "
                              f"{p}); their results would land in one folder")

@@ -91,6 +91,7 @@ def run_batch(tasks: Sequence[SceneTask], store: ResultStore, engine: Engine, *,
 
     todo = [t for t in tasks if not store.is_done(t)]
     skipped = len(tasks) - len(todo)
+    store.remove_temporaries(todo)  # what a killed run was writing
     failures: list[tuple[str, str]] = []
     sources: Counter[str] = Counter()
     answered: set[str] = set()

@@ -10,9 +10,10 @@
     OUT/summary.json                        the counts of the latest run
 
 Only the driver process writes here (workers send their results back), each file through a
-temporary name and an atomic rename, so an interrupted job leaves whole files. A scene is
-done when its ``batch.json`` names the job's bundle checksum and options and its files exist;
-a re-run skips those and finishes the rest. Torch-free; pyarrow is imported only to write the
+temporary name and an atomic rename, so an interrupted job leaves whole files (and at most the
+temporary file it was writing, which the next run removes). A scene is done when its
+``batch.json`` names the job's bundle checksum and options and its files exist; a re-run skips
+those and finishes the rest. Torch-free; pyarrow is imported only to write the
 Parquet table (without it the table is left out and the summary says so).
 """
 
@@ -20,6 +21,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import time
 from collections.abc import Mapping, Sequence
@@ -165,6 +167,23 @@ class ResultStore:
         os.replace(tmp, self.table_path)
         return table.num_rows
 
+    def remove_temporaries(self, tasks: Sequence[SceneTask]) -> int:
+        """Remove the temporary files (``.<name>.<pid>.tmp``) that an interrupted run left
+        unrenamed, in OUT, OUT/errors and the folders of ``tasks``: the scenes not done (a run
+        killed while writing a scene's files leaves that scene not done, its record being
+        written last). Returns how many were removed."""
+        removed = 0
+        for folder in (self.out, self.errors_dir, *(self.scene_dir(t.scene_id) for t in tasks)):
+            try:
+                entries = list(os.scandir(folder))
+            except (FileNotFoundError, NotADirectoryError):
+                continue
+            for entry in entries:
+                if _TEMPORARY.fullmatch(entry.name) and entry.is_file(follow_symlinks=False):
+                    os.unlink(entry.path)
+                    removed += 1
+        return removed
+
     def write_summary(self, summary: Mapping[str, Any]) -> Path:
         path = self.out / SUMMARY
         _write_atomic(path, _json_bytes(dict(summary)))
@@ -181,6 +200,10 @@ def _now() -> str:
 
 def _tmp_name(path: Path) -> Path:
     return path.with_name(f".{path.name}.{os.getpid()}.tmp")
+
+
+_TEMPORARY = re.compile(r"\..+\.[0-9]+\.tmp")
+"""What :func:`_tmp_name` makes."""
 
 
 def _write_atomic(path: Path, data: bytes) -> None:

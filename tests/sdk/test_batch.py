@@ -224,3 +224,132 @@ def test_batch_refuses_bad_detector2d_flags_before_any_scene_runs(tmp_path, caps
                        "--no-progress", *argv])
     assert rc == 2 and says in capsys.readouterr().err
     assert not (tmp_path / "out" / "errors").exists()
+
+
+def test_an_out_folder_inside_the_input_folder_is_not_taken_for_a_scene(batch_scenes, tmp_path,
+                                                                        monkeypatch, capsys):
+    scans = tmp_path / "scans"
+    for scene_id in GOOD[:2]:
+        shutil.copytree(batch_scenes / scene_id, scans / scene_id)
+    monkeypatch.chdir(scans)  # --out given relative to the working folder, inside INPUT
+    for run in range(2):
+        rc = sdk.cli.main(["batch", str(scans), "--out", "results", "--no-progress"])
+        line = _summary_line(capsys.readouterr().out)
+        assert rc == 0
+        assert ("2 scenes: 2 processed, 0 already done, 0 failed" if run == 0
+                else "2 scenes: 0 processed, 2 already done, 0 failed") in line
+    assert sorted(p.name for p in (scans / "results" / "scenes").iterdir()) == GOOD[:2]
+    assert not (scans / "results" / "errors").exists()
+    # nor through a link to it
+    (tmp_path / "link").symlink_to(scans / "results")
+    info = bundle_info(default_bundle_path())
+    store = ResultStore(tmp_path / "link", info, BatchOptions())
+    assert [t.scene_id for t in list_scenes(scans, exclude=store.out)] == GOOD[:2]
+
+
+def _outcome(scene_id, ok=True, labels=("chair",), error=""):
+    from sdk.batch import SceneOutcome
+
+    detections = [{"label": label, "score": 0.5, "center": [0.0, 1.0, 0.5],
+                   "size": [0.5, 0.5, 0.8], "yaw": 0.1} for label in labels]
+    text = json.dumps({"detections": detections, "box_source": "given"}) + "\n"
+    return SceneOutcome(scene_id, f"/scans/{scene_id}", ok=ok, result_json=text if ok else "",
+                        glb=b"glTF" if ok else b"", detections=len(detections) if ok else 0,
+                        box_source="given" if ok else "", error=error,
+                        error_type="" if ok else "SceneError")
+
+
+def _tasks(*ids):
+    return [SceneTask(i, f"/scans/{i}") for i in ids]
+
+
+def test_a_failed_rewrite_removes_the_earlier_result_of_the_scene(tmp_path):
+    pq = pytest.importorskip("pyarrow.parquet")
+    info = bundle_info(default_bundle_path())
+    earlier = ResultStore(tmp_path, info, BatchOptions(glb=True))
+    run_batch(_tasks("a", "b"), earlier, lambda todo: iter([_outcome("a"), _outcome("b")]),
+              progress=False)
+    assert (tmp_path / "scenes" / "a" / "scene.glb").is_file()
+    assert pq.read_table(tmp_path / "detections.parquet").num_rows == 2
+
+    # other options: a job of its own; "a" fails this time, "b" is rewritten
+    store = ResultStore(tmp_path, info, BatchOptions())
+    summary = run_batch(_tasks("a", "b"), store, lambda todo: iter(
+        [_outcome("a", ok=False, error="color/0.jpg: cannot decode"),
+         _outcome("b", labels=("sofa", "bed"))]), progress=False)
+    assert (summary.processed, summary.skipped, summary.failed) == (1, 0, 1)
+    # no result of another job is left beside the error record, nor counted in the table
+    assert not (tmp_path / "scenes" / "a").exists()
+    error = json.loads((tmp_path / "errors" / "a.json").read_text())
+    assert error["error"] == "color/0.jpg: cannot decode" and error["options"]["glb"] is False
+    rows = pq.read_table(tmp_path / "detections.parquet").to_pylist()
+    assert sorted((r["scene_id"], r["label"]) for r in rows) == [("b", "bed"), ("b", "sofa")]
+    assert not (tmp_path / "scenes" / "b" / "scene.glb").exists()  # only with --glb
+    assert not earlier.is_done(_tasks("a")[0]) and not earlier.is_done(_tasks("b")[0])
+    # the earlier job's options again: both run again, the error record goes
+    summary = run_batch(_tasks("a", "b"), earlier, lambda todo: iter(
+        [_outcome(t.scene_id) for t in todo]), progress=False)
+    assert (summary.processed, summary.skipped, summary.failed) == (2, 0, 0)
+    assert not (tmp_path / "errors" / "a.json").exists()
+
+
+def test_a_write_that_fails_midway_leaves_the_scene_not_done_and_whole(tmp_path, monkeypatch):
+    import sdk.batch_store
+
+    store = ResultStore(tmp_path, bundle_info(default_bundle_path()), BatchOptions(glb=True))
+    run_batch(_tasks("a"), store, lambda todo: iter([_outcome("a")]), progress=False)
+    write = sdk.batch_store._write_atomic
+
+    def full_disk(path, data):
+        if path.name == "scene.glb":
+            raise OSError(28, "No space left on device")
+        write(path, data)
+
+    monkeypatch.setattr(sdk.batch_store, "_write_atomic", full_disk)
+    rewrite = ResultStore(tmp_path, store.bundle, BatchOptions(glb=True, max_frames=4))
+    with pytest.raises(OSError, match="No space left"):
+        run_batch(_tasks("a"), rewrite, lambda todo: iter([_outcome("a", labels=("bed",))]),
+                  progress=False)
+    folder = tmp_path / "scenes" / "a"
+    assert not (folder / "batch.json").exists()  # neither job's result counts
+    assert not store.is_done(_tasks("a")[0]) and not rewrite.is_done(_tasks("a")[0])
+    assert json.loads((folder / "detections.json").read_text())["detections"][0]["label"] == "bed"
+    monkeypatch.setattr(sdk.batch_store, "_write_atomic", write)
+    summary = run_batch(_tasks("a"), rewrite, lambda todo: iter([_outcome("a", labels=("bed",))]),
+                        progress=False)
+    assert summary.processed == 1 and rewrite.is_done(_tasks("a")[0])
+    assert sorted(p.name for p in folder.iterdir()) == ["batch.json", "detections.json",
+                                                         "scene.glb"]
+
+
+def test_a_retried_task_answered_twice_is_written_and_counted_once(tmp_path):
+    pq = pytest.importorskip("pyarrow.parquet")
+    store = ResultStore(tmp_path, bundle_info(default_bundle_path()), BatchOptions())
+    answers = [_outcome("a", labels=("chair",)), _outcome("b", ok=False, error="bad pose"),
+               _outcome("a", labels=("sofa", "bed")),  # a retry of "a" that ran again
+               _outcome("b", ok=False, error="bad pose"), _outcome("c")]
+    summary = run_batch(_tasks("a", "b", "c"), store, lambda todo: iter(answers),
+                        progress=False)
+    assert (summary.scenes, summary.processed, summary.failed) == (3, 2, 1)
+    assert summary.failures == (("b", "bad pose"),) and summary.exit_code == 1
+    assert summary.box_sources == {"given": 2}
+    data = json.loads((tmp_path / "scenes" / "a" / "detections.json").read_text())
+    assert [d["label"] for d in data["detections"]] == ["chair"]  # the first answer stands
+    rows = pq.read_table(tmp_path / "detections.parquet").to_pylist()
+    assert sorted((r["scene_id"], r["label"]) for r in rows) == [("a", "chair"), ("c", "chair")]
+
+
+def test_a_run_removes_the_temporary_files_a_killed_run_left(tmp_path):
+    store = ResultStore(tmp_path, bundle_info(default_bundle_path()), BatchOptions())
+    run_batch(_tasks("a", "b"), store, lambda todo: iter([_outcome("a")]), progress=False)
+    left = [tmp_path / ".detections.parquet.4242.tmp", tmp_path / "errors" / ".b.json.17.tmp",
+            tmp_path / "scenes" / "b" / ".detections.json.17.tmp"]
+    kept = [tmp_path / "notes.tmp", tmp_path / "scenes" / "a" / ".batch.json.99.tmp"]
+    for path in left + kept:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text('{"trunc')
+    summary = run_batch(_tasks("a", "b"), store, lambda todo: iter([_outcome("b")]),
+                        progress=False)
+    assert (summary.processed, summary.skipped) == (1, 1)
+    assert not any(p.exists() for p in left)
+    assert all(p.exists() for p in kept)  # not ours, or in a scene that is done
