@@ -224,8 +224,15 @@ def scale_intrinsics(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
     return out
 
 
+INTRINSICS_TOLERANCE = 1e-6
+"""How far the fixed entries of K (K[1,0], K[2,0], K[2,1] = 0, K[2,2] = 1) may lie from their
+values."""
+
+
 def validate_intrinsics(matrix: Any, where: str) -> np.ndarray:
-    """Check a 3x3 or 4x4 intrinsics matrix; return K (3, 3) float64.
+    """Check a 3x3 or 4x4 intrinsics matrix; return K (3, 3) float64 with its fixed entries
+    exact (0 below the diagonal, K[2,2] = 1): within ``INTRINSICS_TOLERANCE`` they are noise,
+    which scaling K to another image size would otherwise grow past the tolerance.
 
     Raises SceneError when the shape is wrong, values are not finite, or K is singular.
     """
@@ -239,10 +246,13 @@ def validate_intrinsics(matrix: Any, where: str) -> np.ndarray:
     if fx <= 0 or fy <= 0:
         raise SceneError(f"{where}: focal lengths must be positive, got fx={fx:g}, fy={fy:g}")
     lower = (abs(K[1, 0]), abs(K[2, 0]), abs(K[2, 1]), abs(K[2, 2] - 1))
-    if max(lower) > 1e-6:
+    if max(lower) > INTRINSICS_TOLERANCE:
         raise SceneError(
             f"{where}: intrinsics must be [[fx,s,cx],[0,fy,cy],[0,0,1]], got {K.tolist()}"
         )
+    K = K.copy()  # (K may be a view of the caller's array)
+    K[1, 0] = K[2, 0] = K[2, 1] = 0.0
+    K[2, 2] = 1.0
     return K
 
 
@@ -366,6 +376,10 @@ def validate_depth(depth: Any, where: str) -> np.ndarray:
     return d
 
 
+MIN_IMAGE_SIDE = 8
+"""The smallest width and height of a colour image, pixels."""
+
+
 def validate_image(image: Any, where: str) -> np.ndarray:
     """Check an in-memory colour image; return (H, W, 3) uint8 RGB."""
     img = np.asarray(image)
@@ -375,7 +389,7 @@ def validate_image(image: Any, where: str) -> np.ndarray:
         raise SceneError(f"{where}: image must be (H, W, 3) RGB, got shape {img.shape}")
     if img.dtype != np.uint8:
         raise SceneError(f"{where}: image must be uint8, got {img.dtype}")
-    if img.shape[0] < 8 or img.shape[1] < 8:
+    if img.shape[0] < MIN_IMAGE_SIDE or img.shape[1] < MIN_IMAGE_SIDE:
         raise SceneError(f"{where}: image of {img.shape[1]}x{img.shape[0]} pixels is too small")
     return np.ascontiguousarray(img[:, :, :3])
 
