@@ -28,11 +28,12 @@ from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 
 from service import routes_detect, routes_health, routes_viewer
+from service.contract import DetectContract
 from service.inference import InferenceLimiter, serving_detector, warmup_frames
-from service.inputs import ModelReach, warmup_classes
 from service.limits import BodySizeLimitMiddleware, ServiceSettings
 from service.metrics import MetricsMiddleware, ServiceMetrics
-from service.problems import PROBLEM_JSON, install_problem_handlers
+from service.openapi import finish_openapi
+from service.problems import install_problem_handlers
 from service.state import DetectorLike, ServiceState
 
 log = logging.getLogger("scatterdet.service")
@@ -67,7 +68,7 @@ def _image_size(detector: DetectorLike) -> tuple[int, int]:
 
 async def _warm_up(state: ServiceState) -> None:
     """One inference on a synthetic scene through the inference pool; readiness after it."""
-    frames = warmup_frames(state.image_size, warmup_classes(tuple(state.detector.classes)))
+    frames = warmup_frames(state.image_size, state.contract.labels)
     t0 = time.perf_counter()
     try:
         await state.limiter.run(lambda: state.detector.detect(frames, seed=0),
@@ -84,18 +85,6 @@ async def _warm_up(state: ServiceState) -> None:
     log.info("warm-up inference done in %.0f ms; ready", state.warmup_ms)
 
 
-def _problem_content(schema: dict[str, Any]) -> None:
-    """Error responses of the OpenAPI document carry application/problem+json."""
-    for path in schema.get("paths", {}).values():
-        for op in path.values():
-            for code, resp in op.get("responses", {}).items():
-                content = resp.get("content", {})
-                body = content.get("application/json")
-                ref = (body or {}).get("schema", {}).get("$ref", "")
-                if str(code)[0] in "45" and ref.endswith("/ProblemDetails"):
-                    content[PROBLEM_JSON] = content.pop("application/json")
-
-
 def create_app(detector: DetectorLike, settings: ServiceSettings | None = None) -> FastAPI:
     """The FastAPI app serving ``detector`` (loaded once, by the caller) under ``settings``
     (default :class:`ServiceSettings`): ``POST /detect``, ``GET /healthz``, ``/readyz``,
@@ -109,10 +98,10 @@ def create_app(detector: DetectorLike, settings: ServiceSettings | None = None) 
                                trim_memory=settings.trim_memory)
     metrics.bind_limiter(lambda: limiter.running, lambda: limiter.waiting)
     state = ServiceState(
-        detector=detector, settings=settings, limiter=limiter, metrics=metrics,
+        detector=detector, limiter=limiter, metrics=metrics,
         model_summary=routes_health.summarize_manifest(detector),
         bundle_verified=isinstance(bundle, Bundle), image_size=_image_size(detector),
-        reach=ModelReach.of(detector))
+        contract=DetectContract.of(detector, settings))
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -147,8 +136,8 @@ def create_app(detector: DetectorLike, settings: ServiceSettings | None = None) 
         if app.openapi_schema is None:
             schema = get_openapi(title=app.title, version=app.version,
                                  description=app.description, routes=app.routes)
-            _problem_content(schema)
-            app.openapi_schema = schema
+            app.openapi_schema = finish_openapi(schema, state.contract,
+                                                routes_detect.DETECT_PATH)
         return app.openapi_schema
 
     app.openapi = openapi  # type: ignore[method-assign]

@@ -3,7 +3,9 @@
 :func:`read_detect_request` (on the event loop, cheap) parses the multipart body under the
 limits, reads every image's header (format and size, without decoding the pixels), parses the
 ``cameras`` JSON and runs the scene contract's validators (``runtime.scene.validate_*``) on
-every camera, so that a bad request is refused before it takes an inference slot.
+every camera, then the app's own rules (:class:`~service.contract.DetectContract`: limits,
+labels, reach), so that a bad request is refused before it takes an inference slot. The
+OpenAPI document publishes the same rules (:mod:`service.openapi`).
 :func:`build_scene` (in the inference thread) decodes the pixels the way
 ``runtime.scene.read_color`` does and assembles the validated frames into the Scene that
 ``Detector.detect`` takes.
@@ -29,7 +31,7 @@ from starlette.requests import Request
 
 from runtime.preprocess import map_frames
 from runtime.scene import (
-    CLASSES,
+    Box2D,
     Frame,
     Scene,
     SceneError,
@@ -40,6 +42,18 @@ from runtime.scene import (
     validate_intrinsics,
     validate_pose,
 )
+from service.contract import (
+    BOX_KEYS,
+    CAMERA_KEYS,
+    DETECT_FORM_FIELDS,
+    IMAGE_FORMATS,
+    MAX_FORM_FIELDS,
+    MAX_FRAMES_MAX,
+    MAX_INTRINSICS_PX,
+    SEED_MAX,
+    DetectContract,
+    ModelReach,
+)
 from service.limits import ServiceSettings
 from service.problems import (
     InvalidInput,
@@ -48,13 +62,6 @@ from service.problems import (
     UnsupportedMediaType,
     invalid_input_from_scene_error,
 )
-from service.schemas import DETECT_FORM_FIELDS
-
-IMAGE_FORMATS = {"JPEG": "JPEG", "MPO": "JPEG", "PNG": "PNG"}
-"""PIL format names accepted (MPO: multi-picture JPEG, as phones write), and what they are."""
-
-CAMERA_KEYS = ("K", "pose", "boxes2d")
-MAX_FORM_FIELDS = 16
 
 
 @dataclass(frozen=True)
@@ -81,40 +88,14 @@ class ImagePart:
     format: str
 
 
-@dataclass(frozen=True)
-class ModelReach:
-    """How far from the world origin the model can place points: ``coordinate_limit_m`` =
-    the voxel grid's reach (``runtime.voxelize.COORD_LIMIT`` x voxel_size), and the largest
-    depth it predicts, ``depth_max_m`` (the manifest's depth range)."""
-
-    coordinate_limit_m: float
-    depth_max_m: float
-
-    @classmethod
-    def of(cls, detector: Any) -> ModelReach | None:
-        """The reach of a bundle-backed detector; None when it has no bundle to say."""
-        from runtime.voxelize import COORD_LIMIT
-
-        bundle = getattr(detector, "bundle", None)
-        glue = getattr(bundle, "glue", None)
-        depth = (getattr(bundle, "manifest", None) or {}).get("depth") or {}
-        if glue is None or not isinstance(depth, Mapping) or "max" not in depth:
-            return None
-        return cls(COORD_LIMIT * float(glue.voxel_size), float(depth["max"]))
-
-
 def check_reach(K: np.ndarray, pose: np.ndarray, size: tuple[int, int], reach: ModelReach,
                 index: int) -> None:
     """Refuse a camera whose frustum, out to the model's largest depth, leaves the voxel
-    grid: |centre| + depth_max * |widest ray| must stay within coordinate_limit_m.
+    grid (:meth:`ModelReach.frustum_extent` beyond ``coordinate_limit_m``).
 
     K: (3, 3) pixels of the image of ``size`` = (width, height); pose: (4, 4) camera-to-world.
     """
-    w, h = size
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    ray = math.sqrt((max(abs(cx), abs(w - cx)) / fx) ** 2 + (max(abs(cy), abs(h - cy)) / fy)
-                    ** 2 + 1.0)  # |(u - cx) / fx, (v - cy) / fy, 1| at the widest pixel
-    far = float(np.linalg.norm(pose[:3, 3])) + reach.depth_max_m * ray
+    far = reach.frustum_extent(K, size, pose[:3, 3])
     if not far <= reach.coordinate_limit_m:
         raise InvalidInput(
             f"frame {index}: this camera sees points up to {far:.4g} m from the world origin, "
@@ -134,13 +115,13 @@ class DetectRequest:
     options: DetectOptions
 
 
-async def read_detect_request(request: Request, settings: ServiceSettings,
-                              reach: ModelReach | None = None) -> DetectRequest:
-    """Parse and check the multipart body of ``POST /detect`` (see module doc); ``reach``:
-    the model's, to refuse cameras whose points would leave its voxel grid."""
-    form = await _parse_form(request, settings)
+async def read_detect_request(request: Request, contract: DetectContract) -> DetectRequest:
+    """Parse and check the multipart body of ``POST /detect`` (see module doc) under the
+    app's ``contract``: its limits, its model's labels, and its reach (cameras whose points
+    would leave the voxel grid are refused)."""
+    form = await _parse_form(request, contract.settings)
     try:
-        return await _check_form(form, settings, reach)
+        return await _check_form(form, contract)
     finally:
         await form.close()
 
@@ -208,10 +189,6 @@ def _bool_option(form: FormData, name: str, default: bool) -> bool:
     if v in _FALSE:
         return False
     raise InvalidInput(f"{name} must be true or false, got {value[:40]!r}", field=name)
-
-
-SEED_MAX = 2**32 - 1
-MAX_FRAMES_MAX = 2**31 - 1
 
 
 def _int_option(form: FormData, name: str, minimum: int, maximum: int) -> int | None:
@@ -373,12 +350,30 @@ def _validated(fn: Any, value: Any, where: str, index: int, field: str, *args: A
                            field=field) from None
 
 
-def check_cameras(data: Any, images: tuple[ImagePart, ...], settings: ServiceSettings,
-                  reach: ModelReach | None = None
+def check_box_contract(boxes: list[Any], checked: tuple[Box2D, ...], contract: DetectContract,
+                       index: int) -> None:
+    """Refuse the 2D boxes of frame ``index`` (JSON ``boxes`` that the scene validator
+    ``checked``) that the scene contract lets through and this service does not: keys other
+    than :data:`~service.contract.BOX_KEYS`, and labels the served model does not know."""
+    for j, (item, box) in enumerate(zip(boxes, checked)):
+        where = f"frame {index}.boxes2d[{j}]"
+        unknown = sorted(str(k) for k in item if k not in BOX_KEYS)
+        if unknown:
+            raise InvalidInput(f"{where}: unknown key(s) {unknown}; expected {list(BOX_KEYS)}",
+                               frame=index, field="boxes2d")
+        if box.label not in contract.labels:
+            raise InvalidInput(f"{where}: label {box.label!r} is not one of the served model's "
+                               f"classes ({', '.join(contract.labels) or 'none'})",
+                               frame=index, field="boxes2d")
+
+
+def check_cameras(data: Any, images: tuple[ImagePart, ...], contract: DetectContract
                   ) -> tuple[tuple[Mapping[str, Any], ...], tuple[str, ...]]:
     """Check the cameras JSON against the images with the scene validators, in the order
-    ``Detector.detect`` checks a frame (K, pose, then boxes2d of a finite-pose frame).
-    Returns the cameras and the warnings of the frames whose pose holds NaN or inf."""
+    ``Detector.detect`` checks a frame (K, pose, then boxes2d of a finite-pose frame), and
+    against ``contract`` (limits, reach, the 2D-box labels and keys). Returns the cameras
+    and the warnings of the frames whose pose holds NaN or inf."""
+    settings, reach = contract.settings, contract.reach
     if not isinstance(data, list):
         raise InvalidInput(f"cameras must be a JSON list (one camera per image), got "
                            f"{type(data).__name__}", field="cameras")
@@ -401,6 +396,9 @@ def check_cameras(data: Any, images: tuple[ImagePart, ...], settings: ServiceSet
             if key not in cam:
                 raise InvalidInput(f"{where}: missing '{key}'", frame=i, field=key)
         K = _validated(validate_intrinsics, cam["K"], f"{where}.K", i, "K")
+        if np.abs(K).max() > MAX_INTRINSICS_PX:
+            raise InvalidInput(f"{where}.K: an entry beyond {MAX_INTRINSICS_PX:g} pixels in "
+                               "magnitude", frame=i, field="K")
         pose = _validated(validate_pose, cam["pose"], f"{where}.pose", i, "pose")
         boxes = cam.get("boxes2d")
         if boxes is not None and isinstance(boxes, list):
@@ -423,23 +421,24 @@ def check_cameras(data: Any, images: tuple[ImagePart, ...], settings: ServiceSet
         if reach is not None:
             check_reach(K, pose, image.size, reach, i)
         if boxes is not None:
-            _validated(validate_boxes2d, boxes, f"{where}.boxes2d", i, "boxes2d", image.size)
+            checked = _validated(validate_boxes2d, boxes, f"{where}.boxes2d", i, "boxes2d",
+                                 image.size)
+            check_box_contract(boxes, checked, contract, i)
     if len(skipped) == len(images):
         raise InvalidInput(f"no valid frame left: all {len(images)} poses hold NaN or inf",
                            field="pose")
     return tuple(data), tuple(skipped)
 
 
-async def _check_form(form: FormData, settings: ServiceSettings,
-                      reach: ModelReach | None) -> DetectRequest:
+async def _check_form(form: FormData, contract: DetectContract) -> DetectRequest:
     unknown = sorted(k for k in form.keys() if k not in DETECT_FORM_FIELDS)
     if unknown:
         raise InvalidInput(f"unknown form field(s) {unknown}; the form has "
                            f"{', '.join(DETECT_FORM_FIELDS)}", field=unknown[0])
+    settings = contract.settings
     options = _options(form)
     images = await _read_images(form, settings)
-    cameras, skipped = check_cameras(await _cameras_json(form, settings), images, settings,
-                                     reach)
+    cameras, skipped = check_cameras(await _cameras_json(form, settings), images, contract)
     return DetectRequest(images=images, cameras=cameras, skipped=skipped, options=options)
 
 
@@ -493,7 +492,3 @@ def build_scene(req: DetectRequest) -> Scene:
                             boxes2d=b2))
     return Scene(scene_id="request", frames=tuple(frames), skipped=tuple(skipped))
 
-
-def warmup_classes(classes: tuple[str, ...]) -> tuple[str, ...]:
-    """The detector's classes that the 2D-box contract knows (for the warm-up boxes)."""
-    return tuple(c for c in classes if c in CLASSES)

@@ -19,6 +19,7 @@ from starlette.background import BackgroundTask
 
 from runtime.scene import SceneError
 from service.inputs import DetectRequest, build_scene, read_detect_request
+from service.openapi import required_headers
 from service.problems import (
     PROBLEM_JSON,
     DeadlineExceeded,
@@ -28,7 +29,7 @@ from service.problems import (
     Overloaded,
     invalid_input_from_scene_error,
 )
-from service.schemas import DetectionResponse, ProblemDetails, detect_request_body
+from service.schemas import DetectionResponse, ProblemDetails
 from service.state import DetectorLike, service_state
 
 JSON = "application/json"
@@ -38,8 +39,16 @@ OFFERED = (JSON, GLB)
 router = APIRouter(tags=["detection"])
 
 
-def _problem(description: str) -> dict[str, Any]:
-    return {"model": ProblemDetails, "description": description}
+DETECT_PATH = "/detect"
+
+
+def _problem(description: str, **headers: str) -> dict[str, Any]:
+    """A problem response of the OpenAPI document, with required ``headers`` (name ->
+    description)."""
+    response: dict[str, Any] = {"model": ProblemDetails, "description": description}
+    if headers:
+        response["headers"] = required_headers(**headers)
+    return response
 
 
 RESPONSES: dict[int | str, dict[str, Any]] = {
@@ -52,7 +61,8 @@ RESPONSES: dict[int | str, dict[str, Any]] = {
     415: _problem("the body is not multipart/form-data"),
     422: _problem("invalid input (the problem's 'frame' and 'field' say where)"),
     500: _problem("a bug of the service (logged)"),
-    503: _problem("not ready yet, or the wait queue is full (see Retry-After)"),
+    503: _problem("not ready yet (kind not-ready), or the wait queue is full (overloaded)",
+                  **{"Retry-After": "seconds after which to try again"}),
     504: _problem("the request deadline passed"),
 }
 
@@ -149,9 +159,8 @@ def _server_timing(timings: dict[str, float]) -> str:
                      for k, v in timings.items())
 
 
-@router.post("/detect", response_model=None, responses=RESPONSES,
-             summary="Detect oriented 3D boxes in posed RGB frames",
-             openapi_extra={"requestBody": detect_request_body()})
+@router.post(DETECT_PATH, response_model=None, responses=RESPONSES,
+             summary="Detect oriented 3D boxes in posed RGB frames")
 async def detect(request: Request) -> Response:
     """Multipart form: ``frames`` (image files, JPEG or PNG, in order), ``cameras`` (JSON
     list, one ``{K, pose, boxes2d?}`` per image), optional ``score_threshold``,
@@ -180,7 +189,7 @@ async def detect(request: Request) -> Response:
 
     t0 = time.perf_counter()
     with anyio.move_on_after(deadline - time.monotonic()) as scope:
-        req = await read_detect_request(request, settings, state.reach)
+        req = await read_detect_request(request, state.contract)
     if scope.cancelled_caught:
         raise DeadlineExceeded("request deadline passed while reading the request body")
     parse_ms = (time.perf_counter() - t0) * 1e3
@@ -206,4 +215,5 @@ async def detect(request: Request) -> Response:
                     background=BackgroundTask(state.limiter.trim_if_idle))
 
 
-__all__ = ["GLB", "JSON", "PROBLEM_JSON", "negotiate", "router", "serve_detection"]
+__all__ = ["DETECT_PATH", "GLB", "JSON", "PROBLEM_JSON", "negotiate", "router",
+           "serve_detection"]

@@ -1,9 +1,9 @@
 """Pydantic models of the service's requests and responses (they make its OpenAPI schema).
 
-The ``POST /detect`` body is multipart/form-data (images are files), so its schema is
-:func:`detect_request_body`; the JSON part ``cameras`` follows :class:`CameraParameters`.
-Arrays are nested lists: ``center`` (3,) world frame, metres; ``corners`` (8, 3); ``K``
-(3, 3) or (4, 4) pixels; ``pose`` (4, 4) camera-to-world (OpenCV camera, world z up).
+The ``POST /detect`` body is multipart/form-data (images are files) whose rules depend on the
+app (its limits and model), so its schema is built per app by
+:func:`service.openapi.detect_request_body`. Arrays are nested lists: ``center`` (3,) world
+frame, metres; ``corners`` (8, 3).
 """
 
 from __future__ import annotations
@@ -13,29 +13,6 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 Vector3 = Annotated[list[float], Field(min_length=3, max_length=3)]
-Matrix = Annotated[list[list[float]], Field(min_length=3, max_length=4)]
-
-
-class Box2DInput(BaseModel):
-    """One 2D detection of a frame (the boxes2d contract of FORMAT.md)."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    label: str = Field(description="one of the model's classes")
-    bbox: Annotated[list[float], Field(min_length=4, max_length=4)] = Field(
-        description="[x0, y0, x1, y1] pixels of the image, x0 < x1, y0 < y1, inside it")
-    score: float = Field(1.0, ge=0.0, le=1.0)
-
-
-class CameraParameters(BaseModel):
-    """The camera of one image, in the order of the images."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    K: Matrix = Field(description="intrinsics 3x3 or 4x4 (top-left 3x3 used), pixels")
-    pose: Matrix = Field(description="4x4 camera-to-world; NaN/inf (or null) entries mark "
-                                     "the frame invalid: it is skipped with a warning")
-    boxes2d: list[Box2DInput] | None = Field(None, description="2D detections of the frame")
 
 
 class ModelIdentity(BaseModel):
@@ -147,75 +124,3 @@ class ModelManifestSummary(BaseModel):
     detector2d: Detector2DSummary = Field(
         default_factory=lambda: Detector2DSummary(source="none"),
         description="the 2D detector of requests without 2D boxes")
-
-
-DETECT_FORM_FIELDS = ("frames", "cameras", "score_threshold", "max_frames", "return_points",
-                      "use_2d_boxes", "seed", "meshes", "refine")
-
-
-def _inline_refs(schema: dict[str, Any]) -> dict[str, Any]:
-    """A pydantic JSON schema with its ``$defs`` references replaced by their bodies."""
-    defs = schema.pop("$defs", {})
-
-    def walk(node: Any) -> Any:
-        if isinstance(node, dict):
-            ref = node.get("$ref")
-            if isinstance(ref, str) and ref.startswith("#/$defs/"):
-                return walk(dict(defs[ref.split("/")[-1]]))
-            return {k: walk(v) for k, v in node.items()}
-        if isinstance(node, list):
-            return [walk(v) for v in node]
-        return node
-
-    out: dict[str, Any] = walk(schema)
-    return out
-
-
-def detect_request_body() -> dict[str, Any]:
-    """The OpenAPI ``requestBody`` of ``POST /detect``."""
-    cameras = _inline_refs(CameraParameters.model_json_schema())
-    return {
-        "required": True,
-        "content": {
-            "multipart/form-data": {
-                "schema": {
-                    "type": "object",
-                    "required": ["frames", "cameras"],
-                    "additionalProperties": False,
-                    "properties": {
-                        "frames": {"type": "array", "minItems": 1,
-                                   "items": {"type": "string", "format": "binary"},
-                                   "description": "the images (JPEG or PNG), one file part "
-                                                  "each, in frame order"},
-                        "cameras": {"type": "array", "items": cameras,
-                                    "description": "JSON: one camera per image, in order"},
-                        "score_threshold": {"type": "number", "minimum": 0, "maximum": 1,
-                                            "description": "keep detections scoring at "
-                                                           "least this (default: bundle's)"},
-                        "max_frames": {"type": "integer", "minimum": 1,
-                                       "maximum": 2**31 - 1,
-                                       "description": "keyframes used (default: bundle's)"},
-                        "return_points": {"type": "boolean", "default": False,
-                                          "description": "add the scattered points"},
-                        "use_2d_boxes": {"type": "boolean", "default": True,
-                                         "description": "scatter inside the 2D boxes"},
-                        "seed": {"type": "integer", "minimum": 0, "default": 0,
-                                 "maximum": 2**32 - 1,
-                                 "description": "seed of the point sampling"},
-                        "meshes": {"type": "boolean", "default": False,
-                                   "description": "add a reconstructed mesh per detection to "
-                                                  "the GLB response (Accept: "
-                                                  "model/gltf-binary; bundles with the "
-                                                  "reconstruction branch)"},
-                        "refine": {"type": "boolean", "default": True,
-                                   "description": "fit the detections to the frames' 2D boxes "
-                                                  "and rescore them (bundles with the "
-                                                  "multi-view refinement); false: the boxes as "
-                                                  "the detection head decoded them"},
-                    },
-                },
-                "encoding": {"frames": {"contentType": "image/jpeg, image/png"},
-                             "cameras": {"contentType": "application/json"}},
-            }
-        },
-    }

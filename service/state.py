@@ -10,8 +10,8 @@ from typing import Any, Protocol
 from starlette.requests import Request
 
 from sdk.detector import DetectionResult
+from service.contract import DetectContract
 from service.inference import InferenceLimiter
-from service.inputs import ModelReach
 from service.limits import ServiceSettings
 from service.metrics import ServiceMetrics
 from service.schemas import ModelManifestSummary
@@ -31,21 +31,24 @@ class DetectorLike(Protocol):
 
 @dataclass(eq=False)
 class ServiceState:
-    """detector: loaded once at start-up; bundle_verified: it came from a bundle that
-    ``runtime.bundle.load_bundle`` verified (manifest, checksums, config hash); ready: that
-    and the warm-up inference passed."""
+    """detector: loaded once at start-up; contract: what its ``POST /detect`` accepts;
+    bundle_verified: it came from a bundle that ``runtime.bundle.load_bundle`` verified
+    (manifest, checksums, config hash); ready: that and the warm-up inference passed."""
 
     detector: DetectorLike
-    settings: ServiceSettings
     limiter: InferenceLimiter
     metrics: ServiceMetrics
     model_summary: ModelManifestSummary
     bundle_verified: bool
     image_size: tuple[int, int]
-    reach: ModelReach | None = None
+    contract: DetectContract
     warmed_up: bool = False
     warmup_ms: float | None = None
     warmup_error: str | None = None
+
+    @property
+    def settings(self) -> ServiceSettings:
+        return self.contract.settings
 
     @property
     def ready(self) -> bool:

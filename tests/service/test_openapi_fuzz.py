@@ -1,144 +1,117 @@
-"""Property-based fuzzing of the app from its own OpenAPI schema (schemathesis, in process
-over ASGI, the tiny real bundle behind it): no 500s, and every response conforms to the
-schema (status codes, content types, headers, bodies); data outside the schema is refused
-with a 4xx. Bounded: a few dozen examples per operation and mode.
+"""The OpenAPI document is the contract, held by schemathesis as a user runs it: its CLI
+against the real app served by uvicorn over loopback (the tiny real bundle behind it), every
+check on (no 500, responses as documented, schema-valid requests accepted, schema-invalid
+ones refused), a fixed seed and a bounded example count. Zero failures and no warning (such
+as "mostly rejected generated data") pass.
 
-(Hypothesis strategies from ``schema[path][method].as_strategy`` inside an ordinary test:
-the pytest plugin's lazy ``from_fixture`` loader does not run under this pytest.)
+What JSON Schema cannot say about a ``POST /detect`` request (decodable images, one camera
+per image, rigid rotations, boxes inside their image, a view inside the voxel grid)
+``schemathesis_hooks.py`` makes true of each schema-valid case; everything else it sends as
+generated, so the acceptance check holds the schema's every other word.
 """
 
 from __future__ import annotations
 
+import json
+import os
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import pytest
 import schemathesis
-from hypothesis import HealthCheck, given, settings
-from schemathesis import GenerationMode
-from schemathesis.config import SchemathesisConfig
-from schemathesis.specs.openapi.checks import positive_data_acceptance
 
 from service.app import create_app
+from service.contract import MAX_INTRINSICS_PX, ModelReach
+from service.inference import serving_detector
 from service.limits import ServiceSettings
+from tests.service.serving import served
 
-EXAMPLES = {"POST": 30, "GET": 5}
-BUDGET_S = 60.0
+HOOKS = Path(__file__).with_name("schemathesis_hooks.py")
+SEED = 1
+EXAMPLES = 50  # per operation and phase; coverage cases come on top
 # Data outside the schema must be refused with one of these; 413 counts (a request with more
 # images than max_frames is refused at the multipart parser, before its other fields).
 REJECTIONS = ["400", "404", "405", "406", "413", "415", "422"]
+OPERATIONS = [("/detect", "POST"), ("/healthz", "GET"), ("/metrics", "GET"), ("/readyz", "GET"),
+              ("/v1/model", "GET")]
 
 
 @pytest.fixture(scope="module")
-def api_schema(local_detector, svc):
-    # warm-up off: the fuzzer should meet a ready service, not 503s
+def fuzz_detector(service_bundle):
+    """The detector as ``scatterdet serve`` builds it."""
+    return serving_detector(service_bundle)
+
+
+def run_schemathesis(url: str, workdir: Path, examples: int, contract: dict,
+                     headers: tuple[str, ...] = ()) -> tuple[dict, str, float]:
+    """The schemathesis CLI on ``url``'s /openapi.json (every check, SEED, ``examples``);
+    its JSON report, its output and its wall time (s)."""
+    config = workdir / "schemathesis.toml"
+    config.write_text("[warnings]\nfail-on = true\n\n[checks.negative_data_rejection]\n"
+                      f"expected-statuses = {json.dumps(REJECTIONS)}\n")
+    report = workdir / "report.json"
+    cli = Path(sys.executable).with_name("schemathesis")
+    cmd = [str(cli), "--config-file", str(config), "run", f"{url}/openapi.json",
+           "--checks", "all", "--max-examples", str(examples), "--seed", str(SEED),
+           "--workers", "1", "--generation-database", "none", "--no-color",
+           "--report", "json", "--report-json-path", str(report)]
+    for header in headers:
+        cmd += ["--header", header]
+    env = {**os.environ, "SCHEMATHESIS_HOOKS": str(HOOKS),
+           "SCATTERDET_FUZZ_CONTRACT": json.dumps(contract)}
+    t0 = time.perf_counter()
+    out = subprocess.run(cmd, cwd=workdir, env=env, capture_output=True, text=True,
+                         timeout=600)
+    wall = time.perf_counter() - t0
+    output = out.stdout + out.stderr
+    assert report.exists(), output[-4000:]
+    return json.loads(report.read_text()), output, wall
+
+
+def assert_clean(report: dict, output: str) -> None:
+    """Every operation tested, >= 500 cases, no failure, error or warning, and every
+    schema-valid POST /detect served."""
+    tail = output[-6000:]
+    assert report["complete"] and report["exit_code"] == 0, tail
+    assert report["failures"] == [] and report["errors"] == [], tail
+    assert {name: ops for name, ops in report["warnings"].items() if ops} == {}, tail
+    ops = report["operations"]
+    assert ops["total"] == ops["tested"] == len(OPERATIONS), ops
+    assert ops["errored"] == ops["skipped"] == 0, ops
+    assert report["test_cases"]["generated"] >= 500, report["test_cases"]
+    assert report["test_cases"]["with_failures"] == 0, report["test_cases"]
+    for phase, rate in report["valid_rates"]["POST /detect"].items():
+        assert rate["accepted"] > 0 and rate["rejected"] == 0, (phase, rate)
+
+
+def _fuzz_settings(svc) -> ServiceSettings:
+    """The service tests' limits; no memory trim after each answer: its gc.collect walks this
+    test process's heap (torch and all, 0.45 s a time), not a server's."""
+    return ServiceSettings(**{**svc.settings, "trim_memory": False})
+
+
+def _hook_contract(detector, settings: ServiceSettings) -> dict:
+    reach = ModelReach.of(detector)
+    assert reach is not None
+    return {"coordinate_limit_m": reach.coordinate_limit_m, "depth_max_m": reach.depth_max_m,
+            "max_boxes_total": settings.max_boxes_total, "max_intrinsics_px": MAX_INTRINSICS_PX}
+
+
+def test_schema_lists_every_endpoint(local_detector, svc):
     app = create_app(local_detector, ServiceSettings(**{**svc.settings, "warmup": False}))
-    config = SchemathesisConfig.from_dict(
-        {"checks": {"negative_data_rejection": {"expected-statuses": REJECTIONS}}})
-    return schemathesis.openapi.from_asgi("/openapi.json", app, config=config)
+    schema = schemathesis.openapi.from_asgi("/openapi.json", app)
+    assert sorted((op.ok().path, op.ok().method.upper())
+                  for op in schema.get_all_operations()) == OPERATIONS
 
 
-def _operations(schema) -> list[tuple[str, str]]:
-    ops = []
-    for result in schema.get_all_operations():
-        op = result.ok()
-        ops.append((op.path, op.method.upper()))
-    return sorted(ops)
-
-
-def test_schema_lists_every_endpoint(api_schema):
-    assert _operations(api_schema) == [("/detect", "POST"), ("/healthz", "GET"),
-                                       ("/metrics", "GET"), ("/readyz", "GET"),
-                                       ("/v1/model", "GET")]
-
-
-@pytest.mark.parametrize("mode", [GenerationMode.POSITIVE, GenerationMode.NEGATIVE])
-def test_api_conforms_to_its_schema_and_never_answers_500(api_schema, mode):
-    t0 = time.monotonic()
-    statuses: dict[str, set[int]] = {}
-    for path, method in _operations(api_schema):
-        if mode is GenerationMode.NEGATIVE and method == "GET":
-            continue  # no parameters to get wrong
-        operation = api_schema[path][method]
-
-        @given(case=operation.as_strategy(generation_mode=mode))
-        @settings(max_examples=EXAMPLES[method], deadline=None, derandomize=True,
-                  suppress_health_check=list(HealthCheck), database=None)
-        def fuzz(case):
-            # schema-valid random bytes are not images: refusing them (422) is right, so
-            # the check that schema-valid data must be accepted does not apply here
-            response = case.call_and_validate(excluded_checks=[positive_data_acceptance])
-            assert response.status_code < 500, response.text
-            statuses.setdefault(f"{method} {path}", set()).add(response.status_code)
-
-        fuzz()
-    assert time.monotonic() - t0 < BUDGET_S
-    assert statuses, "nothing was generated"
-    print({k: sorted(v) for k, v in statuses.items()})
-
-
-def _rotation(q) -> list[list[float]]:
-    import numpy as np
-
-    w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
-    return [[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]]
-
-
-def _valid_scene_bodies(images: list[bytes], size: tuple[int, int]):
-    """Bodies of decodable frames with cameras the validators accept, their numbers drawn
-    from usual or extreme but legal ranges (focal lengths, principal points, translations,
-    boxes)."""
-    from hypothesis import strategies as st
-
-    w, h = size
-    finite = {"allow_nan": False, "allow_infinity": False}
-
-    quaternion = st.tuples(*[st.floats(-1, 1, **finite)] * 4).filter(
-        lambda q: sum(v * v for v in q) > 1e-3)
-
-    def cameras(focal, centre, translation):
-        K = st.builds(lambda fx, fy, cx, cy: [[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]],
-                      st.floats(*focal, **finite), st.floats(*focal, **finite),
-                      st.floats(*centre, **finite), st.floats(*centre, **finite))
-        pose = st.builds(lambda q, t: [r + [v] for r, v in zip(_rotation(q), t)]
-                         + [[0.0, 0.0, 0.0, 1.0]],
-                         quaternion, st.tuples(*[st.floats(*translation, **finite)] * 3))
-        return K, pose
-
-    usual = cameras((40.0, 1000.0), (0.0, float(w)), (-5.0, 5.0))
-    extreme = cameras((1e-6, 1e12), (-1e6, 1e6), (-1e6, 1e6))
-    box = st.builds(lambda x0, y0, dx, dy, label, score: {
-        "label": label, "bbox": [x0, y0, min(x0 + dx, w), min(y0 + dy, h)], "score": score},
-        st.floats(0, w - 2, **finite), st.floats(0, h - 2, **finite),
-        st.floats(1, w, **finite), st.floats(1, h, **finite),
-        st.sampled_from(["chair", "table", "sofa", "cabinet"]), st.floats(0, 1, **finite))
-    camera = st.one_of(*[st.fixed_dictionaries(
-        {"K": K, "pose": pose}, optional={"boxes2d": st.lists(box, max_size=4)})
-        for K, pose in (usual, usual, usual, extreme)])  # 3 in 4 cameras usual
-    return st.integers(1, len(images)).flatmap(lambda n: st.fixed_dictionaries(
-        {"frames": st.just(images[:n]), "cameras": st.lists(camera, min_size=n, max_size=n)},
-        optional={"score_threshold": st.floats(0, 1, **finite),
-                  "max_frames": st.integers(1, 8), "return_points": st.booleans()}))
-
-
-def test_valid_scenes_with_extreme_numbers_are_served_or_refused_never_500(api_schema, scene,
-                                                                         svc):
-    images = [svc.encode_image(f.image) for f in scene.frames]
-    operation = api_schema["/detect"]["POST"]
-    statuses: list[int] = []
-    t0 = time.monotonic()
-
-    @given(case=_valid_scene_bodies(images, (160, 120)).flatmap(
-        lambda body: operation.as_strategy(body=body)))
-    @settings(max_examples=30, deadline=None, derandomize=True,
-              suppress_health_check=list(HealthCheck), database=None)
-    def fuzz(case):
-        response = case.call_and_validate(excluded_checks=[positive_data_acceptance])
-        assert response.status_code in (200, 422), response.text
-        statuses.append(response.status_code)
-
-    fuzz()
-    assert time.monotonic() - t0 < BUDGET_S
-    assert 200 in statuses  # inference was reached
-    print(f"{len(statuses)} examples: {statuses.count(200)} served, {statuses.count(422)} refused")
+@pytest.mark.slow
+def test_schemathesis_finds_nothing_over_loopback(fuzz_detector, svc, tmp_path):
+    settings = _fuzz_settings(svc)
+    with served(create_app(fuzz_detector, settings), log_level="error") as url:
+        report, output, wall = run_schemathesis(url, tmp_path, EXAMPLES,
+                                                _hook_contract(fuzz_detector, settings))
+    assert_clean(report, output)
+    print(f"schemathesis, no key: {report['test_cases']['generated']} cases in {wall:.1f} s, "
+          f"POST /detect served {report['valid_rates']['POST /detect']}")
