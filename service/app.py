@@ -28,6 +28,7 @@ from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 
 from service import routes_detect, routes_health, routes_viewer
+from service.auth import ApiKeyMiddleware, ApiKeys, load_api_keys
 from service.contract import DetectContract
 from service.inference import InferenceLimiter, serving_detector, warmup_frames
 from service.limits import BodySizeLimitMiddleware, ServiceSettings
@@ -85,10 +86,14 @@ async def _warm_up(state: ServiceState) -> None:
     log.info("warm-up inference done in %.0f ms; ready", state.warmup_ms)
 
 
-def create_app(detector: DetectorLike, settings: ServiceSettings | None = None) -> FastAPI:
+def create_app(detector: DetectorLike, settings: ServiceSettings | None = None, *,
+               api_keys: ApiKeys | None = None) -> FastAPI:
     """The FastAPI app serving ``detector`` (loaded once, by the caller) under ``settings``
     (default :class:`ServiceSettings`): ``POST /detect``, ``GET /healthz``, ``/readyz``,
-    ``/v1/model``, ``/metrics``, the browser viewer ``GET /viewer`` (and ``/openapi.json``)."""
+    ``/v1/model``, ``/metrics``, the browser viewer ``GET /viewer`` (and ``/openapi.json``).
+    With ``api_keys`` every path but ``service.auth.OPEN_PATHS`` needs one of them
+    (:mod:`service.auth`); the caller chooses: ``scatterdet serve`` reads
+    ``--api-key-file`` or ``SCATTERDET_API_KEY``."""
     from runtime.bundle import Bundle
 
     settings = settings or ServiceSettings()
@@ -128,7 +133,11 @@ def create_app(detector: DetectorLike, settings: ServiceSettings | None = None) 
     app.include_router(routes_health.router)
     app.include_router(routes_viewer.router)
     install_problem_handlers(app)
+    # outermost last: metrics count every answer, a stranger is refused before the body size
     app.add_middleware(BodySizeLimitMiddleware, max_body_bytes=settings.max_body_bytes)
+    if api_keys is not None:
+        app.add_middleware(ApiKeyMiddleware, keys=api_keys)
+        log.info("%s", api_keys.describe())
     app.add_middleware(MetricsMiddleware, metrics=metrics,
                        known_paths=[getattr(r, "path", "") for r in app.routes])
 
@@ -137,7 +146,8 @@ def create_app(detector: DetectorLike, settings: ServiceSettings | None = None) 
             schema = get_openapi(title=app.title, version=app.version,
                                  description=app.description, routes=app.routes)
             app.openapi_schema = finish_openapi(schema, state.contract,
-                                                routes_detect.DETECT_PATH)
+                                                routes_detect.DETECT_PATH,
+                                                bearer=api_keys is not None)
         return app.openapi_schema
 
     app.openapi = openapi  # type: ignore[method-assign]
@@ -147,7 +157,9 @@ def create_app(detector: DetectorLike, settings: ServiceSettings | None = None) 
 def create_app_from_env() -> FastAPI:
     """:func:`create_app` configured by the JSON of :data:`ENV_CONFIG` (``bundle``,
     ``threads``, ``providers``, ``settings``, ``detector2d``: a
-    ``Detector2DChoice.to_dict()``); the uvicorn factory of multi-worker serving."""
+    ``Detector2DChoice.to_dict()``, ``api_key_file``), with the API keys of that file or of
+    ``SCATTERDET_API_KEY`` (never in the config); the uvicorn factory of multi-worker
+    serving."""
     from sdk.detector2d_choice import Detector2DChoice
 
     raw = os.environ.get(ENV_CONFIG)
@@ -158,4 +170,5 @@ def create_app_from_env() -> FastAPI:
                                 threads=config.get("threads"),
                                 detector2d=Detector2DChoice.from_dict(
                                     config.get("detector2d") or {}))
-    return create_app(detector, ServiceSettings.from_dict(config.get("settings", {})))
+    return create_app(detector, ServiceSettings.from_dict(config.get("settings", {})),
+                      api_keys=load_api_keys(config.get("api_key_file")))

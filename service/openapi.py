@@ -8,6 +8,8 @@
   rotation, 2D boxes inside their image, a camera view inside the voxel grid) the
   descriptions say.
 - Error bodies as ``application/problem+json``.
+- With API keys (:mod:`service.auth`), the bearer scheme and its 401 on every operation that
+  needs a key.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from runtime.scene import (
     MIN_IMAGE_SIDE,
     RIGID_TOLERANCE,
 )
+from service.auth import OPEN_PATHS, REALM, SECURITY_SCHEME
 from service.contract import (
     IMAGE_MEDIA_TYPES,
     MAX_FRAMES_MAX,
@@ -167,6 +170,13 @@ def required_headers(**headers: str) -> dict[str, Any]:
             for name, text in headers.items()}
 
 
+UNAUTHORIZED: dict[str, Any] = {
+    "description": "no API key, or not one of the service's: send 'Authorization: Bearer "
+                   "<key>'",
+    "headers": required_headers(**{"WWW-Authenticate": f'Bearer realm="{REALM}"'}),
+    "content": {PROBLEM_JSON: {"schema": {"$ref": PROBLEM_REF}}}}
+
+
 def _problem_content(schema: dict[str, Any]) -> None:
     """Error responses that FastAPI gave application/json carry application/problem+json."""
     for path in schema.get("paths", {}).values():
@@ -179,10 +189,27 @@ def _problem_content(schema: dict[str, Any]) -> None:
                     content[PROBLEM_JSON] = content.pop("application/json")
 
 
-def finish_openapi(schema: dict[str, Any], contract: DetectContract,
-                   detect_path: str) -> dict[str, Any]:
+def _declare_bearer(schema: dict[str, Any]) -> None:
+    """The bearer scheme, required by every operation outside ``auth.OPEN_PATHS``."""
+    schema.setdefault("components", {}).setdefault("securitySchemes", {})[SECURITY_SCHEME] = {
+        "type": "http", "scheme": "bearer",
+        "description": "one of the service's API keys (scatterdet serve --api-key-file or "
+                       "SCATTERDET_API_KEY)"}
+    for path, item in schema.get("paths", {}).items():
+        if path in OPEN_PATHS:
+            continue
+        for op in item.values():
+            op["security"] = [{SECURITY_SCHEME: []}]
+            op.setdefault("responses", {})["401"] = UNAUTHORIZED
+
+
+def finish_openapi(schema: dict[str, Any], contract: DetectContract, detect_path: str,
+                   bearer: bool) -> dict[str, Any]:
     """FastAPI's document of the app completed (see module doc): the request body of
-    ``detect_path`` from ``contract`` and problem+json errors."""
+    ``detect_path`` from ``contract``, problem+json errors, and the bearer scheme when the
+    app has keys."""
     schema["paths"][detect_path]["post"]["requestBody"] = detect_request_body(contract)
     _problem_content(schema)
+    if bearer:
+        _declare_bearer(schema)
     return schema

@@ -1,8 +1,9 @@
 """The OpenAPI document is the contract, held by schemathesis as a user runs it: its CLI
 against the real app served by uvicorn over loopback (the tiny real bundle behind it), every
 check on (no 500, responses as documented, schema-valid requests accepted, schema-invalid
-ones refused), a fixed seed and a bounded example count. Zero failures and no warning (such
-as "mostly rejected generated data") pass.
+ones refused, auth not ignored), a fixed seed and a bounded example count; once without API
+keys and once with one, passing its header. Zero failures and no warning (such as "mostly
+rejected generated data") pass.
 
 What JSON Schema cannot say about a ``POST /detect`` request (decodable images, one camera
 per image, rigid rotations, boxes inside their image, a view inside the voxel grid)
@@ -19,10 +20,12 @@ import sys
 import time
 from pathlib import Path
 
+import httpx
 import pytest
 import schemathesis
 
 from service.app import create_app
+from service.auth import ApiKeys
 from service.contract import MAX_INTRINSICS_PX, ModelReach
 from service.inference import serving_detector
 from service.limits import ServiceSettings
@@ -30,7 +33,8 @@ from tests.service.serving import served
 
 HOOKS = Path(__file__).with_name("schemathesis_hooks.py")
 SEED = 1
-EXAMPLES = 50  # per operation and phase; coverage cases come on top
+EXAMPLES = {"keyless": 50, "keyed": 10}  # per operation and phase; coverage cases come on top
+KEY = "fuzz-key-7f3a9c1e5b"
 # Data outside the schema must be refused with one of these; 413 counts (a request with more
 # images than max_frames is refused at the multipart parser, before its other fields).
 REJECTIONS = ["400", "404", "405", "406", "413", "415", "422"]
@@ -110,8 +114,28 @@ def test_schema_lists_every_endpoint(local_detector, svc):
 def test_schemathesis_finds_nothing_over_loopback(fuzz_detector, svc, tmp_path):
     settings = _fuzz_settings(svc)
     with served(create_app(fuzz_detector, settings), log_level="error") as url:
-        report, output, wall = run_schemathesis(url, tmp_path, EXAMPLES,
+        report, output, wall = run_schemathesis(url, tmp_path, EXAMPLES["keyless"],
                                                 _hook_contract(fuzz_detector, settings))
     assert_clean(report, output)
     print(f"schemathesis, no key: {report['test_cases']['generated']} cases in {wall:.1f} s, "
           f"POST /detect served {report['valid_rates']['POST /detect']}")
+
+
+@pytest.mark.slow
+def test_schemathesis_finds_nothing_with_an_api_key(fuzz_detector, svc, tmp_path):
+    settings = _fuzz_settings(svc)
+    app = create_app(fuzz_detector, settings, api_keys=ApiKeys.of([("key 1", KEY)], "test"))
+    with served(app, log_level="error") as url:
+        report, output, wall = run_schemathesis(url, tmp_path, EXAMPLES["keyed"],
+                                                _hook_contract(fuzz_detector, settings),
+                                                headers=(f"Authorization: Bearer {KEY}",))
+        metrics = httpx.get(url + "/metrics", headers={"Authorization": f"Bearer {KEY}"},
+                            timeout=10).text
+    assert_clean(report, output)
+    # the ignored-auth check sent requests without the key and with a wrong one: refused
+    refused = [line for line in metrics.splitlines()
+               if line.startswith("scatterdet_http_requests_total") and 'status="401"' in line]
+    assert refused and all(float(line.split()[-1]) > 0 for line in refused), metrics
+    assert KEY not in output  # schemathesis masks the header in what it prints
+    print(f"schemathesis, with a key: {report['test_cases']['generated']} cases in "
+          f"{wall:.1f} s")

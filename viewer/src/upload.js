@@ -1,6 +1,7 @@
 // The served page's form: images and a cameras.json go to POST /detect (the contract of
-// docs/SERVICE.md) and the answer is shown; a refusal of the service is shown as its
-// problem document's text.
+// docs/SERVICE.md), with the API key given in the form, and the answer is shown; a refusal
+// of the service (a 401 for a missing or wrong key too) is shown as its problem document's
+// text.
 
 import { resultOfResponse } from "./payload.js";
 
@@ -33,6 +34,15 @@ export async function problemText(response) {
   return lines.join("\n");
 }
 
+/** The headers of the upload: JSON wanted, and the API key, when one is given, as a bearer
+ * token (docs/SERVICE.md, API keys). The key stays in the form; nothing stores it. */
+function requestHeaders(key) {
+  const headers = { Accept: "application/json" };
+  const token = (key || "").trim();
+  if (token) headers.Authorization = `Bearer ${token}`;
+  return headers;
+}
+
 async function imageSize(file) {
   const src = URL.createObjectURL(file);
   const img = new Image();
@@ -54,6 +64,7 @@ export function wireUpload(form, classes, show, ui) {
   const camerasInput = form.querySelector("#cameras-input");
   const scoreInput = form.querySelector("#score-input");
   const boxesInput = form.querySelector("#boxes-input");
+  const keyInput = form.querySelector("#key-input");
 
   const fail = (text) => {
     ui.problem.textContent = text;
@@ -82,7 +93,7 @@ export function wireUpload(form, classes, show, ui) {
       let response;
       try {
         response = await fetch(new URL("detect", document.baseURI), {
-          method: "POST", body, headers: { Accept: "application/json" },
+          method: "POST", body, headers: requestHeaders(keyInput.value),
         });
       } catch (err) {
         return fail(`The service could not be reached: ${err.message}`);
