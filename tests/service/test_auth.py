@@ -1,15 +1,13 @@
 """API keys (service.auth): key files and SCATTERDET_API_KEY, the 401 problem for no key or a
 wrong one, every rotated key accepted, the probes and the viewer page open, the OpenAPI
 document's bearer scheme, no key in any log line, and `scatterdet serve`'s flags and
-warnings (a real process for the key file, the warnings and the errors)."""
+warnings (a real process for the key file, the warnings and the errors). The viewer's form
+sending its key: test_viewer_key.py."""
 
 from __future__ import annotations
 
 import argparse
 import logging
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import httpx
@@ -21,7 +19,6 @@ from service.auth import ENV_API_KEY, ApiKeys, bearer_token, load_api_keys, read
 from service.limits import ServiceSettings
 from tests.service.serving import served
 
-ROOT = Path(__file__).resolve().parents[2]
 OLD_KEY, NEW_KEY = "old-key-4f1d2b9a77c3", "new-key-c0ffee51a8e2"
 PROTECTED = [("GET", "/v1/model"), ("GET", "/metrics"), ("POST", "/detect"),
              ("GET", "/openapi.json"), ("GET", "/no/such/path")]
@@ -148,38 +145,6 @@ def test_probes_and_the_viewer_page_need_no_key(keyed_url):
     assert page.status_code in (200, 404) and "unauthorized" not in page.text
 
 
-def test_viewer_upload_sends_the_key_given_in_its_form(keyed_url, request_of, tmp_path,
-                                                     new_browser_page):
-    req = request_of()
-    frames = []
-    for i, data in enumerate(req.images):
-        frames.append(tmp_path / f"{i}.png")
-        frames[-1].write_bytes(data)
-    cameras = tmp_path / "cameras.json"
-    cameras.write_text(req.data()["cameras"])
-    viewer = new_browser_page()
-    page = viewer.page
-    try:
-        page.goto(keyed_url + "/viewer")
-        page.wait_for_selector("body[data-ready='form']", timeout=30_000)
-        page.set_input_files("#frames-input", [str(f) for f in frames])
-        page.set_input_files("#cameras-input", str(cameras))
-        with page.expect_response("**/detect", timeout=60_000) as answer:
-            page.click("#detect-button")  # no key given: refused, and said so
-        assert answer.value.status == 401
-        page.wait_for_selector("#problem:not([hidden])")
-        assert page.text_content("#problem").startswith("401 Unauthorized")
-        page.fill("#key-input", f" {NEW_KEY} ")
-        with page.expect_response("**/detect", timeout=60_000) as answer:
-            page.click("#detect-button")
-        assert answer.value.status == 200
-        page.wait_for_selector("body[data-ready='true']", timeout=30_000)
-        assert page.locator("#problem").is_hidden()
-        assert [e for e in viewer.errors if "status of 401" not in e] == []
-    finally:
-        viewer.close()
-
-
 def test_openapi_declares_the_bearer_scheme_on_every_protected_operation(keyed_url):
     doc = httpx.get(keyed_url + "/openapi.json", headers=_bearer(NEW_KEY), timeout=30).json()
     assert doc["components"]["securitySchemes"]["bearerAuth"] == {
@@ -231,10 +196,11 @@ def test_no_key_appears_in_any_log_line(local_detector, request_of, caplog):
 # scatterdet serve
 
 
-def _serve(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
-    """`python -m service.cli` with ``args``, expected to stop before it listens."""
-    return subprocess.run([sys.executable, "-m", "service.cli", *args], cwd=ROOT,
-                          capture_output=True, text=True, timeout=120, env=env)
+def _serve(capsys, *args: str) -> tuple[int, str]:
+    """`scatterdet serve` with ``args`` in this process (service.cli.main), expected to stop
+    before it listens: (exit status, what it printed to stderr)."""
+    status = cli.main(list(args))
+    return status, capsys.readouterr().err
 
 
 def test_serve_with_a_key_file_keeps_strangers_out_and_never_logs_the_key(service_bundle, svc,
@@ -259,29 +225,33 @@ def test_serve_with_a_key_file_keeps_strangers_out_and_never_logs_the_key(servic
     assert OLD_KEY not in log and NEW_KEY not in log
 
 
-def test_serve_stops_on_a_bad_key_file_naming_it(tmp_path):
+def test_serve_stops_on_a_bad_key_file_naming_it(tmp_path, capsys, monkeypatch):
+    monkeypatch.delenv(ENV_API_KEY, raising=False)
     missing = tmp_path / "no-such-keys"
-    out = _serve("--bundle", str(tmp_path), "--api-key-file", str(missing), "--port", "1")
-    assert out.returncode == 2 and f"API key file {missing}: cannot read it" in out.stderr
+    status, err = _serve(capsys, "--bundle", str(tmp_path), "--api-key-file", str(missing))
+    assert status == 2 and f"API key file {missing}: cannot read it" in err
     empty = _key_file(tmp_path, "# nothing yet\n")
-    out = _serve("--bundle", str(tmp_path), "--api-key-file", str(empty), "--port", "1")
-    assert out.returncode == 2 and f"API key file {empty} holds no key" in out.stderr
-    assert "manifest.json" not in out.stderr  # refused before the bundle was read
+    status, err = _serve(capsys, "--bundle", str(tmp_path), "--api-key-file", str(empty))
+    assert status == 2 and f"API key file {empty} holds no key" in err
+    assert "manifest.json" not in err  # refused before the bundle was read
 
 
-def test_serving_beyond_loopback_warns_without_a_key_or_without_tls(tmp_path):
+def test_serving_beyond_loopback_warns_without_a_key_or_without_tls(tmp_path, capsys,
+                                                                    monkeypatch):
     # a bundle that is not there stops the command after the warnings, before it listens
     bundle = str(tmp_path / "no-bundle")
-    env = {k: v for k, v in os.environ.items() if k != ENV_API_KEY}
-    out = _serve("--bundle", bundle, "--host", "0.0.0.0", "--port", "1", env=env)
-    assert out.returncode == 2
-    assert "warning: binding 0.0.0.0 without an API key: anyone who can reach" in out.stderr
-    out = _serve("--bundle", bundle, "--host", "0.0.0.0", "--port", "1",
-                 env={**env, ENV_API_KEY: NEW_KEY})
-    assert "without an API key" not in out.stderr
-    assert "warning: binding 0.0.0.0 without TLS" in out.stderr and NEW_KEY not in out.stderr
-    out = _serve("--bundle", bundle, "--port", "1", env=env)  # loopback: no warning
-    assert out.returncode == 2 and "warning:" not in out.stderr
+    monkeypatch.delenv(ENV_API_KEY, raising=False)
+    status, err = _serve(capsys, "--bundle", bundle, "--host", "0.0.0.0")
+    assert status == 2
+    assert "warning: binding 0.0.0.0 without an API key: anyone who can reach" in err
+    monkeypatch.setenv(ENV_API_KEY, NEW_KEY)
+    status, err = _serve(capsys, "--bundle", bundle, "--host", "0.0.0.0")
+    assert status == 2 and "without an API key" not in err
+    assert "warning: binding 0.0.0.0 without TLS" in err and NEW_KEY not in err
+    assert f"1 key(s) from {ENV_API_KEY}" in err
+    monkeypatch.delenv(ENV_API_KEY)
+    status, err = _serve(capsys, "--bundle", bundle)  # loopback: no warning
+    assert status == 2 and "warning:" not in err
     assert cli.exposure_warnings("10.0.0.5", keyed=True, tls=True) == []
 
 
@@ -300,10 +270,9 @@ def test_serve_passes_the_keys_and_tls_files_to_uvicorn(service_bundle, tmp_path
     assert cli.run(args) == 0
     (app, kw), = calls
     assert kw["ssl_certfile"] == str(cert) and kw["ssl_keyfile"] == str(key)
-    from fastapi.testclient import TestClient
-
-    with TestClient(app) as client:
-        assert client.get("/v1/model").status_code == 401
-        assert client.get("/v1/model", headers=_bearer(NEW_KEY)).status_code == 200
+    with served(app) as url:
+        assert httpx.get(url + "/v1/model", timeout=30).status_code == 401
+        assert httpx.get(url + "/v1/model", headers=_bearer(NEW_KEY), timeout=30).status_code \
+            == 200
     with pytest.raises(ValueError, match="go together"):
         cli.tls_options(str(cert), None)
