@@ -7,11 +7,14 @@ and checked (:mod:`service.inputs`) under the request deadline. In an inference 
 
 from __future__ import annotations
 
+import asyncio
 import re
 import time
+from collections.abc import Awaitable
+from contextlib import suppress
 from dataclasses import dataclass
 from functools import partial
-from typing import Any
+from typing import Any, TypeVar
 
 import anyio
 from fastapi import APIRouter, Request, Response
@@ -154,6 +157,43 @@ def serve_detection(detector: DetectorLike, req: DetectRequest, media_type: str,
                             box_source=result.box_source)
 
 
+T = TypeVar("T")
+
+CLIENT_CLOSED = 499
+"""The status logged for a request whose client went away before its answer (nginx's
+convention; nobody receives it)."""
+
+
+class ClientGone(Exception):
+    """The client closed the connection while its request waited for an inference."""
+
+
+async def _until_disconnected(request: Request) -> None:
+    """Return once the client has gone: the body has been read, so the next ASGI message is
+    ``http.disconnect`` (uvicorn sends it when the connection closes; test clients once the
+    response is complete)."""
+    while (await request.receive())["type"] != "http.disconnect":
+        pass
+
+
+async def unless_disconnected(request: Request, work: Awaitable[T]) -> T:
+    """Await ``work`` unless the client goes first; then cancel it (a job still waiting for a
+    slot is dropped, never run: ``InferenceLimiter.run``) and raise :class:`ClientGone`."""
+    job = asyncio.ensure_future(work)
+    gone = asyncio.ensure_future(_until_disconnected(request))
+    try:
+        await asyncio.wait({job, gone}, return_when=asyncio.FIRST_COMPLETED)
+    finally:
+        gone.cancel()
+        if not job.done():
+            job.cancel()
+    if job.cancelled():
+        with suppress(asyncio.CancelledError):
+            await job
+        raise ClientGone
+    return job.result()
+
+
 def _server_timing(timings: dict[str, float]) -> str:
     return ", ".join(f"{re.sub(r'[^A-Za-z0-9_]', '_', k)};dur={v:.1f}"
                      for k, v in timings.items())
@@ -203,7 +243,10 @@ async def detect(request: Request) -> Response:
 
     job = partial(serve_detection, state.detector, req, media_type, parse_ms,
                   time.perf_counter())
-    timed = await state.limiter.run(job, deadline)
+    try:
+        timed = await unless_disconnected(request, state.limiter.run(job, deadline))
+    except ClientGone:
+        return Response(status_code=CLIENT_CLOSED)
     outcome = timed.value
     state.metrics.observe_stages(outcome.timings_ms)
     headers = {"Server-Timing": _server_timing(outcome.timings_ms),

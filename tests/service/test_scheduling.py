@@ -197,17 +197,27 @@ def test_a_request_cancelled_while_its_job_waits_drops_the_job():
         gate.set()
         await asyncio.wrap_future(running)
 
+    failed: list[BaseException] = []
+
+    def own_loop() -> None:  # a thread of its own: another test's event loop may hold this one
+        try:
+            asyncio.run(scenario())
+        except BaseException as e:  # noqa: BLE001 - handed to the test's thread
+            failed.append(e)
+
     try:
-        asyncio.run(scenario())
+        runner = threading.Thread(target=own_loop)
+        runner.start()
+        runner.join(30)
     finally:
         gate.set()
         limiter.shutdown()
+    assert not runner.is_alive()
+    if failed:
+        raise failed[0]
     assert ran == []
 
 
-@pytest.mark.xfail(strict=True, reason="nothing watches the client while its job waits: "
-                   "neither uvicorn nor starlette cancels a handler whose client has gone, "
-                   "and the service does not listen for http.disconnect")
 def test_a_client_that_disconnects_while_queued_has_its_job_dropped(tiny_request):
     """A real uvicorn server (in this process, over loopback) with its one slot busy: a client
     sends a whole request, waits until its job is queued, and closes the connection. Its job
