@@ -11,7 +11,6 @@ import asyncio
 import re
 import time
 from collections.abc import Awaitable
-from contextlib import suppress
 from dataclasses import dataclass
 from functools import partial
 from typing import Any, TypeVar
@@ -182,16 +181,22 @@ async def unless_disconnected(request: Request, work: Awaitable[T]) -> T:
     job = asyncio.ensure_future(work)
     gone = asyncio.ensure_future(_until_disconnected(request))
     try:
-        await asyncio.wait({job, gone}, return_when=asyncio.FIRST_COMPLETED)
-    finally:
+        done, _ = await asyncio.wait({job, gone}, return_when=asyncio.FIRST_COMPLETED)
+    except BaseException:  # this request cancelled: take both with it
+        job.cancel()
         gone.cancel()
-        if not job.done():
-            job.cancel()
-    if job.cancelled():
-        with suppress(asyncio.CancelledError):
-            await job
-        raise ClientGone
-    return job.result()
+        raise
+    gone.cancel()
+    if job in done:
+        return job.result()
+    job.cancel()
+    try:
+        return await job  # it may have ended before the cancellation reached it
+    except asyncio.CancelledError:
+        task = asyncio.current_task()
+        if task is not None and task.cancelling():
+            raise  # this request itself is being cancelled, not only its job
+        raise ClientGone from None
 
 
 def _server_timing(timings: dict[str, float]) -> str:

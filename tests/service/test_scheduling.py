@@ -175,6 +175,27 @@ def test_shutdown_answers_503_to_the_waiting_and_the_new_requests(tiny_request):
     assert running.result().value is True and detector.calls == 0
 
 
+def _in_own_loop(coro_fn):
+    """asyncio.run(coro_fn()) in a thread of its own (another test's loop may hold this one);
+    its result, or its exception raised here."""
+    out: dict = {}
+
+    def run() -> None:
+        try:
+            out["value"] = asyncio.run(coro_fn())
+        except BaseException as e:  # noqa: BLE001 - handed to the test's thread
+            out["error"] = e
+
+    t = threading.Thread(target=run)
+    t.start()
+    t.join(30)
+    assert not t.is_alive()
+    if "error" in out:
+        raise out["error"]
+    return out["value"]
+
+
+
 def test_a_request_cancelled_while_its_job_waits_drops_the_job():
     """The request's task cancelled (its client gone, the server stopping) while its job
     waits for a slot: the job is dropped, never run, and frees its place in the queue at
@@ -197,24 +218,11 @@ def test_a_request_cancelled_while_its_job_waits_drops_the_job():
         gate.set()
         await asyncio.wrap_future(running)
 
-    failed: list[BaseException] = []
-
-    def own_loop() -> None:  # a thread of its own: another test's event loop may hold this one
-        try:
-            asyncio.run(scenario())
-        except BaseException as e:  # noqa: BLE001 - handed to the test's thread
-            failed.append(e)
-
     try:
-        runner = threading.Thread(target=own_loop)
-        runner.start()
-        runner.join(30)
+        _in_own_loop(scenario)
     finally:
         gate.set()
         limiter.shutdown()
-    assert not runner.is_alive()
-    if failed:
-        raise failed[0]
     assert ran == []
 
 
@@ -425,3 +433,50 @@ def test_a_detect_response_trims_the_idle_service_after_it_is_sent(tiny_request)
     with _client(FakeDetector(), warmup=False, trim_memory=False) as client:
         assert client.post("/detect", files=files, data=data).status_code == 200
         assert client.app.state.service.limiter.trims == 0
+
+
+class _Receive:
+    """A request whose client is gone after ``after`` seconds (never when None)."""
+
+    def __init__(self, after):
+        self.after = after
+
+    async def receive(self):
+        if self.after is None:
+            await asyncio.sleep(3600)
+        await asyncio.sleep(self.after)
+        return {"type": "http.disconnect"}
+
+
+def test_unless_disconnected_cancels_the_work_of_a_gone_client_and_keeps_a_finished_one():
+    from service.routes_detect import ClientGone, unless_disconnected
+
+    cancelled: list[bool] = []
+
+    async def slow():
+        try:
+            await asyncio.sleep(10)
+        except asyncio.CancelledError:
+            cancelled.append(True)
+            raise
+        return "late"
+
+    async def gone_first():
+        return await unless_disconnected(_Receive(0.0), slow())
+
+    with pytest.raises(ClientGone):
+        _in_own_loop(gone_first)
+    assert cancelled == [True]
+
+    async def quick():
+        return "answer"
+
+    async def done_first():
+        return await unless_disconnected(_Receive(None), quick())
+
+    assert _in_own_loop(done_first) == "answer"
+
+    async def both_at_once():  # the client goes as the work ends: the answer stands
+        return await unless_disconnected(_Receive(0.0), quick())
+
+    assert _in_own_loop(both_at_once) == "answer"
