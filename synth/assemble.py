@@ -17,7 +17,7 @@ import numpy as np
 import trimesh
 
 from runtime.scene import Box2D, Frame, Object3D, write_scene
-from synth.camera import CameraPath
+from synth.camera import CameraPath, make_intrinsics
 from synth.layout import PlacedObject
 from synth.render import RenderedFrame, visible_boxes
 from synth.room import Room
@@ -39,6 +39,16 @@ def check_size(size: tuple[int, int]) -> tuple[int, int]:
     if width < 16 or height < 16 or width > 4096 or height > 4096:
         raise ValueError(f"size must lie within 16..4096 pixels per side, got {width}x{height}")
     return width, height
+
+
+def scan_intrinsics(size: tuple[int, int], hfov_deg: float,
+                    principal_offset: tuple[float, float]) -> np.ndarray:
+    """(3, 3) float64 K of a (width, height) image of a scene's camera: ``hfov_deg`` wide,
+    its principal point ``principal_offset`` from the centre in pixels of a 320 pixel wide
+    image (scaled with the width). Both styles' layouts answer with it."""
+    width, height = check_size(size)
+    off = (principal_offset[0] * width / 320, principal_offset[1] * width / 320)
+    return make_intrinsics((width, height), hfov_deg, off)
 
 
 def check_style(style: str) -> str:

@@ -36,13 +36,13 @@ from synth.assemble import (
     make_frame,
     min_visible_pixels,
     sample_surface,
+    scan_intrinsics,
 )
 from synth.broad.scene import generate_broad_scene
 from synth.camera import (
     HFOV_RANGE_DEG,
     Trajectory,
     frame_progress,
-    make_intrinsics,
     sample_trajectory,
 )
 from synth.layout import MIN_OBJECTS, PlacedObject, furnish
@@ -117,9 +117,7 @@ class SceneLayout:
 
     def intrinsics(self, size: tuple[int, int]) -> np.ndarray:
         """(3, 3) float64 K of a (width, height) image."""
-        width, height = check_size(size)
-        off = (self.principal_offset[0] * width / 320, self.principal_offset[1] * width / 320)
-        return make_intrinsics((width, height), self.hfov_deg, off)
+        return scan_intrinsics(size, self.hfov_deg, self.principal_offset)
 
 
 def _streams(seed: int) -> list[np.random.Generator]:

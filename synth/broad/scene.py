@@ -17,10 +17,10 @@ import numpy as np
 from synth.assemble import (
     GeneratedScene,
     annotations_of,
-    check_size,
     make_frame,
     min_visible_pixels,
     sample_surface,
+    scan_intrinsics,
 )
 from synth.broad.camera import HFOV_RANGE_DEG, KeyframedPath, sample_broad_path
 from synth.broad.layout import furnish_broad, place_clutter, wall_clutter
@@ -28,7 +28,7 @@ from synth.broad.look import BroadLighting, sample_broad_lighting, shade
 from synth.broad.room import BroadRoom, make_broad_room
 from synth.broad.sensor import Sensor, auto_gain, blur_streak, develop, sample_sensor
 from synth.broad.textures import make_broad_bank
-from synth.camera import frame_progress, make_intrinsics
+from synth.camera import frame_progress
 from synth.layout import MIN_OBJECTS, PlacedObject
 from synth.render import CameraModel, RenderedFrame, build_geometry, noise_buffer, trace_view
 
@@ -64,9 +64,7 @@ class BroadSceneLayout:
 
     def intrinsics(self, size: tuple[int, int]) -> np.ndarray:
         """(3, 3) float64 K of a (width, height) image."""
-        width, height = check_size(size)
-        off = (self.principal_offset[0] * width / 320, self.principal_offset[1] * width / 320)
-        return make_intrinsics((width, height), self.hfov_deg, off)
+        return scan_intrinsics(size, self.hfov_deg, self.principal_offset)
 
 
 def broad_layout(seed: int) -> BroadSceneLayout:
