@@ -136,6 +136,7 @@ def test_decoded_boxes_match_between_onnx_and_torch(bundle_2d, tiny_scene_dir):
 def test_predicted_boxes_of_a_split_are_the_bundles_own(bundle_2d, tmp_path: Path):
     """train.predicted_boxes stores, per cached frame, what the bundle's detector finds at its
     own threshold, and reads them back in place of a scene's 2D boxes."""
+    from runtime.preprocess import images_to_tensor
     from sdk import Detector
     from train.config import ModelConfig
     from train.data import build_cache, load_split
@@ -149,7 +150,7 @@ def test_predicted_boxes_of_a_split_are_the_bundles_own(bundle_2d, tmp_path: Pat
     scene = load_split(cache)[0]
     moved = with_predicted(scene, out)
     det = Detector(bundle_2d["out"])
-    images = (scene.images.transpose(0, 3, 1, 2) / np.float32(255.0)).astype(np.float32)
+    images = images_to_tensor(scene.images)
     found, _ = det.pipeline.detect_boxes2d(images, det.pipeline.encode([images]))
     assert len(moved.boxes) == scene.num_frames == len(found)
     assert sum(len(b) for b in moved.boxes) > 0  # the confident head finds boxes
