@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -550,7 +550,9 @@ class DepthErrors:
 
     Call :meth:`add` with each predicted / ground-truth pair ((F, h, w) float metres, ground
     truth 0 = no measurement); :meth:`summary` gives AbsRel = mean |d - d*| / d*, RMSE
-    (metres), mean absolute error (metres) and the fraction with max(d / d*, d* / d) < 1.25.
+    (metres), mean absolute error (metres), the fraction with max(d / d*, d* / d) < 1.25 and
+    the scale: the median over the pixels of d* / d (above 1: the prediction is too near, below
+    1: too far; the factor a global rescale would need).
     """
 
     pixels: int = 0
@@ -558,6 +560,7 @@ class DepthErrors:
     squared: float = 0.0
     absolute: float = 0.0
     within: int = 0
+    ratios: list[NDArray[np.float32]] = field(default_factory=list, repr=False)
 
     def add(self, predicted: ArrayLike, ground_truth: ArrayLike) -> None:
         pred = np.asarray(predicted, dtype=np.float64)
@@ -572,10 +575,22 @@ class DepthErrors:
         self.squared += float((err ** 2).sum())
         self.absolute += float(err.sum())
         self.within += int((np.maximum(p / g, g / p) < 1.25).sum())
+        self.ratios.append((g / p).astype(np.float32))
+
+    def merge(self, other: DepthErrors) -> None:
+        """Add everything ``other`` has accumulated (a scene's errors into a pooled one)."""
+        self.pixels += other.pixels
+        self.abs_rel += other.abs_rel
+        self.squared += other.squared
+        self.absolute += other.absolute
+        self.within += other.within
+        self.ratios.extend(other.ratios)
 
     def summary(self) -> dict[str, float | int | None]:
         n = self.pixels
         if n == 0:
-            return {"pixels": 0, "abs_rel": None, "rmse": None, "mae": None, "delta1": None}
+            return {"pixels": 0, "abs_rel": None, "rmse": None, "mae": None, "delta1": None,
+                    "scale": None}
         return {"pixels": n, "abs_rel": self.abs_rel / n, "rmse": float(np.sqrt(self.squared / n)),
-                "mae": self.absolute / n, "delta1": self.within / n}
+                "mae": self.absolute / n, "delta1": self.within / n,
+                "scale": float(np.median(np.concatenate(self.ratios)))}

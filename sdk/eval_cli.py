@@ -2,7 +2,9 @@
 ``--recon`` also its Table 4 (reconstruction, ``sdk.recon_eval``) for all nine classes.
 
 MODEL is a bundle directory (onnxruntime, torch-free) or a training checkpoint
-(``.safetensors`` with its run's ``config.json`` beside it; eager PyTorch).
+(``.safetensors`` with its run's ``config.json`` beside it; eager PyTorch). Scenes without
+``annotation.json`` (real scans with sensor depth) are scored on depth alone, as with
+``--depth-only``.
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ import argparse
 import json
 import math
 from pathlib import Path
+from typing import Any
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -36,6 +39,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--recon", action="store_true",
                    help="also score the reconstructed meshes (paper Table 4; needs a model "
                    "with the reconstruction branch and scenes with meshes/)")
+    p.add_argument("--depth-only", action="store_true",
+                   help="score the predicted depth alone against the scenes' depth frames "
+                   "(AbsRel, RMSE, delta<1.25, median scale); the default when no scene has "
+                   "annotation.json")
     p.add_argument("--out", help="folder for metrics.json and metrics.md (and recon.json, "
                    "recon.md with --recon)")
     p.set_defaults(run=run, load_detector=load_detector)
@@ -60,6 +67,8 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"{args.model}: --recon needs a model with the reconstruction branch "
                          "(train the recon stage and export it)")
     scenes = scene_dirs(Path(args.data), args.split, args.limit)
+    if args.depth_only or not any((p / "annotation.json").is_file() for p in scenes):
+        return run_depth(args, detector, scenes)
     if args.images_only and args.no_2d_boxes:
         raise ValueError("--images-only and --no-2d-boxes exclude each other: --no-2d-boxes "
                          "already scatters whole images")
@@ -84,7 +93,8 @@ def run(args: argparse.Namespace) -> int:
         d = ev.depth
         table += (f"\n\ndepth on the keyframes ({d['pixels']} pixels at feature resolution): "
                   f"AbsRel {d['abs_rel']:.3f}, RMSE {d['rmse']:.3f} m, MAE {d['mae']:.3f} m, "
-                  f"delta<1.25 {d['delta1']:.3f}")
+                  f"delta<1.25 {d['delta1']:.3f}, scale (depth / predicted, median) "
+                  f"{d['scale']:.3f}")
     print(table)
     recon = None
     if args.recon:
@@ -118,4 +128,46 @@ def run(args: argparse.Namespace) -> int:
                  "scenes": len(scenes), "frames": args.frames, **recon.to_dict()}, indent=2))
             (out / "recon.md").write_text(recon.to_markdown() + "\n")
             print(f"wrote {out / 'recon.json'} and {out / 'recon.md'}")
+    return 0
+
+
+DETECTION_ONLY = ("no_2d_boxes", "images_only", "no_refine", "oracle_depth", "turn_world",
+                  "recon")
+"""Options that have no meaning for depth alone."""
+
+
+def run_depth(args: argparse.Namespace, detector: Any, scenes: list[Path]) -> int:
+    """``scatterdet eval --depth-only`` (or scenes without annotation): the predicted depth
+    against the scenes' depth frames, pooled and per scene."""
+    from sdk.evaluate import evaluate_depth
+
+    given = [f"--{k.replace('_', '-')}" for k in DETECTION_ONLY
+             if getattr(args, k) not in (None, False)]
+    if given:
+        why = "--depth-only" if args.depth_only else "scenes without annotation.json"
+        raise ValueError(f"{', '.join(given)}: detection options, but {why} scores depth "
+                         "alone")
+    ev = evaluate_depth(detector, scenes, max_frames=args.frames)
+    lines = [f"depth alone ({len(scenes)} scenes, {ev.frames} keyframes at feature resolution"
+             + (f"; {ev.without_depth} keyframes without a depth frame left out"
+                if ev.without_depth else "") + ")", "",
+             "| scene | pixels | AbsRel | RMSE (m) | MAE (m) | delta<1.25 | scale (depth / "
+             "predicted, median) |", "| --- | --- | --- | --- | --- | --- | --- |"]
+    for name, d in (*ev.per_scene, ("all", ev.depth)):
+        lines.append(f"| {name} | {d['pixels']} | {d['abs_rel']:.3f} | {d['rmse']:.3f} | "
+                     f"{d['mae']:.3f} | {d['delta1']:.3f} | {d['scale']:.3f} |")
+    table = "\n".join(lines)
+    print(table)
+    print(f"\nmedian ms per scene: image_encoder {ev.image_encoder_ms:.0f}")
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        record = {"model": str(args.model), "data": str(args.data), "split": args.split,
+                  "scenes": len(scenes), "frames": args.frames, "depth_only": True,
+                  "keyframes_scored": ev.frames, "keyframes_without_depth": ev.without_depth,
+                  "depth": ev.depth, "per_scene": dict(ev.per_scene),
+                  "median_stage_ms": {"image_encoder": ev.image_encoder_ms}}
+        (out / "metrics.json").write_text(json.dumps(record, indent=2))
+        (out / "metrics.md").write_text(table + "\n")
+        print(f"wrote {out / 'metrics.json'} and {out / 'metrics.md'}")
     return 0

@@ -21,7 +21,7 @@ from runtime.metrics import (
     evaluate_detections,
 )
 from runtime.preprocess import resize_depth
-from runtime.scene import Scene, read_scene, turn_scene
+from runtime.scene import Frame, Scene, read_scene, turn_scene
 from sdk.detector import DetectionResult, Detector
 
 
@@ -147,10 +147,63 @@ def evaluate_detector2d(detector: Detector, scenes: Sequence[Path], *, max_frame
 def _add_depth(errors: DepthErrors, result: DetectionResult) -> None:
     """Add a result's predicted keyframe depth against the frames' depth (where they have it),
     both at the network's feature resolution."""
-    if result.depth is None:
-        return
-    size = (result.depth.shape[2], result.depth.shape[1])
-    for pred, frame in zip(result.depth, result.frames):
+    if result.depth is not None:
+        add_frame_depth(errors, result.depth, result.frames)
+
+
+def add_frame_depth(errors: DepthErrors, depth: np.ndarray, frames: Sequence[Frame]) -> int:
+    """Add (F, h, w) predicted depth against the F frames' own depth (where they have it),
+    resized to the prediction's (feature) resolution; returns the number of frames added."""
+    size = (depth.shape[2], depth.shape[1])
+    added = 0
+    for pred, frame in zip(depth, frames):
         gt = frame.depth_m()
         if gt is not None:
             errors.add(pred, resize_depth(gt, size))
+            added += 1
+    return added
+
+
+@dataclass(frozen=True)
+class DepthEvaluation:
+    """The predicted depth alone against the scenes' depth frames (``evaluate_depth``).
+
+    depth: pooled over every scored keyframe (``DepthErrors.summary``: AbsRel, RMSE, MAE,
+    delta<1.25 and the median scale ratio depth-frame / predicted); per_scene: (scene id, its
+    own summary) in order; frames: keyframes scored; without_depth: keyframes that had no
+    depth frame; image_encoder_ms: the median milliseconds of the image stage per scene."""
+
+    depth: dict[str, float | int | None]
+    per_scene: tuple[tuple[str, dict[str, float | int | None]], ...]
+    frames: int
+    without_depth: int
+    image_encoder_ms: float
+
+
+def evaluate_depth(detector: Detector, scenes: Sequence[Path], *, max_frames: int = 50,
+                   progress: bool = True) -> DepthEvaluation:
+    """Score the detector's predicted depth on the keyframes of scenes that have depth frames
+    (sensor depth, no annotation needed: real scans), at the network's feature resolution; the
+    keyframes are those of whole-image detection. A scene none of whose keyframes has depth
+    is refused, by name."""
+    pooled = DepthErrors()
+    rows: list[tuple[str, dict[str, float | int | None]]] = []
+    frames = without = 0
+    ms: list[float] = []
+    for path in tqdm(scenes, desc="eval depth", unit="scene", disable=not progress):
+        scene = read_scene(path)
+        net = detector.prepare(scene, use_2d_boxes=False, max_frames=max_frames)
+        encoded = detector.pipeline.encode([net.images])
+        ms.append(encoded.timings["image_encoder"])
+        own = DepthErrors()
+        added = add_frame_depth(own, encoded.outputs["depth"], net.frames)
+        if own.pixels == 0:
+            raise ValueError(f"{path}: none of its {len(net.frames)} keyframes has a depth "
+                             "frame with a measurement (depth/<id>.png) to score against")
+        pooled.merge(own)
+        frames += added
+        without += len(net.frames) - added
+        rows.append((scene.scene_id, own.summary()))
+    return DepthEvaluation(depth=pooled.summary(), per_scene=tuple(rows), frames=frames,
+                           without_depth=without,
+                           image_encoder_ms=float(np.median(ms)) if ms else 0.0)

@@ -368,13 +368,12 @@ FOCAL_SCALES = (1.0, 0.95, 0.9, 0.85)
 
 
 class Score:
-    """DepthErrors plus the median scale ratio sensor / predicted and the confident share."""
+    """DepthErrors (its median scale ratio sensor / predicted too) and the confident share."""
 
     def __init__(self) -> None:
         self.errors = DepthErrors()
         self.on_confident = DepthErrors()  # the row's depth on its confident cells
         self.prior_on_confident = DepthErrors()  # the prior on the same cells
-        self.ratios: list[np.ndarray] = []
         self.confident = 0
         self.cells = 0
 
@@ -387,8 +386,6 @@ class Score:
             for d, q, gg in zip(depth, prior, g):
                 self.on_confident.add(d, gg)
                 self.prior_on_confident.add(q, gg)
-        v = sensor > 0
-        self.ratios.append(sensor[v] / np.maximum(depth[v], 1e-6))
         if confident is not None:
             self.confident += int(confident.sum())
             self.cells += confident.size
@@ -396,7 +393,7 @@ class Score:
     def summary(self) -> dict[str, Any]:
         s = self.errors.summary()
         return {"abs_rel": s["abs_rel"], "rmse": s["rmse"], "delta1": s["delta1"],
-                "scale": float(np.median(np.concatenate(self.ratios))),
+                "scale": s["scale"],
                 "confident": self.confident / self.cells if self.cells else None,
                 "abs_rel_confident": self.on_confident.summary()["abs_rel"],
                 "prior_abs_rel_confident": self.prior_on_confident.summary()["abs_rel"]}

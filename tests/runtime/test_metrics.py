@@ -349,6 +349,26 @@ def test_depth_errors_on_known_values():
     np.testing.assert_allclose(s["mae"], (0 + 0.5 + 3) / 3, rtol=1e-12)
     # ratios 1, 1.25 (not < 1.25) and 1.5: one of three within
     np.testing.assert_allclose(s["delta1"], 1 / 3, rtol=1e-12)
+    # depth / predicted: 1, 1.25 and 6 / 9 -> the median 1
+    assert s["scale"] == pytest.approx(1.0)
+
+
+def test_depth_errors_merged_per_scene_equal_one_pooled_pass():
+    from runtime.metrics import DepthErrors
+
+    rng = np.random.default_rng(0)
+    pairs = [(rng.uniform(0.5, 5.0, (3, 4, 5)), rng.uniform(0.0, 5.0, (3, 4, 5)))
+             for _ in range(3)]
+    pooled, merged = DepthErrors(), DepthErrors()
+    for pred, gt in pairs:
+        gt[gt < 1.0] = 0.0  # holes
+        pooled.add(pred, gt)
+        own = DepthErrors()
+        own.add(pred, gt)
+        merged.merge(own)
+    assert merged.summary() == pytest.approx(pooled.summary(), rel=1e-12)
+    ratios = np.concatenate([(g[g > 0] / p[g > 0]) for p, g in pairs])
+    assert pooled.summary()["scale"] == pytest.approx(float(np.median(ratios)), rel=1e-6)
 
 
 def test_depth_errors_refuse_mismatched_shapes_and_report_nothing_when_empty():
