@@ -228,13 +228,18 @@ INTRINSICS_TOLERANCE = 1e-6
 """How far the fixed entries of K (K[1,0], K[2,0], K[2,1] = 0, K[2,2] = 1) may lie from their
 values."""
 
+MAX_INTRINSICS_PX = 1e12
+"""The largest magnitude of an entry of K (pixels): far beyond any camera, and small enough
+that scaling K to the network's image size cannot overflow."""
+
 
 def validate_intrinsics(matrix: Any, where: str) -> np.ndarray:
     """Check a 3x3 or 4x4 intrinsics matrix; return K (3, 3) float64 with its fixed entries
     exact (0 below the diagonal, K[2,2] = 1): within ``INTRINSICS_TOLERANCE`` they are noise,
     which scaling K to another image size would otherwise grow past the tolerance.
 
-    Raises SceneError when the shape is wrong, values are not finite, or K is singular.
+    Raises SceneError when the shape is wrong, values are not finite or beyond
+    ``MAX_INTRINSICS_PX``, or K is singular.
     """
     K = np.asarray(matrix, dtype=np.float64)
     if K.shape not in ((3, 3), (4, 4)):
@@ -242,6 +247,8 @@ def validate_intrinsics(matrix: Any, where: str) -> np.ndarray:
     K = K[:3, :3]
     if not np.all(np.isfinite(K)):
         raise SceneError(f"{where}: intrinsics hold NaN or inf")
+    if np.abs(K).max() > MAX_INTRINSICS_PX:
+        raise SceneError(f"{where}: an entry beyond {MAX_INTRINSICS_PX:g} pixels in magnitude")
     fx, fy = K[0, 0], K[1, 1]
     if fx <= 0 or fy <= 0:
         raise SceneError(f"{where}: focal lengths must be positive, got fx={fx:g}, fy={fy:g}")

@@ -40,6 +40,7 @@ from runtime.preprocess import (
     resize_depth,
     scale_boxes,
 )
+from runtime.reach import ModelReach
 from runtime.scene import (
     Box2D,
     Frame,
@@ -442,6 +443,11 @@ class Detector:
         if not frames:
             raise SceneError("no valid frame to detect in"
                              + (f" ({len(skipped)} skipped)" if skipped else ""))
+        reach = ModelReach.of(self.bundle)  # refused here by frame, not deep in the voxels
+        for f in frames:
+            why = None if reach is None else reach.problem(f.K, f.image_size, f.pose)
+            if why is not None:
+                raise SceneError(f"frame {f.frame_id}: {why}")
         n_max = self.keyframes if max_frames is None else int(max_frames)
         if n_max < 1:
             raise ValueError(f"max_frames must be >= 1, got {max_frames}")

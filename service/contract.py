@@ -12,10 +12,10 @@ either side of a published bound is judged by the server as the schema says.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
+from runtime.reach import ModelReach
 from runtime.scene import CLASS_TO_ID
 from service.limits import ServiceSettings
 
@@ -29,50 +29,11 @@ MAX_FORM_FIELDS = 16
 SEED_MAX = 2**32 - 1
 MAX_FRAMES_MAX = 2**31 - 1
 
-MAX_INTRINSICS_PX = 1e12
-"""The largest magnitude of an entry of K (pixels): far beyond any camera, and small enough
-that scaling K to the network's image size cannot overflow."""
-
 IMAGE_FORMATS = {"JPEG": "JPEG", "MPO": "JPEG", "PNG": "PNG"}
 """PIL format names accepted (MPO: multi-picture JPEG, as phones write), and what they are."""
 
 IMAGE_MEDIA_TYPES = {"JPEG": "image/jpeg", "PNG": "image/png"}
 """The media type of each accepted image format (the ``frames`` parts' encoding)."""
-
-
-@dataclass(frozen=True)
-class ModelReach:
-    """How far from the world origin the model can place points: ``coordinate_limit_m`` =
-    the voxel grid's reach (``runtime.voxelize.COORD_LIMIT`` x voxel_size), and the largest
-    depth it predicts, ``depth_max_m`` (the manifest's depth range)."""
-
-    coordinate_limit_m: float
-    depth_max_m: float
-
-    @classmethod
-    def of(cls, detector: Any) -> ModelReach | None:
-        """The reach of a bundle-backed detector; None when it has no bundle to say."""
-        from runtime.voxelize import COORD_LIMIT
-
-        bundle = getattr(detector, "bundle", None)
-        glue = getattr(bundle, "glue", None)
-        depth = (getattr(bundle, "manifest", None) or {}).get("depth") or {}
-        if glue is None or not isinstance(depth, Mapping) or "max" not in depth:
-            return None
-        return cls(COORD_LIMIT * float(glue.voxel_size), float(depth["max"]))
-
-    def frustum_extent(self, K: Any, size: tuple[int, int], translation: Any) -> float:
-        """How far from the world origin (metres) a camera of intrinsics ``K`` (3, 3) pixels,
-        image ``size`` = (width, height) and centre ``translation`` (3,) world frame sees, out
-        to ``depth_max_m`` at most: |centre| + depth_max x a bound of the widest ray."""
-        w, h = size
-        fx, s, cx, fy, cy = (float(K[i][j]) for i, j in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2)))
-        # the ray through pixel (u, v) is (x, y, 1) with y = (v - cy) / fy and
-        # x = (u - cx - s y) / fx; over the image |y| <= dy and |x| <= dx (inf on overflow)
-        dy = max(abs(cy), abs(h - cy)) / fy
-        dx = (max(abs(cx), abs(w - cx)) + abs(s) * dy) / fx
-        ray = math.hypot(dx, dy, 1.0)
-        return math.hypot(*(float(v) for v in translation)) + self.depth_max_m * ray
 
 
 @dataclass(frozen=True)

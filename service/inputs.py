@@ -49,7 +49,6 @@ from service.contract import (
     IMAGE_FORMATS,
     MAX_FORM_FIELDS,
     MAX_FRAMES_MAX,
-    MAX_INTRINSICS_PX,
     SEED_MAX,
     DetectContract,
     ModelReach,
@@ -91,17 +90,13 @@ class ImagePart:
 def check_reach(K: np.ndarray, pose: np.ndarray, size: tuple[int, int], reach: ModelReach,
                 index: int) -> None:
     """Refuse a camera whose frustum, out to the model's largest depth, leaves the voxel
-    grid (:meth:`ModelReach.frustum_extent` beyond ``coordinate_limit_m``).
+    grid (:meth:`ModelReach.problem`).
 
     K: (3, 3) pixels of the image of ``size`` = (width, height); pose: (4, 4) camera-to-world.
     """
-    far = reach.frustum_extent(K, size, pose[:3, 3])
-    if not far <= reach.coordinate_limit_m:
-        raise InvalidInput(
-            f"frame {index}: this camera sees points up to {far:.4g} m from the world origin, "
-            f"beyond the {reach.coordinate_limit_m:.4g} m the model's voxel grid reaches "
-            "(check the pose translation and the focal lengths of K)",
-            frame=index, field="pose")
+    why = reach.problem(K, size, pose)
+    if why is not None:
+        raise InvalidInput(f"frame {index}: {why}", frame=index, field="pose")
 
 
 @dataclass(frozen=True)
@@ -396,9 +391,6 @@ def check_cameras(data: Any, images: tuple[ImagePart, ...], contract: DetectCont
             if key not in cam:
                 raise InvalidInput(f"{where}: missing '{key}'", frame=i, field=key)
         K = _validated(validate_intrinsics, cam["K"], f"{where}.K", i, "K")
-        if np.abs(K).max() > MAX_INTRINSICS_PX:
-            raise InvalidInput(f"{where}.K: an entry beyond {MAX_INTRINSICS_PX:g} pixels in "
-                               "magnitude", frame=i, field="K")
         pose = _validated(validate_pose, cam["pose"], f"{where}.pose", i, "pose")
         boxes = cam.get("boxes2d")
         if boxes is not None and isinstance(boxes, list):

@@ -20,6 +20,7 @@ from runtime.scene import (
     BOTTOM_ROW_TOLERANCE,
     BOX_TOLERANCE_PX,
     INTRINSICS_TOLERANCE,
+    MAX_INTRINSICS_PX,
     MIN_IMAGE_SIDE,
     RIGID_TOLERANCE,
 )
@@ -27,7 +28,6 @@ from service.auth import OPEN_PATHS, REALM, SECURITY_SCHEME
 from service.contract import (
     IMAGE_MEDIA_TYPES,
     MAX_FRAMES_MAX,
-    MAX_INTRINSICS_PX,
     SEED_MAX,
     DetectContract,
     closed_interval,

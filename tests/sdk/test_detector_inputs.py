@@ -15,11 +15,11 @@ from runtime.scene import SceneError, SceneWarning
 from sdk import Detector
 
 
-def _pose(yaw: float) -> np.ndarray:
+def _pose(yaw: float, x: float = 1.0) -> np.ndarray:
     c, s = np.cos(yaw), np.sin(yaw)
     T = np.eye(4)
     T[:3, :3] = np.stack([[s, -c, 0.0], [0.0, 0.0, -1.0], [c, s, 0.0]], axis=1)
-    T[:3, 3] = (1.0, 1.0, 1.4)
+    T[:3, 3] = (x, 1.0, 1.4)
     return T
 
 
@@ -137,6 +137,15 @@ def _frames(n=3):
     ("boxes2d", [{"label": "chair", "bbox": [0, 0, 400, 10]}], r"frame 1\.boxes2d\[0\]: bbox"),
     ("boxes2d", [{"label": "piano", "bbox": [0, 0, 4, 10]}], r"label 'piano' is not one of"),
     ("image", np.zeros((240, 320), np.float32), r"frame 1\.image: image must be uint8"),
+    # found by the service's fuzzing, refused in the SDK too: a K entry that overflows when K
+    # is scaled to the network's size, and cameras whose view leaves the voxel grid (a camera
+    # far out, a focal length that spreads the rays), once caught only deep in the glue as
+    # "points hold NaN or inf" or a voxel coordinate, naming no frame
+    ("K", np.diag([1e13, 277.0, 1.0]), r"frame 1\.K: an entry beyond 1e\+12 pixels"),
+    ("K", np.diag([1e-9, 277.0, 1.0]), r"frame 1: this camera sees points up to [\d.]+e\+12 m "
+                                       r"from the world origin, beyond the [\d.e+]+ m the model"),
+    ("pose", _pose(0.0, x=1e6),
+     r"frame 1: this camera sees points up to 1e\+06 m .* \(check the pose translation"),
 ])
 def test_detector_refuses_bad_frames_naming_frame_and_field(tiny_bundle, field, value,
                                                             message):

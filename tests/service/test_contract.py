@@ -12,9 +12,11 @@ import math
 import numpy as np
 import pytest
 
+from runtime.reach import ModelReach
 from runtime.scene import (
     BOTTOM_ROW_TOLERANCE,
     INTRINSICS_TOLERANCE,
+    MAX_INTRINSICS_PX,
     SceneError,
     validate_intrinsics,
     validate_pose,
@@ -22,10 +24,8 @@ from runtime.scene import (
 from service.app import create_app
 from service.contract import (
     MAX_FRAMES_MAX,
-    MAX_INTRINSICS_PX,
     SEED_MAX,
     DetectContract,
-    ModelReach,
     closed_interval,
 )
 from service.inputs import ImagePart, check_cameras

@@ -24,9 +24,10 @@ import httpx
 import pytest
 import schemathesis
 
+from runtime.reach import ModelReach
+from runtime.scene import MAX_INTRINSICS_PX
 from service.app import create_app
 from service.auth import ApiKeys
-from service.contract import MAX_INTRINSICS_PX, ModelReach
 from service.inference import serving_detector
 from service.limits import ServiceSettings
 from tests.service.serving import served
