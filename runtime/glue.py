@@ -118,6 +118,7 @@ class GlueParams:
             raise ValueError(f"image_size must be two positive ints (width, height), got "
                              f"{list(size)!r}")
         _check_plain_types(cls, vals)
+        _check_ranges(vals)
         return cls(**vals)
 
     def point_budget(self, whole_images: bool) -> int:
@@ -167,6 +168,31 @@ def _check_plain_types(cls: type, vals: Mapping[str, Any]) -> None:
         if not ok:
             raise ValueError(f"{name} must be {'an' if kind is int else 'a'} "
                              f"{getattr(kind, '__name__', kind)}, got {value!r}")
+
+
+GLUE_RANGES: dict[str, tuple[float, float, bool]] = {
+    **{k: (0.0, 100.0, False) for k in ("min_spacing", "grid_spacing", "voxel_size",
+                                        "vote_radius")},  # metres, (0, 100]
+    **{k: (1, 2**31 - 1, True) for k in ("feature_stride", "max_points", "knn_k", "unet_levels",
+                                         "num_proposals", "vote_nsample", "max_detections")},
+    "nms_iou": (0.0, 1.0, False),  # (0, 1]
+    "score_threshold": (0.0, 1.0, True),  # [0, 1]
+}
+"""The glue parameters' ranges: (low, high, low included); high is always included. A
+manifest outside them (a voxel size of 0, no proposals) is refused when the bundle loads,
+not met as a division by zero in a detect."""
+
+
+def _check_ranges(vals: Mapping[str, Any]) -> None:
+    """ValueError naming the first of ``vals`` outside its :data:`GLUE_RANGES` range (the
+    values' types are checked already)."""
+    for name, (low, high, closed) in GLUE_RANGES.items():
+        if name not in vals:
+            continue
+        v = vals[name]
+        if not ((low <= v if closed else low < v) and v <= high):
+            left = "[" if closed else "("
+            raise ValueError(f"{name} must lie in {left}{low:g}, {high:g}], got {v!r}")
 
 
 @functools.cache

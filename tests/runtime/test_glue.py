@@ -211,3 +211,28 @@ def test_no_box_max_points_caps_only_whole_image_scatters_and_passes_are_checked
     boxed = build_point_inputs(depth, np.stack([K] * 3), poses, whole, params, rng)
     free = build_point_inputs(depth, np.stack([K] * 3), poses, None, params, rng)
     assert len(boxed.points) == 120 and len(free.points) == 70
+
+
+def test_glue_parameters_outside_their_ranges_are_refused_by_name():
+    import pytest
+
+    from runtime.glue import GLUE_RANGES
+
+    cfg = {f.name: getattr(GLUE, f.name) for f in dataclasses.fields(GLUE)}
+    cfg["unet_channels"] = [8, 8]
+    del cfg["unet_levels"]
+    GlueParams.from_config(cfg)
+    bad = {"voxel_size": [0.0, -0.04, 101.0], "min_spacing": [0.0], "grid_spacing": [-1.0],
+           "vote_radius": [0.0], "num_proposals": [0], "max_points": [0, -5], "knn_k": [0],
+           "vote_nsample": [0], "max_detections": [0], "feature_stride": [0],
+           "nms_iou": [0.0, 1.5], "score_threshold": [-0.01, 1.01]}
+    assert set(bad) == set(GLUE_RANGES) - {"unet_levels"}
+    for name, values in bad.items():
+        for v in values:
+            with pytest.raises(ValueError, match=rf"^{name} must lie in [\[(]"):
+                GlueParams.from_config({**cfg, name: v})
+    with pytest.raises(ValueError, match=r"unet_levels must lie in \[1, "):
+        GlueParams.from_config({**cfg, "unet_channels": []})
+    for name, v in (("nms_iou", 1.0), ("score_threshold", 0.0), ("score_threshold", 1.0),
+                    ("voxel_size", 100.0), ("num_proposals", 1)):
+        assert getattr(GlueParams.from_config({**cfg, name: v}), name) == v
