@@ -30,7 +30,7 @@ from runtime.boxes2d import FrameBoxes, decode_boxes2d
 from runtime.metrics import evaluate_boxes2d
 from runtime.preprocess import images_to_tensor
 from runtime.scene import CLASSES
-from train.data import CachedScene, build_cache, load_cached, photometric
+from train.data import build_cache, load_cached, photometric
 from train.detector2d import (
     Detector2DConfig,
     Detector2DHead,
@@ -97,26 +97,42 @@ def encode_frames(image_stage: torch.nn.Module, images: np.ndarray, batch: int =
     return np.concatenate(out)
 
 
-def frame_set(scenes: Sequence[CachedScene], image_stage: torch.nn.Module, *, augment: bool,
+def frame_set(files: Sequence[Path], image_stage: torch.nn.Module, *, augment: bool,
               rng: np.random.Generator, desc: str) -> FrameSet:
-    """Every frame of ``scenes`` (and with ``augment`` a mirrored, photometrically changed
-    copy of each) with its encoder features."""
-    images, boxes, labels = [], [], []
-    for s in scenes:
+    """Every frame of the cached scenes ``files`` (and with ``augment`` a mirrored,
+    photometrically changed copy of each) with its encoder features. Scenes are read and
+    encoded one at a time into arrays allocated once: the 900 training scenes' 90,000 frames
+    take 12 GB, with no second copy on the way."""
+    copies = 2 if augment else 1
+    total = copies * sum(len(np.load(p)["counts"]) for p in files)
+    images: np.ndarray | None = None
+    feats: np.ndarray | None = None
+    boxes: list[np.ndarray] = []
+    labels: list[np.ndarray] = []
+    pos = 0
+    for path in tqdm(files, desc=f"encode {desc}", unit="scene"):
+        s = load_cached(path)
+        chunk = []
         for i in range(s.num_frames):
-            images.append(s.images[i])
+            chunk.append(s.images[i])
             boxes.append(s.boxes[i].astype(np.float32))
             labels.append(s.labels[i].astype(np.int64))
             if augment:
                 img, b = _mirror(photometric(s.images[i], rng), s.boxes[i].astype(np.float32))
-                images.append(img)
+                chunk.append(img)
                 boxes.append(b)
                 labels.append(s.labels[i].astype(np.int64))
-    stack = np.stack(images)
-    feats = []
-    for i in tqdm(range(0, len(stack), 256), desc=f"encode {desc}", unit="chunk"):
-        feats.append(encode_frames(image_stage, stack[i:i + 256]))
-    return FrameSet(stack, np.concatenate(feats), boxes, labels)
+        stack = np.stack(chunk)
+        f = encode_frames(image_stage, stack)
+        if images is None or feats is None:
+            images = np.empty((total, *stack.shape[1:]), np.uint8)
+            feats = np.empty((total, *f.shape[1:]), np.float16)
+        images[pos:pos + len(stack)] = stack
+        feats[pos:pos + len(stack)] = f
+        pos += len(stack)
+    if images is None or feats is None or pos != total:
+        raise ValueError(f"{desc}: {pos} frames encoded, {total} expected")
+    return FrameSet(images, feats, boxes, labels)
 
 
 @torch.no_grad()
@@ -193,16 +209,15 @@ def fit(cfg: FitConfig, progress: bool = True) -> dict[str, Any]:
                                                 indent=2))
     data = Path(cfg.data)
     t0 = time.perf_counter()
-    splits = {}
+    splits: dict[str, list[Path]] = {}
     for split, limit in (("train", cfg.train_scenes), ("val", cfg.val_scenes)):
         cache = build_cache(data, split, model_cfg)
         files = sorted(cache.glob("*.npz"))
         if limit:
             files = files[:limit]
-        splits[split] = [load_cached(p) for p in files]
+        splits[split] = files
     train = frame_set(splits["train"], image_stage, augment=True, rng=rng, desc="train")
     val = frame_set(splits["val"], image_stage, augment=False, rng=rng, desc="val")
-    targets = [make_targets(b, lab, hcfg) for b, lab in zip(train.boxes, train.labels)]
     cache_s = time.perf_counter() - t0
     head = Detector2DHead(hcfg).to(memory_format=torch.channels_last)  # 10% faster here
     opt = torch.optim.AdamW(head.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -225,7 +240,8 @@ def fit(cfg: FitConfig, progress: bool = True) -> dict[str, Any]:
         idx = np.sort(order[pos:pos + cfg.batch])
         pos += cfg.batch
         head.train()
-        t = stack_targets([targets[i] for i in idx])
+        # made per step (12 ms for 64 frames): 90,000 frames' targets would hold 6 GB
+        t = stack_targets([make_targets(train.boxes[i], train.labels[i], hcfg) for i in idx])
         loss, parts = detector2d_loss(
             head, _channels_last(images_to_tensor(train.images[idx])),
             _channels_last(train.features[idx].astype(np.float32)),
