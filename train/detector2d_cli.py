@@ -19,6 +19,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--lr", type=float, default=2e-3)
     p.add_argument("--eval-every", type=int, default=750)
     p.add_argument("--train-scenes", type=int, default=0, help="first N train scenes (0: all)")
+    p.add_argument("--extra-data", nargs="+", default=[], metavar="DIR",
+                   help="more training scenes: every train scene of these datasets (e.g. "
+                   "`scatterdet synth --style broad`'s, for more looks than one generator's)")
     p.add_argument("--val-scenes", type=int, default=0, help="first N val scenes (0: all)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=2, help="torch threads")
@@ -35,6 +38,7 @@ def run(args: argparse.Namespace) -> int:
     metrics = fit(FitConfig(data=args.data, base=args.base, out=args.out, steps=args.steps,
                             batch=args.batch, lr=args.lr, eval_every=args.eval_every,
                             train_scenes=args.train_scenes, val_scenes=args.val_scenes,
+                            extra_data=tuple(args.extra_data),
                             seed=args.seed, threads=args.threads),
                   progress=not args.no_progress)
     print(json.dumps({"out": args.out, "val": metrics["val"], "best_step": metrics["best_step"]},

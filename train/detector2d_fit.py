@@ -63,6 +63,7 @@ class FitConfig:
     train_scenes: int = 0  # 0: all
     val_scenes: int = 0
     head: dict[str, Any] | None = None
+    extra_data: tuple[str, ...] = ()  # datasets whose train scenes are all added to training
 
 
 @dataclass
@@ -216,6 +217,11 @@ def fit(cfg: FitConfig, progress: bool = True) -> dict[str, Any]:
         if limit:
             files = files[:limit]
         splits[split] = files
+    for extra in cfg.extra_data:
+        files = sorted(build_cache(Path(extra), "train", model_cfg).glob("*.npz"))
+        if not files:
+            raise ValueError(f"{extra}: no train scenes to add (--extra-data)")
+        splits["train"] += files
     train = frame_set(splits["train"], image_stage, augment=True, rng=rng, desc="train")
     val = frame_set(splits["val"], image_stage, augment=False, rng=rng, desc="val")
     cache_s = time.perf_counter() - t0

@@ -3,6 +3,8 @@ runtime's decoding reads back."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -81,3 +83,21 @@ def test_head_overfits_one_frame_and_decodes_its_boxes():
 def test_config_round_trips_through_a_dict():
     assert Detector2DConfig.from_dict(CFG.to_dict()) == CFG
     assert CFG.feature_size == (16, 12)
+
+
+def test_fit_trains_on_every_frame_of_the_dataset_and_the_extra_ones(tmp_path):
+    from synth.generate import generate_dataset
+    from train.detector2d_fit import FitConfig, fit
+
+    kw = dict(frames=2, size=(160, 120), progress=False, workers=1)
+    generate_dataset(tmp_path / "a", scenes=3, seed=1, val_fraction=0.34, **kw)
+    generate_dataset(tmp_path / "b", scenes=2, seed=2, val_fraction=0.0, style="broad", **kw)
+    cfg = FitConfig(data=str(tmp_path / "a"), out=str(tmp_path / "run"), steps=2, batch=4,
+                    eval_every=1, threads=1, extra_data=(str(tmp_path / "b"),))
+    metrics = fit(cfg, progress=False)
+    # 2 + 2 train scenes of 2 frames, each frame and its mirrored copy; the 1 val scene as is
+    assert (metrics["train_frames"], metrics["val_frames"]) == (16, 2)
+    assert (tmp_path / "run" / "detector2d.safetensors").is_file()
+    with pytest.raises(ValueError, match=r"no train scenes to add \(--extra-data\)"):
+        (tmp_path / "c" / "train").mkdir(parents=True)
+        fit(dataclasses.replace(cfg, extra_data=(str(tmp_path / "c"),)), progress=False)
