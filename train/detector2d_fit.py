@@ -98,6 +98,12 @@ def encode_frames(image_stage: torch.nn.Module, images: np.ndarray, batch: int =
     return np.concatenate(out)
 
 
+def _frame_count(path: Path) -> int:
+    """Frames of a cached scene, from its per-frame box counts alone (the images unread)."""
+    with np.load(path) as z:
+        return len(z["counts"])
+
+
 def frame_set(files: Sequence[Path], image_stage: torch.nn.Module, *, augment: bool,
               rng: np.random.Generator, desc: str) -> FrameSet:
     """Every frame of the cached scenes ``files`` (and with ``augment`` a mirrored,
@@ -105,7 +111,7 @@ def frame_set(files: Sequence[Path], image_stage: torch.nn.Module, *, augment: b
     encoded one at a time into arrays allocated once: the 900 training scenes' 90,000 frames
     take 12 GB, with no second copy on the way."""
     copies = 2 if augment else 1
-    total = copies * sum(len(np.load(p)["counts"]) for p in files)
+    total = copies * sum(_frame_count(p) for p in files)
     images: np.ndarray | None = None
     feats: np.ndarray | None = None
     boxes: list[np.ndarray] = []
