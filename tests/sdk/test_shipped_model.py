@@ -1,7 +1,7 @@
-"""The shipped bundle's quality is a tested fact: regenerate the val scenes its manifest was
-scored on (the generator is deterministic by seed), run ``sdk.Detector()`` on them, and reach
-the mAP the manifest states, within 0.02, with 2D boxes and (by the bundle's no-box detector)
-without them."""
+"""The shipped bundle's quality is a tested fact: regenerate the val scenes of its manifest's
+spot check (the generator is deterministic by seed), run ``sdk.Detector()`` on them, and reach
+the mAP the manifest states for them, within 0.02, in every mode: the scenes' 2D boxes,
+images only (the bundle's 2D detector) and whole images (its no-box detector)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import pytest
 
 from runtime.bundle import load_bundle
 from sdk import Detector, default_bundle_path
-from sdk.evaluate import evaluate
+from sdk.spot_check import MODES, regenerate_val_scenes, spot_check, spot_check_modes
 from synth.generate import generate_scene, scene_seed
 
 TOLERANCE = 0.02
@@ -29,31 +29,23 @@ def test_shipped_bundle_loads_and_verifies():
     # the second backbone and proposal stage, run on whole images, held to PyTorch too
     assert bundle.has_no_box_detector
     assert bundle.manifest["parity"]["end_to_end_no_box"]["passed"] is True
+    assert bundle.has_detector2d
 
 
 @pytest.mark.slow
-def test_shipped_model_reaches_its_manifest_map_on_freshly_generated_val_scenes(
+def test_shipped_model_reaches_its_spot_check_map_on_freshly_generated_val_scenes(
         manifest, tmp_path):
-    data = manifest["data"]
-    settings = manifest["metrics"]["evaluation"]
-    ids = settings["scenes"]
-    val = data["scenes"]  # the val split's ids in order: scene j of val is val[j]
-    # (not "the ids after the train ids": `synth --extend` adds train ids after the val ones)
-    dirs = []
-    for sid in ids:
-        j = val.index(sid)
-        scene = generate_scene(scene_seed(int(data["generator_seed"]), "val", j),
-                               frames=int(data["generator_frames"]),
-                               size=tuple(data["generator_size"]))
-        dirs.append(scene.write(tmp_path / sid, sid))
+    # the manifest's spot check: its full-val evaluation on the first of its val scenes, in
+    # every mode the bundle has (sdk.spot_check); the full 60 scenes take minutes a mode
+    stated = manifest["metrics"]["spot_check"]
+    assert stated["scenes"] == manifest["metrics"]["evaluation"]["scenes"][:len(stated["scenes"])]
     det = Detector()
-    for boxes, stated in ((True, manifest["metrics"]), (False, manifest["metrics"]["no_box"])):
-        ev = evaluate(det, dirs, max_frames=int(settings["frames"]), use_2d_boxes=boxes,
-                      progress=False)
-        for t, key in ((0.25, "mAP@0.25"), (0.5, "mAP@0.5")):
-            got = ev.report.at(t).mean_ap
-            assert got is not None
-            assert abs(got - stated[key]) <= TOLERANCE, (boxes, key, got, stated[key])
+    assert set(stated["modes"]) == set(spot_check_modes(det)) == set(MODES)
+    dirs = regenerate_val_scenes(manifest, stated["scenes"], tmp_path)
+    got = spot_check(det, dirs, frames=int(stated["frames"]))
+    for mode, figures in stated["modes"].items():
+        for key, value in figures.items():
+            assert abs(got[mode][key] - value) <= TOLERANCE, (mode, key, got[mode][key], value)
 
 
 def test_the_shipped_bundle_refines_with_2d_boxes_unless_asked_not_to(manifest, tmp_path):
