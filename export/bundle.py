@@ -35,6 +35,7 @@ from runtime.bundle import (
     FORMAT_VERSION,
     MANIFEST_NAME,
     NO_BOX_STAGES,
+    PREDICTED_BOX_STAGES,
     SessionSettings,
     config_sha256,
 )
@@ -43,6 +44,9 @@ from runtime.pipeline import Pipeline, RecordingRunner
 from train.model import ScatterDet
 
 __all__ = ["MODEL_NAME", "export_bundle", "producer_version", "scene_stage_inputs"]
+
+STAGE3_STAGES: tuple[str, ...] = tuple(NO_BOX_STAGES)
+"""The stages of stage 3 (backbone, proposal): what every stage-3 detector of a bundle has."""
 
 MODEL_NAME = "scatterdet"
 _ROOT = Path(__file__).resolve().parents[1]
@@ -116,6 +120,8 @@ def export_bundle(
     rtol: float = PARITY_RTOL,
     no_box: ScatterDet | None = None,
     no_box_info: Mapping[str, Any] | None = None,
+    predicted: ScatterDet | None = None,
+    predicted_info: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Export ``model`` as a bundle in ``out_dir``; returns the manifest written.
 
@@ -123,7 +129,11 @@ def export_bundle(
     weights), exported as the stages of ``runtime.bundle.NO_BOX_STAGES`` with float16 weight
     storage and checked as the others (its real-scene case: ``parity_scene`` without its 2D
     boxes); no_box_info: where its weights come from, stored as the manifest's
-    ``no_box_detector``.
+    ``no_box_detector``. predicted / predicted_info: the predicted-box detector, likewise
+    (``runtime.bundle.PREDICTED_BOX_STAGES``, the manifest's ``predicted_box_detector``; its
+    real-scene case: ``parity_scene`` with its boxes). The base model's backbone and proposal
+    are stored in float16 too where their weights are exactly float16
+    (``export.no_box.round_stage3``).
 
     Every stage is exported, checked and held equal to PyTorch on its example inputs at two
     sizes (and on ``parity_scene``'s real stage inputs when given, see
@@ -167,15 +177,27 @@ def export_bundle(
     stages = {}
     for stage in model_stages(cfg):
         stages[stage] = export_stage(model, stage, out / f"{stage}.onnx", opset=opset,
-                                     metadata=meta, extra_cases=extra.get(stage, ()), rtol=rtol)
-    if no_box is not None:
-        whole: dict[str, dict[str, np.ndarray]] = {}
-        if parity_scene is not None:  # the same frames, scattered whole
-            whole = scene_stage_inputs(no_box, SimpleNamespace(
-                images=parity_scene.images, K=parity_scene.K, poses=parity_scene.poses))
-        for base, alt in NO_BOX_STAGES.items():
-            cases = [("scene_no_box", whole[base])] if base in whole else []
-            stages[alt] = export_stage(no_box, base, out / f"{alt}.onnx", opset=opset,
+                                     metadata=meta, extra_cases=extra.get(stage, ()), rtol=rtol,
+                                     weights_fp16=stage in STAGE3_STAGES)
+    # the alternate stage-3 detectors: (model, stages, parity case, scene scattered whole,
+    # manifest section, its weights' record, use)
+    alternates = [
+        (no_box, NO_BOX_STAGES, "scene_no_box", True, "no_box_detector", no_box_info,
+         "run in place of backbone and proposal when no 2D boxes are used"),
+        (predicted, PREDICTED_BOX_STAGES, "scene_predicted", False, "predicted_box_detector",
+         predicted_info, "run in place of backbone and proposal on the bundle's own 2D "
+         "detector's boxes (images only)")]
+    for alt_model, alt_stages, case, whole, *_ in alternates:
+        if alt_model is None:
+            continue
+        inputs: dict[str, dict[str, np.ndarray]] = {}
+        if parity_scene is not None:
+            inputs = scene_stage_inputs(alt_model, SimpleNamespace(
+                images=parity_scene.images, K=parity_scene.K, poses=parity_scene.poses)
+                if whole else parity_scene)
+        for base, alt in alt_stages.items():
+            cases = [(case, inputs[base])] if base in inputs else []
+            stages[alt] = export_stage(alt_model, base, out / f"{alt}.onnx", opset=opset,
                                        metadata=meta, extra_cases=cases, rtol=rtol, name=alt,
                                        weights_fp16=True)
 
@@ -226,13 +248,12 @@ def export_bundle(
         "stages": {s: {**e.spec.to_dict(), "exporter": e.exporter, "opset": e.opset}
                    for s, e in stages.items()},
     }
-    if no_box is not None:
-        manifest["no_box_detector"] = {
-            "stages": dict(NO_BOX_STAGES),
-            "use": "run in place of backbone and proposal when no 2D boxes are used; image "
-                   "and point stages shared",
-            "weights": "stored float16 (exactly), computed float32",
-            **_jsonable(dict(no_box_info or {}))}
+    for alt_model, alt_stages, _case, _whole, section, info, use in alternates:
+        if alt_model is not None:
+            manifest[section] = {
+                "stages": dict(alt_stages), "use": f"{use}; image and point stages shared",
+                "weights": "stored float16 (exactly), computed float32",
+                **_jsonable(dict(info or {}))}
     tmp = manifest_path.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(manifest, indent=2, allow_nan=False) + "\n", encoding="utf-8")
     tmp.replace(manifest_path)

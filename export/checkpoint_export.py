@@ -65,6 +65,7 @@ def export_checkpoint(
     no_box_weights: str | Path | None = None,
     no_box_max_points: int = 0,
     no_box_passes: int = 0,
+    predicted_weights: str | Path | None = None,
 ) -> dict[str, Any]:
     """Export ``checkpoint`` to the bundle ``out`` (and ``<out>-int8`` with ``quantize``),
     verified end to end on the first ``parity_scenes`` scenes of ``data``/``split``.
@@ -76,6 +77,9 @@ def export_checkpoint(
     in the bundle's glue and in the eager model it is checked against; 0: the checkpoint's.
     no_box_passes: draws of points there, their detections merged
     (``GlueParams.no_box_passes``), likewise; 0: the checkpoint's.
+    predicted_weights: the predicted-box detector's stage-3 weights, the same kind of file
+    (a run that trained stage 3 on the 2D detector's boxes); the bundle then carries it, held
+    to PyTorch stage by stage (``runtime.bundle.PREDICTED_BOX_STAGES``).
 
     Returns a summary (paths, parity, metrics, int8 speed). Raises ValueError for bad
     arguments, ``export.onnx_export.ParityError`` / ``ExportError`` when a stage does not
@@ -124,6 +128,14 @@ def export_checkpoint(
         nb_path = Path(no_box_weights)
         no_box = no_box_model(model, load_no_box_weights(nb_path, model))
         no_box_info = {"weights_file": nb_path.name, "weights_sha256": file_sha256(nb_path)}
+    predicted, predicted_info = None, None
+    if predicted_weights is not None:
+        from export.no_box import load_no_box_weights, no_box_model
+        from runtime.bundle import file_sha256
+
+        pb_path = Path(predicted_weights)
+        predicted = no_box_model(model, load_no_box_weights(pb_path, model))
+        predicted_info = {"weights_file": pb_path.name, "weights_sha256": file_sha256(pb_path)}
     data = Path(data)
     scenes = scene_dirs(data, split, parity_scenes)
     info = data_info(data, split, scenes, train_cfg.data)
@@ -142,7 +154,8 @@ def export_checkpoint(
         manifest = export_bundle(
             model, staging, train_config=train_cfg.to_dict(), data_info=info,
             metrics=run_metrics, parity_scene=scene, model_version=model_version,
-            keyframes=frames, no_box=no_box, no_box_info=no_box_info)
+            keyframes=frames, no_box=no_box, no_box_info=no_box_info, predicted=predicted,
+            predicted_info=predicted_info)
         manifest["parity"]["scene_stage_check"] = (
             f"first scene {scenes[0].name}" if scene_stage_parity else "skipped (asked)")
 

@@ -55,6 +55,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-box-weights", help="the no-box detector's stage-3 weights (a "
                    "float16 file of `python -m export.no_box extract`, or a full checkpoint "
                    "of a stage-3 run from CHECKPOINT), run on whole images")
+    p.add_argument("--predicted-box-weights", metavar="PATH",
+                   help="the predicted-box detector's stage-3 weights (the same kind of file, "
+                   "from a stage-3 run on the 2D detector's boxes), run on the bundle's own 2D "
+                   "detector's boxes")
     p.add_argument("--no-box-max-points", type=int, default=0,
                    help="P_max where whole images are scattered (no 2D boxes), chosen on val; "
                    "default: the checkpoint's (its max_points unless set)")
@@ -97,7 +101,7 @@ def run(args: argparse.Namespace) -> int:
             scene_stage_parity=not args.no_scene_stage_parity,
             min_matched_fraction=args.min_matched_fraction, map_tolerance=args.map_tolerance,
             no_box_weights=args.no_box_weights, no_box_max_points=args.no_box_max_points,
-            no_box_passes=args.no_box_passes)
+            no_box_passes=args.no_box_passes, predicted_weights=args.predicted_box_weights)
     except ExportParityError as e:
         print(f"scatterdet export: FAILED: {e}", file=sys.stderr)
         return 1

@@ -1,4 +1,7 @@
-"""The no-box detector: a second backbone and proposal head for scattering whole images.
+"""The no-box detector: a second backbone and proposal head for scattering whole images; and
+the file format of every such stage-3 detector a bundle may carry beside its own (the
+predicted-box detector, ``runtime.bundle.PREDICTED_BOX_STAGES``, is extracted, checked and
+loaded the same way, from a stage-3 run on the 2D detector's boxes).
 
 Without 2D boxes the points cover walls and floor and carry no class maps; one set of
 stage-3 weights trained on both kinds of draws served the box mode worse the longer it

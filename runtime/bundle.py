@@ -7,6 +7,8 @@ A bundle directory::
              image_encoder.onnx  point_features.onnx  backbone.onnx  proposal.onnx
              [shape_decoder.onnx]   (optional: the reconstruction branch)
              [backbone_no_box.onnx  proposal_no_box.onnx]   (optional: the no-box detector)
+             [backbone_predicted.onnx  proposal_predicted.onnx]   (optional: the
+                                     predicted-box detector, for the 2D detector's boxes)
              [detector2d.onnx]      (optional: the 2D detector, for frames without 2D boxes)
 
 A bundle with the reconstruction branch lists the optional stage ``shape_decoder`` (shape code
@@ -42,6 +44,7 @@ __all__ = [
     "FORMAT_VERSION",
     "MANIFEST_NAME",
     "NO_BOX_STAGES",
+    "PREDICTED_BOX_STAGES",
     "OPTIONAL_STAGES",
     "STAGES",
     "Bundle",
@@ -76,15 +79,27 @@ NO_BOX_STAGES: dict[str, str] = {"backbone": "backbone_no_box", "proposal": "pro
 scattering, which the pipeline runs in place of these two when no 2D boxes are used. Same
 inputs and outputs as the stages they stand in for; a bundle has both or neither."""
 
+PREDICTED_BOX_STAGES: dict[str, str] = {"backbone": "backbone_predicted",
+                                        "proposal": "proposal_predicted"}
+"""The predicted-box detector: a third backbone and proposal stage, trained on points
+scattered inside the boxes of a 2D detector (its misses, false boxes and wrong labels
+included), which the pipeline runs in place of these two on the bundle's own 2D detector's
+boxes. Same inputs and outputs as the stages they stand in for; a bundle has both or neither."""
+
+ALTERNATE_DETECTORS: dict[str, dict[str, str]] = {"no-box": NO_BOX_STAGES,
+                                                  "predicted-box": PREDICTED_BOX_STAGES}
+"""The stage-3 detectors a bundle may carry beside its own, each as {base stage: its own}."""
+
 DETECTOR2D = "detector2d"
 """The bundle's 2D detector (``train.detector2d``): images (F, 3, H, W) and the image
 encoder's features in, peak class heatmaps and per-cell boxes out; the runtime runs it on
 keyframes that come without 2D boxes, and its boxes feed the box mode. Its decoding
 parameters are the manifest's ``detector2d`` section (:class:`Detector2DParams`)."""
 
-OPTIONAL_STAGES: tuple[str, ...] = ("shape_decoder", *NO_BOX_STAGES.values(), DETECTOR2D)
-"""Stages a bundle may add: the reconstruction branch's mesh decoder, the no-box detector,
-the 2D detector."""
+OPTIONAL_STAGES: tuple[str, ...] = ("shape_decoder", *NO_BOX_STAGES.values(),
+                                    *PREDICTED_BOX_STAGES.values(), DETECTOR2D)
+"""Stages a bundle may add: the reconstruction branch's mesh decoder, the no-box and
+predicted-box detectors, the 2D detector."""
 
 
 @dataclass(frozen=True)
@@ -435,6 +450,11 @@ class Bundle:
         return all(s in self.stages for s in NO_BOX_STAGES.values())
 
     @property
+    def has_predicted_box_detector(self) -> bool:
+        """True when the bundle has the predicted-box detector (:data:`PREDICTED_BOX_STAGES`)."""
+        return all(s in self.stages for s in PREDICTED_BOX_STAGES.values())
+
+    @property
     def has_detector2d(self) -> bool:
         """True when the bundle has the 2D detector (:data:`DETECTOR2D`)."""
         return DETECTOR2D in self.stages
@@ -505,7 +525,8 @@ def load_bundle(path: str | Path) -> Bundle:
             raise BundleError(f"stage {spec.name!r}: checksum mismatch for {spec.file!r}: "
                               f"manifest says sha256 {spec.sha256}, file has {digest}")
 
-    _check_no_box_stages(stages, mpath)
+    for what, alternate in ALTERNATE_DETECTORS.items():
+        _check_alternate_stages(stages, alternate, what, mpath)
     if DETECTOR2D in stages:
         Detector2DParams.from_manifest(manifest.get(DETECTOR2D), str(mpath))
 
@@ -576,21 +597,23 @@ def _is_int(value: Any, least: int) -> bool:
     return not isinstance(value, bool) and isinstance(value, int) and value >= least
 
 
-def _check_no_box_stages(stages: Mapping[str, StageSpec], where: Path) -> None:
-    """The no-box detector's stages come together, each with the interface of the stage it
-    stands in for (the pipeline feeds them the same arrays)."""
-    have = [s for s in NO_BOX_STAGES.values() if s in stages]
+def _check_alternate_stages(stages: Mapping[str, StageSpec], alternate: Mapping[str, str],
+                            what: str, where: Path) -> None:
+    """An alternate stage-3 detector's stages (``alternate``: base stage -> its own) come
+    together, each with the interface of the stage it stands in for (the pipeline feeds them
+    the same arrays)."""
+    have = [s for s in alternate.values() if s in stages]
     if not have:
         return
-    if len(have) != len(NO_BOX_STAGES):
-        lacking = [s for s in NO_BOX_STAGES.values() if s not in stages]
-        raise BundleError(f"{where}: the no-box detector needs the stages "
-                          f"{list(NO_BOX_STAGES.values())}; {lacking} missing")
-    for base, alt in NO_BOX_STAGES.items():
+    if len(have) != len(alternate):
+        lacking = [s for s in alternate.values() if s not in stages]
+        raise BundleError(f"{where}: the {what} detector needs the stages "
+                          f"{list(alternate.values())}; {lacking} missing")
+    for base, alt in alternate.items():
         a, b = stages[base], stages[alt]
         if (a.inputs, a.outputs) != (b.inputs, b.outputs):
             raise BundleError(f"{where}: stage {alt!r} must have the inputs and outputs of "
-                              f"{base!r} (it runs in its place without 2D boxes)")
+                              f"{base!r} (the {what} detector runs it in its place)")
 
 
 def _check_glue_section(section: Any, glue: GlueParams, where: Path) -> None:

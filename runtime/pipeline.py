@@ -30,6 +30,7 @@ import numpy as np
 from runtime.boxes2d import FrameBoxes, decode_boxes2d
 from runtime.bundle import (
     NO_BOX_STAGES,
+    PREDICTED_BOX_STAGES,
     SHAPE_CODE,
     Bundle,
     BundleError,
@@ -152,6 +153,12 @@ class StageDispatch:
 
     def proposal_no_box(self, **inputs: np.ndarray) -> Arrays:
         return self._run("proposal_no_box", inputs)
+
+    def backbone_predicted(self, **inputs: np.ndarray) -> Arrays:
+        return self._run("backbone_predicted", inputs)
+
+    def proposal_predicted(self, **inputs: np.ndarray) -> Arrays:
+        return self._run("proposal_predicted", inputs)
 
     def detector2d(self, **inputs: np.ndarray) -> Arrays:
         return self._run("detector2d", inputs)
@@ -306,33 +313,39 @@ class Pipeline:
                                     if isinstance(runner, Mapping) else runner)
         self.shape_grid: int | None = bundle.mesh_grid if bundle.has_reconstruction else None
         self.no_box_detector: bool = bundle.has_no_box_detector
+        self.predicted_box_detector: bool = bundle.has_predicted_box_detector
         self.detector2d: Detector2DParams | None = (bundle.detector2d_params
                                                     if bundle.has_detector2d else None)
 
     @classmethod
     def with_params(cls, glue: GlueParams, num_classes: int, runner: StageRunner,
                     shape_grid: int | None = None, *, no_box_detector: bool = False,
+                    predicted_box_detector: bool = False,
                     detector2d: Detector2DParams | None = None) -> Pipeline:
         """shape_grid: marching-cubes cells per axis when ``runner`` has the reconstruction
         branch (a ``shape_decoder`` stage and the proposal's ``shape_code``), else None;
         no_box_detector: ``runner`` has the no-box detector's stages
         (``runtime.bundle.NO_BOX_STAGES``), run in place of backbone and proposal on whole
-        images; detector2d: ``runner`` has the 2D detector's stage, decoded with these
-        parameters (:meth:`detect_boxes2d`)."""
+        images; predicted_box_detector: ``runner`` has the predicted-box detector's stages
+        (``runtime.bundle.PREDICTED_BOX_STAGES``), run in their place on the 2D detector's
+        boxes (:meth:`run`'s ``predicted_boxes``); detector2d: ``runner`` has the 2D
+        detector's stage, decoded with these parameters (:meth:`detect_boxes2d`)."""
         self = cls.__new__(cls)
         self.glue = glue
         self.num_classes = int(num_classes)
         self.runner = runner
         self.shape_grid = shape_grid
         self.no_box_detector = bool(no_box_detector)
+        self.predicted_box_detector = bool(predicted_box_detector)
         self.detector2d = detector2d
         return self
 
     def with_glue(self, glue: GlueParams) -> Pipeline:
-        """The same stages, reconstruction, no-box detector and overlap with other glue
+        """The same stages, reconstruction, alternate detectors and overlap with other glue
         parameters."""
         out = Pipeline.with_params(glue, self.num_classes, self.runner, self.shape_grid,
                                    no_box_detector=self.no_box_detector,
+                                   predicted_box_detector=self.predicted_box_detector,
                                    detector2d=self.detector2d)
         out.overlap = self.overlap
         return out
@@ -462,6 +475,7 @@ class Pipeline:
         step_hook: StepHook | None = None,
         score_threshold: float | None = None,
         encoded: EncodedFrames | None = None,
+        predicted_boxes: bool = False,
     ) -> PipelineResult:
         """Detect objects in F posed frames.
 
@@ -479,7 +493,9 @@ class Pipeline:
         :data:`StepHook`; score_threshold: the least score of a detection returned (default
         the glue's candidate threshold; a higher one only drops detections); encoded: the
         image encoder's outputs for ``images`` from :meth:`encode` (the stage is then not
-        run again, and its timings are those given).
+        run again, and its timings are those given); predicted_boxes: ``boxes`` came from the
+        bundle's 2D detector (:meth:`detect_boxes2d`), so the predicted-box detector runs in
+        place of backbone and proposal where the bundle has one.
 
         Whole images (``boxes`` None) run the 3D stages on ``glue.no_box_passes`` draws of
         points from ``rng`` and merge their detections (:func:`runtime.nms.merge_passes`); the
@@ -520,9 +536,14 @@ class Pipeline:
             for b in boxes]
         fboxes = feature_boxes(frame_boxes, glue)
         scatter_depth = depth if oracle_depth is None else np.asarray(oracle_depth, np.float32)
-        # without 2D boxes, the no-box detector where the bundle has one (same interface)
-        whole = boxes is None and self.no_box_detector
-        run_backbone, run_proposal = (getattr(self.runner, NO_BOX_STAGES[s] if whole else s)
+        # without 2D boxes, the no-box detector where the bundle has one, on the 2D detector's
+        # boxes the predicted-box detector (same interface)
+        alternate: Mapping[str, str] = {}
+        if boxes is None and self.no_box_detector:
+            alternate = NO_BOX_STAGES
+        elif boxes is not None and predicted_boxes and self.predicted_box_detector:
+            alternate = PREDICTED_BOX_STAGES
+        run_backbone, run_proposal = (getattr(self.runner, alternate.get(s, s))
                                       for s in ("backbone", "proposal"))
         # whole images: no_box_passes draws of points, their detections merged
         n_passes = glue.no_box_passes if boxes is None and points is None else 1

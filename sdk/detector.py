@@ -537,7 +537,8 @@ class Detector:
             used = tuple(self._image_boxes(fb, f, plan.size) for fb, f in zip(found, net.frames))
         res = pipe.run(net.images, net.K_net, net.poses, boxes, labels,
                        rng=np.random.default_rng(seed), oracle_depth=net.oracle_depth,
-                       score_threshold=score_threshold, encoded=encoded)
+                       score_threshold=score_threshold, encoded=encoded,
+                       predicted_boxes=source == "bundle")
         det = res.detections
         corners = box_corners(det.boxes) if len(det.boxes) else np.zeros((0, 8, 3))
         detections = tuple(

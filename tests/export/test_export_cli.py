@@ -29,7 +29,14 @@ from export.no_box import (
 from export.onnx_export import ParityError, ort_session
 from export.parity import ExportParityError, end_to_end_parity, match_scene
 from export.quantize import MIN_SPEEDUP, gemm_as_matmul, quantize_bundle
-from runtime.bundle import NO_BOX_STAGES, STAGES, BundleError, file_sha256, load_bundle
+from runtime.bundle import (
+    NO_BOX_STAGES,
+    PREDICTED_BOX_STAGES,
+    STAGES,
+    BundleError,
+    file_sha256,
+    load_bundle,
+)
 from runtime.pipeline import OnnxStageRunner, RecordingRunner
 from sdk.detector import Detector
 from sdk.evaluate import evaluate
@@ -89,7 +96,9 @@ def exported(tmp_path_factory, configs, model_factory):
     rc = _cli(_argv(run / "model.safetensors", out, data, "--quantize", "--quantize-stages",
                     "backbone,proposal", "--timing-repeats", "3", "--no-box-weights",
                     str(nb_file), "--no-box-max-points", str(NO_BOX_MAX_POINTS),
-                    "--no-box-passes", str(NO_BOX_PASSES)))
+                    "--no-box-passes", str(NO_BOX_PASSES),
+                    # the same kind of file serves the predicted-box detector
+                    "--predicted-box-weights", str(nb_file)))
     return SimpleNamespace(rc=rc, run=run, ckpt=run / "model.safetensors", data=data, out=out,
                            int8=out.with_name("tiny-int8"), ids=ids, model=model,
                            nb_model=nb_model, nb_file=nb_file,
@@ -253,8 +262,10 @@ def test_export_refuses_an_output_that_is_not_a_bundle(tmp_path):
 def test_cli_writes_a_bundle_that_loads(exported):
     assert exported.rc == 0
     bundle = load_bundle(exported.out)
-    assert set(bundle.stages) == {*STAGES, *NO_BOX_STAGES.values()}
+    assert set(bundle.stages) == {*STAGES, *NO_BOX_STAGES.values(),
+                                  *PREDICTED_BOX_STAGES.values()}
     assert bundle.keyframes == FRAMES and bundle.has_no_box_detector
+    assert bundle.has_predicted_box_detector
     assert not exported.out.with_name("tiny.partial").exists()
     assert not exported.out.with_name("tiny.failed").exists()
     m = bundle.manifest
@@ -313,6 +324,25 @@ def test_manifest_metrics_are_the_onnx_val_scores_with_their_settings(exported):
     per_scene = _manifest(exported.out)["parity"]["end_to_end"]["per_scene"]
     assert [per_scene[s]["onnx"] for s in exported.ids] == [len(r.detections)
                                                            for r in again.results]
+
+
+@pytest.mark.slow
+def test_the_predicted_box_detector_is_exported_stored_half_and_held_to_pytorch(exported):
+    m = _manifest(exported.out)
+    assert m["predicted_box_detector"]["stages"] == PREDICTED_BOX_STAGES
+    assert m["predicted_box_detector"]["weights_sha256"] == file_sha256(exported.nb_file)
+    for base, alt in PREDICTED_BOX_STAGES.items():
+        assert m["stages"][alt]["inputs"] == m["stages"][base]["inputs"]
+        assert m["stages"][alt]["outputs"] == m["stages"][base]["outputs"]
+        par = m["parity"]["stages"][alt]
+        assert par["max_rel"] <= 1e-4
+        assert "scene_predicted" in [c["case"] for c in par["cases"]]
+        graph = onnx.load(str(exported.out / f"{alt}.onnx"))
+        assert any(t.data_type == onnx.TensorProto.FLOAT16 for t in graph.graph.initializer)
+        # the base model's float32 weights are not float16 values: its stages stay float32
+        base_graph = onnx.load(str(exported.out / f"{base}.onnx"))
+        assert not any(t.data_type == onnx.TensorProto.FLOAT16
+                       for t in base_graph.graph.initializer)
 
 
 @pytest.mark.slow

@@ -16,6 +16,7 @@ import pytest
 from runtime.bundle import (
     FORMAT_VERSION,
     NO_BOX_STAGES,
+    PREDICTED_BOX_STAGES,
     STAGES,
     BundleError,
     SessionSettings,
@@ -279,14 +280,19 @@ def _add_no_box_stages(root, names, outputs=None):
     _edit_manifest(root, add)
 
 
-def test_a_bundle_has_the_no_box_detector_whole_or_not_at_all(bundle_dir):
-    assert not load_bundle(bundle_dir).has_no_box_detector
-    _add_no_box_stages(bundle_dir, ["backbone_no_box"])
-    with pytest.raises(BundleError, match=r"no-box detector needs .*'proposal_no_box'\] missing"):
+@pytest.mark.parametrize("what, alternate, has", [
+    ("no-box", NO_BOX_STAGES, "has_no_box_detector"),
+    ("predicted-box", PREDICTED_BOX_STAGES, "has_predicted_box_detector")])
+def test_a_bundle_has_an_alternate_detector_whole_or_not_at_all(bundle_dir, what, alternate,
+                                                                has):
+    assert not getattr(load_bundle(bundle_dir), has)
+    first, second = alternate["backbone"], alternate["proposal"]
+    _add_no_box_stages(bundle_dir, [first])
+    with pytest.raises(BundleError, match=rf"{what} detector needs .*'{second}'\] missing"):
         load_bundle(bundle_dir)
-    _add_no_box_stages(bundle_dir, ["proposal_no_box"])
+    _add_no_box_stages(bundle_dir, [second])
     b = load_bundle(bundle_dir)
-    assert b.has_no_box_detector and set(b.stages) == {*STAGES, *NO_BOX_STAGES.values()}
+    assert getattr(b, has) and set(b.stages) == {*STAGES, *alternate.values()}
     assert set(create_sessions(b)) == set(b.stages)
 
 

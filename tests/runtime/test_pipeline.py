@@ -199,15 +199,18 @@ def test_the_recorder_keeps_the_chunks_of_one_runs_frames_joined():
     assert rec.inputs["image_encoder"]["images"].shape[0] == 3
 
 
-class NoBoxStages(FakeStages):
-    """FakeStages whose no-box detector scores every proposal 0.4 instead of 0.9."""
+class AlternateStages(FakeStages):
+    """FakeStages whose alternate detectors score every proposal 0.4 (no-box) and 0.6
+    (predicted-box) instead of 0.9."""
+
+    SCORES = {"proposal_no_box": 0.4, "proposal_predicted": 0.6}
 
     def _run(self, stage, inputs):
-        base = {"backbone_no_box": "backbone", "proposal_no_box": "proposal"}.get(stage, stage)
+        base = stage.removesuffix("_no_box").removesuffix("_predicted")
         out = super()._run(base, inputs)
         self.calls[-1] = (stage, self.calls[-1][1])
-        if stage == "proposal_no_box":
-            out["objectness"] = np.full_like(out["objectness"], 0.4)
+        if stage in self.SCORES:
+            out["objectness"] = np.full_like(out["objectness"], self.SCORES[stage])
         return out
 
 
@@ -216,7 +219,7 @@ def test_the_no_box_detector_runs_on_whole_images_only_and_only_when_there():
     boxes = [np.array([[18.0, 12.0, 46.0, 36.0]], np.float32)] * 4
     labels = [np.array([0])] * 4
     for has_it in (True, False):
-        stages = NoBoxStages()
+        stages = AlternateStages()
         pipe = Pipeline.with_params(GLUE, 3, stages, no_box_detector=has_it)
         boxed = pipe.run(images, Ks, poses, boxes, labels)
         assert [s for s, _ in stages.calls][2:] == ["backbone", "proposal"]
@@ -230,12 +233,37 @@ def test_the_no_box_detector_runs_on_whole_images_only_and_only_when_there():
         assert pipe.with_glue(dataclasses.replace(GLUE, nms_iou=0.3)).no_box_detector == has_it
 
 
+def test_the_predicted_box_detector_runs_on_predicted_boxes_only_and_only_when_there():
+    images, Ks, poses = _frames(4)
+    boxes = [np.array([[18.0, 12.0, 46.0, 36.0]], np.float32)] * 4
+    labels = [np.array([0])] * 4
+    for has_it in (True, False):
+        stages = AlternateStages()
+        pipe = Pipeline.with_params(GLUE, 3, stages, no_box_detector=True,
+                                    predicted_box_detector=has_it)
+        runs = {"given": pipe.run(images, Ks, poses, boxes, labels),
+                "predicted": pipe.run(images, Ks, poses, boxes, labels, predicted_boxes=True),
+                "whole": pipe.run(images, Ks, poses, predicted_boxes=True)}
+        ran = [s for s, _ in stages.calls if s in ("backbone", "proposal")
+               or s.startswith(("backbone_", "proposal_"))]
+        first = ["backbone", "proposal"]
+        assert ran[:4] == first + (["backbone_predicted", "proposal_predicted"] if has_it
+                                   else first)
+        assert set(ran[4:]) == {"backbone_no_box", "proposal_no_box"}  # whole images: no-box
+        assert runs["given"].detections.scores.max() > 0.8
+        top = runs["predicted"].detections.scores.max()
+        assert (0.5 < top < 0.7) if has_it else top > 0.8
+        assert np.all(runs["whole"].detections.scores < 0.5)
+        kept = pipe.with_glue(dataclasses.replace(GLUE, nms_iou=0.3))
+        assert kept.predicted_box_detector == has_it
+
+
 def test_whole_images_run_the_3d_stages_once_per_pass_and_merge_what_the_passes_found():
     from runtime.nms import merge_passes
 
     images, Ks, poses = _frames(4)
     glue = dataclasses.replace(GLUE, min_spacing=0.02, no_box_max_points=60, no_box_passes=3)
-    stages = NoBoxStages()
+    stages = AlternateStages()
     pipe = Pipeline.with_params(glue, 3, stages, no_box_detector=True)
     merged = pipe.run(images, Ks, poses, rng=np.random.default_rng(5), score_threshold=0.1)
     ran = [s for s, _ in stages.calls]
@@ -243,7 +271,7 @@ def test_whole_images_run_the_3d_stages_once_per_pass_and_merge_what_the_passes_
     assert ran.count("image_encoder") == 1
     assert "merge_passes" in merged.timings
     # the same three draws one at a time, from the same generator, merged by hand
-    one = Pipeline.with_params(dataclasses.replace(glue, no_box_passes=1), 3, NoBoxStages(),
+    one = Pipeline.with_params(dataclasses.replace(glue, no_box_passes=1), 3, AlternateStages(),
                                no_box_detector=True)
     rng = np.random.default_rng(5)
     runs = [one.run(images, Ks, poses, rng=rng) for _ in range(3)]
