@@ -513,8 +513,9 @@ def decode_color(data: np.ndarray) -> np.ndarray | None:
 
 
 def read_color(path: Path) -> np.ndarray:
-    """A colour frame as (H, W, 3) uint8 RGB."""
-    check_regular_file(path)
+    """A colour frame as (H, W, 3) uint8 RGB; its header is read first, and an image of more
+    than :data:`MAX_IMAGE_PIXELS` is refused before it is decoded."""
+    image_size_of(path)
     try:
         data = np.fromfile(path, dtype=np.uint8)
     except OSError as exc:
@@ -564,6 +565,13 @@ def read_points(path: Path) -> np.ndarray:
     return verts.reshape(-1, 3)
 
 
+MAX_IMAGE_PIXELS = 100_000_000
+"""The most pixels (width x height, from the header) of a colour frame the scene reader and
+``read_color`` accept: 100 Mpx is 0.28 GiB decoded; a crafted header could otherwise ask
+OpenCV for up to its own limit of 2^30 px (3 GiB). The service's uploads have a lower,
+configurable limit (``service.limits.Limits.max_image_pixels``)."""
+
+
 def image_size_of(path: Path) -> tuple[int, int]:
     """(width, height) of a JPEG/PNG from its header, without decoding the pixels.
 
@@ -579,6 +587,9 @@ def image_size_of(path: Path) -> tuple[int, int]:
         w = h = -1
     if w <= 0 or h <= 0:
         raise SceneError(f"{path}: cannot read image header (corrupt or not JPEG/PNG)")
+    if w * h > MAX_IMAGE_PIXELS:
+        raise SceneError(f"{path}: a {w}x{h} image ({w * h:,} pixels) is more than the "
+                         f"{MAX_IMAGE_PIXELS:,} a frame may have; scale it down first")
     return int(w), int(h)
 
 

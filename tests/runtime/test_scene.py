@@ -17,6 +17,7 @@ from runtime.scene import (
     Object3D,
     SceneError,
     SceneWarning,
+    image_size_of,
     read_scene,
     validate_boxes2d,
     validate_intrinsics,
@@ -203,6 +204,33 @@ def test_reader_rejects_corrupt_image(tmp_path):
     (root / "color" / "0.jpg").write_bytes(b"\xff\xd8\xff\xe0 not really a jpeg")
     with pytest.raises(SceneError, match=r"color/0\.jpg: cannot read image header"):
         read_scene(root)
+
+
+def _png_header(width: int, height: int) -> bytes:
+    """A PNG signature and IHDR chunk declaring width x height (8-bit RGB), and no pixels."""
+    import struct
+    import zlib
+
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    chunk = b"IHDR" + ihdr
+    return (b"\x89PNG\r\n\x1a\n" + struct.pack(">I", len(ihdr)) + chunk
+            + struct.pack(">I", zlib.crc32(chunk)))
+
+
+def test_an_image_whose_header_asks_for_too_many_pixels_is_refused_before_decoding(tmp_path):
+    from runtime.scene import MAX_IMAGE_PIXELS, read_color
+
+    root = _scene(tmp_path)
+    (root / "color" / "0.jpg").unlink()
+    big = root / "color" / "0.png"
+    big.write_bytes(_png_header(20_000, 20_000))  # 400 Mpx: 1.1 GiB if OpenCV decoded it
+    limit = rf"color/0\.png: a 20000x20000 image \(400,000,000 pixels\) is more than the "
+    with pytest.raises(SceneError, match=limit + rf"{MAX_IMAGE_PIXELS:,}"):
+        read_scene(root)
+    with pytest.raises(SceneError, match=limit):
+        read_color(big)  # the SDK's path images: the same check before any decoding
+    big.write_bytes(_png_header(10_000, 10_000))  # at the limit: its header passes
+    assert image_size_of(big) == (10_000, 10_000)
 
 
 def test_reader_rejects_invalid_json(tmp_path):
