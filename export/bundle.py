@@ -38,6 +38,7 @@ from runtime.bundle import (
     PREDICTED_BOX_STAGES,
     SessionSettings,
     config_sha256,
+    write_manifest,
 )
 from runtime.meshing import DEFAULT_MESH_GRID, GRID_MARGIN
 from runtime.pipeline import Pipeline, RecordingRunner
@@ -254,7 +255,5 @@ def export_bundle(
                 "stages": dict(alt_stages), "use": f"{use}; image and point stages shared",
                 "weights": "stored float16 (exactly), computed float32",
                 **_jsonable(dict(info or {}))}
-    tmp = manifest_path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(manifest, indent=2, allow_nan=False) + "\n", encoding="utf-8")
-    tmp.replace(manifest_path)
+    write_manifest(out, manifest)
     return manifest

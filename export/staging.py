@@ -6,7 +6,6 @@ report), so that ``load_bundle`` refuses it and a previous bundle at ``<out>`` i
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
@@ -31,11 +30,9 @@ def fresh_dir(path: Path) -> Path:
 
 def write_manifest(root: Path, manifest: dict[str, Any], name: str = "manifest.json") -> None:
     from export.bundle import _jsonable
+    from runtime.bundle import write_manifest as write
 
-    tmp = root / (name + ".tmp")
-    tmp.write_text(json.dumps(_jsonable(manifest), indent=2, allow_nan=False) + "\n",
-                   encoding="utf-8")
-    tmp.replace(root / name)
+    write(root, _jsonable(manifest), name)
 
 
 def promote(staging: Path, out: Path) -> None:

@@ -45,6 +45,7 @@ __all__ = [
     "MANIFEST_NAME",
     "NO_BOX_STAGES",
     "PREDICTED_BOX_STAGES",
+    "write_manifest",
     "OPTIONAL_STAGES",
     "STAGES",
     "Bundle",
@@ -176,6 +177,18 @@ def file_sha256(path: str | Path) -> str:
         for chunk in iter(lambda: f.read(1 << 20), b""):
             h.update(chunk)
     return h.hexdigest()
+
+
+def write_manifest(root: str | Path, manifest: Mapping[str, Any],
+                   name: str = MANIFEST_NAME) -> Path:
+    """Write ``manifest`` (JSON-able, finite numbers) as ``root/name``, through a temporary file
+    so that a reader never sees half of it; one space of indent a level (readable, and a third
+    smaller than two). Returns the path."""
+    out = Path(root) / name
+    tmp = out.with_name(name + ".tmp")
+    tmp.write_text(json.dumps(manifest, indent=1, allow_nan=False) + "\n", encoding="utf-8")
+    tmp.replace(out)
+    return out
 
 
 def config_sha256(config: Mapping[str, Any]) -> str:

@@ -15,6 +15,8 @@ import argparse
 import json
 from pathlib import Path
 
+from runtime.bundle import write_manifest
+
 
 def _fmt(v: float | None) -> str:
     return "n/a" if v is None else f"{v:.3f}"
@@ -58,7 +60,7 @@ def main() -> int:
     if args.manifest:
         man = json.loads(args.manifest.read_text())
         man.setdefault("metrics", {})["val_settings"] = settings
-        args.manifest.write_text(json.dumps(man, indent=2, allow_nan=False) + "\n")
+        write_manifest(args.manifest.parent, man, args.manifest.name)
     print(md)
     return 0
 

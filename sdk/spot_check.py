@@ -21,6 +21,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from runtime.bundle import write_manifest
 from sdk.detector import Detector
 from sdk.evaluate import evaluate
 
@@ -103,9 +104,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     manifest["metrics"]["spot_check"] = {
         "scenes": ids, "frames": frames, "modes": figures,
         "command": f"python -m sdk.spot_check {args.bundle} --scenes {args.scenes}"}
-    tmp_path = path.with_suffix(".json.tmp")
-    tmp_path.write_text(json.dumps(manifest, indent=2, allow_nan=False) + "\n", encoding="utf-8")
-    tmp_path.replace(path)
+    write_manifest(args.bundle, manifest)
     for mode, fig in figures.items():
         print(f"{mode}: mAP@0.25 {fig['mAP@0.25']:.3f}, mAP@0.5 {fig['mAP@0.5']:.3f}")
     return 0

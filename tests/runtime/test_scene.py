@@ -224,7 +224,7 @@ def test_an_image_whose_header_asks_for_too_many_pixels_is_refused_before_decodi
     (root / "color" / "0.jpg").unlink()
     big = root / "color" / "0.png"
     big.write_bytes(_png_header(20_000, 20_000))  # 400 Mpx: 1.1 GiB if OpenCV decoded it
-    limit = rf"color/0\.png: a 20000x20000 image \(400,000,000 pixels\) is more than the "
+    limit = r"color/0\.png: a 20000x20000 image \(400,000,000 pixels\) is more than the "
     with pytest.raises(SceneError, match=limit + rf"{MAX_IMAGE_PIXELS:,}"):
         read_scene(root)
     with pytest.raises(SceneError, match=limit):
