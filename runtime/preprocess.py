@@ -138,6 +138,35 @@ def resize_depth(depth: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return cv2.resize(depth, (w, h), interpolation=cv2.INTER_NEAREST).astype(np.float32)
 
 
+def depth_on_color_grid(depth: np.ndarray, depth_K: np.ndarray | None, K: np.ndarray,
+                        image_size: tuple[int, int], size: tuple[int, int]) -> np.ndarray:
+    """A depth frame (h, w) float32 metres on the colour image's pixel grid resized to ``size``
+    = (width, height), as :func:`resize_depth` makes it (the median of the valid pixels each
+    output pixel covers).
+
+    Without ``depth_K`` the depth frame is the colour image's grid at its own size (FORMAT.md:
+    ``intrinsic_depth.txt`` is given when the depth frames' K differs). With it, the depth
+    camera has the colour camera's centre and axes and other intrinsics (K: the colour one of
+    an ``image_size`` = (width, height) image), so each depth pixel moves by the affine map
+    between the two K (camera z, the depth, is unchanged): the frame is first carried, nearest
+    pixel, onto the colour grid at a whole multiple of ``size`` near its own resolution, 0 where
+    the depth camera sees nothing, then block-medianed."""
+    if depth_K is None:
+        return resize_depth(depth, size)
+    w, h = size
+    f = max(1, int(round(depth.shape[1] / w)))
+    Ki = scale_intrinsics(K, w * f / image_size[0], h * f / image_size[1])
+    Kd = np.asarray(depth_K, dtype=np.float64)
+    ax, ay = Kd[0, 0] / Ki[0, 0], Kd[1, 1] / Ki[1, 1]
+    # destination pixel index -> source pixel index, pixel centres at index + 0.5
+    M = np.array([[ax, 0.0, ax * (0.5 - Ki[0, 2]) + Kd[0, 2] - 0.5],
+                  [0.0, ay, ay * (0.5 - Ki[1, 2]) + Kd[1, 2] - 0.5]])
+    carried = cv2.warpAffine(np.ascontiguousarray(depth, dtype=np.float32), M, (w * f, h * f),
+                             flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
+                             borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+    return resize_depth(carried, size)
+
+
 def frame_to_network(
     image: np.ndarray, K: np.ndarray, size: tuple[int, int]
 ) -> tuple[np.ndarray, np.ndarray]:

@@ -34,10 +34,10 @@ from runtime.keyframes import select_keyframes
 from runtime.pipeline import OnnxStageRunner, Pipeline, StageRunner
 from runtime.preprocess import (
     FrameStream,
+    depth_on_color_grid,
     frame_to_network,
     images_to_tensor,
     map_frames,
-    resize_depth,
     scale_boxes,
 )
 from runtime.reach import ModelReach
@@ -238,7 +238,8 @@ class _KeyframePlan:
         if d is None:
             raise SceneError(f"frame {f.frame_id}: oracle depth asked for but the frame "
                              "has no depth")
-        return small, Kn, resize_depth(d, self.feature_size)
+        return small, Kn, depth_on_color_grid(d, f.depth_K, f.K, f.image_size,
+                                              self.feature_size)
 
     def inputs(self, prepared: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray | None]],
                images: np.ndarray | None = None) -> NetworkInputs:

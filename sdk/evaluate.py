@@ -20,7 +20,7 @@ from runtime.metrics import (
     best_f1_threshold,
     evaluate_detections,
 )
-from runtime.preprocess import resize_depth
+from runtime.preprocess import depth_on_color_grid
 from runtime.scene import Frame, Scene, read_scene, turn_scene
 from sdk.detector import DetectionResult, Detector
 
@@ -159,7 +159,8 @@ def add_frame_depth(errors: DepthErrors, depth: np.ndarray, frames: Sequence[Fra
     for pred, frame in zip(depth, frames):
         gt = frame.depth_m()
         if gt is not None:
-            errors.add(pred, resize_depth(gt, size))
+            errors.add(pred, depth_on_color_grid(gt, frame.depth_K, frame.K, frame.image_size,
+                                                 size))
             added += 1
     return added
 

@@ -17,7 +17,7 @@ from tqdm import tqdm
 from runtime.boxes import move_boxes, rotation_z
 from runtime.keyframes import select_keyframes
 from runtime.parallel import process_map
-from runtime.preprocess import images_to_tensor, resize_depth, resize_image, scale_boxes
+from runtime.preprocess import depth_on_color_grid, images_to_tensor, resize_image, scale_boxes
 from runtime.scene import CLASSES, read_scene, scale_intrinsics
 from train.config import ModelConfig
 
@@ -63,7 +63,7 @@ def _cache_one(args: tuple[str, str, tuple[int, int], int]) -> str:
         d = f.depth_m()
         if d is None:
             raise ValueError(f"{scene_dir}: frame {f.frame_id} has no depth; training needs it")
-        depth.append(resize_depth(d, (fw, fh)))
+        depth.append(depth_on_color_grid(d, f.depth_K, f.K, f.image_size, (fw, fh)))
         sx, sy = size[0] / f.image_size[0], size[1] / f.image_size[1]
         K = scale_intrinsics(f.K, sx, sy)
         poses.append(f.pose)

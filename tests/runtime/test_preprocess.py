@@ -92,3 +92,32 @@ def test_frame_stream_raises_the_first_failing_frames_error_when_its_chunk_comes
         next(it)
     with pytest.raises(ValueError, match="chunk and first must be >= 1"):
         FrameStream(fn, [1, 2], (8, 6), chunk=0)
+
+
+def _ray_depth(shape: tuple[int, int], K: np.ndarray) -> np.ndarray:
+    """Depth 2 + x_n at every pixel centre, x_n = (u + 0.5 - cx) / fx: a field of the ray alone,
+    so two cameras with one centre and axes see the same value along one ray."""
+    h, w = shape
+    u = (np.arange(w) + 0.5 - K[0, 2]) / K[0, 0]
+    return np.broadcast_to(2.0 + u[None, :], (h, w)).astype(np.float32)
+
+
+def test_a_depth_frame_with_its_own_intrinsics_lands_where_the_colour_camera_sees_it():
+    from runtime.preprocess import depth_on_color_grid, resize_depth
+    from runtime.scene import scale_intrinsics
+
+    K = np.array([[300.0, 0, 160.0], [0, 300.0, 120.0], [0, 0, 1]])  # colour, 320x240
+    Kd = np.array([[140.0, 0, 70.0], [0, 140.0, 62.0], [0, 0, 1]])  # depth, 160x120, shifted
+    depth = _ray_depth((120, 160), Kd)
+    out = depth_on_color_grid(depth, Kd, K, (320, 240), (40, 30))
+    want = _ray_depth((30, 40), scale_intrinsics(K, 40 / 320, 30 / 240))
+    seen = out > 0
+    # the depth camera sees x_n from -0.50 to 0.64, the colour one -0.53 to 0.53: the colour
+    # grid's first column lies beyond the depth frame and stays 0, the rest has the ray's depth
+    assert not seen[:, 0].any() and seen[:, 1:].all()
+    np.testing.assert_allclose(out[seen], want[seen], atol=2.5 / 140)
+    # the old way (the depth frame taken as the colour grid) is off by the two K's difference
+    assert np.abs(resize_depth(depth, (40, 30)) - want).max() > 0.1  # 5% of the depth
+    # without its own K the frame is the colour grid: resize_depth exactly
+    np.testing.assert_array_equal(depth_on_color_grid(depth, None, K, (320, 240), (40, 30)),
+                                  resize_depth(depth, (40, 30)))

@@ -69,31 +69,35 @@ def _scannet_scene(root):
     return np.stack(written).astype(np.float32), kd[:3, :3], poses
 
 
-def _scattered_from_depth(points, depths, K, poses, cell, tol_px, tol_m):
-    """Per point (N, 3) world frame: whether it is the back-projection of one cell of some
-    frame's depth (F, h, w) metres, seen with intrinsics K (3, 3) from that frame's
-    camera-to-world pose (F, 4, 4). The network scatters from the depth cut into cells of
-    ``cell`` x ``cell`` pixels (its feature grid), each at the median of its valid pixels, so
-    such a point projects within ``tol_px`` pixels of a cell's centre, at a camera z between
-    the cell's lower and upper median (``tol_m`` metres)."""
+def _scattered_from_depth(points, depths, Kc, Kd, poses, grid, tol_px, tol_m):
+    """Per point (N, 3) world frame: whether it is the back-projection of one cell of the
+    colour camera's feature grid (``grid`` = (columns, rows) over the SCANNET_COLOR image,
+    intrinsics Kc), at a depth that the depth frame (F, h, w) metres, intrinsics Kd, measures
+    inside that cell. The two cameras share the pose (FORMAT.md): the depth frame is carried
+    onto the colour grid by its own K, so such a point projects (with Kc) within ``tol_px``
+    colour pixels of a cell's centre, at a camera z between the least and the largest valid
+    depth whose pixel centre falls inside the cell seen through Kd (``tol_m`` metres)."""
+    cw, ch = SCANNET_COLOR[0] / grid[0], SCANNET_COLOR[1] / grid[1]  # a cell, colour pixels
     h, w = depths.shape[1:]
+    ud, vd = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)  # depth pixel centres
+    # where each depth pixel centre lies in colour pixels (one camera centre and axes)
+    uc = (ud - Kd[0, 2]) / Kd[0, 0] * Kc[0, 0] + Kc[0, 2]
+    vc = (vd - Kd[1, 2]) / Kd[1, 1] * Kc[1, 1] + Kc[1, 2]
+    cell_of = np.floor(uc / cw) + grid[0] * np.floor(vc / ch)
     ok = np.zeros(len(points), dtype=bool)
     for depth, pose in zip(depths, poses):
         cam = (points - pose[:3, 3]) @ pose[:3, :3]  # (N, 3) camera frame
         z = cam[:, 2]
         with np.errstate(divide="ignore", invalid="ignore"):
-            uv = (cam @ K.T)[:, :2] / z[:, None]  # (N, 2) continuous pixel coordinates
-            c = np.floor(uv / cell)  # (N, 2) the cell it falls in
-            near = ((z > 0) & (np.abs(uv - (c + 0.5) * cell) <= tol_px).all(axis=1)
-                    & (c[:, 0] >= 0) & (c[:, 0] < w // cell) & (c[:, 1] >= 0)
-                    & (c[:, 1] < h // cell))
+            uv = (cam @ Kc.T)[:, :2] / z[:, None]  # (N, 2) continuous colour pixel coordinates
+            c = np.floor(uv / (cw, ch))  # (N, 2) the cell it falls in
+            near = ((z > 0) & (np.abs(uv - (c + 0.5) * (cw, ch)) <= tol_px).all(axis=1)
+                    & (c[:, 0] >= 0) & (c[:, 0] < grid[0]) & (c[:, 1] >= 0)
+                    & (c[:, 1] < grid[1]))
         for n in np.flatnonzero(near & ~ok):
-            cx, cy = c[n].astype(int)
-            block = depth[cy * cell:(cy + 1) * cell, cx * cell:(cx + 1) * cell]
-            valid = np.sort(block[block > 0])
-            if valid.size:
-                lo, hi = valid[(valid.size - 1) // 2], valid[valid.size // 2]
-                ok[n] = lo - tol_m <= z[n] <= hi + tol_m
+            values = depth[(cell_of == c[n, 0] + grid[0] * c[n, 1]) & (depth > 0)]
+            if values.size:
+                ok[n] = values.min() - tol_m <= z[n] <= values.max() + tol_m
     return ok
 
 
@@ -111,15 +115,16 @@ def test_detector_runs_on_a_scannet_layout_scene(tiny_bundle, tmp_path):
         oracle = detector.detect(root, oracle_depth=True, score_threshold=0.0)
     assert oracle.keyframes == (0, 1, 3)
     # Scattered from the measured depth, each point is where a keyframe's depth frame puts it:
-    # projected into that frame with the depth camera's intrinsics, it falls on the centre of
-    # one feature cell (640 / feature width pixels across; 3 pixels for the colour camera's
-    # slightly other intrinsics) at that cell's median depth to 1 mm. A wrong depth unit,
-    # intrinsics file, frame size or pose convention moves the points off.
+    # projected into that frame's colour camera, it falls on the centre of one feature cell,
+    # at a depth the depth frame measures inside that cell (seen through its own intrinsics)
+    # to 1 mm. A wrong depth unit, intrinsics file, frame size or pose convention moves the
+    # points off.
     keep = [0, 1, 3]
-    cell = SCANNET_DEPTH[0] // detector.pipeline.glue.feature_size[0]
+    kc = np.loadtxt(root / "intrinsic" / "intrinsic_color.txt")[:3, :3]
     assert len(oracle.points) >= 50
-    ok = _scattered_from_depth(oracle.points.astype(np.float64), depths[keep], kd,
-                               poses[keep], cell, tol_px=3.0, tol_m=1e-3)
+    ok = _scattered_from_depth(oracle.points.astype(np.float64), depths[keep], kc, kd,
+                               poses[keep], detector.pipeline.glue.feature_size, tol_px=0.5,
+                               tol_m=1e-3)
     assert ok.all(), f"{(~ok).sum()} of {len(ok)} points are not where the depth says"
 
 
