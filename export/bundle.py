@@ -134,7 +134,7 @@ def export_bundle(
     (``runtime.bundle.PREDICTED_BOX_STAGES``, the manifest's ``predicted_box_detector``; its
     real-scene case: ``parity_scene`` with its boxes). The base model's backbone and proposal
     are stored in float16 too where their weights are exactly float16
-    (``export.no_box.round_stage3``).
+    (``export.onnx_export.store_weights_fp16``; float32 weights stay float32).
 
     Every stage is exported, checked and held equal to PyTorch on its example inputs at two
     sizes (and on ``parity_scene``'s real stage inputs when given, see

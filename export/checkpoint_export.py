@@ -120,22 +120,8 @@ def export_checkpoint(
                                    ("no_box_passes", no_box_passes)) if v}
     model = load_model(ckpt, dataclasses.replace(train_cfg.model, **inference)
                        if inference else None)
-    no_box, no_box_info = None, None
-    if no_box_weights is not None:
-        from export.no_box import load_no_box_weights, no_box_model
-        from runtime.bundle import file_sha256
-
-        nb_path = Path(no_box_weights)
-        no_box = no_box_model(model, load_no_box_weights(nb_path, model))
-        no_box_info = {"weights_file": nb_path.name, "weights_sha256": file_sha256(nb_path)}
-    predicted, predicted_info = None, None
-    if predicted_weights is not None:
-        from export.no_box import load_no_box_weights, no_box_model
-        from runtime.bundle import file_sha256
-
-        pb_path = Path(predicted_weights)
-        predicted = no_box_model(model, load_no_box_weights(pb_path, model))
-        predicted_info = {"weights_file": pb_path.name, "weights_sha256": file_sha256(pb_path)}
+    no_box, no_box_info = stage3_variant(model, no_box_weights)
+    predicted, predicted_info = stage3_variant(model, predicted_weights)
     data = Path(data)
     scenes = scene_dirs(data, split, parity_scenes)
     info = data_info(data, split, scenes, train_cfg.data)
@@ -218,6 +204,20 @@ def export_checkpoint(
                             progress=progress)
         summary["int8"] = q
     return summary
+
+
+def stage3_variant(model: Any, weights: str | Path | None
+                   ) -> tuple[Any, dict[str, str] | None]:
+    """``model`` with a stage-3 weights file in place (``export.no_box``: the no-box or the
+    predicted-box detector) and the manifest's record of the file, or (None, None)."""
+    if weights is None:
+        return None, None
+    from export.no_box import load_no_box_weights, no_box_model
+    from runtime.bundle import file_sha256
+
+    path = Path(weights)
+    return (no_box_model(model, load_no_box_weights(path, model)),
+            {"weights_file": path.name, "weights_sha256": file_sha256(path)})
 
 
 def glue_replay_parity(model: Any, bundle_dir: Path, scenes: list[Path], frames: int,

@@ -36,10 +36,11 @@ MODES: dict[str, dict[str, bool]] = {
 """The spot check's modes, as ``sdk.evaluate.evaluate`` arguments."""
 
 
-def regenerate_val_scenes(manifest: Mapping[str, Any], ids: Sequence[str], out: Path
-                          ) -> list[Path]:
+def regenerate_val_scenes(manifest: Mapping[str, Any], ids: Sequence[str], out: Path,
+                          frames: int | None = None) -> list[Path]:
     """Write the val scenes ``ids`` of the manifest's dataset under ``out`` (one directory
-    each), regenerated from its ``data`` record's generator seed, frames and size."""
+    each), regenerated from its ``data`` record's generator seed, frame count (``frames``
+    instead, when given) and size."""
     from synth.generate import generate_scene, scene_seed
 
     data = manifest.get("data") or {}
@@ -54,7 +55,8 @@ def regenerate_val_scenes(manifest: Mapping[str, Any], ids: Sequence[str], out: 
         if sid not in val:
             raise ValueError(f"manifest data.scenes: {sid!r} is not a val scene")
         scene = generate_scene(scene_seed(int(data["generator_seed"]), "val", val.index(sid)),
-                               frames=int(data["generator_frames"]),
+                               frames=int(data["generator_frames"]) if frames is None
+                               else frames,
                                size=tuple(data["generator_size"]))
         dirs.append(scene.write(out / sid, sid))
     return dirs

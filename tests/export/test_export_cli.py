@@ -326,20 +326,34 @@ def test_manifest_metrics_are_the_onnx_val_scores_with_their_settings(exported):
                                                            for r in again.results]
 
 
-@pytest.mark.slow
-def test_the_predicted_box_detector_is_exported_stored_half_and_held_to_pytorch(exported):
-    m = _manifest(exported.out)
-    assert m["predicted_box_detector"]["stages"] == PREDICTED_BOX_STAGES
-    assert m["predicted_box_detector"]["weights_sha256"] == file_sha256(exported.nb_file)
-    for base, alt in PREDICTED_BOX_STAGES.items():
+def _check_alternate_detector(out, section, stages, case, weights):
+    """An alternate stage-3 detector of the bundle ``out``: its manifest section and weights'
+    hash, and per stage the base stage's interface, parity with PyTorch on the real-scene
+    ``case``, float16 initializers each widened by a Cast at the head of the graph, and the
+    stage's own name in the file's metadata."""
+    m = _manifest(out)
+    assert m[section]["stages"] == stages
+    assert m[section]["weights_sha256"] == file_sha256(weights)
+    for base, alt in stages.items():
         assert m["stages"][alt]["inputs"] == m["stages"][base]["inputs"]
         assert m["stages"][alt]["outputs"] == m["stages"][base]["outputs"]
         par = m["parity"]["stages"][alt]
         assert par["max_rel"] <= 1e-4
-        assert "scene_predicted" in [c["case"] for c in par["cases"]]
-        graph = onnx.load(str(exported.out / f"{alt}.onnx"))
-        assert any(t.data_type == onnx.TensorProto.FLOAT16 for t in graph.graph.initializer)
-        # the base model's float32 weights are not float16 values: its stages stay float32
+        assert case in [c["case"] for c in par["cases"]]
+        graph = onnx.load(str(out / f"{alt}.onnx"))
+        half = [t for t in graph.graph.initializer if t.data_type == onnx.TensorProto.FLOAT16]
+        assert half and all(n.op_type == "Cast" for n in graph.graph.node[:len(half)])
+        props = {p.key: p.value for p in graph.metadata_props}
+        assert props["stage"] == alt
+    return m
+
+
+@pytest.mark.slow
+def test_the_predicted_box_detector_is_exported_stored_half_and_held_to_pytorch(exported):
+    _check_alternate_detector(exported.out, "predicted_box_detector", PREDICTED_BOX_STAGES,
+                              "scene_predicted", exported.nb_file)
+    # the base model's float32 weights are not float16 values: its stages stay float32
+    for base in PREDICTED_BOX_STAGES:
         base_graph = onnx.load(str(exported.out / f"{base}.onnx"))
         assert not any(t.data_type == onnx.TensorProto.FLOAT16
                        for t in base_graph.graph.initializer)
@@ -347,20 +361,8 @@ def test_the_predicted_box_detector_is_exported_stored_half_and_held_to_pytorch(
 
 @pytest.mark.slow
 def test_the_no_box_detector_is_exported_stored_half_and_held_to_pytorch(exported):
-    m = _manifest(exported.out)
-    assert m["no_box_detector"]["stages"] == NO_BOX_STAGES
-    assert m["no_box_detector"]["weights_sha256"] == file_sha256(exported.nb_file)
-    for base, alt in NO_BOX_STAGES.items():
-        assert m["stages"][alt]["inputs"] == m["stages"][base]["inputs"]
-        assert m["stages"][alt]["outputs"] == m["stages"][base]["outputs"]
-        par = m["parity"]["stages"][alt]
-        assert par["max_rel"] <= 1e-4
-        assert "scene_no_box" in [c["case"] for c in par["cases"]]
-        graph = onnx.load(str(exported.out / f"{alt}.onnx"))
-        half = [t for t in graph.graph.initializer if t.data_type == onnx.TensorProto.FLOAT16]
-        assert half and all(n.op_type == "Cast" for n in graph.graph.node[:len(half)])
-        props = {p.key: p.value for p in graph.metadata_props}
-        assert props["stage"] == alt
+    m = _check_alternate_detector(exported.out, "no_box_detector", NO_BOX_STAGES,
+                                  "scene_no_box", exported.nb_file)
     # the big backbone weights are half the bytes
     size = {f: (exported.out / f"{f}.onnx").stat().st_size for f in ("backbone", "backbone_no_box")}
     assert size["backbone_no_box"] < 0.6 * size["backbone"]

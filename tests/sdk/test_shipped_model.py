@@ -12,7 +12,6 @@ import pytest
 from runtime.bundle import load_bundle
 from sdk import Detector, default_bundle_path
 from sdk.spot_check import MODES, regenerate_val_scenes, spot_check, spot_check_modes
-from synth.generate import generate_scene, scene_seed
 
 TOLERANCE = 0.02
 
@@ -49,12 +48,8 @@ def test_shipped_model_reaches_its_spot_check_map_on_freshly_generated_val_scene
 
 
 def test_the_shipped_bundle_refines_with_2d_boxes_unless_asked_not_to(manifest, tmp_path):
-    data = manifest["data"]
     sid = manifest["metrics"]["evaluation"]["scenes"][0]
-    j = data["scenes"].index(sid)
-    scene = generate_scene(scene_seed(int(data["generator_seed"]), "val", j),
-                           frames=12, size=tuple(data["generator_size"]))
-    path = scene.write(tmp_path / sid, sid)
+    (path,) = regenerate_val_scenes(manifest, [sid], tmp_path, frames=12)
     det = Detector()
     assert det.pipeline.glue.refine is not None  # the shipped recipe
     refined = det.detect(path, score_threshold=det.candidate_threshold)
