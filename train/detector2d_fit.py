@@ -64,6 +64,10 @@ class FitConfig:
     val_scenes: int = 0
     head: dict[str, Any] | None = None
     extra_data: tuple[str, ...] = ()  # datasets whose train scenes are all added to training
+    train_frames_per_scene: int = 0  # at most this many training frames a scene, evenly spaced
+    init: str = ""  # a head's weights to start from ("": from scratch)
+    probe: tuple[str, ...] = ()  # datasets whose train scenes are scored at every evaluation,
+    # logged beside val and never used to choose the checkpoint
 
 
 @dataclass
@@ -104,14 +108,22 @@ def _frame_count(path: Path) -> int:
         return len(z["counts"])
 
 
+def spaced_frames(count: int, limit: int) -> np.ndarray:
+    """Indices of at most ``limit`` of ``count`` frames, evenly spaced from the first (all
+    with 0): frame ``i * count // limit`` for i < limit."""
+    if limit <= 0 or count <= limit:
+        return np.arange(count)
+    return np.arange(limit) * count // limit
+
+
 def frame_set(files: Sequence[Path], image_stage: torch.nn.Module, *, augment: bool,
-              rng: np.random.Generator, desc: str) -> FrameSet:
-    """Every frame of the cached scenes ``files`` (and with ``augment`` a mirrored,
-    photometrically changed copy of each) with its encoder features. Scenes are read and
-    encoded one at a time into arrays allocated once: the 900 training scenes' 90,000 frames
-    take 12 GB, with no second copy on the way."""
+              rng: np.random.Generator, desc: str, frames_per_scene: int = 0) -> FrameSet:
+    """The frames of the cached scenes ``files`` (at most ``frames_per_scene`` a scene, evenly
+    spaced; 0: all; with ``augment`` also a mirrored, photometrically changed copy of each)
+    with their encoder features. Scenes are read and encoded one at a time into arrays
+    allocated once: 90,000 frames take 12 GB, with no second copy on the way."""
     copies = 2 if augment else 1
-    total = copies * sum(_frame_count(p) for p in files)
+    total = copies * sum(len(spaced_frames(_frame_count(p), frames_per_scene)) for p in files)
     images: np.ndarray | None = None
     feats: np.ndarray | None = None
     boxes: list[np.ndarray] = []
@@ -120,7 +132,7 @@ def frame_set(files: Sequence[Path], image_stage: torch.nn.Module, *, augment: b
     for path in tqdm(files, desc=f"encode {desc}", unit="scene"):
         s = load_cached(path)
         chunk = []
-        for i in range(s.num_frames):
+        for i in spaced_frames(s.num_frames, frames_per_scene):
             chunk.append(s.images[i])
             boxes.append(s.boxes[i].astype(np.float32))
             labels.append(s.labels[i].astype(np.int64))
@@ -223,15 +235,22 @@ def fit(cfg: FitConfig, progress: bool = True) -> dict[str, Any]:
         if limit:
             files = files[:limit]
         splits[split] = files
-    for extra in cfg.extra_data:
+    def train_scenes_of(extra: str, flag: str) -> list[Path]:
         files = sorted(build_cache(Path(extra), "train", model_cfg).glob("*.npz"))
         if not files:
-            raise ValueError(f"{extra}: no train scenes to add (--extra-data)")
-        splits["train"] += files
-    train = frame_set(splits["train"], image_stage, augment=True, rng=rng, desc="train")
+            raise ValueError(f"{extra}: no train scenes ({flag})")
+        return files
+
+    for extra in cfg.extra_data:
+        splits["train"] += train_scenes_of(extra, "--extra-data")
+    train = frame_set(splits["train"], image_stage, augment=True, rng=rng, desc="train",
+                      frames_per_scene=cfg.train_frames_per_scene)
     val = frame_set(splits["val"], image_stage, augment=False, rng=rng, desc="val")
+    probes = {extra: frame_set(train_scenes_of(extra, "--probe"), image_stage, augment=False,
+                               rng=rng, desc=f"probe {extra}") for extra in cfg.probe}
     cache_s = time.perf_counter() - t0
-    head = Detector2DHead(hcfg).to(memory_format=torch.channels_last)  # 10% faster here
+    head = (load_head(cfg.init, hcfg) if cfg.init else Detector2DHead(hcfg))
+    head = head.to(memory_format=torch.channels_last)  # 10% faster here
     opt = torch.optim.AdamW(head.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda s: min(1.0, (s + 1) / 200) * 0.5 * (1 + math.cos(math.pi * s / cfg.steps)))
@@ -275,7 +294,11 @@ def fit(cfg: FitConfig, progress: bool = True) -> dict[str, Any]:
             bar.set_postfix({k: f"{v:.3f}" for k, v in ema.items()})
         if (step + 1) % cfg.eval_every == 0 or step + 1 == cfg.steps:
             rep = ap_report(predict(head, val), val)
-            log.write(json.dumps({"step": step + 1, "eval": rep}) + "\n")
+            probe_maps = {name: ap_report(predict(head, f), f)["mAP@0.5"]
+                          for name, f in probes.items()}
+            log.write(json.dumps({"step": step + 1, "eval": rep}
+                                 | ({"probe_mAP@0.5": probe_maps} if probe_maps else {}))
+                      + "\n")
             log.flush()
             if rep["mAP@0.5"] > best["mAP@0.5"]:
                 best = {**rep, "step": step + 1}
@@ -284,7 +307,9 @@ def fit(cfg: FitConfig, progress: bool = True) -> dict[str, Any]:
     # the shipped weights are float16: score what ships
     final = load_head(out / "detector2d.safetensors", hcfg)
     rep = ap_report(predict(final, val), val)
-    metrics = {"val": rep, "best_step": best.get("step"), "train_frames": len(train.images),
+    metrics = {"val": rep, **({"probe": {name: ap_report(predict(final, f), f)
+                                         for name, f in probes.items()}} if probes else {}),
+               "best_step": best.get("step"), "train_frames": len(train.images),
                "val_frames": len(val.images), "parameters": count_parameters(final),
                "train_s": round(time.perf_counter() - t_train, 1), "cache_s": round(cache_s, 1),
                "head": hcfg.to_dict()}

@@ -4,6 +4,7 @@ runtime's decoding reads back."""
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import numpy as np
 import pytest
@@ -98,6 +99,43 @@ def test_fit_trains_on_every_frame_of_the_dataset_and_the_extra_ones(tmp_path):
     # 2 + 2 train scenes of 2 frames, each frame and its mirrored copy; the 1 val scene as is
     assert (metrics["train_frames"], metrics["val_frames"]) == (16, 2)
     assert (tmp_path / "run" / "detector2d.safetensors").is_file()
-    with pytest.raises(ValueError, match=r"no train scenes to add \(--extra-data\)"):
-        (tmp_path / "c" / "train").mkdir(parents=True)
+    (tmp_path / "c" / "train").mkdir(parents=True)
+    with pytest.raises(ValueError, match=r"no train scenes \(--extra-data\)"):
         fit(dataclasses.replace(cfg, extra_data=(str(tmp_path / "c"),)), progress=False)
+    with pytest.raises(ValueError, match=r"no train scenes \(--probe\)"):
+        fit(dataclasses.replace(cfg, probe=(str(tmp_path / "c"),)), progress=False)
+
+
+def test_fit_thins_frames_starts_from_a_head_and_scores_the_probe(tmp_path):
+    from safetensors.torch import load_file
+
+    from synth.generate import generate_dataset
+    from train.detector2d_fit import FitConfig, fit, spaced_frames
+
+    assert spaced_frames(50, 25).tolist() == list(range(0, 50, 2))
+    assert spaced_frames(5, 0).tolist() == spaced_frames(5, 9).tolist() == [0, 1, 2, 3, 4]
+    assert spaced_frames(5, 3).tolist() == [0, 1, 3]
+    kw = dict(size=(160, 120), progress=False, workers=1)
+    generate_dataset(tmp_path / "a", scenes=3, seed=1, val_fraction=0.34, frames=3, **kw)
+    generate_dataset(tmp_path / "p", scenes=1, seed=2, val_fraction=0.0, style="broad",
+                     frames=2, **kw)
+    cfg = FitConfig(data=str(tmp_path / "a"), out=str(tmp_path / "r1"), steps=1, batch=4,
+                    eval_every=1, threads=1, train_frames_per_scene=2,
+                    probe=(str(tmp_path / "p"),))
+    first = fit(cfg, progress=False)
+    # 2 train scenes, 2 of their 3 frames, each twice; the probe is scored, not trained on
+    assert first["train_frames"] == 8
+    assert set(first["probe"]) == {str(tmp_path / "p")}
+    assert 0.0 <= first["probe"][str(tmp_path / "p")]["mAP@0.5"] <= 1.0
+    log = [json.loads(line) for line in (tmp_path / "r1" / "log.jsonl").read_text().splitlines()]
+    assert "probe_mAP@0.5" in log[-1]
+    w1 = tmp_path / "r1" / "detector2d.safetensors"
+    # a learning rate of 0: the run from --init keeps the first head's learned weights (only
+    # the batch-norm statistics move)
+    fit(dataclasses.replace(cfg, out=str(tmp_path / "r2"), init=str(w1), lr=0.0), progress=False)
+    a, b = load_file(str(w1)), load_file(str(tmp_path / "r2" / "detector2d.safetensors"))
+    learned = [k for k in a if k.endswith(("weight", "bias"))]
+    assert learned and all(torch.equal(a[k], b[k]) for k in learned)
+    fresh = fit(dataclasses.replace(cfg, out=str(tmp_path / "r3"), lr=0.0), progress=False)
+    c = load_file(str(tmp_path / "r3" / "detector2d.safetensors"))
+    assert fresh["train_frames"] == 8 and not all(torch.equal(a[k], c[k]) for k in learned)
