@@ -117,8 +117,10 @@ def resize_image(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
 def resize_depth(depth: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     """Resize (h, w) float32 metres to ``size`` = (width, height) without mixing in holes.
 
-    Each output pixel takes the median of the valid input pixels it covers (nearest when
-    enlarging); a pixel with no valid input stays 0.
+    Each output pixel takes the lower median of the valid input pixels it covers, the
+    ``(n - 1) // 2``-th smallest of n, so that it is always a depth some pixel saw: where a
+    block is half a near surface and half a far one, the near one, never a point in mid-air
+    between them (nearest when enlarging); a pixel with no valid input stays 0.
     """
     w, h = size
     H, W = depth.shape
@@ -127,14 +129,11 @@ def resize_depth(depth: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     if W % w == 0 and H % h == 0:
         fy, fx = H // h, W // w
         blocks = depth.reshape(h, fy, w, fx).transpose(0, 2, 1, 3).reshape(h, w, fy * fx)
-        blocks = np.where(blocks > 0, blocks, np.nan)
-        with np.errstate(all="ignore"):
-            import warnings
-
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", RuntimeWarning)
-                med = np.nanmedian(blocks, axis=2)
-        return np.nan_to_num(med, nan=0.0).astype(np.float32)
+        valid = np.isfinite(blocks) & (blocks > 0)
+        ordered = np.sort(np.where(valid, blocks, np.inf), axis=2)  # the valid ones first
+        n = valid.sum(axis=2)
+        low = np.take_along_axis(ordered, (np.maximum(n, 1) - 1)[..., None] // 2, axis=2)[..., 0]
+        return np.where(n > 0, low, 0.0).astype(np.float32)
     return cv2.resize(depth, (w, h), interpolation=cv2.INTER_NEAREST).astype(np.float32)
 
 

@@ -121,3 +121,21 @@ def test_a_depth_frame_with_its_own_intrinsics_lands_where_the_colour_camera_see
     # without its own K the frame is the colour grid: resize_depth exactly
     np.testing.assert_array_equal(depth_on_color_grid(depth, None, K, (320, 240), (40, 30)),
                                   resize_depth(depth, (40, 30)))
+
+
+def test_resize_depth_keeps_a_depth_some_pixel_saw_and_skips_holes():
+    from runtime.preprocess import resize_depth
+
+    depth = np.zeros((4, 8), np.float32)
+    depth[:, :2] = 1.0  # block 0: half at 1 m, half at 3 m (an edge)
+    depth[:, 2:4] = 3.0
+    depth[:2, 4:8] = 2.0  # block 1: 2 m and 4 m over holes, NaN and inf
+    depth[2, 4:8] = 4.0
+    depth[3, 4] = np.nan
+    depth[3, 5] = np.inf
+    out = resize_depth(depth, (2, 1))
+    # the near side of the edge, not 2 m in mid-air; the holes left out of the block's median
+    np.testing.assert_array_equal(out, [[1.0, 2.0]])
+    assert resize_depth(np.zeros((4, 4), np.float32), (1, 1))[0, 0] == 0.0
+    odd = np.array([[5.0, 1.0, 3.0, 0.0]], np.float32).reshape(2, 2)
+    assert resize_depth(odd, (1, 1))[0, 0] == 3.0  # the middle of three valid pixels
