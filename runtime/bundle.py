@@ -45,7 +45,6 @@ __all__ = [
     "MANIFEST_NAME",
     "NO_BOX_STAGES",
     "PREDICTED_BOX_STAGES",
-    "write_manifest",
     "OPTIONAL_STAGES",
     "STAGES",
     "Bundle",
@@ -63,6 +62,7 @@ __all__ = [
     "load_bundle",
     "run_stage",
     "stage_run_options",
+    "write_manifest",
 ]
 
 FORMAT_VERSION = "scatterdet-bundle/1"

@@ -140,8 +140,8 @@ def resize_depth(depth: np.ndarray, size: tuple[int, int]) -> np.ndarray:
 def depth_on_color_grid(depth: np.ndarray, depth_K: np.ndarray | None, K: np.ndarray,
                         image_size: tuple[int, int], size: tuple[int, int]) -> np.ndarray:
     """A depth frame (h, w) float32 metres on the colour image's pixel grid resized to ``size``
-    = (width, height), as :func:`resize_depth` makes it (the median of the valid pixels each
-    output pixel covers).
+    = (width, height), as :func:`resize_depth` makes it (the lower median of the valid pixels
+    each output pixel covers).
 
     Without ``depth_K`` the depth frame is the colour image's grid at its own size (FORMAT.md:
     ``intrinsic_depth.txt`` is given when the depth frames' K differs). With it, the depth

@@ -235,10 +235,11 @@ def fit(cfg: FitConfig, progress: bool = True) -> dict[str, Any]:
         if limit:
             files = files[:limit]
         splits[split] = files
-    def train_scenes_of(extra: str, flag: str) -> list[Path]:
-        files = sorted(build_cache(Path(extra), "train", model_cfg).glob("*.npz"))
+
+    def train_scenes_of(dataset: str, flag: str) -> list[Path]:
+        files = sorted(build_cache(Path(dataset), "train", model_cfg).glob("*.npz"))
         if not files:
-            raise ValueError(f"{extra}: no train scenes ({flag})")
+            raise ValueError(f"{dataset}: no train scenes ({flag})")
         return files
 
     for extra in cfg.extra_data:
@@ -246,10 +247,10 @@ def fit(cfg: FitConfig, progress: bool = True) -> dict[str, Any]:
     train = frame_set(splits["train"], image_stage, augment=True, rng=rng, desc="train",
                       frames_per_scene=cfg.train_frames_per_scene)
     val = frame_set(splits["val"], image_stage, augment=False, rng=rng, desc="val")
-    probes = {extra: frame_set(train_scenes_of(extra, "--probe"), image_stage, augment=False,
-                               rng=rng, desc=f"probe {extra}") for extra in cfg.probe}
+    probes = {name: frame_set(train_scenes_of(name, "--probe"), image_stage, augment=False,
+                              rng=rng, desc=f"probe {name}") for name in cfg.probe}
     cache_s = time.perf_counter() - t0
-    head = (load_head(cfg.init, hcfg) if cfg.init else Detector2DHead(hcfg))
+    head = load_head(cfg.init, hcfg) if cfg.init else Detector2DHead(hcfg)
     head = head.to(memory_format=torch.channels_last)  # 10% faster here
     opt = torch.optim.AdamW(head.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(
