@@ -1,0 +1,517 @@
+"""Multi-view depth: a photometric plane sweep over each keyframe's posed neighbours, around
+the image stage's monocular depth (issue 33, option b). Training-free glue, torch-free; used
+by the runtime and by training's feature banks alike.
+
+Per keyframe:
+
+1. **Neighbours** (:func:`choose_neighbours`): at most ``neighbours`` other keyframes whose
+   baseline over the prior's median depth is at least ``min_ratio`` (ranked by closeness to
+   ``target_ratio``), whose optical axis is within ``max_angle`` degrees and which see half of
+   the prior's points.
+2. **Cost volume** (:func:`sweep_costs`, a compiled kernel): for each of ``hypotheses`` depths
+   ``prior * s`` (``s`` geometric over ``scale_range``) every pixel of the grey network image
+   is carried into each neighbour by the poses and sampled there (bilinear); the matching cost
+   of a feature cell is 1 - NCC over the cell's pixels and ``margin`` more on every side,
+   summed over the neighbours that see the whole window.
+3. **Decision** (:func:`decide`): a cell takes its best hypothesis (a parabola through the
+   best and its two planes) where it is confident: NCC above ``min_ncc``, the best cost
+   ``min_margin`` under the best one more than two planes away, not at the range's ends, and
+   the grey variance over the window above ``min_texture``. A keyframe with fewer than
+   ``min_share`` of its cells confident keeps none (its matching is not to be trusted: wrong
+   poses or intrinsics, a textureless view).
+   A plane no neighbour sees costs 2 (the worst), so near the image border, where the true
+   plane's window falls outside every neighbour, a cell can take a wrong plane that stays
+   inside one; requiring every plane seen removed those and more (val AbsRel 0.073 -> 0.074).
+4. **Fusion** (:func:`multiview_depth`): confident cells take the sweep; the others keep the
+   prior (``fuse="prior"``) or the prior times the scene's median of sweep / prior over the
+   confident cells (``fuse="scene"``: the monocular depth's global scale corrected). A
+   keyframe without a neighbour keeps its prior.
+
+Pixel convention (``shared/FORMAT.md``): pixel ``(u, v)`` covers ``[u, u+1) x [v, v+1)``, its
+centre is ``(u + 0.5, v + 0.5)``, and ``K`` maps camera points to those coordinates.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, fields
+from typing import Any
+
+import numpy as np
+
+from runtime._jit import kernel
+from runtime.parallel import shared_thread_pool
+from runtime.scene import scale_intrinsics
+
+__all__ = ["MultiViewDepth", "MultiViewDepthParams", "choose_neighbours", "decide",
+           "grey_images", "multiview_depth", "sweep_costs", "sweep_costs_reference"]
+
+
+@dataclass(frozen=True)
+class MultiViewDepthParams:
+    """The sweep's parameters (the bundle manifest's ``model_config.multiview_depth``); see
+    the module docstring for what each does. Lengths are ratios, angles degrees, margin
+    network pixels."""
+
+    neighbours: int = 4
+    hypotheses: int = 32
+    scale_range: tuple[float, float] = (0.6, 1.6)
+    margin: int = 2
+    downsample: int = 1
+    min_ncc: float = 0.6
+    min_margin: float = 0.05
+    min_texture: float = 2e-4
+    min_share: float = 0.1
+    fuse: str = "scene"
+    min_ratio: float = 0.02
+    target_ratio: float = 0.06
+    max_angle: float = 30.0
+
+    @classmethod
+    def from_mapping(cls, data: Mapping[str, Any], where: str = "multiview_depth"
+                     ) -> MultiViewDepthParams:
+        """From a config mapping; unknown keys and values of the wrong type or range raise
+        ValueError naming the key."""
+        if not isinstance(data, Mapping):
+            raise ValueError(f"{where} must be an object of plane-sweep parameters, got "
+                             f"{data!r}")
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"{where}: unknown parameters {unknown}; known: {sorted(known)}")
+        vals = dict(data)
+        for name in ("neighbours", "hypotheses", "margin", "downsample"):
+            if name in vals:
+                v = vals[name]
+                low = {"margin": 0, "hypotheses": 3}.get(name, 1)
+                if isinstance(v, bool) or not isinstance(v, int) or not low <= v <= 256:
+                    raise ValueError(f"{where}.{name} must be an integer in [{low}, 256], got "
+                                     f"{v!r}")
+        for name in ("min_ncc", "min_margin", "min_texture", "min_share", "min_ratio",
+                     "target_ratio", "max_angle"):
+            if name in vals:
+                v = vals[name]
+                if isinstance(v, bool) or not isinstance(v, (int, float)) or not (
+                        math.isfinite(v) and -1.0 <= v <= 180.0):
+                    raise ValueError(f"{where}.{name} must be a finite number, got {v!r}")
+                vals[name] = float(v)
+        if "scale_range" in vals:
+            r = vals["scale_range"]
+            if (not isinstance(r, (list, tuple)) or len(r) != 2
+                    or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in r)
+                    or not 0 < r[0] < r[1] < 100):
+                raise ValueError(f"{where}.scale_range must be [low, high] with 0 < low < high, "
+                                 f"got {r!r}")
+            vals["scale_range"] = (float(r[0]), float(r[1]))
+        if vals.get("fuse", "scene") not in ("scene", "prior"):
+            raise ValueError(f"{where}.fuse must be 'scene' or 'prior', got {vals['fuse']!r}")
+        return cls(**vals)
+
+    def to_mapping(self) -> dict[str, Any]:
+        """The manifest's form (JSON types)."""
+        out = {f.name: getattr(self, f.name) for f in fields(self)}
+        out["scale_range"] = list(self.scale_range)
+        return out
+
+    def scales(self) -> np.ndarray:
+        """(S,) float64 the hypotheses' factors on the prior, geometric over scale_range."""
+        return np.geomspace(self.scale_range[0], self.scale_range[1], self.hypotheses)
+
+
+@dataclass(frozen=True, eq=False)
+class MultiViewDepth:
+    """The fused depth of F keyframes and where the sweep decided it.
+
+    depth: (F, h, w) float32 metres at feature resolution; confident: (F, h, w) bool, cells
+    whose depth is the sweep's; neighbours: (F, n) int64 the keyframes each was matched
+    against, -1 padding; scale: the factor on the prior of the cells that are not confident
+    (1.0 with ``fuse="prior"`` or no confident cell).
+    """
+
+    depth: np.ndarray
+    confident: np.ndarray
+    neighbours: np.ndarray
+    scale: float
+
+
+def grey_images(images: np.ndarray) -> np.ndarray:
+    """(F, H, W) float32 luma (BT.601) of (F, 3, H, W) float32 RGB in [0, 1]."""
+    imgs = np.asarray(images, dtype=np.float32)
+    return (0.299 * imgs[:, 0] + 0.587 * imgs[:, 1] + 0.114 * imgs[:, 2]).astype(np.float32)
+
+
+def choose_neighbours(poses: np.ndarray, K: np.ndarray, image_size: tuple[int, int],
+                      depth: np.ndarray, params: MultiViewDepthParams) -> np.ndarray:
+    """(F, n) int64: per keyframe at most ``params.neighbours`` others, best first, -1 after.
+
+    poses: (F, 4, 4) camera-to-world; K: (F, 3, 3) intrinsics at ``image_size`` (W, H),
+    pixels; depth: (F, h, w) the prior, metres. A candidate needs a baseline over the median
+    prior depth of at least ``min_ratio``, an optical axis within ``max_angle`` degrees and
+    half of an 8 x 6 grid of the prior's points in its image; candidates are ranked by
+    |log(ratio / target_ratio)|.
+    """
+    W, H = image_size
+    f, h, w = depth.shape
+    n = params.neighbours
+    out = np.full((f, n), -1, np.int64)
+    if f < 2:
+        return out
+    gy, gx = np.meshgrid((np.arange(6) + 0.5) / 6, (np.arange(8) + 0.5) / 8, indexing="ij")
+    d = depth[:, (gy * h).astype(int), (gx * w).astype(int)].reshape(f, -1)  # (F, 48)
+    pix = np.stack([gx.ravel() * W, gy.ravel() * H, np.ones(gx.size)], 1)  # (48, 3)
+    rays = pix @ np.linalg.inv(K).transpose(0, 2, 1)  # (F, 48, 3) camera
+    world = (rays * d[..., None]) @ poses[:, :3, :3].transpose(0, 2, 1) + poses[:, None, :3, 3]
+    rel = world[:, None] - poses[None, :, None, :3, 3]  # (F_i, F_j, 48, 3)
+    q = rel @ (poses[:, :3, :3] @ K.transpose(0, 2, 1))[None]  # camera j's pixels
+    z = q[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u, v = q[..., 0] / z, q[..., 1] / z
+    seen = ((z > 0.05) & (u >= 0) & (u < W) & (v >= 0) & (v < H)).mean(axis=2)  # (F, F)
+    centres, axes = poses[:, :3, 3], poses[:, :3, 2]
+    med = np.maximum(np.median(depth.reshape(f, -1), axis=1), 1e-3)
+    ratio = np.linalg.norm(centres[:, None] - centres[None], axis=2) / med[:, None]
+    angle = np.degrees(np.arccos(np.clip(axes @ axes.T, -1.0, 1.0)))
+    ok = (ratio >= params.min_ratio) & (angle <= params.max_angle) & (seen >= 0.5)
+    np.fill_diagonal(ok, False)
+    with np.errstate(divide="ignore"):
+        rank = np.where(ok, np.abs(np.log(ratio / params.target_ratio)), np.inf)
+    order = np.argsort(rank, axis=1, kind="stable")[:, :n]
+    good = np.take_along_axis(ok, order, 1)
+    out[:, :order.shape[1]] = np.where(good, order, -1)
+    return out
+
+
+@kernel
+def _sweep_kernel(grey: np.ndarray, prior_up: np.ndarray, M: np.ndarray, B: np.ndarray,
+                  nbrs: np.ndarray, scales: np.ndarray, cell: int, margin: int, i0: int,
+                  i1: int, cost: np.ndarray, seen: np.ndarray, texture: np.ndarray) -> None:
+    """Keyframes i0..i1-1 of :func:`sweep_costs` into cost, seen, texture (zeros given)."""
+    F, H, W = grey.shape
+    h, w = H // cell, W // cell
+    S = scales.shape[0]
+    n = nbrs.shape[1]
+    warped = np.empty((H, W), np.float32)
+    inside = np.empty((H, W), np.bool_)
+    ax = np.empty((H, W), np.float64)
+    ay = np.empty((H, W), np.float64)
+    az = np.empty((H, W), np.float64)
+    sr = np.empty((h, w), np.float64)
+    srr = np.empty((h, w), np.float64)
+    cnt = np.empty((h, w), np.float64)
+    p_w = np.zeros(W + 1, np.float64)
+    p_ww = np.zeros(W + 1, np.float64)
+    p_rw = np.zeros(W + 1, np.float64)
+    p_in = np.zeros(W + 1, np.float64)
+    r_w = np.empty((H, w), np.float64)
+    r_ww = np.empty((H, w), np.float64)
+    r_rw = np.empty((H, w), np.float64)
+    r_in = np.empty((H, w), np.float64)
+    for i in range(i0, i1):
+        ref = grey[i]
+        for cy in range(h):
+            for cx in range(w):
+                y0, y1 = max(cy * cell - margin, 0), min(cy * cell + cell + margin, H)
+                x0, x1 = max(cx * cell - margin, 0), min(cx * cell + cell + margin, W)
+                a = 0.0
+                b = 0.0
+                for y in range(y0, y1):
+                    for x in range(x0, x1):
+                        r = ref[y, x]
+                        a += r
+                        b += r * r
+                m = (y1 - y0) * (x1 - x0)
+                sr[cy, cx] = a
+                srr[cy, cx] = b
+                cnt[cy, cx] = m
+                texture[i, cy, cx] = b / m - (a / m) * (a / m)
+        for k in range(n):
+            j = nbrs[i, k]
+            if j < 0:
+                continue
+            img = grey[j]
+            b0, b1, b2 = B[i, k, 0], B[i, k, 1], B[i, k, 2]
+            for y in range(H):
+                py = y + 0.5
+                for x in range(W):
+                    px = x + 0.5
+                    d = prior_up[i, y, x]
+                    ax[y, x] = d * (M[i, k, 0, 0] * px + M[i, k, 0, 1] * py + M[i, k, 0, 2])
+                    ay[y, x] = d * (M[i, k, 1, 0] * px + M[i, k, 1, 1] * py + M[i, k, 1, 2])
+                    az[y, x] = d * (M[i, k, 2, 0] * px + M[i, k, 2, 1] * py + M[i, k, 2, 2])
+            for s in range(S):
+                sc = scales[s]
+                for y in range(H):
+                    for x in range(W):
+                        qz = sc * az[y, x] + b2
+                        if qz <= 1e-3:
+                            inside[y, x] = False
+                            continue
+                        u = (sc * ax[y, x] + b0) / qz - 0.5
+                        v = (sc * ay[y, x] + b1) / qz - 0.5
+                        if not (u >= 0.0 and u <= W - 1 and v >= 0.0 and v <= H - 1):
+                            inside[y, x] = False
+                            continue
+                        ui = min(int(u), W - 2)
+                        vi = min(int(v), H - 2)
+                        fu = np.float32(u - ui)
+                        fv = np.float32(v - vi)
+                        warped[y, x] = ((1 - fv) * ((1 - fu) * img[vi, ui] + fu * img[vi, ui + 1])
+                                        + fv * ((1 - fu) * img[vi + 1, ui]
+                                                + fu * img[vi + 1, ui + 1]))
+                        inside[y, x] = True
+                # window sums, separably: per row the prefix sums of the warped image, its
+                # square, its product with the reference and the inside count, differenced
+                # at each cell column's window; then each cell's rows added
+                for y in range(H):
+                    a1 = 0.0
+                    a2 = 0.0
+                    a3 = 0.0
+                    a4 = 0.0
+                    for x in range(W):
+                        if inside[y, x]:
+                            q = warped[y, x]
+                            a1 += q
+                            a2 += q * q
+                            a3 += ref[y, x] * q
+                            a4 += 1.0
+                        p_w[x + 1] = a1
+                        p_ww[x + 1] = a2
+                        p_rw[x + 1] = a3
+                        p_in[x + 1] = a4
+                    for cx in range(w):
+                        x0, x1 = max(cx * cell - margin, 0), min(cx * cell + cell + margin, W)
+                        r_w[y, cx] = p_w[x1] - p_w[x0]
+                        r_ww[y, cx] = p_ww[x1] - p_ww[x0]
+                        r_rw[y, cx] = p_rw[x1] - p_rw[x0]
+                        r_in[y, cx] = p_in[x1] - p_in[x0]
+                for cy in range(h):
+                    y0, y1 = max(cy * cell - margin, 0), min(cy * cell + cell + margin, H)
+                    for cx in range(w):
+                        m = cnt[cy, cx]
+                        n_in = 0.0
+                        for y in range(y0, y1):
+                            n_in += r_in[y, cx]
+                        if n_in < m - 0.5:
+                            continue
+                        sw = 0.0
+                        sww = 0.0
+                        srw = 0.0
+                        for y in range(y0, y1):
+                            sw += r_w[y, cx]
+                            sww += r_ww[y, cx]
+                            srw += r_rw[y, cx]
+                        cov = srw - sr[cy, cx] * sw / m
+                        var_r = srr[cy, cx] - sr[cy, cx] * sr[cy, cx] / m
+                        var_w = max(sww - sw * sw / m, 0.0)
+                        den = math.sqrt(max(var_r * var_w, 1e-12))
+                        cost[i, s, cy, cx] += 1.0 - cov / den
+                        seen[i, s, cy, cx] += 1.0
+
+
+def _warp_matrices(K: np.ndarray, poses: np.ndarray, nbrs: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """(F, n, 3, 3) M and (F, n, 3) B: keyframe i's pixel (x, y, 1) at depth d lands at
+    ``d * M @ (x, y, 1) + B`` in neighbour k's homogeneous pixels (zeros for padding)."""
+    f, n = nbrs.shape
+    M = np.zeros((f, n, 3, 3))
+    B = np.zeros((f, n, 3))
+    Kinv = np.linalg.inv(K)
+    inv = np.linalg.inv(poses)
+    for i in range(f):
+        for k in range(n):
+            j = nbrs[i, k]
+            if j < 0:
+                continue
+            T = inv[j] @ poses[i]  # camera i -> camera j
+            M[i, k] = K[j] @ T[:3, :3] @ Kinv[i]
+            B[i, k] = K[j] @ T[:3, 3]
+    return M, B
+
+
+def _check_inputs(grey: np.ndarray, prior_up: np.ndarray, K: np.ndarray, poses: np.ndarray,
+                  nbrs: np.ndarray, cell: int) -> None:
+    f, H, W = grey.shape
+    if prior_up.shape != (f, H, W):
+        raise ValueError(f"prior_up must have shape {(f, H, W)}, got {prior_up.shape}")
+    if K.shape != (f, 3, 3) or poses.shape != (f, 4, 4):
+        raise ValueError(f"K and poses must have shapes ({f}, 3, 3) and ({f}, 4, 4), got "
+                         f"{K.shape} and {poses.shape}")
+    if nbrs.ndim != 2 or nbrs.shape[0] != f or (nbrs >= f).any():
+        raise ValueError(f"nbrs must be (F, n) indices below F={f} (-1 padding), got "
+                         f"shape {nbrs.shape}")
+    if cell < 1 or H % cell or W % cell or H < 2 * cell or W < 2 * cell:
+        raise ValueError(f"the image {W}x{H} must be a multiple of the cell size {cell}")
+
+
+def sweep_costs(grey: np.ndarray, prior_up: np.ndarray, K: np.ndarray, poses: np.ndarray,
+                nbrs: np.ndarray, scales: np.ndarray, cell: int, margin: int,
+                threads: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The cost volume of F keyframes at feature resolution (compiled).
+
+    grey: (F, H, W) float32 network images in [0, 1]; prior_up: (F, H, W) metres, the prior
+    at network size; K: (F, 3, 3) network intrinsics, pixels; poses: (F, 4, 4)
+    camera-to-world; nbrs: (F, n) of :func:`choose_neighbours`; scales: (S,) factors on the
+    prior; cell: network pixels per feature cell; margin: pixels the window reaches beyond;
+    threads: keyframes in spans, two a thread, over this many threads (the kernel leaves the
+    GIL; the result is the same). Returns cost (F, S, h, w) float32 the sum over the
+    neighbours that see the whole window of 1 - NCC, seen (F, S, h, w) float32 their number,
+    texture (F, h, w) float32 the grey variance over each window.
+    """
+    g = np.ascontiguousarray(grey, np.float32)
+    p = np.ascontiguousarray(prior_up, np.float64)
+    K = np.asarray(K, np.float64)
+    poses = np.asarray(poses, np.float64)
+    nb = np.ascontiguousarray(nbrs, np.int64)
+    _check_inputs(g, p, K, poses, nb, cell)
+    M, B = _warp_matrices(K, poses, nb)
+    f, H, W = g.shape
+    h, w = H // cell, W // cell
+    sc = np.ascontiguousarray(scales, np.float64)
+    cost = np.zeros((f, len(sc), h, w), np.float32)
+    seen = np.zeros((f, len(sc), h, w), np.float32)
+    texture = np.zeros((f, h, w), np.float32)
+    step = max(1, math.ceil(f / (2 * max(threads, 1))))  # two spans per thread
+    chunks = [(a, min(a + step, f)) for a in range(0, f, step)]
+
+    def run(span: tuple[int, int]) -> None:
+        _sweep_kernel(g, p, M, B, nb, sc, int(cell), int(margin), span[0], span[1], cost, seen,
+                      texture)
+
+    if threads > 1 and len(chunks) > 1:
+        list(shared_thread_pool("scatterdet-sweep", threads).map(run, chunks))
+    else:
+        for span in chunks:
+            run(span)
+    return cost, seen, texture
+
+
+def sweep_costs_reference(grey: np.ndarray, prior_up: np.ndarray, K: np.ndarray,
+                          poses: np.ndarray, nbrs: np.ndarray, scales: np.ndarray, cell: int,
+                          margin: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`sweep_costs` in plain numpy (the tests' reference; slow)."""
+    g = np.asarray(grey, np.float64)
+    f, H, W = g.shape
+    _check_inputs(g, prior_up, K, poses, nbrs, cell)
+    h, w = H // cell, W // cell
+    S = len(scales)
+    M, B = _warp_matrices(np.asarray(K, np.float64), np.asarray(poses, np.float64), nbrs)
+    ys, xs = np.mgrid[0:H, 0:W].astype(np.float64)
+    pix = np.stack([xs + 0.5, ys + 0.5, np.ones_like(xs)], -1)  # (H, W, 3)
+    windows = [(cy, cx, slice(max(cy * cell - margin, 0), min(cy * cell + cell + margin, H)),
+                slice(max(cx * cell - margin, 0), min(cx * cell + cell + margin, W)))
+               for cy in range(h) for cx in range(w)]
+    cost = np.zeros((f, S, h, w), np.float32)
+    seen = np.zeros((f, S, h, w), np.float32)
+    texture = np.zeros((f, h, w), np.float32)
+    for i in range(f):
+        for cy, cx, sy, sx in windows:
+            texture[i, cy, cx] = g[i][sy, sx].var()
+        for k, j in enumerate(nbrs[i]):
+            if j < 0:
+                continue
+            a = pix @ M[i, k].T  # (H, W, 3)
+            for s, sc in enumerate(scales):
+                q = (prior_up[i] * sc)[..., None] * a + B[i, k]
+                z = q[..., 2]
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    u = q[..., 0] / z - 0.5
+                    v = q[..., 1] / z - 0.5
+                ok = (z > 1e-3) & (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
+                ui = np.clip(np.where(ok, u, 0).astype(int), 0, W - 2)
+                vi = np.clip(np.where(ok, v, 0).astype(int), 0, H - 2)
+                fu, fv = np.where(ok, u, 0) - ui, np.where(ok, v, 0) - vi
+                img = g[j]
+                warped = ((1 - fv) * ((1 - fu) * img[vi, ui] + fu * img[vi, ui + 1])
+                          + fv * ((1 - fu) * img[vi + 1, ui] + fu * img[vi + 1, ui + 1]))
+                for cy, cx, sy, sx in windows:
+                    if not ok[sy, sx].all():
+                        continue
+                    r, q2 = g[i][sy, sx].ravel(), warped[sy, sx].ravel()
+                    cov = ((r - r.mean()) * (q2 - q2.mean())).sum()
+                    den = math.sqrt(max(((r - r.mean()) ** 2).sum()
+                                        * ((q2 - q2.mean()) ** 2).sum(), 1e-12))
+                    cost[i, s, cy, cx] += 1.0 - cov / den
+                    seen[i, s, cy, cx] += 1.0
+    return cost, seen, texture
+
+
+def decide(cost: np.ndarray, seen: np.ndarray, texture: np.ndarray, prior: np.ndarray,
+           scales: np.ndarray, params: MultiViewDepthParams) -> tuple[np.ndarray, np.ndarray]:
+    """The sweep's depth and where it is confident.
+
+    cost, seen: (F, S, h, w) of :func:`sweep_costs`; texture: (F, h, w); prior: (F, h, w)
+    metres; scales: (S,). Returns depth (F, h, w) float32 metres (the parabola's minimum
+    between the best plane's neighbours) and confident (F, h, w) bool (see the module
+    docstring; a keyframe under ``min_share`` confident cells has none).
+    """
+    S = len(scales)
+    mean = np.where(seen > 0, cost / np.maximum(seen, 1.0), 2.0)  # (F, S, h, w)
+    best = np.argmin(mean, axis=1)  # (F, h, w)
+    c_best = np.take_along_axis(mean, best[:, None], 1)[:, 0]
+    far = np.abs(np.arange(S)[None, :, None, None] - best[:, None]) > 2
+    c_far = np.where(far, mean, 9.0).min(axis=1)
+    b = np.clip(best, 1, S - 2)
+    cm, c0, cp = (np.take_along_axis(mean, (b + k)[:, None], 1)[:, 0] for k in (-1, 0, 1))
+    den = cm - 2 * c0 + cp
+    off = np.clip(np.where(den > 1e-6, 0.5 * (cm - cp) / np.maximum(den, 1e-6), 0.0), -0.5, 0.5)
+    log_s = np.log(scales)
+    depth = prior * np.exp(log_s[b] + off * (log_s[1] - log_s[0]))
+    confident = ((1.0 - c_best > params.min_ncc) & (c_far - c_best > params.min_margin)
+                 & (best > 0) & (best < S - 1) & (texture > params.min_texture))
+    weak = confident.reshape(len(confident), -1).mean(axis=1) < params.min_share
+    confident[weak] = False
+    return depth.astype(np.float32), confident
+
+
+def multiview_depth(depth: np.ndarray, images: np.ndarray, K_net: np.ndarray,
+                    poses: np.ndarray, params: MultiViewDepthParams, threads: int = 1
+                    ) -> MultiViewDepth:
+    """The monocular depth of F keyframes refined by the plane sweep over their neighbours.
+
+    depth: (F, h, w) float32 metres, the image stage's, at feature resolution; images: (F, 3,
+    H, W) float32 RGB in [0, 1] at network size (H, W the same multiple of h, w); K_net:
+    (F, 3, 3) (or one (3, 3)) network intrinsics, pixels; poses: (F, 4, 4) camera-to-world;
+    threads: see :func:`sweep_costs`. The sweep runs on the grey images averaged over
+    ``downsample`` squared pixels.
+    """
+    import cv2
+
+    prior = np.asarray(depth, np.float32)
+    f, h, w = prior.shape
+    imgs = np.asarray(images, np.float32)
+    H, W = imgs.shape[2:]
+    stride = H // h
+    r = params.downsample
+    if (imgs.shape[:2] != (f, 3) or H % h or W % w or W // w != stride or stride % r
+            or stride // r < 1):
+        raise ValueError(f"images (F, 3, H, W) must match depth {prior.shape} by an integer "
+                         f"stride that downsample={r} divides, got {imgs.shape}")
+    K = np.asarray(K_net, np.float64)
+    if K.shape == (3, 3):
+        K = np.repeat(K[None], f, axis=0)
+    P = np.asarray(poses, np.float64)
+    if K.shape != (f, 3, 3) or P.shape != (f, 4, 4):
+        raise ValueError(f"K_net and poses must have shapes ({f}, 3, 3) (or (3, 3)) and ({f}, "
+                         f"4, 4), got {K.shape} and {P.shape}")
+    nbrs = choose_neighbours(P, K, (W, H), prior, params)
+    confident = np.zeros(prior.shape, bool)
+    if not (nbrs >= 0).any():
+        return MultiViewDepth(prior.copy(), confident, nbrs, 1.0)
+    safe = np.where(np.isfinite(prior) & (prior > 0), prior, 0.0).astype(np.float32)
+    size = (W // r, H // r)
+    grey = grey_images(imgs)
+    if r > 1:
+        grey = np.stack([cv2.resize(g, size, interpolation=cv2.INTER_AREA) for g in grey])
+        K = np.stack([scale_intrinsics(k, 1.0 / r, 1.0 / r) for k in K])
+    up = np.stack([cv2.resize(d, size, interpolation=cv2.INTER_LINEAR) for d in safe])
+    scales = params.scales()
+    cost, seen, texture = sweep_costs(grey, up, K, P, nbrs, scales, stride // r, params.margin,
+                                      threads)
+    swept, confident = decide(cost, seen, texture, safe, scales, params)
+    confident &= safe > 0
+    scale = 1.0
+    if params.fuse == "scene" and confident.any():
+        scale = float(np.median(swept[confident] / safe[confident]))
+    fused = np.where(confident, swept, prior * np.float32(scale)).astype(np.float32)
+    return MultiViewDepth(fused, confident, nbrs, scale)

@@ -1,0 +1,175 @@
+"""runtime.mvdepth: the compiled cost volume equals its numpy reference; the sweep finds the
+depth of a textured plane seen from posed neighbours where the prior is wrong, keeps the prior
+where there is nothing to match, and its parameters are refused when malformed."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from runtime.boxes import rotation_z
+from runtime.mvdepth import (
+    MultiViewDepthParams,
+    choose_neighbours,
+    decide,
+    multiview_depth,
+    sweep_costs,
+    sweep_costs_reference,
+)
+
+W, H, CELL = 64, 48, 4
+K = np.array([[60.0, 0.0, 32.0], [0.0, 60.0, 24.0], [0.0, 0.0, 1.0]])
+
+
+def _texture(x: np.ndarray, y: np.ndarray, seed: int = 0) -> np.ndarray:
+    """A smooth random texture in [0, 1] on the plane, metres."""
+    rng = np.random.default_rng(seed)
+    out = np.zeros_like(x)
+    for _ in range(12):
+        k = rng.uniform(10.0, 30.0, 2)
+        out += np.sin(k[0] * x + rng.uniform(0, 6.3)) * np.cos(k[1] * y + rng.uniform(0, 6.3))
+    return (0.5 + out / 24.0).astype(np.float32)
+
+
+def _plane_scene(depth: float = 2.0, shifts=((0.0, 0.0), (0.12, 0.0), (0.0, 0.1),
+                                             (-0.1, 0.05))):
+    """Cameras looking down +z at the plane z = depth (world = camera 0), translated by
+    ``shifts`` (x, y metres): (F, 3, H, W) RGB images, (F, 3, 3) K, (F, 4, 4) poses."""
+    f = len(shifts)
+    poses = np.repeat(np.eye(4)[None], f, axis=0)
+    ys, xs = np.mgrid[0:H, 0:W].astype(np.float64)
+    images = np.zeros((f, 3, H, W), np.float32)
+    for i, (tx, ty) in enumerate(shifts):
+        poses[i, 0, 3], poses[i, 1, 3] = tx, ty
+        X = tx + depth * (xs + 0.5 - K[0, 2]) / K[0, 0]
+        Y = ty + depth * (ys + 0.5 - K[1, 2]) / K[1, 1]
+        images[i] = _texture(X, Y)[None]
+    return images, np.repeat(K[None], f, axis=0), poses
+
+
+def _random_inputs(seed: int):
+    rng = np.random.default_rng(seed)
+    f = 3
+    grey = rng.random((f, 24, 32)).astype(np.float32)
+    prior = (2.0 + rng.random((f, 24, 32))).astype(np.float32)
+    Kc = np.repeat(np.array([[30.0, 0, 16], [0, 30.0, 12], [0, 0, 1]])[None], f, axis=0)
+    poses = np.repeat(np.eye(4)[None], f, axis=0)
+    for i in range(1, f):
+        poses[i, :3, :3] = rotation_z(rng.uniform(-0.05, 0.05))[:3, :3]
+        poses[i, :3, 3] = rng.uniform(-0.15, 0.15, 3)
+    return grey, prior, Kc, poses
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("margin", [0, 2])
+def test_compiled_cost_volume_equals_the_numpy_reference(seed, margin):
+    grey, prior, Kc, poses = _random_inputs(seed)
+    nbrs = np.array([[1, 2], [0, -1], [-1, -1]])  # the last frame has no neighbour
+    scales = np.geomspace(0.7, 1.4, 6)
+    got = sweep_costs(grey, prior, Kc, poses, nbrs, scales, 4, margin, threads=2)
+    want = sweep_costs_reference(grey, prior, Kc, poses, nbrs, scales, 4, margin)
+    for g, w in zip(got, want):
+        np.testing.assert_allclose(g, w, rtol=1e-4, atol=1e-4)
+    assert got[1][2].sum() == 0 and got[0][2].sum() == 0  # nothing matched for frame 2
+    assert got[1][0].max() == 2  # both neighbours saw some windows
+
+
+def test_the_sweep_finds_a_textured_planes_depth_from_a_prior_15_percent_too_far():
+    images, Ks, poses = _plane_scene(2.0)
+    prior = np.full((len(images), H // CELL, W // CELL), 2.3, np.float32)
+    params = MultiViewDepthParams(neighbours=2, hypotheses=16, scale_range=(0.7, 1.4))
+    out = multiview_depth(prior, images, Ks, poses, params)
+    assert out.confident.mean() > 0.3
+    err = np.abs(out.depth / 2.0 - 1.0)
+    # near the border a cell whose true plane no neighbour sees may take a wrong one
+    # (runtime.mvdepth, step 3): a few, and on the border only
+    assert (err[out.confident] < 0.03).mean() > 0.9
+    inner = np.zeros(out.confident.shape, bool)
+    inner[:, 2:-2, 2:-2] = True
+    assert (err[out.confident & inner] < 0.03).all()
+    # the cells left to the prior take the scene's correction of its scale
+    assert out.scale == pytest.approx(2.0 / 2.3, rel=0.03)
+    assert (err[~out.confident] < 0.03).all()
+    assert (out.neighbours[:, 0] >= 0).all()
+    assert (out.neighbours != np.arange(len(images))[:, None]).all()
+    # fuse="prior" leaves those cells as they were
+    kept = multiview_depth(prior, images, Ks, poses,
+                           MultiViewDepthParams(neighbours=2, hypotheses=16,
+                                                scale_range=(0.7, 1.4), fuse="prior"))
+    np.testing.assert_array_equal(kept.depth[~kept.confident], np.float32(2.3))
+    assert kept.scale == 1.0
+
+
+def test_a_textureless_view_keeps_its_prior():
+    images, Ks, poses = _plane_scene(2.0)
+    images[:] = 0.5
+    prior = np.full((len(images), H // CELL, W // CELL), 2.3, np.float32)
+    out = multiview_depth(prior, images, Ks, poses, MultiViewDepthParams())
+    assert not out.confident.any()
+    np.testing.assert_array_equal(out.depth, prior)
+
+
+def test_a_single_frame_or_frames_without_baseline_keep_their_prior():
+    images, Ks, poses = _plane_scene(2.0, shifts=((0.0, 0.0),))
+    prior = np.full((1, H // CELL, W // CELL), 2.3, np.float32)
+    out = multiview_depth(prior, images, Ks, poses, MultiViewDepthParams())
+    np.testing.assert_array_equal(out.depth, prior)
+    assert (out.neighbours == -1).all()
+    images, Ks, poses = _plane_scene(2.0, shifts=((0.0, 0.0), (0.001, 0.0)))  # 0.05% baseline
+    out = multiview_depth(np.full((2, H // CELL, W // CELL), 2.3, np.float32), images, Ks,
+                          poses, MultiViewDepthParams())
+    assert (out.neighbours == -1).all()
+
+
+def test_neighbours_need_a_baseline_an_axis_within_the_angle_and_the_view():
+    _, Ks, poses = _plane_scene(2.0, shifts=((0.0, 0.0), (0.12, 0.0), (0.3, 0.0), (0.0, 0.0)))
+    poses[3, :3, :3] = rotation_z(np.pi)[:3, :3] @ np.diag([1.0, -1.0, -1.0])  # looks back
+    prior = np.full((4, H // CELL, W // CELL), 2.0, np.float32)
+    params = MultiViewDepthParams(neighbours=3, target_ratio=0.06)
+    nb = choose_neighbours(poses, Ks, (W, H), prior, params)
+    assert nb.shape == (4, 3)
+    assert nb[0, 0] == 1  # 0.12 / 2 = 0.06: the target ratio, ranked first
+    assert 3 not in nb[0] and (nb[3] == -1).all()  # the camera facing away matches none
+    assert 0 not in nb[3]
+
+
+def test_a_keyframe_with_too_few_confident_cells_keeps_none():
+    rng = np.random.default_rng(0)
+    f, s, h, w = 2, 8, 6, 8
+    cost = np.full((f, s, h, w), 1.0, np.float32)
+    cost[:, 3] = 0.1  # a clear minimum inside the range, on every cell
+    cost[1, 3, 1:] = 1.0  # frame 1: only its first row is sure
+    seen = np.ones_like(cost)
+    texture = np.full((f, h, w), 0.01, np.float32)
+    prior = (1.0 + rng.random((f, h, w))).astype(np.float32)
+    scales = np.geomspace(0.7, 1.4, s)
+    _, conf = decide(cost, seen, texture, prior, scales, MultiViewDepthParams(min_share=0.3))
+    assert conf[0].all() and not conf[1].any()
+    _, conf = decide(cost, seen, texture, prior, scales, MultiViewDepthParams(min_share=0.1))
+    assert conf[1, 0].all() and not conf[1, 1:].any()
+
+
+def test_params_round_trip_and_refuse_what_is_malformed():
+    p = MultiViewDepthParams(neighbours=2, hypotheses=8, scale_range=(0.7, 1.4))
+    assert MultiViewDepthParams.from_mapping(p.to_mapping()) == p
+    assert MultiViewDepthParams.from_mapping({}) == MultiViewDepthParams()
+    for bad, match in (({"neighbors": 2}, r"unknown parameters \['neighbors'\]"),
+                       ({"hypotheses": 2}, r"hypotheses must be an integer in \[3, 256\]"),
+                       ({"neighbours": True}, "neighbours must be an integer"),
+                       ({"scale_range": [1.4, 0.7]}, "scale_range must be"),
+                       ({"min_ncc": float("nan")}, "min_ncc must be a finite number"),
+                       ({"fuse": "all"}, "fuse must be 'scene' or 'prior'")):
+        with pytest.raises(ValueError, match=match):
+            MultiViewDepthParams.from_mapping(bad)
+    with pytest.raises(ValueError, match="must be an object"):
+        MultiViewDepthParams.from_mapping([1, 2])  # type: ignore[arg-type]
+
+
+def test_images_that_do_not_match_the_depth_grid_are_refused():
+    images, Ks, poses = _plane_scene(2.0)
+    prior = np.full((len(images), 10, 16), 2.0, np.float32)  # 48 / 10 is no stride
+    with pytest.raises(ValueError, match="integer stride"):
+        multiview_depth(prior, images, Ks, poses, MultiViewDepthParams())
+    with pytest.raises(ValueError, match="K_net and poses must have shapes"):
+        multiview_depth(np.full((len(images), 12, 16), 2.0, np.float32), images, Ks[:2], poses,
+                        MultiViewDepthParams())
