@@ -34,6 +34,7 @@ from export.wrappers import model_stages
 from runtime.bundle import (
     FORMAT_VERSION,
     MANIFEST_NAME,
+    MULTIVIEW_DEPTH,
     NO_BOX_STAGES,
     PREDICTED_BOX_STAGES,
     SessionSettings,
@@ -41,6 +42,7 @@ from runtime.bundle import (
     write_manifest,
 )
 from runtime.meshing import DEFAULT_MESH_GRID, GRID_MARGIN
+from runtime.mvdepth import MultiViewDepthParams
 from runtime.pipeline import Pipeline, RecordingRunner
 from train.model import ScatterDet
 
@@ -249,6 +251,9 @@ def export_bundle(
         "stages": {s: {**e.spec.to_dict(), "exporter": e.exporter, "opset": e.opset}
                    for s, e in stages.items()},
     }
+    sweep = None if train_config is None else train_config.get(MULTIVIEW_DEPTH)
+    if sweep is not None:  # the plane sweep the run's detection stage was trained on
+        manifest[MULTIVIEW_DEPTH] = MultiViewDepthParams.from_mapping(sweep).to_mapping()
     for alt_model, alt_stages, _case, _whole, section, info, use in alternates:
         if alt_model is not None:
             manifest[section] = {

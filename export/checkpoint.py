@@ -41,7 +41,8 @@ def load_torch_detector(checkpoint: str | Path, threads: int | None = None) -> A
     return Detector.from_runner(TorchStageRunner(model, threads), model.glue,
                                 model.cfg.classes, info,
                                 shape_grid=model.cfg.shape_grid if model.cfg.shape_code_dim
-                                else None)
+                                else None,
+                                multiview_depth=run_config(checkpoint).multiview_depth_params())
 
 
 def describe(checkpoint: str | Path) -> dict[str, Any]:

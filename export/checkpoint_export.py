@@ -150,8 +150,9 @@ def export_checkpoint(
         # whole images score lower: their own default threshold, chosen the same way
         ev_whole = evaluate(det_onnx, scenes, max_frames=frames, use_2d_boxes=False,
                             progress=progress)
-        ev_torch = evaluate(torch_detector(model, threads), scenes, max_frames=frames,
-                            progress=progress)
+        sweep = train_cfg.multiview_depth_params()  # the bundle's plane sweep, both sides
+        ev_torch = evaluate(torch_detector(model, threads, multiview_depth=sweep), scenes,
+                            max_frames=frames, progress=progress)
         glue = model.glue
         e2e = end_to_end_parity(ev_onnx, ev_torch, score_threshold=glue.score_threshold,
                                 max_detections=glue.max_detections, nms_iou=glue.nms_iou,
@@ -162,7 +163,7 @@ def export_checkpoint(
         manifest["parity"]["end_to_end"] = e2e
         failures = list(e2e["failures"])
         if no_box is not None:  # whole images run the no-box detector: held equal as well
-            ev_whole_torch = evaluate(torch_detector(model, threads, no_box), scenes,
+            ev_whole_torch = evaluate(torch_detector(model, threads, no_box, sweep), scenes,
                                       max_frames=frames, use_2d_boxes=False, progress=progress)
             e2e_whole = end_to_end_parity(
                 ev_whole, ev_whole_torch, score_threshold=glue.score_threshold,
@@ -236,10 +237,12 @@ def glue_replay_parity(model: Any, bundle_dir: Path, scenes: list[Path], frames:
     # leaves them, before the multi-view refinement (pure glue after the last graph, which both
     # free-running runs of the end-to-end check do apply)
     glue = dataclasses.replace(model.glue, refine=None)
-    runner = ReplayRunner(OnnxStageRunner(load_bundle(bundle_dir), threads=threads),
+    bundle = load_bundle(bundle_dir)
+    runner = ReplayRunner(OnnxStageRunner(bundle, threads=threads),
                           TorchStageRunner(model, threads), glue, len(model.cfg.classes))
     detector = Detector.from_runner(runner, glue, model.cfg.classes,
-                                    {"name": "scatterdet", "version": "replay"})
+                                    {"name": "scatterdet", "version": "replay"},
+                                    multiview_depth=bundle.multiview_depth_params)
     ev = evaluate(detector, scenes, max_frames=frames, progress=progress)
     return replay_parity(list(ev.scenes), list(ev.results), runner.results,
                          score_threshold=glue.score_threshold,
@@ -247,15 +250,18 @@ def glue_replay_parity(model: Any, bundle_dir: Path, scenes: list[Path], frames:
                          errors=runner.errors)
 
 
-def torch_detector(model: Any, threads: int | None = None, no_box: Any = None) -> Any:
+def torch_detector(model: Any, threads: int | None = None, no_box: Any = None,
+                   multiview_depth: Any = None) -> Any:
     """An ``sdk.Detector`` running ``model`` in eager PyTorch (the parity reference), with the
-    no-box detector ``no_box`` on whole images when given."""
+    no-box detector ``no_box`` on whole images when given and the plane sweep
+    ``multiview_depth`` (``runtime.mvdepth.MultiViewDepthParams``) on its depth."""
     from export.torch_runner import TorchStageRunner
     from sdk.detector import Detector
 
     return Detector.from_runner(TorchStageRunner(model, threads, no_box), model.glue,
                                 model.cfg.classes, {"name": "scatterdet", "version": "torch"},
-                                no_box_detector=no_box is not None)
+                                no_box_detector=no_box is not None,
+                                multiview_depth=multiview_depth)
 
 
 def parity_inputs(model: Any, scene_dir: Path, frames: int) -> Any:

@@ -14,6 +14,9 @@ A bundle directory::
 A bundle with the reconstruction branch lists the optional stage ``shape_decoder`` (shape code
 and unit-frame points -> occupancy logits) and its proposal stage has the extra output
 ``shape_code``; :attr:`Bundle.has_reconstruction` tells. Bundles without it work as before.
+A manifest's optional ``multiview_depth`` section (:data:`MULTIVIEW_DEPTH`) gives the plane
+sweep that refines the image stage's depth before it is scattered (``runtime.mvdepth``; no
+graph of its own); without it the monocular depth is scattered.
 
 The manifest (written by ``export.bundle.export_bundle``) names the format version, the
 producing code and library versions, every stage's file, sha256 and typed inputs / outputs
@@ -38,6 +41,7 @@ from typing import Any, TypeGuard
 import numpy as np
 
 from runtime.glue import GlueParams, is_finite_number
+from runtime.mvdepth import MultiViewDepthParams
 from runtime.refine import RefineParams
 
 __all__ = [
@@ -480,8 +484,29 @@ class Bundle:
         return Detector2DParams.from_manifest(self.manifest.get(DETECTOR2D),
                                               str(self.root / MANIFEST_NAME))
 
+    @property
+    def multiview_depth_params(self) -> MultiViewDepthParams | None:
+        """The plane sweep that refines the image stage's depth over each keyframe's posed
+        neighbours (manifest ``multiview_depth``, ``runtime.mvdepth``); None without one
+        (the monocular depth is scattered)."""
+        return _multiview_depth_of(self.manifest, self.root / MANIFEST_NAME)
+
     def stage_path(self, stage: str) -> Path:
         return self.root / self.stages[stage].file
+
+
+MULTIVIEW_DEPTH = "multiview_depth"
+"""The manifest section of the plane sweep's parameters (:class:`MultiViewDepthParams`)."""
+
+
+def _multiview_depth_of(manifest: Mapping[str, Any], where: Path) -> MultiViewDepthParams | None:
+    section = manifest.get(MULTIVIEW_DEPTH)
+    if section is None:
+        return None
+    try:
+        return MultiViewDepthParams.from_mapping(section, MULTIVIEW_DEPTH)
+    except ValueError as exc:
+        raise BundleError(f"{where}: {exc}") from None
 
 
 def load_bundle(path: str | Path) -> Bundle:
@@ -600,6 +625,7 @@ def _check_described_sections(manifest: Mapping[str, Any], where: Path) -> None:
         t = decode.get(key)
         if t is not None and not is_finite_number(t):
             raise BundleError(f"{where}: 'decode.{key}' must be a number, got {t!r}")
+    _multiview_depth_of(manifest, where)
     grid = manifest["model_config"].get("shape_grid")
     if grid is not None and not _is_int(grid, 2):
         raise BundleError(f"{where}: model_config 'shape_grid' must be an int >= 2, got "

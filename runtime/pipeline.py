@@ -1,6 +1,7 @@
 """The inference pipeline: the four learned stages chained through the glue, timed. Torch-free.
 
-    images -> [image_encoder] -> depth (or oracle depth) -> glue.build_point_inputs
+    images -> [image_encoder] -> depth [-> mvdepth.multiview_depth] (or oracle depth)
+           -> glue.build_point_inputs
            -> preprocess.stack_class_maps -> [point_features] -> glue.build_voxel_inputs
               (the point geometry, the 3D frame and the voxels run beside [point_features])
            -> [backbone] -> glue.build_proposal_inputs -> [proposal] -> glue.select_detections
@@ -19,6 +20,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import os
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from contextlib import AbstractContextManager
@@ -58,6 +60,7 @@ from runtime.glue import (
     select_detections,
 )
 from runtime.meshing import decode_grid, mesh_from_logits, place_mesh
+from runtime.mvdepth import MultiViewDepthParams, multiview_depth
 from runtime.nms import merge_passes
 from runtime.parallel import shared_thread_pool
 from runtime.preprocess import stack_class_maps
@@ -216,7 +219,8 @@ class PipelineResult:
     detections: kept boxes (N, 7) world ``[x, y, z, dx, dy, dz, yaw]``, labels, scores;
     points: (P, 3) float32 scattered points, world, metres; point_frame: (P,) int32 source
     frame (-1 for grid points); surface_score: (P,) float32 in (0, 1); depth: (F, h, w)
-    float32 metres, the image encoder's prediction at feature resolution; timings: wall-clock
+    float32 metres at feature resolution, the image encoder's prediction (refined by the
+    plane sweep where the pipeline has one: the depth that was scattered); timings: wall-clock
     milliseconds of every stage and glue step, in pipeline order (the
     :data:`OVERLAPPED_STEPS` ran beside point_features, and ``overlap_wait`` is the wait for
     them after it), plus "total";
@@ -305,6 +309,8 @@ class Pipeline:
     """
 
     overlap: bool = True
+    sweep_threads: int = min(os.cpu_count() or 1, 4)
+    """Threads of the plane sweep (:func:`runtime.mvdepth.multiview_depth`)."""
 
     def __init__(self, bundle: Bundle, runner: StageRunner | Mapping[str, Any]) -> None:
         self.glue: GlueParams = bundle.glue
@@ -316,12 +322,14 @@ class Pipeline:
         self.predicted_box_detector: bool = bundle.has_predicted_box_detector
         self.detector2d: Detector2DParams | None = (bundle.detector2d_params
                                                     if bundle.has_detector2d else None)
+        self.multiview_depth: MultiViewDepthParams | None = bundle.multiview_depth_params
 
     @classmethod
     def with_params(cls, glue: GlueParams, num_classes: int, runner: StageRunner,
                     shape_grid: int | None = None, *, no_box_detector: bool = False,
                     predicted_box_detector: bool = False,
-                    detector2d: Detector2DParams | None = None) -> Pipeline:
+                    detector2d: Detector2DParams | None = None,
+                    multiview_depth: MultiViewDepthParams | None = None) -> Pipeline:
         """shape_grid: marching-cubes cells per axis when ``runner`` has the reconstruction
         branch (a ``shape_decoder`` stage and the proposal's ``shape_code``), else None;
         no_box_detector: ``runner`` has the no-box detector's stages
@@ -329,7 +337,9 @@ class Pipeline:
         images; predicted_box_detector: ``runner`` has the predicted-box detector's stages
         (``runtime.bundle.PREDICTED_BOX_STAGES``), run in their place on the 2D detector's
         boxes (:meth:`run`'s ``predicted_boxes``); detector2d: ``runner`` has the 2D
-        detector's stage, decoded with these parameters (:meth:`detect_boxes2d`)."""
+        detector's stage, decoded with these parameters (:meth:`detect_boxes2d`);
+        multiview_depth: the plane sweep that refines the image stage's depth before it is
+        scattered (``runtime.mvdepth``), None: the monocular depth."""
         self = cls.__new__(cls)
         self.glue = glue
         self.num_classes = int(num_classes)
@@ -338,6 +348,7 @@ class Pipeline:
         self.no_box_detector = bool(no_box_detector)
         self.predicted_box_detector = bool(predicted_box_detector)
         self.detector2d = detector2d
+        self.multiview_depth = multiview_depth
         return self
 
     def with_glue(self, glue: GlueParams) -> Pipeline:
@@ -346,8 +357,27 @@ class Pipeline:
         out = Pipeline.with_params(glue, self.num_classes, self.runner, self.shape_grid,
                                    no_box_detector=self.no_box_detector,
                                    predicted_box_detector=self.predicted_box_detector,
-                                   detector2d=self.detector2d)
+                                   detector2d=self.detector2d,
+                                   multiview_depth=self.multiview_depth)
         out.overlap = self.overlap
+        out.sweep_threads = self.sweep_threads
+        return out
+
+    def refine_depth(self, depth: np.ndarray, images: np.ndarray, K_net: np.ndarray,
+                     poses: np.ndarray) -> np.ndarray:
+        """The depth :meth:`run` scatters: the image encoder's (F, h, w) metres refined by
+        the plane sweep over the frames' posed neighbours where the pipeline has one
+        (:func:`runtime.mvdepth.multiview_depth`), else ``depth`` itself. images: (F, 3, H,
+        W) float32 network images; K_net: (F, 3, 3); poses: (F, 4, 4) camera-to-world."""
+        if self.multiview_depth is None:
+            return depth
+        return multiview_depth(depth, images, K_net, poses, self.multiview_depth,
+                               self.sweep_threads).depth
+
+    def with_multiview_depth(self, params: MultiViewDepthParams | None) -> Pipeline:
+        """The same pipeline with another plane sweep (None: the monocular depth)."""
+        out = self.with_glue(self.glue)
+        out.multiview_depth = params
         return out
 
     @property
@@ -528,6 +558,8 @@ class Pipeline:
                 raise ValueError(f"encoded holds {len(enc['depth'])} frames, images {f}")
             timings.update(encoded.timings)
         depth = enc["depth"]  # (F, h, w)
+        if self.multiview_depth is not None and oracle_depth is None:
+            depth = timed("multiview_depth", self.refine_depth, depth, imgs, K, P)
         fh, fw = depth.shape[1:]
         s = 1.0 / glue.feature_stride
         intr = np.stack([scale_intrinsics(k, s, s) for k in K])  # (F, 3, 3) feature pixels

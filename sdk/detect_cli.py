@@ -34,6 +34,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--meshes", action="store_true",
                    help="also reconstruct a mesh per detection (bundles with the reconstruction "
                         "branch); they go into scene.glb and viewer.html")
+    p.add_argument("--monocular-depth", action="store_true",
+                   help="scatter the image stage's own depth: leave out the bundle's plane "
+                        "sweep over the keyframes' posed neighbours (faster, less exact)")
     p.add_argument("--threads", type=int, help="intra-op threads per session")
     p.add_argument("--providers", help="onnxruntime providers in order, e.g. cpu or cuda,cpu")
     add_detector2d_arguments(p)
@@ -63,6 +66,7 @@ def run(args: argparse.Namespace) -> int:
     choice = choice_of_args(args)
     scene = load_scene(args.scene)  # a bad scene fails before the sessions are built
     detector = Detector(bundle, providers=providers, threads=args.threads,
+                        multiview_depth=not args.monocular_depth,
                         **choice.detector_kwargs(choice.check()))
     result = detector.detect(scene, use_2d_boxes=not args.no_2d_boxes, max_frames=args.frames,
                              score_threshold=args.score_threshold, meshes=args.meshes,

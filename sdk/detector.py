@@ -31,6 +31,7 @@ from runtime.boxes import box_corners
 from runtime.boxes2d import FrameBoxes
 from runtime.bundle import Bundle, BundleError, load_bundle
 from runtime.keyframes import select_keyframes
+from runtime.mvdepth import MultiViewDepthParams
 from runtime.pipeline import OnnxStageRunner, Pipeline, StageRunner
 from runtime.preprocess import (
     FrameStream,
@@ -325,6 +326,11 @@ class Detector:
     or string, or "coco"; default: the COCO names, or the ONNX file's ``names``);
     detector2d_threshold: the least score of the user detector's boxes (default 0.3).
     2D boxes given with the frames always win.
+
+    multiview_depth: refine the image stage's depth by the bundle's plane sweep over each
+    keyframe's posed neighbours before scattering (``runtime.mvdepth``; the default, where the
+    bundle has one); False scatters the monocular depth. ``threads`` also bounds the sweep's
+    threads.
     """
 
     def __init__(self, bundle: str | Path | Bundle | None = None, *,
@@ -334,7 +340,8 @@ class Detector:
                  intra_op_spinning: bool | None = None,
                  detector2d: Any = "bundle",
                  detector2d_classes: Any = None,
-                 detector2d_threshold: float | None = None) -> None:
+                 detector2d_threshold: float | None = None,
+                 multiview_depth: bool = True) -> None:
         if bundle is None:
             bundle = default_bundle_path()
             if not bundle.is_dir():
@@ -350,8 +357,14 @@ class Detector:
         settings = dataclasses.replace(self.bundle.session_settings,
                                        **{k: v for k, v in chosen.items() if v is not None})
         self.session_settings = settings
+        if not isinstance(multiview_depth, bool):
+            raise TypeError(f"multiview_depth must be True or False, got {multiview_depth!r}")
         self.pipeline = Pipeline(self.bundle, OnnxStageRunner(
             self.bundle, providers=providers, threads=threads, settings=settings))
+        if not multiview_depth:
+            self.pipeline = self.pipeline.with_multiview_depth(None)
+        if threads is not None:
+            self.pipeline.sweep_threads = threads
         self.classes = self.bundle.classes
         self.model_info = {"name": self.bundle.model_name, "version": self.bundle.model_version}
         self.keyframes = self.bundle.keyframes or DEFAULT_KEYFRAMES
@@ -367,16 +380,17 @@ class Detector:
     @classmethod
     def from_runner(cls, runner: StageRunner, glue: Any, classes: Sequence[str],
                     model_info: Mapping[str, str] | None = None,
-                    shape_grid: int | None = None, *, no_box_detector: bool = False
-                    ) -> Detector:
+                    shape_grid: int | None = None, *, no_box_detector: bool = False,
+                    multiview_depth: MultiViewDepthParams | None = None) -> Detector:
         """A Detector over any StageRunner (e.g. eager PyTorch for evaluation and benchmarks);
         shape_grid: marching-cubes cells per axis when the runner has the reconstruction
-        branch; no_box_detector: the runner has the no-box detector's stages (see
-        ``Pipeline.with_params``)."""
+        branch; no_box_detector: the runner has the no-box detector's stages;
+        multiview_depth: the plane sweep on the depth (see ``Pipeline.with_params``)."""
         self = cls.__new__(cls)
         self.bundle = None  # type: ignore[assignment]
         self.pipeline = Pipeline.with_params(glue, len(classes), runner, shape_grid,
-                                             no_box_detector=no_box_detector)
+                                             no_box_detector=no_box_detector,
+                                             multiview_depth=multiview_depth)
         self.classes = tuple(classes)
         self.model_info = dict(model_info or {"name": "scatterdet", "version": "torch"})
         self.keyframes = DEFAULT_KEYFRAMES

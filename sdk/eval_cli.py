@@ -32,6 +32,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                         "the detection head decoded them)")
     p.add_argument("--oracle-depth", action="store_true",
                    help="scatter from the scenes' depth frames (an upper bound)")
+    p.add_argument("--monocular-depth", action="store_true",
+                   help="scatter the image stage's own depth: leave out the bundle's plane "
+                   "sweep over the keyframes' posed neighbours (runtime.mvdepth)")
     p.add_argument("--threads", type=int, help="intra-op threads")
     p.add_argument("--turn-world", type=float, metavar="DEGREES",
                    help="evaluate every scene in a world frame turned by this yaw about z "
@@ -63,6 +66,10 @@ def run(args: argparse.Namespace) -> int:
     from sdk.evaluate import evaluate, scene_dirs
 
     detector = args.load_detector(args.model, args.threads)
+    if args.monocular_depth:
+        detector.pipeline = detector.pipeline.with_multiview_depth(None)
+    sweep = detector.pipeline.multiview_depth
+    args.multiview_depth = None if sweep is None else sweep.to_mapping()
     if args.recon and not detector.has_reconstruction:
         raise ValueError(f"{args.model}: --recon needs a model with the reconstruction branch "
                          "(train the recon stage and export it)")
@@ -115,6 +122,7 @@ def run(args: argparse.Namespace) -> int:
                   "use_2d_boxes": not args.no_2d_boxes, "images_only": args.images_only,
                   "box_sources": sources, "detector2d_ap": ap2d,
                   "oracle_depth": args.oracle_depth,
+                  "multiview_depth": args.multiview_depth,
                   "refine": not args.no_refine,
                   "turn_world_degrees": args.turn_world,
                   "metrics": ev.report.to_dict(), "depth": ev.depth,
@@ -158,15 +166,20 @@ def run_depth(args: argparse.Namespace, detector: Any, scenes: list[Path]) -> in
                      f"{d['mae']:.3f} | {d['delta1']:.3f} | {d['scale']:.3f} |")
     table = "\n".join(lines)
     print(table)
-    print(f"\nmedian ms per scene: image_encoder {ev.image_encoder_ms:.0f}")
+    sweep_ms = ("" if ev.multiview_depth_ms is None
+                else f", multiview_depth {ev.multiview_depth_ms:.0f}")
+    print(f"\nmedian ms per scene: image_encoder {ev.image_encoder_ms:.0f}{sweep_ms}")
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
         record = {"model": str(args.model), "data": str(args.data), "split": args.split,
                   "scenes": len(scenes), "frames": args.frames, "depth_only": True,
                   "keyframes_scored": ev.frames, "keyframes_without_depth": ev.without_depth,
+                  "multiview_depth": args.multiview_depth,
                   "depth": ev.depth, "per_scene": dict(ev.per_scene),
-                  "median_stage_ms": {"image_encoder": ev.image_encoder_ms}}
+                  "median_stage_ms": {"image_encoder": ev.image_encoder_ms,
+                                      **({} if ev.multiview_depth_ms is None else
+                                         {"multiview_depth": ev.multiview_depth_ms})}}
         (out / "metrics.json").write_text(json.dumps(record, indent=2))
         (out / "metrics.md").write_text(table + "\n")
         print(f"wrote {out / 'metrics.json'} and {out / 'metrics.md'}")

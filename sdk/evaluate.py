@@ -4,6 +4,7 @@ at 3D IoU 0.25 and 0.5, VOC 11-point) with the torch-free metrics of ``runtime.m
 from __future__ import annotations
 
 import dataclasses
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -172,13 +173,15 @@ class DepthEvaluation:
     depth: pooled over every scored keyframe (``DepthErrors.summary``: AbsRel, RMSE, MAE,
     delta<1.25 and the median scale ratio depth-frame / predicted); per_scene: (scene id, its
     own summary) in order; frames: keyframes scored; without_depth: keyframes that had no
-    depth frame; image_encoder_ms: the median milliseconds of the image stage per scene."""
+    depth frame; image_encoder_ms: the median milliseconds of the image stage per scene;
+    multiview_depth_ms: those of the plane sweep (None: the monocular depth was scored)."""
 
     depth: dict[str, float | int | None]
     per_scene: tuple[tuple[str, dict[str, float | int | None]], ...]
     frames: int
     without_depth: int
     image_encoder_ms: float
+    multiview_depth_ms: float | None = None
 
 
 def evaluate_depth(detector: Detector, scenes: Sequence[Path], *, max_frames: int = 50,
@@ -191,13 +194,18 @@ def evaluate_depth(detector: Detector, scenes: Sequence[Path], *, max_frames: in
     rows: list[tuple[str, dict[str, float | int | None]]] = []
     frames = without = 0
     ms: list[float] = []
+    sweep_ms: list[float] = []
     for path in tqdm(scenes, desc="eval depth", unit="scene", disable=not progress):
         scene = read_scene(path)
         net = detector.prepare(scene, use_2d_boxes=False, max_frames=max_frames)
         encoded = detector.pipeline.encode([net.images])
         ms.append(encoded.timings["image_encoder"])
+        t0 = time.perf_counter()
+        depth = detector.pipeline.refine_depth(encoded.outputs["depth"], net.images, net.K_net,
+                                               net.poses)
+        sweep_ms.append((time.perf_counter() - t0) * 1e3)
         own = DepthErrors()
-        added = add_frame_depth(own, encoded.outputs["depth"], net.frames)
+        added = add_frame_depth(own, depth, net.frames)
         if own.pixels == 0:
             raise ValueError(f"{path}: none of its {len(net.frames)} keyframes has a depth "
                              "frame with a measurement (depth/<id>.png) to score against")
@@ -207,4 +215,7 @@ def evaluate_depth(detector: Detector, scenes: Sequence[Path], *, max_frames: in
         rows.append((scene.scene_id, own.summary()))
     return DepthEvaluation(depth=pooled.summary(), per_scene=tuple(rows), frames=frames,
                            without_depth=without,
-                           image_encoder_ms=float(np.median(ms)) if ms else 0.0)
+                           image_encoder_ms=float(np.median(ms)) if ms else 0.0,
+                           multiview_depth_ms=(float(np.median(sweep_ms))
+                                               if detector.pipeline.multiview_depth is not None
+                                               and sweep_ms else None))

@@ -62,12 +62,19 @@ def model_factory():
     return make_model
 
 
+TINY_SWEEP = {"neighbours": 2, "hypotheses": 8, "scale_range": [0.7, 1.4]}
+"""The plane sweep the tiny bundle carries (the shipped bundle's kind of setting), so that
+every SDK and service test runs through it."""
+
+
 def export_tiny_bundle(out: Path, cfg=None) -> Path:
-    """Export a random-weight model (:func:`make_model` of ``cfg``) as a bundle in ``out``;
-    its metrics hold a fake path, which the service must never reveal."""
+    """Export a random-weight model (:func:`make_model` of ``cfg``) as a bundle in ``out``,
+    its run's config with the plane sweep :data:`TINY_SWEEP`; its metrics hold a fake path,
+    which the service must never reveal."""
     from export.bundle import export_bundle
 
-    export_bundle(make_model(cfg), out, train_config={"steps": 0, "note": "random init"},
+    export_bundle(make_model(cfg), out, train_config={"steps": 0, "note": "random init",
+                                                      "multiview_depth": TINY_SWEEP},
                   data_info={"data": "synthetic", "root": str(out / "data")},
                   metrics={"map25": 0.0, "note": "/secret/path"}, model_version="test-1")
     return out

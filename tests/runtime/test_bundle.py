@@ -387,3 +387,14 @@ def test_a_manifest_that_describes_a_graph_otherwise_is_refused_with_its_session
     b = load_bundle(bundle_dir)  # the manifest alone is consistent
     with pytest.raises(BundleError, match=r"stage 'backbone': " + says):
         create_sessions(b, threads=1)
+
+
+def test_a_multiview_depth_section_is_read_and_a_malformed_one_refused(bundle_dir):
+    assert load_bundle(bundle_dir).multiview_depth_params is None
+    _edit_manifest(bundle_dir, lambda m: m.update(multiview_depth={"neighbours": 2}))
+    params = load_bundle(bundle_dir).multiview_depth_params
+    assert params is not None and params.neighbours == 2 and params.hypotheses == 32
+    _edit_manifest(bundle_dir, lambda m: m.update(multiview_depth={"neighbors": 2}))
+    with pytest.raises(BundleError, match=r"manifest.json: multiview_depth: unknown "
+                                          r"parameters \['neighbors'\]"):
+        load_bundle(bundle_dir)

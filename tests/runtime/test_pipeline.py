@@ -292,3 +292,29 @@ def test_whole_images_run_the_3d_stages_once_per_pass_and_merge_what_the_passes_
     pipe.run(images, Ks, poses, [np.array([[18.0, 12.0, 46.0, 36.0]], np.float32)] * 4,
              [np.array([0])] * 4)
     assert [s for s, _ in stages.calls].count("proposal") == 1
+
+
+def test_the_plane_sweep_refines_the_scattered_depth_where_the_pipeline_has_one():
+    from runtime.mvdepth import MultiViewDepthParams
+
+    params = MultiViewDepthParams(neighbours=2, hypotheses=8)
+    plain = Pipeline.with_params(GLUE, 3, FakeStages())
+    swept = plain.with_multiview_depth(params)
+    images, Ks, poses = _frames()
+    images[:] = np.random.default_rng(0).random(images.shape).astype(np.float32)
+    boxes = [np.array([[0.0, 0.0, 64.0, 48.0]])] * 3
+    res = swept.run(images, Ks, poses, boxes=boxes)
+    assert "multiview_depth" in res.timings
+    prior = np.full(res.depth.shape, 2.0, np.float32)
+    np.testing.assert_array_equal(res.depth, swept.refine_depth(prior, images, Ks, poses))
+    base = plain.run(images, Ks, poses, boxes=boxes)
+    assert "multiview_depth" not in base.timings
+    np.testing.assert_array_equal(base.depth, prior)
+    np.testing.assert_array_equal(plain.refine_depth(prior, images, Ks, poses), prior)
+    # oracle depth is scattered as given
+    oracle = swept.run(images, Ks, poses, boxes=boxes,
+                       oracle_depth=np.full(res.depth.shape, 3.0, np.float32))
+    assert "multiview_depth" not in oracle.timings
+    assert swept.with_multiview_depth(None).multiview_depth is None
+    assert swept.with_glue(GLUE).multiview_depth == params
+

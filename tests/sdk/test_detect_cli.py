@@ -78,6 +78,12 @@ def test_detect_options_reach_the_detector(main, bundle_dir, scene_dir, tmp_path
     assert data["used_2d_boxes"] is False
     assert len(data["keyframes"]) == 3 and len(list((out / "frames").glob("*.png"))) == 3
     assert all(d["score"] >= 0.99 for d in data["detections"])
+    assert "multiview_depth" in data["timings_ms"]  # the bundle's plane sweep ran
+    rc = main(["detect", str(scene_dir), "--out", str(out), "--bundle", str(bundle_dir),
+               "--monocular-depth", "--frames", "3"])
+    assert rc == 0
+    assert "multiview_depth" not in json.loads((out / "detections.json").read_text())[
+        "timings_ms"]
 
 
 def test_detect_reports_a_missing_bundle_with_exit_2(main, scene_dir, tmp_path, capsys):

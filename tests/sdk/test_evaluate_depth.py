@@ -28,12 +28,15 @@ def detector() -> Detector:
 def scaled_depth_scene(detector: Detector, scene_without_boxes2d: Path,
                        tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The 4-frame generated scene (160x120, no annotation.json) with its depth frames replaced
-    by FACTOR x the bundle's predicted depth, each feature cell a constant 4x4 block; the first
-    frame's depth removed."""
+    by FACTOR x the bundle's predicted depth (what the evaluation scores), each feature cell
+    a constant 4x4 block; the first frame's depth removed."""
     scene = read_scene(scene_without_boxes2d)
     assert scene.objects is None
     net = detector.prepare(scene, use_2d_boxes=False)
-    predicted = detector.pipeline.encode([net.images]).outputs["depth"]
+    # the depth the evaluation scores: the encoder's, refined by the bundle's plane sweep
+    predicted = detector.pipeline.refine_depth(
+        detector.pipeline.encode([net.images]).outputs["depth"], net.images, net.K_net,
+        net.poses)
     by_id = {f.frame_id: d for f, d in zip(net.frames, predicted)}
     w, h = scene.frames[0].image_size
     frames = []
@@ -71,6 +74,15 @@ def test_the_eval_command_scores_depth_alone_when_there_is_no_annotation(
     assert record["depth"]["scale"] == pytest.approx(FACTOR, abs=2e-3)
     assert set(record["per_scene"]) == {"scaled"}
     assert "| all | 3600 |" in (out / "metrics.md").read_text()
+    # the shipped bundle sweeps; --monocular-depth scores the image stage's own depth
+    assert record["multiview_depth"] == Detector().pipeline.multiview_depth.to_mapping()
+    assert "multiview_depth" in record["median_stage_ms"]
+    rc = main(["eval", "models/scatterdet-synth", "--data", str(scaled_depth_scene.parent),
+               "--threads", "1", "--monocular-depth", "--out", str(out)])
+    assert rc == 0
+    mono = json.loads((out / "metrics.json").read_text())
+    assert mono["multiview_depth"] is None and "multiview_depth" not in mono["median_stage_ms"]
+    assert mono["depth"]["pixels"] == record["depth"]["pixels"]
 
 
 def test_depth_alone_refuses_detection_options_and_scenes_without_depth(
