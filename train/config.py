@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from runtime.mvdepth import MultiViewDepthParams
 from runtime.scene import CLASSES
 
 # Mean box sizes (dx, dy, dz) per class in metres, the VoteNet size anchors. The trainer
@@ -204,6 +205,10 @@ class TrainConfig:
     # stage "depth" trains only the depth head on the frozen encoder: the feature maps, and so
     # the 3D stages trained on them, stay valid while the depth gets better
     depth_head_only: bool = False
+    # the plane sweep that refines the image stage's depth over each draw's keyframes before
+    # it is scattered (runtime.mvdepth.MultiViewDepthParams fields; {} = its defaults), as
+    # the runtime does with the bundle's ``multiview_depth``; None = the monocular depth
+    multiview_depth: dict[str, Any] | None = None
     model: ModelConfig = field(default_factory=ModelConfig)
 
     def to_dict(self) -> dict[str, Any]:
@@ -214,7 +219,17 @@ class TrainConfig:
         d = dict(data)
         d["model"] = ModelConfig.from_dict(d.get("model", {}))
         d["stages"] = tuple(StageConfig(**s) for s in d.get("stages", []))
-        return cls(**_tuples(cls, d))
+        mvd = d.pop("multiview_depth", None)
+        out = cls(**_tuples(cls, d))
+        if mvd is not None:
+            MultiViewDepthParams.from_mapping(mvd)  # refused here, not mid-run
+            out = dataclasses.replace(out, multiview_depth=dict(mvd))
+        return out
+
+    def multiview_depth_params(self) -> MultiViewDepthParams | None:
+        """:attr:`multiview_depth` parsed, or None."""
+        return (None if self.multiview_depth is None
+                else MultiViewDepthParams.from_mapping(self.multiview_depth))
 
     def save(self, path: Path) -> None:
         path.write_text(json.dumps(self.to_dict(), indent=2))

@@ -25,6 +25,7 @@ from tqdm import tqdm
 
 from runtime.boxes import move_boxes
 from runtime.geometry import rotate_geometry
+from runtime.mvdepth import multiview_depth
 from runtime.preprocess import images_to_tensor
 from train.config import TrainConfig
 from train.data import CachedScene, make_sample, world_augmentation
@@ -67,6 +68,7 @@ def compute_draws(model: ScatterDet, scene: CachedScene, cfg: TrainConfig,
     maps = [a.cpu() for a in model.image(t(images_to_tensor(scene.images)))]
     depth_all, _, feats_all, sfeats_all = maps  # (N, 1, h, w), ..., (N, C, h, w), (N, Cs, h, w)
     glue = model.glue.with_point_budget(cfg.train_max_points)
+    sweep = None if cfg.oracle_depth else cfg.multiview_depth_params()
     out = []
     flags = list(use_predicted) or [False] * len(with_boxes)
     for use_boxes, pred in zip(with_boxes, flags, strict=True):
@@ -84,6 +86,9 @@ def compute_draws(model: ScatterDet, scene: CachedScene, cfg: TrainConfig,
         keys = torch.from_numpy(sample.frames)
         scatter = (sample.depth if cfg.oracle_depth
                    else depth_all[keys].squeeze(1).numpy())
+        if sweep is not None:  # the runtime's plane sweep over the draw's keyframes
+            scatter = multiview_depth(scatter, sample.images, sample.K, sample.poses,
+                                      sweep).depth
         pin, pf, _ = model.point_stage(sample, scatter, feats_all[keys].to(model.device),
                                        sfeats_all[keys].to(model.device), rng, glue)
         pf_np = (np.zeros((0, model.cfg.point_channels), np.float16) if pf is None
