@@ -38,11 +38,12 @@ from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from typing import Any
 
+import cv2
 import numpy as np
 
 from runtime._jit import kernel
+from runtime.glue import is_finite_number
 from runtime.parallel import shared_thread_pool
-from runtime.scene import scale_intrinsics
 
 __all__ = ["MultiViewDepth", "MultiViewDepthParams", "choose_neighbours", "decide",
            "grey_images", "multiview_depth", "sweep_costs", "sweep_costs_reference"]
@@ -50,15 +51,14 @@ __all__ = ["MultiViewDepth", "MultiViewDepthParams", "choose_neighbours", "decid
 
 @dataclass(frozen=True)
 class MultiViewDepthParams:
-    """The sweep's parameters (the bundle manifest's ``model_config.multiview_depth``); see
-    the module docstring for what each does. Lengths are ratios, angles degrees, margin
-    network pixels."""
+    """The sweep's parameters (the bundle manifest's ``multiview_depth`` section); see the
+    module docstring for what each does. Lengths are ratios, angles degrees, margin network
+    pixels."""
 
     neighbours: int = 4
     hypotheses: int = 32
     scale_range: tuple[float, float] = (0.6, 1.6)
     margin: int = 2
-    downsample: int = 1
     min_ncc: float = 0.6
     min_margin: float = 0.05
     min_texture: float = 2e-4
@@ -81,7 +81,7 @@ class MultiViewDepthParams:
         if unknown:
             raise ValueError(f"{where}: unknown parameters {unknown}; known: {sorted(known)}")
         vals = dict(data)
-        for name in ("neighbours", "hypotheses", "margin", "downsample"):
+        for name in ("neighbours", "hypotheses", "margin"):
             if name in vals:
                 v = vals[name]
                 low = {"margin": 0, "hypotheses": 3}.get(name, 1)
@@ -92,8 +92,7 @@ class MultiViewDepthParams:
                      "target_ratio", "max_angle"):
             if name in vals:
                 v = vals[name]
-                if isinstance(v, bool) or not isinstance(v, (int, float)) or not (
-                        math.isfinite(v) and -1.0 <= v <= 180.0):
+                if not is_finite_number(v) or not -1.0 <= v <= 180.0:
                     raise ValueError(f"{where}.{name} must be a finite number, got {v!r}")
                 vals[name] = float(v)
         if "scale_range" in vals:
@@ -472,21 +471,16 @@ def multiview_depth(depth: np.ndarray, images: np.ndarray, K_net: np.ndarray,
     depth: (F, h, w) float32 metres, the image stage's, at feature resolution; images: (F, 3,
     H, W) float32 RGB in [0, 1] at network size (H, W the same multiple of h, w); K_net:
     (F, 3, 3) (or one (3, 3)) network intrinsics, pixels; poses: (F, 4, 4) camera-to-world;
-    threads: see :func:`sweep_costs`. The sweep runs on the grey images averaged over
-    ``downsample`` squared pixels.
+    threads: see :func:`sweep_costs`.
     """
-    import cv2
-
     prior = np.asarray(depth, np.float32)
     f, h, w = prior.shape
     imgs = np.asarray(images, np.float32)
     H, W = imgs.shape[2:]
     stride = H // h
-    r = params.downsample
-    if (imgs.shape[:2] != (f, 3) or H % h or W % w or W // w != stride or stride % r
-            or stride // r < 1):
+    if imgs.shape[:2] != (f, 3) or H % h or W % w or W // w != stride:
         raise ValueError(f"images (F, 3, H, W) must match depth {prior.shape} by an integer "
-                         f"stride that downsample={r} divides, got {imgs.shape}")
+                         f"stride, got {imgs.shape}")
     K = np.asarray(K_net, np.float64)
     if K.shape == (3, 3):
         K = np.repeat(K[None], f, axis=0)
@@ -499,15 +493,10 @@ def multiview_depth(depth: np.ndarray, images: np.ndarray, K_net: np.ndarray,
     if not (nbrs >= 0).any():
         return MultiViewDepth(prior.copy(), confident, nbrs, 1.0)
     safe = np.where(np.isfinite(prior) & (prior > 0), prior, 0.0).astype(np.float32)
-    size = (W // r, H // r)
-    grey = grey_images(imgs)
-    if r > 1:
-        grey = np.stack([cv2.resize(g, size, interpolation=cv2.INTER_AREA) for g in grey])
-        K = np.stack([scale_intrinsics(k, 1.0 / r, 1.0 / r) for k in K])
-    up = np.stack([cv2.resize(d, size, interpolation=cv2.INTER_LINEAR) for d in safe])
+    up = np.stack([cv2.resize(d, (W, H), interpolation=cv2.INTER_LINEAR) for d in safe])
     scales = params.scales()
-    cost, seen, texture = sweep_costs(grey, up, K, P, nbrs, scales, stride // r, params.margin,
-                                      threads)
+    cost, seen, texture = sweep_costs(grey_images(imgs), up, K, P, nbrs, scales, stride,
+                                      params.margin, threads)
     swept, confident = decide(cost, seen, texture, safe, scales, params)
     confident &= safe > 0
     scale = 1.0
