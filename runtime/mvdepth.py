@@ -23,9 +23,15 @@ Per keyframe:
    plane's window falls outside every neighbour, a cell can take a wrong plane that stays
    inside one; requiring every plane seen removed those and more (val AbsRel 0.073 -> 0.074).
 4. **Fusion** (:func:`multiview_depth`): confident cells take the sweep; the others keep the
-   prior (``fuse="prior"``) or the prior times the scene's median of sweep / prior over the
-   confident cells (``fuse="scene"``: the monocular depth's global scale corrected). A
-   keyframe without a neighbour keeps its prior.
+   prior (``fuse="prior"``), or the prior times the scene's median of sweep / prior over the
+   confident cells (``fuse="scene"``: the monocular depth's global scale corrected), or times
+   a local factor (``fuse="local"``, :func:`local_ratio`): log(sweep / prior) of the
+   keyframe's confident cells spread by a Gaussian of ``fuse_sigma`` cells, shrunk towards the
+   scene's factor by ``fuse_strength``. With ``propagate`` > 0 the confident cells of the
+   other keyframes, seen from this one (:func:`project_confident`, the nearest per cell), add
+   anchors where they lie within that relative band of its own local estimate: a keyframe the
+   sweep missed takes its factor from what its neighbours matched. A keyframe without a
+   neighbour has no confident cell of its own; where no keyframe has one, the prior stays.
 
 Pixel convention (``shared/FORMAT.md``): pixel ``(u, v)`` covers ``[u, u+1) x [v, v+1)``, its
 centre is ``(u + 0.5, v + 0.5)``, and ``K`` maps camera points to those coordinates.
@@ -46,7 +52,8 @@ from runtime.glue import is_finite_number
 from runtime.parallel import shared_thread_pool
 
 __all__ = ["MultiViewDepth", "MultiViewDepthParams", "choose_neighbours", "decide",
-           "grey_images", "multiview_depth", "sweep_costs", "sweep_costs_reference"]
+           "grey_images", "local_ratio", "multiview_depth", "project_confident", "sweep_costs",
+           "sweep_costs_reference"]
 
 
 @dataclass(frozen=True)
@@ -67,6 +74,9 @@ class MultiViewDepthParams:
     min_ratio: float = 0.02
     target_ratio: float = 0.06
     max_angle: float = 30.0
+    fuse_sigma: float = 4.0
+    fuse_strength: float = 0.01
+    propagate: float = 0.0
 
     @classmethod
     def from_mapping(cls, data: Mapping[str, Any], where: str = "multiview_depth"
@@ -89,7 +99,7 @@ class MultiViewDepthParams:
                     raise ValueError(f"{where}.{name} must be an integer in [{low}, 256], got "
                                      f"{v!r}")
         for name in ("min_ncc", "min_margin", "min_texture", "min_share", "min_ratio",
-                     "target_ratio", "max_angle"):
+                     "target_ratio", "max_angle", "fuse_sigma", "fuse_strength", "propagate"):
             if name in vals:
                 v = vals[name]
                 if not is_finite_number(v) or not -1.0 <= v <= 180.0:
@@ -103,8 +113,14 @@ class MultiViewDepthParams:
                 raise ValueError(f"{where}.scale_range must be [low, high] with 0 < low < high, "
                                  f"got {r!r}")
             vals["scale_range"] = (float(r[0]), float(r[1]))
-        if vals.get("fuse", "scene") not in ("scene", "prior"):
-            raise ValueError(f"{where}.fuse must be 'scene' or 'prior', got {vals['fuse']!r}")
+        if vals.get("fuse", "scene") not in ("scene", "prior", "local"):
+            raise ValueError(f"{where}.fuse must be 'scene', 'prior' or 'local', got "
+                             f"{vals['fuse']!r}")
+        if vals.get("fuse_sigma", 1.0) <= 0 or vals.get("fuse_strength", 1.0) <= 0:
+            raise ValueError(f"{where}.fuse_sigma and fuse_strength must be positive")
+        if vals.get("propagate", 0.0) < 0:
+            raise ValueError(f"{where}.propagate must be 0 (off) or a positive band, got "
+                             f"{vals['propagate']!r}")
         return cls(**vals)
 
     def to_mapping(self) -> dict[str, Any]:
@@ -500,7 +516,93 @@ def multiview_depth(depth: np.ndarray, images: np.ndarray, K_net: np.ndarray,
     swept, confident = decide(cost, seen, texture, safe, scales, params)
     confident &= safe > 0
     scale = 1.0
-    if params.fuse == "scene" and confident.any():
+    if params.fuse != "prior" and confident.any():
         scale = float(np.median(swept[confident] / safe[confident]))
-    fused = np.where(confident, swept, prior * np.float32(scale)).astype(np.float32)
+    if params.fuse == "local" and confident.any():
+        guide, known = swept, confident
+        if params.propagate > 0:
+            # other keyframes' confident cells seen from this one, where they agree with
+            # its own estimate within the band: more anchors for its local scale
+            own = prior * local_ratio(swept, safe, confident, scale, params.fuse_sigma,
+                                      params.fuse_strength)
+            seen_depth = project_confident(swept, confident, K, P, stride)
+            band = math.log1p(params.propagate)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                agree = (np.isfinite(seen_depth) & ~confident & (own > 0)
+                         & (np.abs(np.log(seen_depth / own)) < band))
+            guide = np.where(agree, seen_depth, swept).astype(np.float32)
+            known = confident | agree
+        fill = prior * local_ratio(guide, safe, known, scale, params.fuse_sigma,
+                                   params.fuse_strength)
+    else:
+        fill = prior * np.float32(scale)
+    fused = np.where(confident, swept, fill).astype(np.float32)
     return MultiViewDepth(fused, confident, nbrs, scale)
+
+
+def local_ratio(swept: np.ndarray, prior: np.ndarray, confident: np.ndarray, scale: float,
+                sigma: float, strength: float) -> np.ndarray:
+    """(F, h, w) float32 the factor on the prior of every cell from its confident neighbours
+    in the same keyframe: the normalised convolution of log(sweep / prior) over the confident
+    cells with a Gaussian of ``sigma`` cells, shrunk towards the scene's ``scale`` as if that
+    were ``strength`` of a window's worth of confident cells (the factor is the scene's far
+    from any confident cell)."""
+    safe = np.where(confident, prior, 1.0)
+    log_r = np.where(confident, np.log(np.maximum(swept, 1e-6) / safe), 0.0).astype(np.float32)
+    out = np.empty(prior.shape, np.float32)
+    for i in range(len(prior)):
+        c = confident[i].astype(np.float32)
+        num = cv2.GaussianBlur(log_r[i] * c, (0, 0), sigma, borderType=cv2.BORDER_CONSTANT)
+        den = cv2.GaussianBlur(c, (0, 0), sigma, borderType=cv2.BORDER_CONSTANT)
+        out[i] = np.exp((num + strength * math.log(scale)) / (den + strength))
+    return out
+
+
+@kernel
+def _zbuffer_kernel(points: np.ndarray, source: np.ndarray, A: np.ndarray, b: np.ndarray,
+                    cell: int, out: np.ndarray) -> None:
+    """Into out (F, h, w), inf given: per keyframe j and cell the nearest depth of the points
+    of the other keyframes whose pixel ``A[j] @ x + b[j]`` falls in it."""
+    F, h, w = out.shape
+    for j in range(F):
+        for k in range(points.shape[0]):
+            if source[k] == j:
+                continue
+            x, y, z = points[k, 0], points[k, 1], points[k, 2]
+            qz = A[j, 2, 0] * x + A[j, 2, 1] * y + A[j, 2, 2] * z + b[j, 2]
+            if qz <= 0.05:
+                continue
+            u = (A[j, 0, 0] * x + A[j, 0, 1] * y + A[j, 0, 2] * z + b[j, 0]) / qz / cell
+            v = (A[j, 1, 0] * x + A[j, 1, 1] * y + A[j, 1, 2] * z + b[j, 1]) / qz / cell
+            if u < 0 or v < 0 or u >= w or v >= h:
+                continue
+            ui, vi = int(u), int(v)
+            if qz < out[j, vi, ui]:
+                out[j, vi, ui] = qz
+
+
+def project_confident(depth: np.ndarray, confident: np.ndarray, K: np.ndarray,
+                      poses: np.ndarray, cell: int) -> np.ndarray:
+    """(F, h, w) float32: per keyframe and feature cell the nearest depth at which the other
+    keyframes' confident cells (their centres at ``depth``, lifted by K and the poses) are
+    seen in it; inf where none falls. depth, confident: (F, h, w); K: (F, 3, 3) network
+    intrinsics; poses: (F, 4, 4) camera-to-world; cell: network pixels per cell."""
+    f, h, w = depth.shape
+    gy, gx = np.nonzero(np.ones((h, w), bool))
+    pix = np.stack([(gx + 0.5) * cell, (gy + 0.5) * cell, np.ones(gx.size)], 1)
+    flat = confident.reshape(f, -1)
+    points, source = [], []
+    for i in np.flatnonzero(flat.any(axis=1)):
+        keep = flat[i]
+        rays = pix[keep] @ np.linalg.inv(K[i]).T
+        cam = rays * depth[i].reshape(-1)[keep, None].astype(np.float64)
+        points.append(cam @ poses[i, :3, :3].T + poses[i, :3, 3])
+        source.append(np.full(len(cam), i, np.int64))
+    out = np.full((f, h, w), np.inf, np.float32)
+    if not points:
+        return out
+    A = K @ poses[:, :3, :3].transpose(0, 2, 1)  # world -> camera j's homogeneous pixels
+    b = -np.einsum("fij,fj->fi", A, poses[:, :3, 3])
+    _zbuffer_kernel(np.concatenate(points), np.concatenate(source), np.ascontiguousarray(A),
+                    np.ascontiguousarray(b), int(cell), out)
+    return out

@@ -62,7 +62,8 @@ def model_factory():
     return make_model
 
 
-TINY_SWEEP = {"neighbours": 2, "hypotheses": 8, "scale_range": [0.7, 1.4]}
+TINY_SWEEP = {"neighbours": 2, "hypotheses": 8, "scale_range": [0.7, 1.4], "fuse": "local",
+              "fuse_sigma": 3, "propagate": 0.5}
 """The plane sweep the tiny bundle carries (the shipped bundle's kind of setting), so that
 every SDK and service test runs through it."""
 

@@ -1,6 +1,7 @@
-"""runtime.mvdepth: the compiled cost volume equals its numpy reference; the sweep finds the
-depth of a textured plane seen from posed neighbours where the prior is wrong, keeps the prior
-where there is nothing to match, and its parameters are refused when malformed."""
+"""runtime.mvdepth: the compiled cost volume and z-buffer equal their numpy references; the
+sweep finds the depth of a textured plane seen from posed neighbours where the prior is wrong,
+keeps the prior where there is nothing to match, spreads its correction locally and across
+keyframes, and its parameters are refused when malformed."""
 
 from __future__ import annotations
 
@@ -12,7 +13,9 @@ from runtime.mvdepth import (
     MultiViewDepthParams,
     choose_neighbours,
     decide,
+    local_ratio,
     multiview_depth,
+    project_confident,
     sweep_costs,
     sweep_costs_reference,
 )
@@ -158,7 +161,10 @@ def test_params_round_trip_and_refuse_what_is_malformed():
                        ({"neighbours": True}, "neighbours must be an integer"),
                        ({"scale_range": [1.4, 0.7]}, "scale_range must be"),
                        ({"min_ncc": float("nan")}, "min_ncc must be a finite number"),
-                       ({"fuse": "all"}, "fuse must be 'scene' or 'prior'")):
+                       ({"fuse": "all"}, "fuse must be 'scene', 'prior' or 'local'"),
+                       ({"fuse_sigma": 0}, "fuse_sigma and fuse_strength must be positive"),
+                       ({"propagate": -0.1}, "propagate must be 0"),
+                       ({"propagate": "yes"}, "propagate must be a finite number")):
         with pytest.raises(ValueError, match=match):
             MultiViewDepthParams.from_mapping(bad)
     with pytest.raises(ValueError, match="must be an object"):
@@ -173,3 +179,76 @@ def test_images_that_do_not_match_the_depth_grid_are_refused():
     with pytest.raises(ValueError, match="K_net and poses must have shapes"):
         multiview_depth(np.full((len(images), 12, 16), 2.0, np.float32), images, Ks[:2], poses,
                         MultiViewDepthParams())
+
+
+def test_the_local_ratio_follows_nearby_confident_cells_and_falls_back_to_the_scene():
+    f, h, w = 2, 30, 40
+    prior = np.full((f, h, w), 2.0, np.float32)
+    swept = prior.copy()
+    confident = np.zeros((f, h, w), bool)
+    confident[0, :4, :4] = True  # frame 0: a sure corner, 20% nearer than the prior
+    swept[0, :4, :4] = 1.6
+    r = local_ratio(swept, prior, confident, 1.1, sigma=3.0, strength=0.01)
+    assert r.shape == (f, h, w) and r.dtype == np.float32
+    assert r[0, 3, 3] == pytest.approx(0.8, abs=0.015)  # at the sure cells: theirs
+    assert 0.8 < r[0, 4, 4] < r[0, 6, 6] < r[0, 10, 10] < 1.1  # then towards the scene's
+    assert r[0, -1, -1] == pytest.approx(1.1, abs=1e-3)  # far from them: the scene's
+    assert np.allclose(r[1], 1.1)  # a frame with none: the scene's everywhere
+    # more strength pulls even the sure cells' neighbours towards the scene's factor
+    pulled = local_ratio(swept, prior, confident, 1.1, sigma=3.0, strength=1.0)
+    assert r[0, 4, 4] + 0.1 < pulled[0, 4, 4] < 1.1
+
+
+def _zbuffer_reference(depth, confident, Kc, poses, cell):
+    f, h, w = depth.shape
+    out = np.full((f, h, w), np.inf)
+    for i in range(f):
+        for y, x in zip(*np.nonzero(confident[i])):
+            ray = np.linalg.inv(Kc[i]) @ np.array([(x + 0.5) * cell, (y + 0.5) * cell, 1.0])
+            world = poses[i, :3, :3] @ (ray * depth[i, y, x]) + poses[i, :3, 3]
+            for j in range(f):
+                if j == i:
+                    continue
+                cam = poses[j, :3, :3].T @ (world - poses[j, :3, 3])
+                if cam[2] <= 0.05:
+                    continue
+                q = Kc[j] @ cam
+                u, v = q[0] / q[2] / cell, q[1] / q[2] / cell
+                if 0 <= u < w and 0 <= v < h:
+                    out[j, int(v), int(u)] = min(out[j, int(v), int(u)], cam[2])
+    return out
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_the_compiled_zbuffer_equals_its_reference(seed):
+    _, prior, Kc, poses = _random_inputs(seed)
+    depth = prior[:, ::4, ::4].copy()
+    confident = np.random.default_rng(seed).random(depth.shape) < 0.4
+    got = project_confident(depth, confident, Kc, poses, 4)
+    want = _zbuffer_reference(depth, confident, Kc, poses, 4)
+    assert np.isfinite(got).sum() > 20
+    np.testing.assert_array_equal(np.isfinite(got), np.isfinite(want))
+    np.testing.assert_allclose(got[np.isfinite(got)], want[np.isfinite(want)], rtol=1e-5)
+    assert np.isinf(project_confident(depth, np.zeros_like(confident), Kc, poses, 4)).all()
+
+
+def test_a_keyframe_the_sweep_misses_takes_its_scale_from_the_others_points():
+    images, Ks, poses = _plane_scene(2.0)
+    prior = np.full((len(images), H // CELL, W // CELL), 2.3, np.float32)
+    prior[1] = 3.2  # the true 2.0 lies below its range (2.24-4.48): none of its cells is sure
+    base = dict(neighbours=2, hypotheses=16, scale_range=(0.7, 1.4), fuse="local")
+    alone = multiview_depth(prior, images, Ks, poses, MultiViewDepthParams(**base))
+    assert not alone.confident[1].any() and alone.confident[0].mean() > 0.3
+    # without the others' points frame 1 keeps its prior times the scene's factor: 39% off
+    assert alone.scale == pytest.approx(2.0 / 2.3, rel=0.03)
+    assert np.median(alone.depth[1]) == pytest.approx(3.2 * alone.scale, rel=0.01)
+    # the sure cells of frames 0, 2 and 3 seen from frame 1 carry the plane's depth there
+    shared = multiview_depth(prior, images, Ks, poses,
+                             MultiViewDepthParams(**base, propagate=0.5))
+    assert not shared.confident[1].any()
+    assert np.median(np.abs(shared.depth[1] / 2.0 - 1.0)) < 0.03
+    np.testing.assert_array_equal(shared.depth[shared.confident],
+                                  alone.depth[alone.confident])
+    # the others' unsure cells are filled from their neighbourhood: the plane's depth
+    for i in (0, 2, 3):
+        assert np.median(np.abs(shared.depth[i][~shared.confident[i]] / 2.0 - 1.0)) < 0.03
