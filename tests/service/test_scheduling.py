@@ -251,6 +251,11 @@ def test_a_client_that_disconnects_while_queued_has_its_job_dropped(tiny_request
             client.sendall(head.encode() + body)
             _wait_for(lambda: limiter.waiting == 1)
         _wait_for(lambda: not server.server_state.connections)  # the server saw it go
+        # and the service dropped the job while the slot was still busy: the connection
+        # leaves the server's set before its disconnect reaches the request on the event
+        # loop, so freeing the slot at once would race that (it failed so under load)
+        _wait_for(lambda: limiter.waiting == 0)
+        assert limiter.running == 1
         gate.set()
         busy.result(10)
         _wait_for(lambda: limiter.running == 0 and limiter.waiting == 0)
