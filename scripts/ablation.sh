@@ -10,7 +10,8 @@
 #     bash scripts/ablation.sh [DETECT_STEPS] [OUT_ROOT] [VARIANT ...]
 # VARIANT: gs ps-nomv ps-nosf ps ps-oracle (default all). TRAIN_SCENES trains on the first N
 # scenes of data/synth/train only (a smaller, equal budget per row); EVAL_SCENES evaluates the
-# first M val scenes (default all).
+# first M val scenes (default all). The table (ablation.md, ablation.json) is written into
+# OUT_ROOT, or into TABLE_OUT when set.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 STEPS=${1:-1500}
@@ -54,4 +55,5 @@ for v in $VARIANTS; do
     --threads "$THREADS" \
     --out "$ROOT/$v/eval"
 done
-"$PY" scripts/ablation_table.py "$ROOT"
+# the table beside the runs (docs/ holds the published ones: copy it there on purpose)
+"$PY" scripts/ablation_table.py "$ROOT" --out "${TABLE_OUT:-$ROOT}"
