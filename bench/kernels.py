@@ -25,6 +25,7 @@ from runtime.reference import (
     fps_reference,
     nms_blocked_reference,
     nms_reference,
+    visible_views_reference,
     voxel_maps_reference,
 )
 from runtime.refine import (
@@ -46,6 +47,7 @@ from runtime.sampling import (
 )
 from runtime.scatter import scatter_points
 from runtime.scene import scale_intrinsics
+from runtime.visibility import visible_views
 from runtime.voxelize import NEIGHBOUR_OFFSETS, build_unet_maps, voxelize
 from sdk.detector import Detector
 
@@ -209,6 +211,19 @@ def kernels_section(ctx: BenchContext) -> Section:
         ctx.repeats, ctx.warmup, None))
     sec.rows[-1]["library_name"] = "cKDTree query, all cores"
     sec.rows[-1]["library_same"] = bool(np.array_equal(graph, _knn_tree(as_points(pts), kn)))
+
+    # the aggregation's occlusion test of those points in every frame
+    drawn = scatter_points(depth, intr, net.poses, fboxes, r, glue.point_budget(fboxes is None),
+                           np.random.default_rng(0))
+    tol = glue.visibility or 0.2
+    vis_args = (drawn.points, drawn.frame, depth, intr, net.poses, tol)
+    seen = visible_views(*vis_args)
+    sec.rows.append(_row(
+        "occlusion test", f"{len(drawn.points):,} points x {depth.shape[0]} frames, "
+        f"slack {tol}, {seen.mean():.0%} of the pairs seen", {
+            "runtime": lambda: visible_views(*vis_args),
+            "reference": lambda: visible_views_reference(*vis_args)},
+        ctx.repeats, ctx.warmup, bool(np.array_equal(seen, visible_views_reference(*vis_args)))))
 
     # farthest point sampling of the votes of a real run
     rec = record_stage_inputs(det, ctx.scenes[0], frames)

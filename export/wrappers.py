@@ -167,8 +167,9 @@ class PointFeaturesExport(StageExport):
     forward(points (P, 3) float32 world metres, features (F, C, h, w), class_maps (F, N, h, w),
     surface_features (F, Cs, h, w), intrinsics (F, 3, 3) float32 at feature resolution,
     world_to_camera (F, 4, 4) float32, knn (P, K) int64 [, view_mask (P, F) float32 only when
-    ``cfg.multiview`` is False]) -> point_features (P, D) float32, surface_score (P,) float32 in
-    (0, 1), the sigmoid of the surface-filter logit (about 1 when the filter is off).
+    ``cfg.multiview`` is False or ``cfg.visibility`` > 0]) -> point_features (P, D) float32,
+    surface_score (P,) float32 in (0, 1), the sigmoid of the surface-filter logit (about 1 when
+    the filter is off).
     """
 
     stage = "point_features"
@@ -205,7 +206,7 @@ class PointFeaturesExport(StageExport):
             TensorSpec("world_to_camera", "float32", ("frames", 4, 4)),
             TensorSpec("knn", "int64", ("points", cfg.knn_k)),
         ]
-        if not cfg.multiview:
+        if not cfg.multiview or cfg.visibility > 0:
             specs.append(TensorSpec("view_mask", "float32", ("points", "frames")))
         return tuple(specs)
 

@@ -8,6 +8,7 @@ ABLATIONS: dict[str, dict[str, object]] = {
     "ps": {},  # the full method: scattered points, multi-view features, surface filter
     "ps-nosf": {"surface_filter": False},
     "ps-nomv": {"multiview": False, "surface_filter": False},
-    "gs": {"point_sampling": "grid", "surface_filter": False, "voxel_size": 0.16,
-           "num_proposals": 8192},
+    # the paper's dense-grid baseline: every frame a grid point projects into (no occlusion test)
+    "gs": {"point_sampling": "grid", "surface_filter": False, "visibility": 0.0,
+           "voxel_size": 0.16, "num_proposals": 8192},
 }

@@ -24,6 +24,7 @@ from runtime.nms import fuse_centres, rotated_nms_3d
 from runtime.refine import RefineParams, refine_boxes
 from runtime.sampling import ball_query, farthest_point_sampling, knn_graph
 from runtime.scatter import scatter_points
+from runtime.visibility import visible_views
 from runtime.voxelize import build_unet_maps, voxelize
 
 
@@ -75,6 +76,10 @@ class GlueParams:
     # draws of points where whole images are scattered, each through the 3D stages, their
     # detections merged (runtime.nms.merge_passes); 1 = one (older bundles lack the key)
     no_box_passes: int = 1
+    # the multi-view aggregation's occlusion test (runtime.visibility.visible_views): a frame
+    # counts for a point only where its depth there is no nearer than the point's by more than
+    # this relative slack; 0 = every frame the point projects into (older bundles lack the key)
+    visibility: float = 0.0
 
     @classmethod
     def from_config(cls, cfg: Mapping[str, Any]) -> GlueParams:
@@ -109,6 +114,10 @@ class GlueParams:
         passes = vals.get("no_box_passes", 1)
         if isinstance(passes, bool) or not isinstance(passes, int) or not 1 <= passes <= 16:
             raise ValueError(f"no_box_passes must be an integer in [1, 16], got {passes!r}")
+        vis = vals.get("visibility", 0.0)
+        if isinstance(vis, bool) or not isinstance(vis, (int, float)) or not 0.0 <= vis <= 10.0:
+            raise ValueError(f"visibility must be a number in [0, 10] (0 = off), got {vis!r}")
+        vals["visibility"] = float(vis)
         if vals["point_sampling"] not in ("scatter", "grid"):
             raise ValueError(f"point_sampling must be 'scatter' or 'grid', got "
                              f"{vals['point_sampling']!r}")
@@ -324,21 +333,26 @@ def build_point_inputs(
         sp = scatter_points(depth, intrinsics, poses, boxes, params.min_spacing,
                             params.point_budget(boxes is None), rng)
         pts, frame = sp.points, sp.frame
-    return point_index_inputs(pts, frame, poses, params, geometry=geometry)
+    return point_index_inputs(pts, frame, poses, params, geometry=geometry, depth=depth,
+                              intrinsics=intrinsics)
 
 
 def point_index_inputs(
     points: np.ndarray, frame: np.ndarray, poses: np.ndarray, params: GlueParams, *,
-    geometry: bool = True,
+    geometry: bool = True, depth: np.ndarray | None = None,
+    intrinsics: np.ndarray | None = None,
 ) -> PointInputs:
     """The point stage's index inputs for given points: the KNN graph (zeros without the
-    surface filter or point geometry), for the no-multi-view ablation the one-view mask, and
-    the point geometry when the model takes it.
+    surface filter or point geometry), the view mask (for the no-multi-view ablation the
+    one-view mask, with ``params.visibility`` the frames that see each point,
+    :func:`runtime.visibility.visible_views`), and the point geometry when the model takes it.
 
     points: (P, 3) float world, metres; frame: (P,) int32 source frame, -1 for points that
     come from no frame (grid points); poses: (F, 4, 4) camera-to-world; geometry: False
     leaves ``PointInputs.geometry`` None whatever the model takes, for a caller that computes
-    it later with :func:`point_geometry_of` (the pipeline, beside the point stage).
+    it later with :func:`point_geometry_of` (the pipeline, beside the point stage); depth
+    (F, h, w) metres and intrinsics (F, 3, 3) at its resolution: the frames' depth, which the
+    occlusion test needs (``params.visibility`` > 0).
     """
     pts = np.asarray(points)
     num_frames = len(poses)
@@ -353,6 +367,11 @@ def point_index_inputs(
                              "frame), got grid points")
         view_mask = np.zeros((len(pts), num_frames), dtype=np.float32)
         view_mask[np.arange(len(pts)), frame] = 1.0
+    elif params.visibility > 0:
+        if depth is None or intrinsics is None:
+            raise ValueError("the occlusion test (visibility > 0) needs the frames' depth and "
+                             "intrinsics")
+        view_mask = visible_views(pts, frame, depth, intrinsics, poses, params.visibility)
     return PointInputs(points=pts.astype(np.float32), frame=np.asarray(frame, np.int32),
                        knn=knn, view_mask=view_mask, geometry=geom)
 

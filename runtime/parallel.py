@@ -1,5 +1,6 @@
 """Map a function over jobs in worker processes, for the data tools (synth, caches, shapes);
-and the runtime's shared, lazily started thread pools (:func:`shared_thread_pool`).
+and the runtime's shared, lazily started thread pools (:func:`shared_thread_pool`,
+:func:`run_parts`).
 
 Workers are *spawned*, never forked: the callers run in processes that already hold thread
 pools (torch's intra-op pool, onnxruntime's, tqdm's monitor), and a fork taken while another
@@ -72,3 +73,14 @@ def process_map(fn: Callable[[J], R], jobs: Sequence[J], workers: int,
         finally:
             for fut in futures:
                 fut.cancel()
+
+
+def run_parts(name: str, workers: int, parts: int, run: Callable[[int], None]) -> None:
+    """``run(0) .. run(parts - 1)``: part 0 in this thread, the others at once on the shared
+    pool ``name`` (``workers`` threads), for kernels that leave the GIL; returns when all are
+    done and raises the first error. One part runs here alone."""
+    pool = shared_thread_pool(name, workers) if parts > 1 else None
+    jobs = [pool.submit(run, p) for p in range(1, parts)] if pool is not None else []
+    run(0)
+    for job in jobs:
+        job.result()

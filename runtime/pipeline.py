@@ -596,7 +596,8 @@ class Pipeline:
                 if given.ndim != 2 or given.shape[1] != 3:
                     raise ValueError(f"points must have shape (P, 3), got {given.shape}")
                 pin = step("build_point_inputs", point_index_inputs, given,
-                            np.full(len(given), -1, np.int32), P, glue, geometry=False)
+                            np.full(len(given), -1, np.int32), P, glue, geometry=False,
+                            depth=scatter_depth, intrinsics=intr)
             if not class_maps:
                 map_boxes: Sequence[np.ndarray | None] = [None] * f if fboxes is None else fboxes
                 map_labels: Sequence[np.ndarray | None] = [None] * f if labels is None else labels

@@ -18,6 +18,9 @@ runtime's fast paths equal to, and that ``scatterdet bench`` times them against.
   before its bird's-eye pre-check and early stop (issue 13): the tests hold the runtime's kept
   set equal to it, and the benchmark times the runtime against it.
 
+- :func:`visible_views_reference`: the occlusion test of
+  :func:`runtime.visibility.visible_views`, frame by frame with whole-array numpy (the
+  projections as matrix products, the four bilinear taps gathered by fancy indexing).
 - :func:`fit_boxes_reference`: the Gauss-Newton steps of :func:`runtime.refine.fit_boxes` in
   numpy, every box and frame at once through :func:`runtime.refine.rects_jacobian`.
 
@@ -48,6 +51,7 @@ __all__ = [
     "frame_mask_reference",
     "nms_blocked_reference",
     "nms_reference",
+    "visible_views_reference",
     "voxel_maps_reference",
 ]
 
@@ -313,3 +317,27 @@ def fit_boxes_reference(boxes: np.ndarray, prior: np.ndarray, targets: np.ndarra
         sub -= np.linalg.solve(jtj, jtr[..., None])[..., 0]
         sub[:, 3:6] = np.clip(sub[:, 3:6], 0.5 * prior[:, 3:6], 1.5 * prior[:, 3:6])
     return sub
+
+
+def visible_views_reference(points: np.ndarray, frame: np.ndarray, depth: np.ndarray,
+                            intrinsics: np.ndarray, poses: np.ndarray, tolerance: float,
+                            min_z: float = 0.1) -> np.ndarray:
+    """(P, F) float32 0/1 as :func:`runtime.visibility.visible_views`, one frame at a time."""
+    pts = np.asarray(points, np.float64).reshape(-1, 3)
+    src = np.asarray(frame).reshape(-1)
+    num_frames, h, w = depth.shape
+    far = np.where(np.isfinite(depth) & (depth > 0), depth, np.inf)
+    out = np.zeros((len(pts), num_frames), np.float32)
+    for f in range(num_frames):
+        cam = (pts - poses[f, :3, 3]) @ poses[f, :3, :3]  # world -> camera f: R^T (x - t)
+        pix = cam @ np.asarray(intrinsics[f], np.float64).T
+        z = pix[:, 2]
+        zs = np.where(z > min_z, z, 1.0)
+        u, v = pix[:, 0] / zs, pix[:, 1] / zs
+        inside = (z > min_z) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        x0 = np.clip(u - 0.5, 0, w - 1).astype(np.int64)
+        y0 = np.clip(v - 0.5, 0, h - 1).astype(np.int64)
+        x1, y1 = np.minimum(x0 + 1, w - 1), np.minimum(y0 + 1, h - 1)
+        taps = np.stack([far[f, y0, x0], far[f, y0, x1], far[f, y1, x0], far[f, y1, x1]])
+        out[:, f] = (inside & (z <= taps.max(axis=0) * (1.0 + tolerance))) | (src == f)
+    return out

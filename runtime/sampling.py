@@ -19,7 +19,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from runtime._jit import kernel
-from runtime.parallel import shared_thread_pool
+from runtime.parallel import run_parts
 
 __all__ = ["as_points", "ball_query", "farthest_point_sampling", "knn_graph"]
 
@@ -165,11 +165,7 @@ def _knn_cells(pts: np.ndarray, k: int, edge: float) -> np.ndarray | None:
         _knn_cells_kernel(srt[0], srt[1], srt[2], order, k, edge, lo, dims, start,
                           int(bounds[part]), int(bounds[part + 1]), out)
 
-    pool = shared_thread_pool("scatterdet-knn", KNN_THREADS) if parts > 1 else None
-    jobs = [pool.submit(run, p) for p in range(1, parts)] if pool is not None else []
-    run(0)
-    for job in jobs:
-        job.result()
+    run_parts("scatterdet-knn", KNN_THREADS, parts, run)
     return out
 
 

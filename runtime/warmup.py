@@ -29,6 +29,7 @@ from runtime.mvdepth import MultiViewDepthParams, multiview_depth, project_confi
 from runtime.refine import RefineParams, refine_boxes
 from runtime.sampling import ball_query, farthest_point_sampling, knn_graph
 from runtime.scatter import scatter_points
+from runtime.visibility import visible_views
 from runtime.voxelize import build_unet_maps, voxelize
 
 __all__ = ["STEPS", "KernelWarmup", "WarmupReport", "glue_kernels", "kernel_name",
@@ -122,6 +123,16 @@ def _scatter(rng: np.random.Generator) -> None:
     scatter_points(depths, np.stack([K, K]), poses, boxes, 0.02, 64, rng)
 
 
+def _visibility(rng: np.random.Generator) -> None:
+    """visible_views: a few points seen by two frames a little apart."""
+    depth = np.full((2, 3, 4), 2.0, dtype=np.float32)  # (F, h, w) metres, feature cells
+    K = np.array([[3.0, 0.0, 2.0], [0.0, 3.0, 1.5], [0.0, 0.0, 1.0]])
+    poses = np.stack([np.eye(4), np.eye(4)])
+    poses[1, 0, 3] = 0.1
+    points = rng.random((8, 3)) * [0.2, 0.2, 0.0] + [0.0, 0.0, 2.0]
+    visible_views(points, np.zeros(8, np.int32), depth, np.stack([K, K]), poses, 0.1)
+
+
 def _knn(rng: np.random.Generator) -> None:
     knn_graph(_cloud(rng), 16)
 
@@ -167,6 +178,7 @@ def _refine(rng: np.random.Generator) -> None:
 STEPS: tuple[tuple[str, Callable[[np.random.Generator], None]], ...] = (
     ("multiview_depth", _sweep),
     ("scatter_points", _scatter),
+    ("visible_views", _visibility),
     ("knn_graph", _knn),
     ("centroid_offsets", _centroids),
     ("build_unet_maps", _voxels),

@@ -26,8 +26,9 @@ other users of hypothesis (schemathesis) keep their own."""
 
 
 SMALL = dict(image_size=(64, 48), min_spacing=0.08, max_points=400, voxel_size=0.08,
-             num_proposals=32, vote_nsample=8)
-"""The small model config of the tests (64x48 network images), as ModelConfig keywords."""
+             num_proposals=32, vote_nsample=8, visibility=0.2)
+"""The small model config of the tests (64x48 network images), as ModelConfig keywords; with
+the shipped bundle's occlusion test, so that the point stage takes the glue's view mask."""
 
 
 def make_model(cfg=None, seed: int = 0):

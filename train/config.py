@@ -54,6 +54,9 @@ class ModelConfig:
     no_box_passes: int = 1
     grid_spacing: float = 0.16  # GS
     multiview: bool = True  # False: every point sees only the frame it came from
+    # the aggregation's occlusion test (runtime.visibility): a frame counts for a point only
+    # where its depth is no nearer than the point's by more than this relative slack; 0 = off
+    visibility: float = 0.0
     surface_filter: bool = True
     knn_k: int = 16
     edge_channels: tuple[int, ...] = (32, 32)

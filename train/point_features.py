@@ -106,8 +106,10 @@ class PointFeatureNet(nn.Module):
             world_to_camera (F, 4, 4), knn (P, K) int64, view_mask (P, F) float or None)
       -> point features (P, D) with D = cfg.point_channels, surface logit (P,)
 
-    view_mask restricts the views a point may use (the no-multi-view ablation passes a
-    one-hot mask of each point's source frame); None uses every view.
+    view_mask restricts the views a point may use: the glue's occlusion test
+    (``runtime.visibility``, ``cfg.visibility`` > 0) passes the frames that see each point,
+    the no-multi-view ablation a one-hot mask of each point's source frame; None uses every
+    view the point projects into.
     """
 
     def __init__(self, cfg: ModelConfig) -> None:

@@ -23,12 +23,13 @@ SMALL = ModelConfig(
     vote_nsample=8,
     # the shipped recipe: normals and viewing directions into the backbone, canonical frame,
     # centroid offsets into the backbone, vote groups spread over the ball, the multi-view
-    # refinement of the detections
+    # refinement of the detections, the aggregation's occlusion test
     point_geometry=True,
     canonical_yaw=True,
     centroid_radii=(0.3, 0.8),
     vote_spread=True,
     refine={},
+    visibility=0.2,
 )
 CONFIGS = {
     "default": SMALL,

@@ -5,6 +5,7 @@ the default config and the paper's ablations."""
 from __future__ import annotations
 
 import warnings
+from dataclasses import replace
 
 import numpy as np
 import onnx
@@ -22,7 +23,7 @@ from export.onnx_export import (
     run_torch,
     stage_spec,
 )
-from export.wrappers import WRAPPERS, make_wrapper
+from export.wrappers import WRAPPERS, PointFeaturesExport, make_wrapper
 from runtime.bundle import STAGES, load_bundle
 
 pytestmark = pytest.mark.slow  # the session's bundle exports take ~15 s per config
@@ -73,14 +74,21 @@ def test_stage_exports_checks_and_matches_torch_at_two_sizes(bundles, config, st
             assert relative_error(got[name], ref[name]) <= PARITY_RTOL, (stage, name, scale)
 
 
-def test_single_view_point_stage_takes_a_view_mask(bundles):
-    _, root, manifest = bundles("single_view")
+@pytest.mark.parametrize("config", ["single_view", "default"])
+def test_point_stage_takes_a_view_mask(bundles, config):
+    """The no-multi-view ablation's one-view mask, and the occlusion test's (the default,
+    as shipped): an input of the graph, (points, frames)."""
+    _, root, manifest = bundles(config)
     names = [i["name"] for i in manifest["stages"]["point_features"]["inputs"]]
     assert names[-1] == "view_mask"
     graph = onnx.load(str(root / "point_features.onnx"))
     assert _graph_shape(graph.graph.input[-1]) == ("points", "frames")
-    _, root, manifest = bundles("default")
-    assert "view_mask" not in [i["name"] for i in manifest["stages"]["point_features"]["inputs"]]
+
+
+def test_every_view_needs_no_mask(configs):
+    names = [s.name for s in PointFeaturesExport.input_specs(replace(configs["default"],
+                                                                     visibility=0.0))]
+    assert "view_mask" not in names
 
 
 def test_grid_points_stage_matches_torch(tmp_path, configs, model_factory):
