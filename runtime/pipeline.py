@@ -380,6 +380,19 @@ class Pipeline:
         out.multiview_depth = params
         return out
 
+    def _stage_takes(self, stage: str, name: str) -> bool:
+        """Whether the runner's bundle (through wrappers such as :class:`RecordingRunner`)
+        declares input ``name`` of ``stage``; False for a runner without a bundle (PyTorch's,
+        whose optional inputs may be left out)."""
+        runner: Any = self.runner
+        while runner is not None:
+            bundle = getattr(runner, "bundle", None)
+            if bundle is not None:
+                spec = bundle.stages.get(stage)
+                return spec is not None and name in spec.input_names
+            runner = getattr(runner, "inner", None)
+        return False
+
     @property
     def has_reconstruction(self) -> bool:
         return self.shape_grid is not None
@@ -615,6 +628,10 @@ class Pipeline:
             }
             if pin.view_mask is not None:
                 pf_inputs["view_mask"] = pin.view_mask
+            elif self._stage_takes("point_features", "view_mask"):
+                # glue that keeps every view (e.g. the GS ablation's) on a point stage exported
+                # with the occlusion test's mask input: a mask of ones is every view
+                pf_inputs["view_mask"] = np.ones((len(pin.points), f), np.float32)
 
             side: dict[str, float] = {}  # their timings, joined after point_features'
 

@@ -112,3 +112,24 @@ def test_glue_refuses_a_malformed_visibility(value):
     cfg["visibility"] = value
     with pytest.raises(ValueError, match="visibility"):
         GlueParams.from_config(cfg)
+
+
+def test_a_bundle_with_the_mask_runs_glue_that_keeps_every_view(tiny_bundle, tiny_scene_dir):
+    """The tiny bundle's point stage takes the occlusion test's mask; glue with visibility 0
+    (the GS ablation's, the benchmark's dense rows) passes a mask of ones there, which is
+    every view, and the bundle's own glue passes a mask that hides some pairs."""
+    from runtime.bundle import load_bundle
+    from runtime.pipeline import OnnxStageRunner, RecordingRunner
+    from sdk.detector import Detector
+
+    bundle = load_bundle(tiny_bundle)
+    assert bundle.glue.visibility > 0
+    assert "view_mask" in bundle.stages["point_features"].input_names
+    masks = {}
+    for vis in (bundle.glue.visibility, 0.0):
+        rec = RecordingRunner(OnnxStageRunner(bundle))
+        Detector.from_runner(rec, replace(bundle.glue, visibility=vis), bundle.classes).detect(
+            tiny_scene_dir)
+        masks[vis] = rec.inputs["point_features"]["view_mask"]
+    assert (masks[0.0] == 1).all()
+    assert masks[bundle.glue.visibility].min() == 0 and masks[bundle.glue.visibility].max() == 1
