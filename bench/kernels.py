@@ -182,8 +182,9 @@ def kernels_section(ctx: BenchContext) -> Section:
         _dedup_one_tree(depth, intr, net.poses, fboxes, r), sp.points))
 
     # voxelisation + index maps of the scattered points (P_max applied as at inference)
-    pts = scatter_points(depth, intr, net.poses, fboxes, r, glue.point_budget(fboxes is None),
-                         np.random.default_rng(0)).points
+    drawn = scatter_points(depth, intr, net.poses, fboxes, r, glue.point_budget(fboxes is None),
+                           np.random.default_rng(0))
+    pts = drawn.points
     levels = glue.unet_levels
     ref = voxel_maps_reference(pts, glue.voxel_size, levels)
     got = _runtime_maps(pts, glue.voxel_size, levels)
@@ -213,8 +214,6 @@ def kernels_section(ctx: BenchContext) -> Section:
     sec.rows[-1]["library_same"] = bool(np.array_equal(graph, _knn_tree(as_points(pts), kn)))
 
     # the aggregation's occlusion test of those points in every frame
-    drawn = scatter_points(depth, intr, net.poses, fboxes, r, glue.point_budget(fboxes is None),
-                           np.random.default_rng(0))
     tol = glue.visibility or 0.2
     vis_args = (drawn.points, drawn.frame, depth, intr, net.poses, tol)
     seen = visible_views(*vis_args)

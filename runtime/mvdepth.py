@@ -50,6 +50,7 @@ import numpy as np
 from runtime._jit import kernel
 from runtime.glue import is_finite_number
 from runtime.parallel import shared_thread_pool
+from runtime.visibility import pixel_projection
 
 __all__ = ["MultiViewDepth", "MultiViewDepthParams", "choose_neighbours", "decide",
            "grey_images", "local_ratio", "multiview_depth", "project_confident", "sweep_costs",
@@ -601,8 +602,6 @@ def project_confident(depth: np.ndarray, confident: np.ndarray, K: np.ndarray,
     out = np.full((f, h, w), np.inf, np.float32)
     if not points:
         return out
-    A = K @ poses[:, :3, :3].transpose(0, 2, 1)  # world -> camera j's homogeneous pixels
-    b = -np.einsum("fij,fj->fi", A, poses[:, :3, 3])
-    _zbuffer_kernel(np.concatenate(points), np.concatenate(source), np.ascontiguousarray(A),
-                    np.ascontiguousarray(b), int(cell), out)
+    A, b = pixel_projection(K, poses)  # world -> camera j's homogeneous pixels
+    _zbuffer_kernel(np.concatenate(points), np.concatenate(source), A, b, int(cell), out)
     return out

@@ -41,6 +41,7 @@ from runtime.keyframes import validate_pose_array
 from runtime.sampling import _fps_reference as fps_reference
 from runtime.scatter import _check_boxes
 from runtime.scene import validate_depth, validate_intrinsics
+from runtime.visibility import MIN_Z
 
 __all__ = [
     "VoxelMapsReference",
@@ -321,7 +322,7 @@ def fit_boxes_reference(boxes: np.ndarray, prior: np.ndarray, targets: np.ndarra
 
 def visible_views_reference(points: np.ndarray, frame: np.ndarray, depth: np.ndarray,
                             intrinsics: np.ndarray, poses: np.ndarray, tolerance: float,
-                            min_z: float = 0.1) -> np.ndarray:
+                            min_z: float = MIN_Z) -> np.ndarray:
     """(P, F) float32 0/1 as :func:`runtime.visibility.visible_views`, one frame at a time."""
     pts = np.asarray(points, np.float64).reshape(-1, 3)
     src = np.asarray(frame).reshape(-1)

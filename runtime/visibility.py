@@ -22,16 +22,29 @@ import numpy as np
 from runtime._jit import kernel
 from runtime.parallel import run_parts
 
-__all__ = ["MIN_Z", "VISIBILITY_THREADS", "visible_views"]
+__all__ = ["MIN_Z", "VISIBILITY_THREADS", "pixel_projection", "visible_views"]
 
 MIN_Z = 0.1
-"""Metres in front of the camera for a projection to count (``train/point_features.MIN_Z``)."""
+"""Metres in front of the camera for a projection to count; the point stage's projection
+(``train/point_features.project``) uses the same."""
 
 VISIBILITY_THREADS = 2
 """Threads the (point, frame) pairs are split over (the kernel leaves the GIL)."""
 
 PAIRS_PER_THREAD = 200_000
 """Fewer pairs than this per thread run in one."""
+
+
+def pixel_projection(intrinsics: np.ndarray, poses: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """World points to each frame's homogeneous pixels, ``A[f] @ x + b[f]`` (its third entry
+    the depth along the optical axis): A (F, 3, 3) = K R^T, b (F, 3) = -A t, float64, C order.
+    intrinsics: (F, 3, 3); poses: (F, 4, 4) camera-to-world."""
+    K = np.asarray(intrinsics, np.float64).reshape(-1, 3, 3)
+    P = np.asarray(poses, np.float64).reshape(-1, 4, 4)
+    A = K @ P[:, :3, :3].transpose(0, 2, 1)
+    b = -np.einsum("fij,fj->fi", A, P[:, :3, 3])
+    return np.ascontiguousarray(A), np.ascontiguousarray(b)
 
 
 def visible_views(points: np.ndarray, frame: np.ndarray, depth: np.ndarray,
@@ -58,14 +71,10 @@ def visible_views(points: np.ndarray, frame: np.ndarray, depth: np.ndarray,
         raise ValueError(f"frame has {len(src)} entries for {len(pts)} points")
     if not (isinstance(tolerance, (int, float)) and tolerance > 0):
         raise ValueError(f"tolerance must be a positive number, got {tolerance!r}")
-    # world -> homogeneous pixels: A x + b with A = K R^T, b = -A t
-    R = P[:, :3, :3]
-    A = K @ R.transpose(0, 2, 1)
-    b = -np.einsum("fij,fj->fi", A, P[:, :3, 3])
+    A, b = pixel_projection(K, P)
     far = np.where(np.isfinite(d) & (d > 0), d, np.float32(np.inf))
     out = np.zeros((len(pts), num_frames), np.float32)
-    args = (pts, src, np.ascontiguousarray(far), np.ascontiguousarray(A),
-            np.ascontiguousarray(b), float(tolerance), MIN_Z, out)
+    args = (pts, src, np.ascontiguousarray(far), A, b, float(tolerance), MIN_Z, out)
     parts = max(1, min(VISIBILITY_THREADS, len(pts) * num_frames // PAIRS_PER_THREAD))
     bounds = np.linspace(0, len(pts), parts + 1).astype(np.int64)
 

@@ -10,11 +10,10 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from runtime.visibility import MIN_Z  # metres in front of a camera for a projection to count
 from train.config import ModelConfig
 from train.rows import segment_sum
 from train.surface_filter import SurfaceFilter
-
-MIN_Z = 0.1  # metres in front of the camera for a projection to count
 
 
 def project(
