@@ -19,7 +19,7 @@ from typing import Any
 
 import numba
 
-__all__ = ["KERNELS", "kernel"]
+__all__ = ["KERNELS", "inline", "kernel"]
 
 KERNELS: list[Any] = []
 """The dispatcher of every kernel compiled through :func:`kernel`, in definition order (those
@@ -47,3 +47,10 @@ def kernel(fn: Callable[..., Any]) -> Any:
         dispatcher = numba.njit(nogil=True)(fn)
     KERNELS.append(dispatcher)
     return dispatcher
+
+
+def inline(fn: Callable[..., Any]) -> Any:
+    """A helper of kernels, compiled into each kernel that calls it
+    (``numba.njit(inline="always")``): put it in the callers' module, since numba's cache of a
+    kernel is keyed by its own file and would not see a change to a helper elsewhere."""
+    return numba.njit(inline="always", nogil=True)(fn)

@@ -12,7 +12,9 @@ Per keyframe:
    ``prior * s`` (``s`` geometric over ``scale_range``) every pixel of the grey network image
    is carried into each neighbour by the poses and sampled there (bilinear); the matching cost
    of a feature cell is 1 - NCC over the cell's pixels and ``margin`` more on every side,
-   summed over the neighbours that see the whole window.
+   summed over the neighbours that see the whole window. With ``window_step`` k only every
+   k-th row and column of the window is carried and compared (a sparse window pattern, as in
+   PatchMatch stereo): k = 2 does a quarter of the warps.
 3. **Decision** (:func:`decide`): a cell takes its best hypothesis (a parabola through the
    best and its two planes) where it is confident: NCC above ``min_ncc``, the best cost
    ``min_margin`` under the best one more than two planes away, not at the range's ends, and
@@ -50,7 +52,7 @@ import numpy as np
 from runtime._jit import kernel
 from runtime.glue import is_finite_number
 from runtime.parallel import shared_thread_pool
-from runtime.visibility import pixel_projection
+from runtime.visibility import nearest_depths
 
 __all__ = ["MultiViewDepth", "MultiViewDepthParams", "choose_neighbours", "decide",
            "grey_images", "local_ratio", "multiview_depth", "project_confident", "sweep_costs",
@@ -78,6 +80,7 @@ class MultiViewDepthParams:
     fuse_sigma: float = 4.0
     fuse_strength: float = 0.01
     propagate: float = 0.0
+    window_step: int = 1
 
     @classmethod
     def from_mapping(cls, data: Mapping[str, Any], where: str = "multiview_depth"
@@ -92,13 +95,14 @@ class MultiViewDepthParams:
         if unknown:
             raise ValueError(f"{where}: unknown parameters {unknown}; known: {sorted(known)}")
         vals = dict(data)
-        for name in ("neighbours", "hypotheses", "margin"):
+        for name in ("neighbours", "hypotheses", "margin", "window_step"):
             if name in vals:
                 v = vals[name]
                 low = {"margin": 0, "hypotheses": 3}.get(name, 1)
-                if isinstance(v, bool) or not isinstance(v, int) or not low <= v <= 256:
-                    raise ValueError(f"{where}.{name} must be an integer in [{low}, 256], got "
-                                     f"{v!r}")
+                high = 4 if name == "window_step" else 256
+                if isinstance(v, bool) or not isinstance(v, int) or not low <= v <= high:
+                    raise ValueError(f"{where}.{name} must be an integer in [{low}, {high}], "
+                                     f"got {v!r}")
         for name in ("min_ncc", "min_margin", "min_texture", "min_share", "min_ratio",
                      "target_ratio", "max_angle", "fuse_sigma", "fuse_strength", "propagate"):
             if name in vals:
@@ -200,18 +204,19 @@ def choose_neighbours(poses: np.ndarray, K: np.ndarray, image_size: tuple[int, i
 
 @kernel
 def _sweep_kernel(grey: np.ndarray, prior_up: np.ndarray, M: np.ndarray, B: np.ndarray,
-                  nbrs: np.ndarray, scales: np.ndarray, cell: int, margin: int, i0: int,
-                  i1: int, cost: np.ndarray, seen: np.ndarray, texture: np.ndarray) -> None:
+                  nbrs: np.ndarray, scales: np.ndarray, cell: int, margin: int, step: int,
+                  i0: int, i1: int, cost: np.ndarray, seen: np.ndarray, texture: np.ndarray
+                  ) -> None:
     """Keyframes i0..i1-1 of :func:`sweep_costs` into cost, seen, texture (zeros given)."""
     F, H, W = grey.shape
     h, w = H // cell, W // cell
     S = scales.shape[0]
     n = nbrs.shape[1]
-    warped = np.empty((H, W), np.float32)
-    inside = np.empty((H, W), np.bool_)
-    ax = np.empty((H, W), np.float64)
-    ay = np.empty((H, W), np.float64)
-    az = np.empty((H, W), np.float64)
+    warped = np.zeros((H, W), np.float32)
+    inside = np.zeros((H, W), np.bool_)
+    ax = np.zeros((H, W), np.float64)
+    ay = np.zeros((H, W), np.float64)
+    az = np.zeros((H, W), np.float64)
     sr = np.empty((h, w), np.float64)
     srr = np.empty((h, w), np.float64)
     cnt = np.empty((h, w), np.float64)
@@ -219,10 +224,10 @@ def _sweep_kernel(grey: np.ndarray, prior_up: np.ndarray, M: np.ndarray, B: np.n
     p_ww = np.zeros(W + 1, np.float64)
     p_rw = np.zeros(W + 1, np.float64)
     p_in = np.zeros(W + 1, np.float64)
-    r_w = np.empty((H, w), np.float64)
-    r_ww = np.empty((H, w), np.float64)
-    r_rw = np.empty((H, w), np.float64)
-    r_in = np.empty((H, w), np.float64)
+    r_w = np.zeros((H, w), np.float64)
+    r_ww = np.zeros((H, w), np.float64)
+    r_rw = np.zeros((H, w), np.float64)
+    r_in = np.zeros((H, w), np.float64)
     for i in range(i0, i1):
         ref = grey[i]
         for cy in range(h):
@@ -231,12 +236,17 @@ def _sweep_kernel(grey: np.ndarray, prior_up: np.ndarray, M: np.ndarray, B: np.n
                 x0, x1 = max(cx * cell - margin, 0), min(cx * cell + cell + margin, W)
                 a = 0.0
                 b = 0.0
+                m = 0
                 for y in range(y0, y1):
+                    if y % step:
+                        continue
                     for x in range(x0, x1):
+                        if x % step:
+                            continue
                         r = ref[y, x]
                         a += r
                         b += r * r
-                m = (y1 - y0) * (x1 - x0)
+                        m += 1
                 sr[cy, cx] = a
                 srr[cy, cx] = b
                 cnt[cy, cx] = m
@@ -247,9 +257,9 @@ def _sweep_kernel(grey: np.ndarray, prior_up: np.ndarray, M: np.ndarray, B: np.n
                 continue
             img = grey[j]
             b0, b1, b2 = B[i, k, 0], B[i, k, 1], B[i, k, 2]
-            for y in range(H):
+            for y in range(0, H, step):
                 py = y + 0.5
-                for x in range(W):
+                for x in range(0, W, step):
                     px = x + 0.5
                     d = prior_up[i, y, x]
                     ax[y, x] = d * (M[i, k, 0, 0] * px + M[i, k, 0, 1] * py + M[i, k, 0, 2])
@@ -257,8 +267,8 @@ def _sweep_kernel(grey: np.ndarray, prior_up: np.ndarray, M: np.ndarray, B: np.n
                     az[y, x] = d * (M[i, k, 2, 0] * px + M[i, k, 2, 1] * py + M[i, k, 2, 2])
             for s in range(S):
                 sc = scales[s]
-                for y in range(H):
-                    for x in range(W):
+                for y in range(0, H, step):
+                    for x in range(0, W, step):
                         qz = sc * az[y, x] + b2
                         if qz <= 1e-3:
                             inside[y, x] = False
@@ -276,16 +286,17 @@ def _sweep_kernel(grey: np.ndarray, prior_up: np.ndarray, M: np.ndarray, B: np.n
                                         + fv * ((1 - fu) * img[vi + 1, ui]
                                                 + fu * img[vi + 1, ui + 1]))
                         inside[y, x] = True
-                # window sums, separably: per row the prefix sums of the warped image, its
-                # square, its product with the reference and the inside count, differenced
-                # at each cell column's window; then each cell's rows added
-                for y in range(H):
+                # window sums, separably: per sampled row the prefix sums of the warped image,
+                # its square, its product with the reference and the inside count (over the
+                # sampled columns), differenced at each cell column's window; then each
+                # cell's sampled rows added (the other rows' sums stay zero)
+                for y in range(0, H, step):
                     a1 = 0.0
                     a2 = 0.0
                     a3 = 0.0
                     a4 = 0.0
                     for x in range(W):
-                        if inside[y, x]:
+                        if x % step == 0 and inside[y, x]:
                             q = warped[y, x]
                             a1 += q
                             a2 += q * q
@@ -346,7 +357,7 @@ def _warp_matrices(K: np.ndarray, poses: np.ndarray, nbrs: np.ndarray
 
 
 def _check_inputs(grey: np.ndarray, prior_up: np.ndarray, K: np.ndarray, poses: np.ndarray,
-                  nbrs: np.ndarray, cell: int) -> None:
+                  nbrs: np.ndarray, cell: int, step: int) -> None:
     f, H, W = grey.shape
     if prior_up.shape != (f, H, W):
         raise ValueError(f"prior_up must have shape {(f, H, W)}, got {prior_up.shape}")
@@ -358,11 +369,13 @@ def _check_inputs(grey: np.ndarray, prior_up: np.ndarray, K: np.ndarray, poses: 
                          f"shape {nbrs.shape}")
     if cell < 1 or H % cell or W % cell or H < 2 * cell or W < 2 * cell:
         raise ValueError(f"the image {W}x{H} must be a multiple of the cell size {cell}")
+    if not 1 <= step <= cell:
+        raise ValueError(f"the window step must be in [1, the cell size {cell}], got {step}")
 
 
 def sweep_costs(grey: np.ndarray, prior_up: np.ndarray, K: np.ndarray, poses: np.ndarray,
                 nbrs: np.ndarray, scales: np.ndarray, cell: int, margin: int,
-                threads: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                threads: int = 1, step: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The cost volume of F keyframes at feature resolution (compiled).
 
     grey: (F, H, W) float32 network images in [0, 1]; prior_up: (F, H, W) metres, the prior
@@ -370,16 +383,18 @@ def sweep_costs(grey: np.ndarray, prior_up: np.ndarray, K: np.ndarray, poses: np
     camera-to-world; nbrs: (F, n) of :func:`choose_neighbours`; scales: (S,) factors on the
     prior; cell: network pixels per feature cell; margin: pixels the window reaches beyond;
     threads: keyframes in spans, two a thread, over this many threads (the kernel leaves the
-    GIL; the result is the same). Returns cost (F, S, h, w) float32 the sum over the
-    neighbours that see the whole window of 1 - NCC, seen (F, S, h, w) float32 their number,
-    texture (F, h, w) float32 the grey variance over each window.
+    GIL; the result is the same); step: the window's pixels taken, every ``step``-th row and
+    column of the image (1: all; 2 a quarter of the warps, as sparse window patterns in
+    PatchMatch stereo). Returns cost (F, S, h, w) float32 the sum over the neighbours that
+    see the whole window of 1 - NCC, seen (F, S, h, w) float32 their number, texture (F, h,
+    w) float32 the grey variance over each window (all over the pixels taken).
     """
     g = np.ascontiguousarray(grey, np.float32)
     p = np.ascontiguousarray(prior_up, np.float64)
     K = np.asarray(K, np.float64)
     poses = np.asarray(poses, np.float64)
     nb = np.ascontiguousarray(nbrs, np.int64)
-    _check_inputs(g, p, K, poses, nb, cell)
+    _check_inputs(g, p, K, poses, nb, cell, step)
     M, B = _warp_matrices(K, poses, nb)
     f, H, W = g.shape
     h, w = H // cell, W // cell
@@ -387,12 +402,12 @@ def sweep_costs(grey: np.ndarray, prior_up: np.ndarray, K: np.ndarray, poses: np
     cost = np.zeros((f, len(sc), h, w), np.float32)
     seen = np.zeros((f, len(sc), h, w), np.float32)
     texture = np.zeros((f, h, w), np.float32)
-    step = max(1, math.ceil(f / (2 * max(threads, 1))))  # two spans per thread
-    chunks = [(a, min(a + step, f)) for a in range(0, f, step)]
+    span_len = max(1, math.ceil(f / (2 * max(threads, 1))))  # two spans per thread
+    chunks = [(a, min(a + span_len, f)) for a in range(0, f, span_len)]
 
     def run(span: tuple[int, int]) -> None:
-        _sweep_kernel(g, p, M, B, nb, sc, int(cell), int(margin), span[0], span[1], cost, seen,
-                      texture)
+        _sweep_kernel(g, p, M, B, nb, sc, int(cell), int(margin), int(step), span[0], span[1],
+                      cost, seen, texture)
 
     if threads > 1 and len(chunks) > 1:
         list(shared_thread_pool("scatterdet-sweep", threads).map(run, chunks))
@@ -404,18 +419,23 @@ def sweep_costs(grey: np.ndarray, prior_up: np.ndarray, K: np.ndarray, poses: np
 
 def sweep_costs_reference(grey: np.ndarray, prior_up: np.ndarray, K: np.ndarray,
                           poses: np.ndarray, nbrs: np.ndarray, scales: np.ndarray, cell: int,
-                          margin: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                          margin: int, step: int = 1
+                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """:func:`sweep_costs` in plain numpy (the tests' reference; slow)."""
     g = np.asarray(grey, np.float64)
     f, H, W = g.shape
-    _check_inputs(g, prior_up, K, poses, nbrs, cell)
+    _check_inputs(g, prior_up, K, poses, nbrs, cell, step)
     h, w = H // cell, W // cell
     S = len(scales)
     M, B = _warp_matrices(np.asarray(K, np.float64), np.asarray(poses, np.float64), nbrs)
     ys, xs = np.mgrid[0:H, 0:W].astype(np.float64)
     pix = np.stack([xs + 0.5, ys + 0.5, np.ones_like(xs)], -1)  # (H, W, 3)
-    windows = [(cy, cx, slice(max(cy * cell - margin, 0), min(cy * cell + cell + margin, H)),
-                slice(max(cx * cell - margin, 0), min(cx * cell + cell + margin, W)))
+
+    def taken(lo: int, hi: int) -> slice:  # the multiples of step in [lo, hi)
+        return slice(-(-lo // step) * step, hi, step)
+
+    windows = [(cy, cx, taken(max(cy * cell - margin, 0), min(cy * cell + cell + margin, H)),
+                taken(max(cx * cell - margin, 0), min(cx * cell + cell + margin, W)))
                for cy in range(h) for cx in range(w)]
     cost = np.zeros((f, S, h, w), np.float32)
     seen = np.zeros((f, S, h, w), np.float32)
@@ -513,7 +533,7 @@ def multiview_depth(depth: np.ndarray, images: np.ndarray, K_net: np.ndarray,
     up = np.stack([cv2.resize(d, (W, H), interpolation=cv2.INTER_LINEAR) for d in safe])
     scales = params.scales()
     cost, seen, texture = sweep_costs(grey_images(imgs), up, K, P, nbrs, scales, stride,
-                                      params.margin, threads)
+                                      params.margin, threads, params.window_step)
     swept, confident = decide(cost, seen, texture, safe, scales, params)
     confident &= safe > 0
     scale = 1.0
@@ -559,29 +579,6 @@ def local_ratio(swept: np.ndarray, prior: np.ndarray, confident: np.ndarray, sca
     return out
 
 
-@kernel
-def _zbuffer_kernel(points: np.ndarray, source: np.ndarray, A: np.ndarray, b: np.ndarray,
-                    cell: int, out: np.ndarray) -> None:
-    """Into out (F, h, w), inf given: per keyframe j and cell the nearest depth of the points
-    of the other keyframes whose pixel ``A[j] @ x + b[j]`` falls in it."""
-    F, h, w = out.shape
-    for j in range(F):
-        for k in range(points.shape[0]):
-            if source[k] == j:
-                continue
-            x, y, z = points[k, 0], points[k, 1], points[k, 2]
-            qz = A[j, 2, 0] * x + A[j, 2, 1] * y + A[j, 2, 2] * z + b[j, 2]
-            if qz <= 0.05:
-                continue
-            u = (A[j, 0, 0] * x + A[j, 0, 1] * y + A[j, 0, 2] * z + b[j, 0]) / qz / cell
-            v = (A[j, 1, 0] * x + A[j, 1, 1] * y + A[j, 1, 2] * z + b[j, 1]) / qz / cell
-            if u < 0 or v < 0 or u >= w or v >= h:
-                continue
-            ui, vi = int(u), int(v)
-            if qz < out[j, vi, ui]:
-                out[j, vi, ui] = qz
-
-
 def project_confident(depth: np.ndarray, confident: np.ndarray, K: np.ndarray,
                       poses: np.ndarray, cell: int) -> np.ndarray:
     """(F, h, w) float32: per keyframe and feature cell the nearest depth at which the other
@@ -599,9 +596,7 @@ def project_confident(depth: np.ndarray, confident: np.ndarray, K: np.ndarray,
         cam = rays * depth[i].reshape(-1)[keep, None].astype(np.float64)
         points.append(cam @ poses[i, :3, :3].T + poses[i, :3, 3])
         source.append(np.full(len(cam), i, np.int64))
-    out = np.full((f, h, w), np.inf, np.float32)
     if not points:
-        return out
-    A, b = pixel_projection(K, poses)  # world -> camera j's homogeneous pixels
-    _zbuffer_kernel(np.concatenate(points), np.concatenate(source), A, b, int(cell), out)
-    return out
+        return np.full((f, h, w), np.inf, np.float32)
+    return nearest_depths(np.concatenate(points), np.concatenate(source), K, poses, (f, h, w),
+                          cell)

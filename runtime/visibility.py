@@ -19,10 +19,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from runtime._jit import kernel
+from runtime._jit import inline, kernel
 from runtime.parallel import run_parts
 
-__all__ = ["MIN_Z", "VISIBILITY_THREADS", "pixel_projection", "visible_views"]
+__all__ = ["MIN_Z", "VISIBILITY_THREADS", "nearest_depths", "pixel_projection",
+           "visible_views"]
 
 MIN_Z = 0.1
 """Metres in front of the camera for a projection to count; the point stage's projection
@@ -85,6 +86,19 @@ def visible_views(points: np.ndarray, frame: np.ndarray, depth: np.ndarray,
     return out
 
 
+@inline
+def _to_pixel(A: np.ndarray, b: np.ndarray, f: int, x: float, y: float, z: float,
+              min_z: float) -> tuple[float, float, float]:
+    """Frame f's pixel (u, v) of world point (x, y, z) and its depth qz along the optical
+    axis; (u, v) is (-1, -1) when qz <= min_z (never inside an image)."""
+    qz = A[f, 2, 0] * x + A[f, 2, 1] * y + A[f, 2, 2] * z + b[f, 2]
+    if qz <= min_z:
+        return -1.0, -1.0, qz
+    u = (A[f, 0, 0] * x + A[f, 0, 1] * y + A[f, 0, 2] * z + b[f, 0]) / qz
+    v = (A[f, 1, 0] * x + A[f, 1, 1] * y + A[f, 1, 2] * z + b[f, 1]) / qz
+    return u, v, qz
+
+
 @kernel
 def _visible_kernel(points: np.ndarray, source: np.ndarray, depth: np.ndarray, A: np.ndarray,
                     b: np.ndarray, tolerance: float, min_z: float, out: np.ndarray,
@@ -98,11 +112,7 @@ def _visible_kernel(points: np.ndarray, source: np.ndarray, depth: np.ndarray, A
             if source[p] == f:
                 out[p, f] = 1.0
                 continue
-            qz = A[f, 2, 0] * x + A[f, 2, 1] * y + A[f, 2, 2] * z + b[f, 2]
-            if qz <= min_z:
-                continue
-            u = (A[f, 0, 0] * x + A[f, 0, 1] * y + A[f, 0, 2] * z + b[f, 0]) / qz
-            v = (A[f, 1, 0] * x + A[f, 1, 1] * y + A[f, 1, 2] * z + b[f, 1]) / qz
+            u, v, qz = _to_pixel(A, b, f, x, y, z, min_z)
             if not (0.0 <= u < w and 0.0 <= v < h):
                 continue
             # the bilinear taps of a sample at (u, v): cell centres at +0.5, clamped
@@ -114,3 +124,39 @@ def _visible_kernel(points: np.ndarray, source: np.ndarray, depth: np.ndarray, A
                     max(depth[f, y1, x0], depth[f, y1, x1]))
             if qz <= d * slack:
                 out[p, f] = 1.0
+
+
+def nearest_depths(points: np.ndarray, source: np.ndarray, intrinsics: np.ndarray,
+                   poses: np.ndarray, shape: tuple[int, int, int], cell: int) -> np.ndarray:
+    """(F, h, w) float32 = ``shape``: per frame and cell the nearest depth (along the optical
+    axis, ``MIN_Z`` or more) of the points from the other frames that project into it; inf
+    where none does (a z-buffer).
+
+    points: (P, 3) world metres; source: (P,) int the frame each came from (-1: none);
+    intrinsics: (F, 3, 3) pixels; poses: (F, 4, 4) camera-to-world; cell: pixels per cell.
+    """
+    A, b = pixel_projection(intrinsics, poses)
+    out = np.full(shape, np.inf, np.float32)
+    _nearest_kernel(np.ascontiguousarray(points, np.float64).reshape(-1, 3),
+                    np.ascontiguousarray(source, np.int64).reshape(-1), A, b, int(cell), MIN_Z,
+                    out)
+    return out
+
+
+@kernel
+def _nearest_kernel(points: np.ndarray, source: np.ndarray, A: np.ndarray, b: np.ndarray,
+                    cell: int, min_z: float, out: np.ndarray) -> None:
+    """:func:`nearest_depths` into ``out`` (F, h, w), inf given."""
+    F, h, w = out.shape
+    for j in range(F):
+        for k in range(points.shape[0]):
+            if source[k] == j:
+                continue
+            u, v, qz = _to_pixel(A, b, j, points[k, 0], points[k, 1], points[k, 2], min_z)
+            u /= cell
+            v /= cell
+            if u < 0 or v < 0 or u >= w or v >= h:
+                continue
+            ui, vi = int(u), int(v)
+            if qz < out[j, vi, ui]:
+                out[j, vi, ui] = qz

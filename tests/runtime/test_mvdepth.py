@@ -19,6 +19,7 @@ from runtime.mvdepth import (
     sweep_costs,
     sweep_costs_reference,
 )
+from runtime.visibility import MIN_Z
 
 W, H, CELL = 64, 48, 4
 K = np.array([[60.0, 0.0, 32.0], [0.0, 60.0, 24.0], [0.0, 0.0, 1.0]])
@@ -64,17 +65,32 @@ def _random_inputs(seed: int):
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
-@pytest.mark.parametrize("margin", [0, 2])
-def test_compiled_cost_volume_equals_the_numpy_reference(seed, margin):
+@pytest.mark.parametrize("margin,step", [(0, 1), (2, 1), (2, 2), (1, 2)])
+def test_compiled_cost_volume_equals_the_numpy_reference(seed, margin, step):
     grey, prior, Kc, poses = _random_inputs(seed)
     nbrs = np.array([[1, 2], [0, -1], [-1, -1]])  # the last frame has no neighbour
     scales = np.geomspace(0.7, 1.4, 6)
-    got = sweep_costs(grey, prior, Kc, poses, nbrs, scales, 4, margin, threads=2)
-    want = sweep_costs_reference(grey, prior, Kc, poses, nbrs, scales, 4, margin)
+    got = sweep_costs(grey, prior, Kc, poses, nbrs, scales, 4, margin, threads=2, step=step)
+    want = sweep_costs_reference(grey, prior, Kc, poses, nbrs, scales, 4, margin, step)
     for g, w in zip(got, want):
         np.testing.assert_allclose(g, w, rtol=1e-4, atol=1e-4)
     assert got[1][2].sum() == 0 and got[0][2].sum() == 0  # nothing matched for frame 2
     assert got[1][0].max() == 2  # both neighbours saw some windows
+
+
+def test_a_sparse_window_takes_every_steps_pixel_and_refuses_a_step_over_the_cell():
+    grey, prior, Kc, poses = _random_inputs(0)
+    nbrs = np.array([[1, 2], [0, -1], [-1, -1]])
+    scales = np.geomspace(0.7, 1.4, 6)
+    # the texture over a window of step 2 is the variance of its even rows and columns
+    texture = sweep_costs(grey, prior, Kc, poses, nbrs, scales, 4, 2, step=2)[2]
+    np.testing.assert_allclose(texture[0, 1, 1], grey[0, 2:10:2, 2:10:2].var(), rtol=1e-4)
+    dense = sweep_costs(grey, prior, Kc, poses, nbrs, scales, 4, 2)[2]
+    assert not np.allclose(texture, dense)
+    with pytest.raises(ValueError, match="window step"):
+        sweep_costs(grey, prior, Kc, poses, nbrs, scales, 4, 2, step=5)
+    with pytest.raises(ValueError, match="window_step"):
+        MultiViewDepthParams.from_mapping({"window_step": 0})
 
 
 def test_the_sweep_finds_a_textured_planes_depth_from_a_prior_15_percent_too_far():
@@ -210,7 +226,7 @@ def _zbuffer_reference(depth, confident, Kc, poses, cell):
                 if j == i:
                     continue
                 cam = poses[j, :3, :3].T @ (world - poses[j, :3, 3])
-                if cam[2] <= 0.05:
+                if cam[2] <= MIN_Z:
                     continue
                 q = Kc[j] @ cam
                 u, v = q[0] / q[2] / cell, q[1] / q[2] / cell
