@@ -56,37 +56,44 @@ def collect(root: Path) -> dict:
     if oracle.exists():
         rows["ps-oracle-depth"] = json.loads(oracle.read_text())
         budgets["ps-oracle-depth"] = _budget(root / "ps-oracle")
-    steps = next((b.get("detect_steps") for b in budgets.values()), None)
+    # one step count for every row, or None when the rows trained for different counts (an
+    # equal-time budget): the table then gives each row's steps
+    counts = {b.get("detect_steps") for b in budgets.values()}
+    steps = counts.pop() if len(counts) == 1 else None
     return {"detect_steps": steps, "budgets": budgets, "rows": rows}
 
 
-def _cells(record: dict, budget: dict) -> str:
+def _cells(record: dict, budget: dict, with_steps: bool) -> str:
     m = record["metrics"]
     chair, mean = m["classes"]["chair"], m["mean"]
+    steps = f" | {budget.get('detect_steps', '—')}" if with_steps else ""
     return (f"{chair['ap@0.5']:.3f} | {chair['ap@0.25']:.3f} | {mean['ap@0.25']:.3f} | "
-            f"{mean['ap@0.5']:.3f} | {budget.get('detect_minutes', '—')}")
+            f"{mean['ap@0.5']:.3f} | {budget.get('detect_minutes', '—')}{steps}")
 
 
 def to_markdown(table: dict) -> str:
+    mixed = table.get("detect_steps") is None
     lines = [
         "| point sampling | multi-view feature | surface filter | paper chair AP@0.5 "
-        "| chair AP@0.5 | chair AP@0.25 | mAP@0.25 | mAP@0.5 | detect-stage minutes |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| chair AP@0.5 | chair AP@0.25 | mAP@0.25 | mAP@0.5 | detect-stage minutes |"
+        + (" detection steps |" if mixed else ""),
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |" + (" --- |" if mixed else ""),
     ]
     rows, budgets = table["rows"], table.get("budgets", {})
     for variant, sampling, mv, sf, paper in ROWS:
-        cells = (_cells(rows[variant], budgets.get(variant, {})) if variant in rows
-                 else "not run | | | |")
+        cells = (_cells(rows[variant], budgets.get(variant, {}), mixed) if variant in rows
+                 else "not run | | | |" + (" |" if mixed else ""))
         lines.append(f"| {sampling} | {_mark(mv)} | {_mark(sf)} | {paper:.2f} | {cells} |")
     if "ps-oracle-depth" in rows:
-        cells = _cells(rows["ps-oracle-depth"], budgets.get("ps-oracle-depth", {}))
+        cells = _cells(rows["ps-oracle-depth"], budgets.get("ps-oracle-depth", {}), mixed)
         lines.append(f"| PS, oracle depth | yes | yes | — | {cells} |")
     first = next(iter(rows.values()))
     b = next(iter(budgets.values()), {})
-    lines += ["", f"Budget per row: {b.get('detect_steps')} detection steps on "
-              f"{b.get('train_scenes', '?')} training scenes ({b.get('cache_draws')} cached "
-              f"draws each); evaluated on {first['scenes']} val scenes, {first['frames']} "
-              "keyframes, ground-truth 2D boxes."]
+    steps = ("the detection steps of its row" if mixed
+             else f"{b.get('detect_steps')} detection steps")
+    lines += ["", f"Budget per row: {steps} on {b.get('train_scenes', '?')} training scenes "
+              f"({b.get('cache_draws')} cached draws each); evaluated on {first['scenes']} val "
+              f"scenes, {first['frames']} keyframes, ground-truth 2D boxes."]
     return "\n".join(lines)
 
 
