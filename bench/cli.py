@@ -36,7 +36,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--int8-bundle", help="INT8 bundle (default: <bundle>-int8 if it exists)")
     p.add_argument("--scenes", nargs="+",
                    help="scene directories, or folders of them (default: generate scenes)")
-    p.add_argument("--ablation", help="ablation table JSON (default: docs/ablation.json)")
+    p.add_argument("--ablation", help="ablation table JSON (default: "
+                   "docs/ablation_equal_time/ablation.json, paper Table 3 at one equal "
+                   "detection-stage time)")
     p.add_argument("--threads", type=int,
                    help="threads for onnxruntime, PyTorch and BLAS (default: all cores)")
     p.add_argument("--repeats", type=int, help="timed runs per measurement (default 5; --quick 1)")
@@ -81,7 +83,7 @@ def run(args: argparse.Namespace) -> int:
     if args.int8_bundle and not (int8 / "manifest.json").is_file():
         raise ValueError(f"--int8-bundle {int8}: no manifest.json")
     ablation = Path(args.ablation) if args.ablation else (
-        Path(__file__).resolve().parents[1] / "docs" / "ablation.json")
+        Path(__file__).resolve().parents[1] / "docs" / "ablation_equal_time" / "ablation.json")
     command = "scatterdet " + shlex.join(sys.argv[1:]) if sys.argv[1:2] == ["bench"] else \
         "scatterdet bench"
     sections_run, targets, jpath, mpath = run_bench(

@@ -66,7 +66,8 @@ class BenchContext:
     scenes: scene directories of the 50-frame sections (the first one is "the scene" of the
     sections that use one); scaling_scene: a scene with at least max(frames_list) frames;
     checkpoint: the training checkpoint of the bundle (eager-PyTorch rows), None if absent;
-    int8_bundle: None if absent; ablation: docs/ablation.json (may be absent).
+    int8_bundle: None if absent; ablation: the Table 3 JSON of
+    ``scripts/ablation_table.py`` (default docs/ablation_equal_time/ablation.json; may be absent).
     """
 
     out: Path

@@ -1,7 +1,7 @@
 """Section 3: scattered points against the dense grid (the paper's central claim). Peak memory
 and time of feature aggregation (the point_features stage) and of the whole pipeline for PS at
 0.04 m, GS at 0.16 m and GS at 0.04 m, each measured in a fresh process, beside the AP of
-the ablation table (docs/ablation.json)."""
+the ablation table (``BenchContext.ablation``)."""
 
 from __future__ import annotations
 
@@ -45,7 +45,8 @@ def extrapolate(x: list[float], y: list[float], at: float) -> float:
 
 
 def ablation_ap(path: Path) -> tuple[dict[str, dict[str, float]], str | None]:
-    """{ablation row: {"ap25", "ap50"}} from docs/ablation.json, and why not where missing."""
+    """{ablation row: {"ap25", "ap50"}} from an ablation table (``scripts/ablation_table.py``'s
+    JSON), and why not where missing."""
     if not path.is_file():
         return {}, (f"{path} not found: the ablation runs (paper Table 3) have not been "
                     "recorded yet, so no AP stands beside these rows")
@@ -57,6 +58,27 @@ def ablation_ap(path: Path) -> tuple[dict[str, dict[str, float]], str | None]:
     except (ValueError, KeyError, TypeError) as e:
         return {}, f"{path} is not the expected {{'rows': {{name: {{'metrics': ...}}}}}}: {e!r}"
     return out, None
+
+
+def ablation_budget(path: Path) -> str:
+    """How the table's rows were trained, in words: one step count for all, or each its own
+    (``scripts/ablation_table.py`` writes ``detect_steps`` null for an equal-time table)."""
+    try:
+        steps = json.loads(path.read_text()).get("detect_steps")
+    except (OSError, ValueError, AttributeError):
+        return "budget unknown"
+    if steps is None:
+        return "each row its own detection steps, at one equal detection-stage time"
+    return f"{steps} detection steps per row"
+
+
+def _shown(path: Path) -> str:
+    """``path`` relative to the repository where it lies inside it."""
+    root = Path(__file__).resolve().parents[1]
+    try:
+        return str(path.resolve().relative_to(root))
+    except ValueError:
+        return str(path)
 
 
 def _task(ctx: BenchContext, glue: dict[str, Any], crop: int | None = None) -> dict[str, Any]:
@@ -147,8 +169,9 @@ def dense_section(ctx: BenchContext) -> Section:
         "resident memory after loading the bundle and the scene (onnxruntime arena off, large "
         "blocks returned to the system, after one warm-up run; see docs/BENCH.md); time: p50 of "
         f"{ctx.repeats} runs after the measured one. AP: the mean over classes of the "
-        "ablation's models (docs/ablation.json), trained for each configuration; the timing "
-        "rows run the shipped PS weights, which cost the same per point.")
+        f"ablation's models ({_shown(ctx.ablation)}, {ablation_budget(ctx.ablation)}), trained "
+        "for each configuration; the timing rows run the shipped PS weights, which cost the "
+        "same per point.")
     ps = next((r for r in sec.rows if r["name"] == "PS 0.04 m"), None)
     gs = next((r for r in sec.rows if r["name"] == "GS 0.16 m"), None)
     if ps and gs:

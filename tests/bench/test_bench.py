@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from bench.context import SECTIONS
-from bench.dense import extrapolate, linear_fit
+from bench.dense import ablation_ap, ablation_budget, extrapolate, linear_fit
 from bench.flops import (
     count_flops,
     count_work,
@@ -245,6 +245,24 @@ def test_growth_slopes_tell_linear_from_levelling_off():
     assert classify_growth(0.0) == "levels off"
     assert classify_growth(0.5) == "grows sub-linearly"
     assert classify_growth(loglog_slope([10], [1.0])) == "too few points"
+
+
+def test_the_dense_rows_ap_and_budget_come_from_the_ablation_table(tmp_path):
+    def table(name, steps):
+        path = tmp_path / name
+        path.write_text(json.dumps({"detect_steps": steps, "rows": {
+            "ps": {"metrics": {"mean": {"ap@0.25": 0.665, "ap@0.5": 0.211}}},
+            "gs": {"metrics": {"mean": {"ap@0.25": 0.501, "ap@0.5": 0.209}}}}}))
+        return path
+
+    equal_time, equal_steps = table("eq.json", None), table("steps.json", 500)
+    aps, why = ablation_ap(equal_time)
+    assert why is None and aps["ps"] == {"ap25": 0.665, "ap50": 0.211}
+    assert aps["gs"]["ap25"] == 0.501
+    assert "equal detection-stage time" in ablation_budget(equal_time)
+    assert ablation_budget(equal_steps) == "500 detection steps per row"
+    assert ablation_budget(tmp_path / "absent.json") == "budget unknown"
+    assert ablation_ap(tmp_path / "absent.json")[1].endswith("no AP stands beside these rows")
 
 
 def test_extrapolation_is_linear_and_never_below_the_largest_measurement():
