@@ -69,7 +69,9 @@ def _pipeline_task(task: dict[str, Any]) -> dict[str, Any]:
     glue = dataclasses.replace(bundle.glue, **task.get("glue", {}))
     det = Detector.from_runner(runner, glue, bundle.classes)
     net = det.prepare(task["scene"], max_frames=int(task["frames"]))
-    pipe = Pipeline.with_params(glue, bundle.num_classes, runner)
+    # the bundle's plane sweep on the depth, as Detector runs it (PS and GS alike)
+    pipe = Pipeline.with_params(glue, bundle.num_classes, runner,
+                                multiview_depth=bundle.multiview_depth_params)
 
     points = None
     grid_cells = None

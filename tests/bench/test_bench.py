@@ -84,6 +84,9 @@ def test_bench_quick_writes_every_section_with_well_formed_numbers(tmp_path, tin
                  "point_features vs eager", "detect p50"):
         assert targets[name]["status"] != "not measured", targets[name]
     stages = report["sections"]["stages"]
+    # the child processes of the dense and scaling sections run the bundle's plane sweep too
+    for row in report["sections"]["scaling"]["rows"]:
+        assert "multiview_depth_ms" in row, f"scaling row {row['name']} has no plane sweep"
     no_box = [r for r in stages["rows"] if r["name"].startswith("detect without 2D boxes")]
     passes = stages["data"]["no_box"]["passes"]
     assert len(no_box) == (2 if passes > 1 else 1) and f"{passes} pass" in no_box[0]["name"]
