@@ -212,11 +212,11 @@ def _sweep_kernel(grey: np.ndarray, prior_up: np.ndarray, M: np.ndarray, B: np.n
     h, w = H // cell, W // cell
     S = scales.shape[0]
     n = nbrs.shape[1]
-    warped = np.zeros((H, W), np.float32)
-    inside = np.zeros((H, W), np.bool_)
-    ax = np.zeros((H, W), np.float64)
-    ay = np.zeros((H, W), np.float64)
-    az = np.zeros((H, W), np.float64)
+    warped = np.empty((H, W), np.float32)
+    inside = np.zeros((H, W), np.bool_)  # only the sampled pixels are ever set
+    ax = np.empty((H, W), np.float64)
+    ay = np.empty((H, W), np.float64)
+    az = np.empty((H, W), np.float64)
     sr = np.empty((h, w), np.float64)
     srr = np.empty((h, w), np.float64)
     cnt = np.empty((h, w), np.float64)
@@ -224,6 +224,7 @@ def _sweep_kernel(grey: np.ndarray, prior_up: np.ndarray, M: np.ndarray, B: np.n
     p_ww = np.zeros(W + 1, np.float64)
     p_rw = np.zeros(W + 1, np.float64)
     p_in = np.zeros(W + 1, np.float64)
+    # the rows off the sampled ones are never written and must add nothing
     r_w = np.zeros((H, w), np.float64)
     r_ww = np.zeros((H, w), np.float64)
     r_rw = np.zeros((H, w), np.float64)
@@ -237,12 +238,9 @@ def _sweep_kernel(grey: np.ndarray, prior_up: np.ndarray, M: np.ndarray, B: np.n
                 a = 0.0
                 b = 0.0
                 m = 0
-                for y in range(y0, y1):
-                    if y % step:
-                        continue
-                    for x in range(x0, x1):
-                        if x % step:
-                            continue
+                # the window's rows and columns that are multiples of step
+                for y in range(y0 + (-y0) % step, y1, step):
+                    for x in range(x0 + (-x0) % step, x1, step):
                         r = ref[y, x]
                         a += r
                         b += r * r
@@ -296,7 +294,7 @@ def _sweep_kernel(grey: np.ndarray, prior_up: np.ndarray, M: np.ndarray, B: np.n
                     a3 = 0.0
                     a4 = 0.0
                     for x in range(W):
-                        if x % step == 0 and inside[y, x]:
+                        if inside[y, x]:  # False off the sampled columns (never set)
                             q = warped[y, x]
                             a1 += q
                             a2 += q * q
