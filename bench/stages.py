@@ -49,12 +49,16 @@ def stages_section(ctx: BenchContext) -> Section:
     sec = Section("stages", "1. Stage breakdown of Detector.detect")
     det = Detector(ctx.bundle, threads=ctx.threads)
     frames = ctx.sizes.frames
-    runs: list[dict[str, float]] = []
+    by_scene: list[list[dict[str, float]]] = []
     infos = []
     for scene in ctx.scenes:
         infos.append(scene_inputs(det, scene, frames))  # also the warm-up
-        for _ in range(ctx.repeats):
-            runs.append(det.detect(scene, max_frames=frames).timings)
+        by_scene.append([det.detect(scene, max_frames=frames).timings
+                         for _ in range(ctx.repeats)])
+    # the breakdown is the first scene's ("the scene" of every other section): scenes of
+    # different sizes pooled into one p50 would name none of them (a scene of a few hundred
+    # points pulled the pooled total under the first scene's); the others get a total each
+    runs = by_scene[0]
     steps = [k for k in runs[0] if k != "total"]
     total = summarize([r["total"] for r in runs])
     onnx_ms = [sum(r.get(s, 0.0) for s in ONNX_STAGES) for r in runs]
@@ -62,7 +66,9 @@ def stages_section(ctx: BenchContext) -> Section:
     inputs = "; ".join(f"{s.name}: {inputs_text(i)}" for s, i in zip(ctx.scenes, infos))
     sec.method = (f"`Detector.detect` (onnxruntime, {ctx.threads} threads) on {len(ctx.scenes)} "
                   f"scene(s) x {ctx.repeats} repeats after one warm-up each, {frames} keyframes, "
-                  f"2D boxes on; the pipeline's own timings of every step. Inputs: {inputs}. "
+                  f"2D boxes on; the pipeline's own timings of every step, on the first scene "
+                  f"({ctx.scenes[0].name}); each other scene has its own total row. Inputs: "
+                  f"{inputs}. "
                   "The meshes row is `detect(..., meshes=True)`'s mesh decoding of every kept "
                   "detection of the first scene (not in the total). The steps of kind "
                   "'glue beside' run in a worker thread while point_features runs: their own "
@@ -79,6 +85,11 @@ def stages_section(ctx: BenchContext) -> Section:
                          "p95_ms": summ["p95"], "share": 100.0 * summ["p50"] / total["p50"]})
     sec.rows.append({"name": "total", "kind": "all", "inputs": inputs_text(infos[0]),
                      "p50_ms": total["p50"], "p95_ms": total["p95"], "share": 100.0})
+    for scene, info, other in zip(ctx.scenes[1:], infos[1:], by_scene[1:]):
+        summ = summarize([r["total"] for r in other])
+        sec.rows.append({"name": f"total, {scene.name}", "kind": "all",
+                         "inputs": inputs_text(info), "p50_ms": summ["p50"],
+                         "p95_ms": summ["p95"], "share": None})
     share = summarize(glue_share)
     between = (*ONNX_STAGES, *OVERLAPPED_STEPS, "total", "preprocess", "frame_stream")
     steps_share = summarize([sum(v for k, v in r.items() if k not in between) / r["total"]
@@ -92,7 +103,7 @@ def stages_section(ctx: BenchContext) -> Section:
                    ("p95_ms", "p95 ms"), ("share", "% of total p50"), ("inputs", "inputs")]
     sec.data = {"frames": frames, "glue_share_p50": share["p50"], "glue_share_p95": share["p95"],
                 "glue_steps_share_p50": steps_share["p50"],
-                "runs": runs, "inputs": infos}
+                "runs": runs, "runs_by_scene": by_scene, "inputs": infos}
     _mesh_row(ctx, det, sec)
     _no_box_rows(ctx, det, sec)
     _images_only_rows(ctx, det, sec)

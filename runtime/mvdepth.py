@@ -14,7 +14,9 @@ Per keyframe:
    of a feature cell is 1 - NCC over the cell's pixels and ``margin`` more on every side,
    summed over the neighbours that see the whole window. With ``window_step`` k only every
    k-th row and column of the window is carried and compared (a sparse window pattern, as in
-   PatchMatch stereo): k = 2 does a quarter of the warps.
+   PatchMatch stereo): k = 2 does a quarter of the warps. Cells under ``min_texture`` get no
+   cost, and pixels in no other cell's window are not carried: the decision never trusts
+   such a cell (a textureless wall, a dark corner), so matching it is work for nothing.
 3. **Decision** (:func:`decide`): a cell takes its best hypothesis (a parabola through the
    best and its two planes) where it is confident: NCC above ``min_ncc``, the best cost
    ``min_margin`` under the best one more than two planes away, not at the range's ends, and
@@ -205,8 +207,8 @@ def choose_neighbours(poses: np.ndarray, K: np.ndarray, image_size: tuple[int, i
 @kernel
 def _sweep_kernel(grey: np.ndarray, prior_up: np.ndarray, M: np.ndarray, B: np.ndarray,
                   nbrs: np.ndarray, scales: np.ndarray, cell: int, margin: int, step: int,
-                  i0: int, i1: int, cost: np.ndarray, seen: np.ndarray, texture: np.ndarray
-                  ) -> None:
+                  min_texture: float, i0: int, i1: int, cost: np.ndarray, seen: np.ndarray,
+                  texture: np.ndarray) -> None:
     """Keyframes i0..i1-1 of :func:`sweep_costs` into cost, seen, texture (zeros given)."""
     F, H, W = grey.shape
     h, w = H // cell, W // cell
@@ -214,6 +216,8 @@ def _sweep_kernel(grey: np.ndarray, prior_up: np.ndarray, M: np.ndarray, B: np.n
     n = nbrs.shape[1]
     warped = np.empty((H, W), np.float32)
     inside = np.zeros((H, W), np.bool_)  # only the sampled pixels are ever set
+    need = np.zeros((H, W), np.bool_)  # in the window of a cell that gets a cost
+    todo = np.zeros((h, w), np.bool_)
     ax = np.empty((H, W), np.float64)
     ay = np.empty((H, W), np.float64)
     az = np.empty((H, W), np.float64)
@@ -249,6 +253,14 @@ def _sweep_kernel(grey: np.ndarray, prior_up: np.ndarray, M: np.ndarray, B: np.n
                 srr[cy, cx] = b
                 cnt[cy, cx] = m
                 texture[i, cy, cx] = b / m - (a / m) * (a / m)
+                todo[cy, cx] = texture[i, cy, cx] >= min_texture
+        need[:, :] = False
+        for cy in range(h):
+            for cx in range(w):
+                if todo[cy, cx]:
+                    y0, y1 = max(cy * cell - margin, 0), min(cy * cell + cell + margin, H)
+                    x0, x1 = max(cx * cell - margin, 0), min(cx * cell + cell + margin, W)
+                    need[y0:y1, x0:x1] = True
         for k in range(n):
             j = nbrs[i, k]
             if j < 0:
@@ -267,6 +279,9 @@ def _sweep_kernel(grey: np.ndarray, prior_up: np.ndarray, M: np.ndarray, B: np.n
                 sc = scales[s]
                 for y in range(0, H, step):
                     for x in range(0, W, step):
+                        if not need[y, x]:
+                            inside[y, x] = False
+                            continue
                         qz = sc * az[y, x] + b2
                         if qz <= 1e-3:
                             inside[y, x] = False
@@ -313,6 +328,8 @@ def _sweep_kernel(grey: np.ndarray, prior_up: np.ndarray, M: np.ndarray, B: np.n
                 for cy in range(h):
                     y0, y1 = max(cy * cell - margin, 0), min(cy * cell + cell + margin, H)
                     for cx in range(w):
+                        if not todo[cy, cx]:
+                            continue
                         m = cnt[cy, cx]
                         n_in = 0.0
                         for y in range(y0, y1):
@@ -373,7 +390,8 @@ def _check_inputs(grey: np.ndarray, prior_up: np.ndarray, K: np.ndarray, poses: 
 
 def sweep_costs(grey: np.ndarray, prior_up: np.ndarray, K: np.ndarray, poses: np.ndarray,
                 nbrs: np.ndarray, scales: np.ndarray, cell: int, margin: int,
-                threads: int = 1, step: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                threads: int = 1, step: int = 1, min_texture: float | None = None
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The cost volume of F keyframes at feature resolution (compiled).
 
     grey: (F, H, W) float32 network images in [0, 1]; prior_up: (F, H, W) metres, the prior
@@ -383,9 +401,12 @@ def sweep_costs(grey: np.ndarray, prior_up: np.ndarray, K: np.ndarray, poses: np
     threads: keyframes in spans, two a thread, over this many threads (the kernel leaves the
     GIL; the result is the same); step: the window's pixels taken, every ``step``-th row and
     column of the image (1: all; 2 a quarter of the warps, as sparse window patterns in
-    PatchMatch stereo). Returns cost (F, S, h, w) float32 the sum over the neighbours that
-    see the whole window of 1 - NCC, seen (F, S, h, w) float32 their number, texture (F, h,
-    w) float32 the grey variance over each window (all over the pixels taken).
+    PatchMatch stereo); min_texture: cells whose texture is below it get no cost (cost and
+    seen stay 0), and pixels in no other cell's window are not warped: :func:`decide` never
+    trusts such a cell, so its matching is work for nothing (None: every cell). Returns
+    cost (F, S, h, w) float32 the sum over the neighbours that see the whole window of 1 -
+    NCC, seen (F, S, h, w) float32 their number, texture (F, h, w) float32 the grey variance
+    over each window (all over the pixels taken).
     """
     g = np.ascontiguousarray(grey, np.float32)
     p = np.ascontiguousarray(prior_up, np.float64)
@@ -403,9 +424,11 @@ def sweep_costs(grey: np.ndarray, prior_up: np.ndarray, K: np.ndarray, poses: np
     span_len = max(1, math.ceil(f / (2 * max(threads, 1))))  # two spans per thread
     chunks = [(a, min(a + span_len, f)) for a in range(0, f, span_len)]
 
+    skip = -1.0 if min_texture is None else float(min_texture)
+
     def run(span: tuple[int, int]) -> None:
-        _sweep_kernel(g, p, M, B, nb, sc, int(cell), int(margin), int(step), span[0], span[1],
-                      cost, seen, texture)
+        _sweep_kernel(g, p, M, B, nb, sc, int(cell), int(margin), int(step), skip, span[0],
+                      span[1], cost, seen, texture)
 
     if threads > 1 and len(chunks) > 1:
         list(shared_thread_pool("scatterdet-sweep", threads).map(run, chunks))
@@ -417,7 +440,7 @@ def sweep_costs(grey: np.ndarray, prior_up: np.ndarray, K: np.ndarray, poses: np
 
 def sweep_costs_reference(grey: np.ndarray, prior_up: np.ndarray, K: np.ndarray,
                           poses: np.ndarray, nbrs: np.ndarray, scales: np.ndarray, cell: int,
-                          margin: int, step: int = 1
+                          margin: int, step: int = 1, min_texture: float | None = None
                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """:func:`sweep_costs` in plain numpy (the tests' reference; slow)."""
     g = np.asarray(grey, np.float64)
@@ -459,7 +482,8 @@ def sweep_costs_reference(grey: np.ndarray, prior_up: np.ndarray, K: np.ndarray,
                 warped = ((1 - fv) * ((1 - fu) * img[vi, ui] + fu * img[vi, ui + 1])
                           + fv * ((1 - fu) * img[vi + 1, ui] + fu * img[vi + 1, ui + 1]))
                 for cy, cx, sy, sx in windows:
-                    if not ok[sy, sx].all():
+                    if not ok[sy, sx].all() or (min_texture is not None
+                                                and texture[i, cy, cx] < min_texture):
                         continue
                     r, q2 = g[i][sy, sx].ravel(), warped[sy, sx].ravel()
                     cov = ((r - r.mean()) * (q2 - q2.mean())).sum()
@@ -530,8 +554,11 @@ def multiview_depth(depth: np.ndarray, images: np.ndarray, K_net: np.ndarray,
     safe = np.where(np.isfinite(prior) & (prior > 0), prior, 0.0).astype(np.float32)
     up = np.stack([cv2.resize(d, (W, H), interpolation=cv2.INTER_LINEAR) for d in safe])
     scales = params.scales()
+    # decide trusts a cell only where its float32 texture exceeds min_texture; the margin
+    # under it covers that rounding, so no cell decide could trust is skipped
     cost, seen, texture = sweep_costs(grey_images(imgs), up, K, P, nbrs, scales, stride,
-                                      params.margin, threads, params.window_step)
+                                      params.margin, threads, params.window_step,
+                                      params.min_texture - 1e-6 * abs(params.min_texture))
     swept, confident = decide(cost, seen, texture, safe, scales, params)
     confident &= safe > 0
     scale = 1.0

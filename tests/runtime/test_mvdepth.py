@@ -93,6 +93,31 @@ def test_a_sparse_window_takes_every_steps_pixel_and_refuses_a_step_over_the_cel
         MultiViewDepthParams.from_mapping({"window_step": 0})
 
 
+@pytest.mark.parametrize("step", [1, 2])
+def test_textureless_cells_are_skipped_and_the_others_keep_their_cost(step):
+    grey, prior, Kc, poses = _random_inputs(3)
+    grey[:, :, :14] = 0.4  # a flat wall on the left: its cells can never be trusted
+    nbrs = np.array([[1, 2], [0, 2], [1, 0]])
+    scales = np.geomspace(0.7, 1.4, 6)
+    full = sweep_costs(grey, prior, Kc, poses, nbrs, scales, 4, 2, step=step)
+    texture = full[2]
+    low = texture < 1e-3
+    assert low.any() and (~low).any()
+    got = sweep_costs(grey, prior, Kc, poses, nbrs, scales, 4, 2, threads=2, step=step,
+                      min_texture=1e-3)
+    want = sweep_costs_reference(grey, prior, Kc, poses, nbrs, scales, 4, 2, step,
+                                 min_texture=1e-3)
+    for g, w in zip(got, want):
+        np.testing.assert_allclose(g, w, rtol=1e-4, atol=1e-4)
+    np.testing.assert_array_equal(got[2], texture)
+    low_s = np.broadcast_to(low[:, None], got[0].shape)
+    assert (got[0][low_s] == 0).all() and (got[1][low_s] == 0).all()
+    # the cells that get a cost see the very pixels they saw without the skip
+    np.testing.assert_allclose(got[0][~low_s], full[0][~low_s], rtol=1e-6, atol=1e-6)
+    np.testing.assert_array_equal(got[1][~low_s], full[1][~low_s])
+    assert full[1][low_s].max() > 0  # without the skip those cells were matched
+
+
 def test_the_sweep_finds_a_textured_planes_depth_from_a_prior_15_percent_too_far():
     images, Ks, poses = _plane_scene(2.0)
     prior = np.full((len(images), H // CELL, W // CELL), 2.3, np.float32)
