@@ -201,14 +201,19 @@ def build_bank(model: ScatterDet, scenes: Sequence[CachedScene], cfg: TrainConfi
 
 
 def pick_draw(draws: Sequence[BankDraw], no_box_share: float, rng: np.random.Generator
-              ) -> BankDraw:
+              ) -> BankDraw | None:
     """One of a scene's cached draws: uniformly (``no_box_share`` < 0), else a draw without 2D
     boxes with probability ``no_box_share`` (uniformly among those; when the scene has no
-    draw of the kind picked, among the others)."""
-    if no_box_share < 0:
-        return draws[int(rng.integers(len(draws)))]
+    draw of the kind picked, among the others). Draws without a point (2D boxes that cover
+    no valid depth, a 2D detector that found nothing) teach nothing and are never picked;
+    None when the scene has no other."""
     if no_box_share > 1:
         raise ValueError(f"bank_no_box_share must be in [0, 1] (or -1), got {no_box_share!r}")
+    draws = [d for d in draws if len(d.points)]
+    if not draws:
+        return None
+    if no_box_share < 0:
+        return draws[int(rng.integers(len(draws)))]
     want_boxes = bool(rng.random() >= no_box_share)
     pool = [d for d in draws if d.boxes == want_boxes] or list(draws)
     return pool[int(rng.integers(len(pool)))]

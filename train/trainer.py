@@ -303,11 +303,20 @@ def _run_stage(model: ScatterDet, cfg: TrainConfig, stage: StageConfig,
                 loss, p = _sample_loss(model, cfg, stage, frames, None, rng)
             else:
                 scene_index = int(rng.integers(len(scenes)))
+                draw = None
+                if bank is not None:
+                    # a scene whose every draw is empty is passed over for another
+                    for _ in range(100):
+                        draw = pick_draw(bank[scene_index], cfg.bank_no_box_share, rng)
+                        if draw is not None:
+                            break
+                        scene_index = int(rng.integers(len(scenes)))
+                    if draw is None:
+                        raise ValueError(f"{bank_folder(cfg, out)}: no scene of the feature "
+                                         "bank has a draw with points")
                 scene = scenes[scene_index]
                 tgt = targets[scene.scene_id] if recon else None
-                if bank is not None:
-                    draws = bank[scene_index]
-                    draw = pick_draw(draws, cfg.bank_no_box_share, rng)
+                if draw is not None:
                     loss, p = (_as_pair(recon_bank_forward(model, draw, cfg, tgt, rng)) if recon
                                else bank_step(model, draw, cfg, rng))
                 else:

@@ -206,6 +206,12 @@ def test_pick_draw_follows_the_no_box_share():
     assert all(pick_draw(only_boxes, 1.0, rng).boxes for _ in range(20))  # falls back
     with pytest.raises(ValueError, match="bank_no_box_share"):
         pick_draw(draws, 1.5, rng)
+    # a draw without a point (its boxes covered no depth) is never picked
+    empty = BankDraw(np.zeros((0, 3), np.float32), np.zeros((0, 2), np.float16), None,
+                     np.zeros((0, 7)), np.zeros(0, np.int64), False)
+    for value in (-1.0, 0.5, 1.0):
+        assert all(len(pick_draw([empty, draws[0]], value, rng).points) for _ in range(50))
+        assert pick_draw([empty, empty], value, rng) is None
 
 
 def test_predicted_box_draws_scatter_inside_the_detectors_boxes(tiny, tmp_path):
