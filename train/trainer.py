@@ -270,6 +270,12 @@ def _run_stage(model: ScatterDet, cfg: TrainConfig, stage: StageConfig,
         # the bank is a function of the weights stage 3 starts from: a resumed run has them
         # back from last.safetensors (frozen parts unchanged), and reads the bank it wrote
         bank = build_bank(model, scenes, cfg, bank_folder(cfg, out), progress=progress)
+        # a scene whose every draw is empty (2D boxes over no valid depth) teaches nothing:
+        # scenes are drawn among the others (all of them, the same draws, in a bank without)
+        usable = [i for i, draws in enumerate(bank) if any(len(d.points) for d in draws)]
+        if not usable:
+            raise ValueError(f"{bank_folder(cfg, out)}: no scene of the feature bank has a "
+                             "draw with points")
     # crc32, not hash(): str hashes change between processes, and a resumed run must draw
     # the same samples
     rng = np.random.default_rng([cfg.seed, zlib.crc32(stage.name.encode()), start])
@@ -302,18 +308,12 @@ def _run_stage(model: ScatterDet, cfg: TrainConfig, stage: StageConfig,
                 frames = depth_batch(scenes, cfg.depth_batch, rng, cfg.photometric)
                 loss, p = _sample_loss(model, cfg, stage, frames, None, rng)
             else:
-                scene_index = int(rng.integers(len(scenes)))
                 draw = None
                 if bank is not None:
-                    # a scene whose every draw is empty is passed over for another
-                    for _ in range(100):
-                        draw = pick_draw(bank[scene_index], cfg.bank_no_box_share, rng)
-                        if draw is not None:
-                            break
-                        scene_index = int(rng.integers(len(scenes)))
-                    if draw is None:
-                        raise ValueError(f"{bank_folder(cfg, out)}: no scene of the feature "
-                                         "bank has a draw with points")
+                    scene_index = usable[int(rng.integers(len(usable)))]
+                    draw = pick_draw(bank[scene_index], cfg.bank_no_box_share, rng)
+                else:
+                    scene_index = int(rng.integers(len(scenes)))
                 scene = scenes[scene_index]
                 tgt = targets[scene.scene_id] if recon else None
                 if draw is not None:

@@ -214,6 +214,29 @@ def test_pick_draw_follows_the_no_box_share():
         assert pick_draw([empty, empty], value, rng) is None
 
 
+def test_stage_3_passes_over_a_scene_whose_draws_are_all_empty(tiny, tmp_path, monkeypatch):
+    import dataclasses
+
+    import train.feature_bank as feature_bank
+    from train.trainer import _run_stage
+
+    cfg = _cfg()
+    torch.manual_seed(0)
+    model = ScatterDet(cfg.model)
+    draws = build_bank(model, [tiny], cfg, tmp_path / "bank", progress=False)[0]
+    empty = [dataclasses.replace(d, points=d.points[:0], features=d.features[:0],
+                                 geometry=None) for d in draws]
+    scenes = [dataclasses.replace(tiny, scene_id="empty"), tiny]
+    stage = StageConfig("detect", 4, 1e-3)
+    monkeypatch.setattr(feature_bank, "build_bank", lambda *a, **k: [empty, draws])
+    with (tmp_path / "log.jsonl").open("a") as log:  # the empty cloud crashed the U-Net
+        _run_stage(model, cfg, stage, scenes, tmp_path / "run", {}, log, False)
+    monkeypatch.setattr(feature_bank, "build_bank", lambda *a, **k: [empty, empty])
+    with (tmp_path / "log.jsonl").open("a") as log, \
+            pytest.raises(ValueError, match="no scene of the feature bank has a draw"):
+        _run_stage(model, cfg, stage, scenes, tmp_path / "run2", {}, log, False)
+
+
 def test_predicted_box_draws_scatter_inside_the_detectors_boxes(tiny, tmp_path):
     """The last bank_predicted_draws of the draws with boxes take the stored 2D detector's
     boxes as they are: one small box a frame gives far fewer points than the ground truth's;
