@@ -208,6 +208,12 @@ class TrainConfig:
     # stage "depth" trains only the depth head on the frozen encoder: the feature maps, and so
     # the 3D stages trained on them, stay valid while the depth gets better
     depth_head_only: bool = False
+    # > 0: stage "depth" trains the encoder and the depth head with the encoder's BatchNorm
+    # statistics kept, plus this weight times the feature maps' drift from the encoder the
+    # stage starts from (mean squared difference over the reference's mean square): the depth
+    # learns new looks while the features that the 2D head and the 3D stages were trained on
+    # stay near where they were
+    feature_anchor: float = 0.0
     # the plane sweep that refines the image stage's depth over each draw's keyframes before
     # it is scattered (runtime.mvdepth.MultiViewDepthParams fields; {} = its defaults), as
     # the runtime does with the bundle's ``multiview_depth``; None = the monocular depth

@@ -122,3 +122,10 @@ def depth_loss(
     ordinal = (bce.sum(dim=1, keepdim=True) * valid).sum() / n
     l1 = ((depth - depth_gt).abs() * valid).sum() / n
     return ordinal + l1, {"ordinal": float(ordinal.detach()), "depth_l1": float(l1.detach())}
+
+
+def feature_drift(features: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
+    """How far ``features`` moved from ``reference`` (both (F, C, h, w)): the mean squared
+    difference over the reference's mean square, so 0.01 is a drift of a tenth of the
+    features' RMS."""
+    return ((features - reference) ** 2).mean() / (reference ** 2).mean().clamp(min=1e-12)

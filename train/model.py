@@ -32,7 +32,7 @@ from runtime.preprocess import stack_class_maps
 from runtime.scene import scale_intrinsics
 from train.config import ModelConfig
 from train.data import Sample
-from train.depth import DepthHead, ImageEncoder, depth_loss
+from train.depth import DepthHead, ImageEncoder, depth_loss, feature_drift
 from train.losses import detection_loss
 from train.point_features import PointFeatureNet
 from train.shape_decoder import ShapeCodeHead, ShapeDecoder
@@ -146,12 +146,15 @@ class ScatterDet(nn.Module):
 
     def forward_sample(
         self, sample: Sample, stage: str, rng: np.random.Generator, oracle_depth: bool = False,
-        max_points: int | None = None,
+        max_points: int | None = None, reference: nn.Module | None = None, anchor: float = 0.0,
     ) -> ForwardOutput:
         """One training (or evaluation) forward of a sample through ``stage``'s losses.
 
         stage "depth": depth loss only; "surface": + surface focal loss; "detect": + VoteNet.
         oracle_depth scatters from the sample's ground-truth depth instead of the prediction.
+        ``reference`` (an :class:`ImageEncoder`, frozen) adds ``anchor`` times the features'
+        drift from its own (:func:`train.depth.feature_drift`), the ``feature_anchor`` of
+        stage 1.
         """
         if stage not in STAGES:
             raise ValueError(f"stage must be one of {STAGES}, got {stage!r}")
@@ -161,6 +164,12 @@ class ScatterDet(nn.Module):
         depth_gt = t(sample.depth).unsqueeze(1)
         depth, logits, feats, sfeats = self.image(images)
         loss, parts = depth_loss(self.image.depth, depth, logits, depth_gt)
+        if reference is not None:
+            with torch.no_grad():
+                ref = reference(images)
+            drift = feature_drift(feats, ref)
+            loss = loss + anchor * drift
+            parts["anchor"] = float(drift.detach())
         if stage == "depth":
             return ForwardOutput(loss=loss, parts=parts)
 

@@ -227,15 +227,18 @@ def _as_pair(out: ForwardOutput) -> tuple[torch.Tensor, dict[str, float]]:
 
 
 def _sample_loss(model: ScatterDet, cfg: TrainConfig, stage: StageConfig, sample: Sample,
-                 targets: Any, rng: np.random.Generator) -> tuple[torch.Tensor, dict[str, float]]:
-    """The loss of one sample of images: the recon head's (``targets`` given) or the stage's."""
+                 targets: Any, rng: np.random.Generator,
+                 reference: torch.nn.Module | None = None) -> tuple[torch.Tensor, dict[str, float]]:
+    """The loss of one sample of images: the recon head's (``targets`` given) or the stage's
+    (with the features' drift from ``reference``, an encoder, under ``cfg.feature_anchor``)."""
     if targets is not None:
         from train.recon import recon_forward
 
         return _as_pair(recon_forward(model, sample, targets, rng,
                                       max_points=cfg.train_max_points))
     return _as_pair(model.forward_sample(sample, stage.name, rng, oracle_depth=cfg.oracle_depth,
-                                         max_points=cfg.train_max_points))
+                                         max_points=cfg.train_max_points,
+                                         reference=reference, anchor=cfg.feature_anchor))
 
 
 def _run_stage(model: ScatterDet, cfg: TrainConfig, stage: StageConfig,
@@ -244,6 +247,10 @@ def _run_stage(model: ScatterDet, cfg: TrainConfig, stage: StageConfig,
     # stage 3 (and recon) on the frozen image and point stages' cached outputs
     cached = stage.name in ("detect", "recon") and cfg.cache_draws > 0
     head_only = stage.name == "depth" and cfg.depth_head_only
+    anchored = stage.name == "depth" and cfg.feature_anchor > 0
+    if anchored and head_only:
+        raise ValueError("feature_anchor trains the encoder, depth_head_only freezes it: set "
+                         "one of them")
     params: list[torch.nn.Parameter] = []
     targets: dict = {}
     for p in model.parameters():  # a depth-head-only stage before this one froze the rest
@@ -256,8 +263,20 @@ def _run_stage(model: ScatterDet, cfg: TrainConfig, stage: StageConfig,
         params = [*model.backbone.parameters(), *model.proposal.parameters()]
     elif head_only:  # the encoder's BatchNorm statistics stay those the 3D stages know
         params = train_only(model, model.image.depth)
+    elif anchored:  # the encoder and the depth head, held near the encoder as it is now
+        params = [*train_only(model, model.image.encoder), *model.image.depth.parameters()]
+        for p in model.image.depth.parameters():
+            p.requires_grad_(True)
     else:
         params = list(model.parameters())
+    # the encoder this stage starts from, before a resumed run loads its last checkpoint
+    reference = None
+    if anchored:
+        import copy
+
+        reference = copy.deepcopy(model.image.encoder).eval()
+        for p in reference.parameters():
+            p.requires_grad_(False)
     opt = torch.optim.Adam(params, lr=stage.lr)
     start = 0
     if state.get("stage") == stage.name and (out / "last.safetensors").exists():
@@ -279,15 +298,17 @@ def _run_stage(model: ScatterDet, cfg: TrainConfig, stage: StageConfig,
     # crc32, not hash(): str hashes change between processes, and a resumed run must draw
     # the same samples
     rng = np.random.default_rng([cfg.seed, zlib.crc32(stage.name.encode()), start])
-    model.train(not (recon or cached or head_only))
-    if head_only:
+    model.train(not (recon or cached or head_only or anchored))
+    if head_only or anchored:
         model.image.depth.train()
+    if anchored:
+        model.image.encoder.train()
     if recon:
         model.shape_head.train()
     elif cached:
         model.backbone.train()
         model.proposal.train()
-    if stage.name != "depth" and cfg.freeze_image_bn:
+    if (stage.name != "depth" and cfg.freeze_image_bn) or anchored:
         for m in model.image.modules():
             if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
                 m.eval()
@@ -306,7 +327,7 @@ def _run_stage(model: ScatterDet, cfg: TrainConfig, stage: StageConfig,
         for _ in range(batch):
             if stage.name == "depth":
                 frames = depth_batch(scenes, cfg.depth_batch, rng, cfg.photometric)
-                loss, p = _sample_loss(model, cfg, stage, frames, None, rng)
+                loss, p = _sample_loss(model, cfg, stage, frames, None, rng, reference)
             else:
                 draw = None
                 if bank is not None:
@@ -343,7 +364,8 @@ def _run_stage(model: ScatterDet, cfg: TrainConfig, stage: StageConfig,
                  **{k: float(np.mean(v)) for k, v in merged.items()}}
         for k, v in parts.items():
             avg[k] = v if k not in avg else 0.9 * avg[k] + 0.1 * v
-        shown = ("loss", "depth_l1", "surface", "vote", "objectness", "center", "code", "occ")
+        shown = ("loss", "depth_l1", "anchor", "surface", "vote", "objectness", "center", "code",
+                 "occ")
         bar.set_postfix({k: f"{avg[k]:.3g}" for k in shown if k in avg})
         if (step + 1) % cfg.log_every == 0 or step + 1 == stage.steps:
             rec = {"stage": stage.name, "step": step + 1, "lr": _lr_at(stage, step),

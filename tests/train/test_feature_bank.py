@@ -188,6 +188,53 @@ def test_depth_head_only_stage_leaves_the_encoder_and_its_statistics_alone(tiny,
                            model.state_dict()["image.encoder.stem.0.0.weight"])
 
 
+def test_anchored_depth_stage_keeps_statistics_and_holds_the_features(tiny, tmp_path):
+    import dataclasses
+    import json
+
+    from train.depth import feature_drift
+    from train.trainer import _run_stage
+
+    base = dataclasses.replace(_cfg(), depth_batch=4, cache_draws=0)
+    images = torch.from_numpy(tiny.images[:4]).permute(0, 3, 1, 2).float() / 255.0
+
+    def run(anchor: float, tag: str) -> float:
+        torch.manual_seed(0)
+        model = ScatterDet(base.model)
+        before = {k: v.clone() for k, v in model.state_dict().items()}
+        model.eval()
+        with torch.no_grad():
+            ref = model.image.encoder(images)
+        cfg = dataclasses.replace(base, feature_anchor=anchor)
+        folder = tmp_path / tag
+        folder.mkdir()
+        with (folder / "log.jsonl").open("a") as log:
+            _run_stage(model, dataclasses.replace(cfg, log_every=1),
+                       StageConfig("depth", 6, 3e-2), [tiny], folder, {}, log, False)
+        after = model.state_dict()
+        changed = {k for k in before if not torch.equal(before[k], after[k])}
+        if anchor:
+            # the encoder's and the depth head's weights train, no BatchNorm statistic moves,
+            # nothing outside the image stage's encoder and depth head changes
+            assert any(k.startswith("image.encoder.") for k in changed)
+            assert any(k.startswith("image.depth.") for k in changed)
+            assert all(k.startswith(("image.encoder.", "image.depth.")) for k in changed)
+            assert not [k for k in changed if k.endswith(("running_mean", "running_var"))]
+            rows = [json.loads(x) for x in (folder / "log.jsonl").read_text().splitlines()]
+            assert rows[0]["anchor"] == pytest.approx(0.0, abs=1e-9)  # starts at its reference
+            assert rows[-1]["anchor"] > 0
+        model.eval()
+        with torch.no_grad():
+            return float(feature_drift(model.image.encoder(images), ref))
+
+    held, free = run(1e3, "held"), run(1e-6, "free")
+    assert held < 0.5 * free, (held, free)
+    with pytest.raises(ValueError, match="feature_anchor"):
+        cfg = dataclasses.replace(base, feature_anchor=1.0, depth_head_only=True)
+        _run_stage(ScatterDet(cfg.model), cfg, StageConfig("depth", 1), [tiny], tmp_path, {},
+                   None, False)
+
+
 def test_pick_draw_follows_the_no_box_share():
     def draw(boxes: bool) -> BankDraw:
         return BankDraw(np.zeros((1, 3), np.float32), np.zeros((1, 2), np.float16), None,
