@@ -103,7 +103,7 @@ def stages_section(ctx: BenchContext) -> Section:
                    ("p95_ms", "p95 ms"), ("share", "% of total p50"), ("inputs", "inputs")]
     sec.data = {"frames": frames, "glue_share_p50": share["p50"], "glue_share_p95": share["p95"],
                 "glue_steps_share_p50": steps_share["p50"],
-                "runs": runs, "runs_by_scene": by_scene, "inputs": infos}
+                "runs_by_scene": by_scene, "inputs": infos}  # the rows' runs: by_scene[0]
     _mesh_row(ctx, det, sec)
     _no_box_rows(ctx, det, sec)
     _images_only_rows(ctx, det, sec)
