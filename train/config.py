@@ -214,6 +214,9 @@ class TrainConfig:
     # learns new looks while the features that the 2D head and the 3D stages were trained on
     # stay near where they were
     feature_anchor: float = 0.0
+    # > 0: stage 1's depth loss adds this weight times the mean |log predicted - log true|
+    # (train.depth.depth_loss), which weighs near pixels as AbsRel does
+    depth_log_weight: float = 0.0
     # the plane sweep that refines the image stage's depth over each draw's keyframes before
     # it is scattered (runtime.mvdepth.MultiViewDepthParams fields; {} = its defaults), as
     # the runtime does with the bundle's ``multiview_depth``; None = the monocular depth

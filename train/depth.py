@@ -109,8 +109,11 @@ def depth_loss(
     depth: torch.Tensor,
     logits: torch.Tensor,
     depth_gt: torch.Tensor,
+    log_weight: float = 0.0,
 ) -> tuple[torch.Tensor, dict[str, float]]:
-    """The paper's Eq. 2: ``L_ordinal + |D + D' - D*|`` over valid ground-truth pixels.
+    """The paper's Eq. 2: ``L_ordinal + |D + D' - D*|`` over valid ground-truth pixels, plus
+    ``log_weight`` times ``|log(D + D') - log(D*)|``, a relative error that weighs near
+    pixels as much as far ones (the L1 in metres weighs far ones; AbsRel weighs near ones).
 
     depth, depth_gt: (F, 1, h, w) metres (0 in depth_gt = no measurement);
     logits: (F, K-1, h, w). Returns the loss and its parts for logging.
@@ -121,7 +124,14 @@ def depth_loss(
     bce = Fn.binary_cross_entropy_with_logits(logits, target, reduction="none")
     ordinal = (bce.sum(dim=1, keepdim=True) * valid).sum() / n
     l1 = ((depth - depth_gt).abs() * valid).sum() / n
-    return ordinal + l1, {"ordinal": float(ordinal.detach()), "depth_l1": float(l1.detach())}
+    loss = ordinal + l1
+    parts = {"ordinal": float(ordinal.detach()), "depth_l1": float(l1.detach())}
+    if log_weight > 0:
+        safe = torch.where(valid, depth_gt, torch.ones_like(depth_gt))
+        log_l1 = ((torch.log(depth.clamp(min=1e-3)) - torch.log(safe)).abs() * valid).sum() / n
+        loss = loss + log_weight * log_l1
+        parts["depth_log_l1"] = float(log_l1.detach())
+    return loss, parts
 
 
 def feature_drift(features: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:

@@ -147,6 +147,7 @@ class ScatterDet(nn.Module):
     def forward_sample(
         self, sample: Sample, stage: str, rng: np.random.Generator, oracle_depth: bool = False,
         max_points: int | None = None, reference: nn.Module | None = None, anchor: float = 0.0,
+        log_weight: float = 0.0,
     ) -> ForwardOutput:
         """One training (or evaluation) forward of a sample through ``stage``'s losses.
 
@@ -154,7 +155,7 @@ class ScatterDet(nn.Module):
         oracle_depth scatters from the sample's ground-truth depth instead of the prediction.
         ``reference`` (an :class:`ImageEncoder`, frozen) adds ``anchor`` times the features'
         drift from its own (:func:`train.depth.feature_drift`), the ``feature_anchor`` of
-        stage 1.
+        stage 1; ``log_weight`` is the depth loss's relative term (``depth_log_weight``).
         """
         if stage not in STAGES:
             raise ValueError(f"stage must be one of {STAGES}, got {stage!r}")
@@ -163,7 +164,7 @@ class ScatterDet(nn.Module):
         images = t(sample.images)
         depth_gt = t(sample.depth).unsqueeze(1)
         depth, logits, feats, sfeats = self.image(images)
-        loss, parts = depth_loss(self.image.depth, depth, logits, depth_gt)
+        loss, parts = depth_loss(self.image.depth, depth, logits, depth_gt, log_weight)
         if reference is not None:
             with torch.no_grad():
                 ref = reference(images)

@@ -238,7 +238,8 @@ def _sample_loss(model: ScatterDet, cfg: TrainConfig, stage: StageConfig, sample
                                       max_points=cfg.train_max_points))
     return _as_pair(model.forward_sample(sample, stage.name, rng, oracle_depth=cfg.oracle_depth,
                                          max_points=cfg.train_max_points,
-                                         reference=reference, anchor=cfg.feature_anchor))
+                                         reference=reference, anchor=cfg.feature_anchor,
+                                         log_weight=cfg.depth_log_weight))
 
 
 def _run_stage(model: ScatterDet, cfg: TrainConfig, stage: StageConfig,
@@ -364,8 +365,8 @@ def _run_stage(model: ScatterDet, cfg: TrainConfig, stage: StageConfig,
                  **{k: float(np.mean(v)) for k, v in merged.items()}}
         for k, v in parts.items():
             avg[k] = v if k not in avg else 0.9 * avg[k] + 0.1 * v
-        shown = ("loss", "depth_l1", "anchor", "surface", "vote", "objectness", "center", "code",
-                 "occ")
+        shown = ("loss", "depth_l1", "depth_log_l1", "anchor", "surface", "vote", "objectness",
+                 "center", "code", "occ")
         bar.set_postfix({k: f"{avg[k]:.3g}" for k in shown if k in avg})
         if (step + 1) % cfg.log_every == 0 or step + 1 == stage.steps:
             rec = {"stage": stage.name, "step": step + 1, "lr": _lr_at(stage, step),

@@ -1,4 +1,7 @@
-"""The VoteNet loss's vote term: per-seed mean by default, per-object mean on request."""
+"""The VoteNet loss's vote term (per-seed mean by default, per-object mean on request), and
+the depth loss's relative term."""
+
+import math
 
 import pytest
 import torch
@@ -55,3 +58,22 @@ def test_object_mean_gradient_weighs_objects_alike() -> None:
     g = votes.grad[:, 0].abs()
     # the lone seed of the small object carries as much as all nine of the large one
     assert float(g[9]) == pytest.approx(float(g[:9].sum()))
+
+
+def test_depth_loss_relative_term_weighs_near_pixels_as_far_ones():
+    from train.config import ModelConfig
+    from train.depth import DepthHead, depth_loss
+
+    head = DepthHead(ModelConfig())
+    gt = torch.tensor([1.0, 4.0, 0.0]).view(1, 1, 1, 3)  # the last pixel has no measurement
+    pred = torch.tensor([1.5, 6.0, 9.0]).view(1, 1, 1, 3)  # both measured ones 50% too far
+    logits = torch.zeros(1, head.edges.numel() - 2, 1, 3)
+    base, parts = depth_loss(head, pred, logits, gt)
+    assert "depth_log_l1" not in parts
+    loss, parts = depth_loss(head, pred, logits, gt, log_weight=2.0)
+    # the metres L1 is four times larger at 4 m; the relative term is the same at both
+    assert parts["depth_l1"] == pytest.approx((0.5 + 2.0) / 2)
+    assert parts["depth_log_l1"] == pytest.approx(math.log(1.5), rel=1e-5)
+    assert float(loss - base) == pytest.approx(2.0 * math.log(1.5), rel=1e-5)
+    exact, parts = depth_loss(head, gt.clamp(min=0.5), logits, gt, log_weight=2.0)
+    assert parts["depth_log_l1"] == pytest.approx(0.0, abs=1e-6)
