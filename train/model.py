@@ -272,14 +272,16 @@ class ScatterDet(nn.Module):
         return det, parts, prop, v.frame.motion
 
 
-def train_only(model: nn.Module, part: nn.Module) -> list[nn.Parameter]:
-    """Everything of ``model`` but ``part`` frozen and in eval mode (BatchNorm statistics
-    included), ``part`` trainable and in train mode; returns ``part``'s parameters."""
+def train_only(model: nn.Module, *parts: nn.Module) -> list[nn.Parameter]:
+    """Everything of ``model`` but ``parts`` frozen and in eval mode (BatchNorm statistics
+    included), ``parts`` trainable and in train mode; returns their parameters."""
     model.eval()
     for p in model.parameters():
         p.requires_grad_(False)
-    part.train()
-    params = list(part.parameters())
+    params = []
+    for part in parts:
+        part.train()
+        params.extend(part.parameters())
     for p in params:
         p.requires_grad_(True)
     return params

@@ -265,9 +265,7 @@ def _run_stage(model: ScatterDet, cfg: TrainConfig, stage: StageConfig,
     elif head_only:  # the encoder's BatchNorm statistics stay those the 3D stages know
         params = train_only(model, model.image.depth)
     elif anchored:  # the encoder and the depth head, held near the encoder as it is now
-        params = [*train_only(model, model.image.encoder), *model.image.depth.parameters()]
-        for p in model.image.depth.parameters():
-            p.requires_grad_(True)
+        params = train_only(model, model.image.encoder, model.image.depth)
     else:
         params = list(model.parameters())
     # the encoder this stage starts from, before a resumed run loads its last checkpoint
