@@ -36,6 +36,13 @@ Per keyframe:
    anchors where they lie within that relative band of its own local estimate: a keyframe the
    sweep missed takes its factor from what its neighbours matched. A keyframe without a
    neighbour has no confident cell of its own; where no keyframe has one, the prior stays.
+5. **Further passes** (``passes`` > 1): the sweep runs again over the same hypotheses, now
+   around the fused depth and only over the cells still unsure (``sweep_costs(...,
+   active=)``). Where the prior was off by more than the range, the fill has often brought
+   the cell within it. The new confident cells join the earlier ones (which keep their
+   depth; ``min_share`` counts both), and the fusion is redone from the prior. Another look
+   than the image stage's training leaves many more cells out of the range: on the broad
+   synthetic style a third of them, against 4% on val (docs/MODEL.md, "A second pass").
 
 Pixel convention (``shared/FORMAT.md``): pixel ``(u, v)`` covers ``[u, u+1) x [v, v+1)``, its
 centre is ``(u + 0.5, v + 0.5)``, and ``K`` maps camera points to those coordinates.
@@ -83,6 +90,7 @@ class MultiViewDepthParams:
     fuse_strength: float = 0.01
     propagate: float = 0.0
     window_step: int = 1
+    passes: int = 1
 
     @classmethod
     def from_mapping(cls, data: Mapping[str, Any], where: str = "multiview_depth"
@@ -97,11 +105,11 @@ class MultiViewDepthParams:
         if unknown:
             raise ValueError(f"{where}: unknown parameters {unknown}; known: {sorted(known)}")
         vals = dict(data)
-        for name in ("neighbours", "hypotheses", "margin", "window_step"):
+        for name in ("neighbours", "hypotheses", "margin", "window_step", "passes"):
             if name in vals:
                 v = vals[name]
                 low = {"margin": 0, "hypotheses": 3}.get(name, 1)
-                high = 4 if name == "window_step" else 256
+                high = 4 if name in ("window_step", "passes") else 256
                 if isinstance(v, bool) or not isinstance(v, int) or not low <= v <= high:
                     raise ValueError(f"{where}.{name} must be an integer in [{low}, {high}], "
                                      f"got {v!r}")
@@ -207,8 +215,8 @@ def choose_neighbours(poses: np.ndarray, K: np.ndarray, image_size: tuple[int, i
 @kernel
 def _sweep_kernel(grey: np.ndarray, prior_up: np.ndarray, M: np.ndarray, B: np.ndarray,
                   nbrs: np.ndarray, scales: np.ndarray, cell: int, margin: int, step: int,
-                  min_texture: float, i0: int, i1: int, cost: np.ndarray, seen: np.ndarray,
-                  texture: np.ndarray) -> None:
+                  min_texture: float, active: np.ndarray, i0: int, i1: int, cost: np.ndarray,
+                  seen: np.ndarray, texture: np.ndarray) -> None:
     """Keyframes i0..i1-1 of :func:`sweep_costs` into cost, seen, texture (zeros given)."""
     F, H, W = grey.shape
     h, w = H // cell, W // cell
@@ -218,6 +226,10 @@ def _sweep_kernel(grey: np.ndarray, prior_up: np.ndarray, M: np.ndarray, B: np.n
     inside = np.zeros((H, W), np.bool_)  # only the sampled pixels are ever set
     need = np.zeros((H, W), np.bool_)  # in the window of a cell that gets a cost
     todo = np.zeros((h, w), np.bool_)
+    # per image row the columns [row_lo, row_hi) that hold every needed pixel; only those
+    # are carried and summed (a row outside every window is skipped: no cell reads it)
+    row_lo = np.empty(H, np.int64)
+    row_hi = np.empty(H, np.int64)
     ax = np.empty((H, W), np.float64)
     ay = np.empty((H, W), np.float64)
     az = np.empty((H, W), np.float64)
@@ -253,14 +265,19 @@ def _sweep_kernel(grey: np.ndarray, prior_up: np.ndarray, M: np.ndarray, B: np.n
                 srr[cy, cx] = b
                 cnt[cy, cx] = m
                 texture[i, cy, cx] = b / m - (a / m) * (a / m)
-                todo[cy, cx] = texture[i, cy, cx] >= min_texture
+                todo[cy, cx] = texture[i, cy, cx] >= min_texture and active[i, cy, cx]
         need[:, :] = False
+        row_lo[:] = W
+        row_hi[:] = 0
         for cy in range(h):
             for cx in range(w):
                 if todo[cy, cx]:
                     y0, y1 = max(cy * cell - margin, 0), min(cy * cell + cell + margin, H)
                     x0, x1 = max(cx * cell - margin, 0), min(cx * cell + cell + margin, W)
                     need[y0:y1, x0:x1] = True
+                    for y in range(y0, y1):
+                        row_lo[y] = min(row_lo[y], x0)
+                        row_hi[y] = max(row_hi[y], x1)
         for k in range(n):
             j = nbrs[i, k]
             if j < 0:
@@ -269,7 +286,7 @@ def _sweep_kernel(grey: np.ndarray, prior_up: np.ndarray, M: np.ndarray, B: np.n
             b0, b1, b2 = B[i, k, 0], B[i, k, 1], B[i, k, 2]
             for y in range(0, H, step):
                 py = y + 0.5
-                for x in range(0, W, step):
+                for x in range(row_lo[y] + (-row_lo[y]) % step, row_hi[y], step):
                     px = x + 0.5
                     d = prior_up[i, y, x]
                     ax[y, x] = d * (M[i, k, 0, 0] * px + M[i, k, 0, 1] * py + M[i, k, 0, 2])
@@ -278,7 +295,7 @@ def _sweep_kernel(grey: np.ndarray, prior_up: np.ndarray, M: np.ndarray, B: np.n
             for s in range(S):
                 sc = scales[s]
                 for y in range(0, H, step):
-                    for x in range(0, W, step):
+                    for x in range(row_lo[y] + (-row_lo[y]) % step, row_hi[y], step):
                         if not need[y, x]:
                             inside[y, x] = False
                             continue
@@ -304,11 +321,18 @@ def _sweep_kernel(grey: np.ndarray, prior_up: np.ndarray, M: np.ndarray, B: np.n
                 # sampled columns), differenced at each cell column's window; then each
                 # cell's sampled rows added (the other rows' sums stay zero)
                 for y in range(0, H, step):
+                    lo, hi = row_lo[y], row_hi[y]
+                    if hi <= lo:
+                        continue
                     a1 = 0.0
                     a2 = 0.0
                     a3 = 0.0
                     a4 = 0.0
-                    for x in range(W):
+                    p_w[lo] = 0.0
+                    p_ww[lo] = 0.0
+                    p_rw[lo] = 0.0
+                    p_in[lo] = 0.0
+                    for x in range(lo, hi):
                         if inside[y, x]:  # False off the sampled columns (never set)
                             q = warped[y, x]
                             a1 += q
@@ -321,6 +345,8 @@ def _sweep_kernel(grey: np.ndarray, prior_up: np.ndarray, M: np.ndarray, B: np.n
                         p_in[x + 1] = a4
                     for cx in range(w):
                         x0, x1 = max(cx * cell - margin, 0), min(cx * cell + cell + margin, W)
+                        if x0 < lo or x1 > hi:
+                            continue  # no cell that gets a cost reads this window's row
                         r_w[y, cx] = p_w[x1] - p_w[x0]
                         r_ww[y, cx] = p_ww[x1] - p_ww[x0]
                         r_rw[y, cx] = p_rw[x1] - p_rw[x0]
@@ -390,8 +416,8 @@ def _check_inputs(grey: np.ndarray, prior_up: np.ndarray, K: np.ndarray, poses: 
 
 def sweep_costs(grey: np.ndarray, prior_up: np.ndarray, K: np.ndarray, poses: np.ndarray,
                 nbrs: np.ndarray, scales: np.ndarray, cell: int, margin: int,
-                threads: int = 1, step: int = 1, min_texture: float | None = None
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                threads: int = 1, step: int = 1, min_texture: float | None = None,
+                active: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The cost volume of F keyframes at feature resolution (compiled).
 
     grey: (F, H, W) float32 network images in [0, 1]; prior_up: (F, H, W) metres, the prior
@@ -403,7 +429,9 @@ def sweep_costs(grey: np.ndarray, prior_up: np.ndarray, K: np.ndarray, poses: np
     column of the image (1: all; 2 a quarter of the warps, as sparse window patterns in
     PatchMatch stereo); min_texture: cells whose texture is below it get no cost (cost and
     seen stay 0), and pixels in no other cell's window are not warped: :func:`decide` never
-    trusts such a cell, so its matching is work for nothing (None: every cell). Returns
+    trusts such a cell, so its matching is work for nothing (None: every cell); active:
+    (F, h, w) bool, the cells to match (None: all), the others handled as those under
+    min_texture (a later pass matches only the cells the earlier ones left unsure). Returns
     cost (F, S, h, w) float32 the sum over the neighbours that see the whole window of 1 -
     NCC, seen (F, S, h, w) float32 their number, texture (F, h, w) float32 the grey variance
     over each window (all over the pixels taken).
@@ -421,14 +449,15 @@ def sweep_costs(grey: np.ndarray, prior_up: np.ndarray, K: np.ndarray, poses: np
     cost = np.zeros((f, len(sc), h, w), np.float32)
     seen = np.zeros((f, len(sc), h, w), np.float32)
     texture = np.zeros((f, h, w), np.float32)
+    act = _active_cells(active, (f, h, w))
     span_len = max(1, math.ceil(f / (2 * max(threads, 1))))  # two spans per thread
     chunks = [(a, min(a + span_len, f)) for a in range(0, f, span_len)]
 
     skip = -1.0 if min_texture is None else float(min_texture)
 
     def run(span: tuple[int, int]) -> None:
-        _sweep_kernel(g, p, M, B, nb, sc, int(cell), int(margin), int(step), skip, span[0],
-                      span[1], cost, seen, texture)
+        _sweep_kernel(g, p, M, B, nb, sc, int(cell), int(margin), int(step), skip, act,
+                      span[0], span[1], cost, seen, texture)
 
     if threads > 1 and len(chunks) > 1:
         list(shared_thread_pool("scatterdet-sweep", threads).map(run, chunks))
@@ -438,9 +467,20 @@ def sweep_costs(grey: np.ndarray, prior_up: np.ndarray, K: np.ndarray, poses: np
     return cost, seen, texture
 
 
+def _active_cells(active: np.ndarray | None, shape: tuple[int, int, int]) -> np.ndarray:
+    """The (F, h, w) bool mask of the cells to match (all of them for None)."""
+    if active is None:
+        return np.ones(shape, np.bool_)
+    act = np.ascontiguousarray(active, np.bool_)
+    if act.shape != shape:
+        raise ValueError(f"active must have the cost grid's shape {shape}, got {act.shape}")
+    return act
+
+
 def sweep_costs_reference(grey: np.ndarray, prior_up: np.ndarray, K: np.ndarray,
                           poses: np.ndarray, nbrs: np.ndarray, scales: np.ndarray, cell: int,
-                          margin: int, step: int = 1, min_texture: float | None = None
+                          margin: int, step: int = 1, min_texture: float | None = None,
+                          active: np.ndarray | None = None
                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """:func:`sweep_costs` in plain numpy (the tests' reference; slow)."""
     g = np.asarray(grey, np.float64)
@@ -448,6 +488,7 @@ def sweep_costs_reference(grey: np.ndarray, prior_up: np.ndarray, K: np.ndarray,
     _check_inputs(g, prior_up, K, poses, nbrs, cell, step)
     h, w = H // cell, W // cell
     S = len(scales)
+    act = _active_cells(active, (f, h, w))
     M, B = _warp_matrices(np.asarray(K, np.float64), np.asarray(poses, np.float64), nbrs)
     ys, xs = np.mgrid[0:H, 0:W].astype(np.float64)
     pix = np.stack([xs + 0.5, ys + 0.5, np.ones_like(xs)], -1)  # (H, W, 3)
@@ -482,8 +523,8 @@ def sweep_costs_reference(grey: np.ndarray, prior_up: np.ndarray, K: np.ndarray,
                 warped = ((1 - fv) * ((1 - fu) * img[vi, ui] + fu * img[vi, ui + 1])
                           + fv * ((1 - fu) * img[vi + 1, ui] + fu * img[vi + 1, ui + 1]))
                 for cy, cx, sy, sx in windows:
-                    if not ok[sy, sx].all() or (min_texture is not None
-                                                and texture[i, cy, cx] < min_texture):
+                    if not ok[sy, sx].all() or not act[i, cy, cx] or (
+                            min_texture is not None and texture[i, cy, cx] < min_texture):
                         continue
                     r, q2 = g[i][sy, sx].ravel(), warped[sy, sx].ravel()
                     cov = ((r - r.mean()) * (q2 - q2.mean())).sum()
@@ -495,13 +536,16 @@ def sweep_costs_reference(grey: np.ndarray, prior_up: np.ndarray, K: np.ndarray,
 
 
 def decide(cost: np.ndarray, seen: np.ndarray, texture: np.ndarray, prior: np.ndarray,
-           scales: np.ndarray, params: MultiViewDepthParams) -> tuple[np.ndarray, np.ndarray]:
+           scales: np.ndarray, params: MultiViewDepthParams, already: np.ndarray | None = None
+           ) -> tuple[np.ndarray, np.ndarray]:
     """The sweep's depth and where it is confident.
 
     cost, seen: (F, S, h, w) of :func:`sweep_costs`; texture: (F, h, w); prior: (F, h, w)
-    metres; scales: (S,). Returns depth (F, h, w) float32 metres (the parabola's minimum
-    between the best plane's neighbours) and confident (F, h, w) bool (see the module
-    docstring; a keyframe under ``min_share`` confident cells has none).
+    metres; scales: (S,); already: (F, h, w) bool, cells an earlier pass made confident,
+    which count towards ``min_share`` (None: none). Returns depth (F, h, w) float32 metres
+    (the parabola's minimum between the best plane's neighbours) and confident (F, h, w)
+    bool (see the module docstring; a keyframe under ``min_share`` confident cells, those
+    of ``already`` included, has no new one).
     """
     S = len(scales)
     mean = np.where(seen > 0, cost / np.maximum(seen, 1.0), 2.0)  # (F, S, h, w)
@@ -517,7 +561,8 @@ def decide(cost: np.ndarray, seen: np.ndarray, texture: np.ndarray, prior: np.nd
     depth = prior * np.exp(log_s[b] + off * (log_s[1] - log_s[0]))
     confident = ((1.0 - c_best > params.min_ncc) & (c_far - c_best > params.min_margin)
                  & (best > 0) & (best < S - 1) & (texture > params.min_texture))
-    weak = confident.reshape(len(confident), -1).mean(axis=1) < params.min_share
+    total = confident if already is None else confident | already
+    weak = total.reshape(len(confident), -1).mean(axis=1) < params.min_share
     confident[weak] = False
     return depth.astype(np.float32), confident
 
@@ -554,13 +599,41 @@ def multiview_depth(depth: np.ndarray, images: np.ndarray, K_net: np.ndarray,
     safe = np.where(np.isfinite(prior) & (prior > 0), prior, 0.0).astype(np.float32)
     up = np.stack([cv2.resize(d, (W, H), interpolation=cv2.INTER_LINEAR) for d in safe])
     scales = params.scales()
+    grey = grey_images(imgs)
     # decide trusts a cell only where its float32 texture exceeds min_texture; the margin
     # under it covers that rounding, so no cell decide could trust is skipped
-    cost, seen, texture = sweep_costs(grey_images(imgs), up, K, P, nbrs, scales, stride,
-                                      params.margin, threads, params.window_step,
-                                      params.min_texture - 1e-6 * abs(params.min_texture))
+    skip = params.min_texture - 1e-6 * abs(params.min_texture)
+    cost, seen, texture = sweep_costs(grey, up, K, P, nbrs, scales, stride, params.margin,
+                                      threads, params.window_step, skip)
     swept, confident = decide(cost, seen, texture, safe, scales, params)
     confident &= safe > 0
+    fused, scale = _fuse(prior, safe, swept, confident, K, P, stride, params)
+    for _ in range(params.passes - 1):
+        if not confident.any():
+            break
+        # another sweep around the fused depth, over the cells still unsure: where the
+        # prior was off by more than the range, the fill has brought many within it
+        centre = np.where(safe > 0, fused, 0.0).astype(np.float32)
+        centre_up = np.stack([cv2.resize(d, (W, H), interpolation=cv2.INTER_LINEAR)
+                              for d in centre])
+        cost, seen, texture = sweep_costs(grey, centre_up, K, P, nbrs, scales, stride,
+                                          params.margin, threads, params.window_step, skip,
+                                          active=~confident)
+        again, more = decide(cost, seen, texture, centre, scales, params, already=confident)
+        more &= ~confident & (safe > 0)
+        if not more.any():
+            break
+        swept = np.where(more, again, swept).astype(np.float32)
+        confident = confident | more
+        fused, scale = _fuse(prior, safe, swept, confident, K, P, stride, params)
+    return MultiViewDepth(fused, confident, nbrs, scale)
+
+
+def _fuse(prior: np.ndarray, safe: np.ndarray, swept: np.ndarray, confident: np.ndarray,
+          K: np.ndarray, P: np.ndarray, stride: int, params: MultiViewDepthParams
+          ) -> tuple[np.ndarray, float]:
+    """The fused depth (F, h, w) float32 of :func:`multiview_depth` (the module docstring's
+    step 4) and the scene's factor, from the sweep's depth and where it is confident."""
     scale = 1.0
     if params.fuse != "prior" and confident.any():
         scale = float(np.median(swept[confident] / safe[confident]))
@@ -582,8 +655,7 @@ def multiview_depth(depth: np.ndarray, images: np.ndarray, K_net: np.ndarray,
                                    params.fuse_strength)
     else:
         fill = prior * np.float32(scale)
-    fused = np.where(confident, swept, fill).astype(np.float32)
-    return MultiViewDepth(fused, confident, nbrs, scale)
+    return np.where(confident, swept, fill).astype(np.float32), scale
 
 
 def local_ratio(swept: np.ndarray, prior: np.ndarray, confident: np.ndarray, scale: float,

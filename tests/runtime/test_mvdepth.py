@@ -118,6 +118,56 @@ def test_textureless_cells_are_skipped_and_the_others_keep_their_cost(step):
     assert full[1][low_s].max() > 0  # without the skip those cells were matched
 
 
+@pytest.mark.parametrize("step", [1, 2])
+def test_an_active_mask_matches_only_its_cells_as_they_were_matched(step):
+    grey, prior, Kc, poses = _random_inputs(4)
+    nbrs = np.array([[1, 2], [0, 2], [1, 0]])
+    scales = np.geomspace(0.7, 1.4, 6)
+    full = sweep_costs(grey, prior, Kc, poses, nbrs, scales, 4, 2, step=step)
+    active = np.random.default_rng(1).random(full[2].shape) < 0.2
+    active[1] = False  # a keyframe with nothing left to match
+    got = sweep_costs(grey, prior, Kc, poses, nbrs, scales, 4, 2, threads=2, step=step,
+                      active=active)
+    want = sweep_costs_reference(grey, prior, Kc, poses, nbrs, scales, 4, 2, step,
+                                 active=active)
+    for g, w in zip(got, want):
+        np.testing.assert_allclose(g, w, rtol=1e-4, atol=1e-4)
+    on = np.broadcast_to(active[:, None], got[0].shape)
+    np.testing.assert_allclose(got[0][on], full[0][on], rtol=1e-6, atol=1e-6)
+    np.testing.assert_array_equal(got[1][on], full[1][on])
+    assert (got[1][~on] == 0).all() and full[1][~on].max() > 0
+    np.testing.assert_array_equal(got[2], full[2])  # the texture is every cell's
+    with pytest.raises(ValueError, match="active must have the cost grid's shape"):
+        sweep_costs(grey, prior, Kc, poses, nbrs, scales, 4, 2, active=active[:, 1:])
+
+
+def test_a_second_pass_matches_cells_whose_prior_was_out_of_the_range():
+    images, Ks, poses = _plane_scene(2.0)
+    f, h, w = len(images), H // CELL, W // CELL
+    prior = np.full((f, h, w), 2.3, np.float32)
+    prior[:, :, w // 2:] = 3.2  # 0.63 of the truth: below the range of 0.7-1.4x
+    one = MultiViewDepthParams(neighbours=2, hypotheses=16, scale_range=(0.7, 1.4),
+                               fuse="local", fuse_sigma=2.0, propagate=0.5)
+    first = multiview_depth(prior, images, Ks, poses, one)
+    right = np.zeros((f, h, w), bool)
+    right[:, 2:-2, w // 2 + 2:-2] = True
+    assert first.confident[~right].mean() > 0.3
+    assert first.confident[right].mean() < 0.05
+    two = multiview_depth(prior, images, Ks, poses,
+                          MultiViewDepthParams(**{**one.to_mapping(), "scale_range": (0.7, 1.4),
+                                                  "passes": 2}))
+    # the first pass's cells stay as they were; the fill brought the right half within the
+    # range, and the second pass matched it there
+    assert (two.confident >= first.confident).all()
+    np.testing.assert_array_equal(two.depth[first.confident], first.depth[first.confident])
+    assert two.confident[right].mean() > 0.3
+    err = np.abs(two.depth / 2.0 - 1.0)
+    new = err[two.confident & right]
+    assert np.median(new) < 0.02 and (new < 0.03).mean() > 0.85
+    assert np.abs(two.depth[right] / 2.0 - 1.0).mean() < np.abs(
+        first.depth[right] / 2.0 - 1.0).mean() / 2
+
+
 def test_the_sweep_finds_a_textured_planes_depth_from_a_prior_15_percent_too_far():
     images, Ks, poses = _plane_scene(2.0)
     prior = np.full((len(images), H // CELL, W // CELL), 2.3, np.float32)
@@ -205,7 +255,9 @@ def test_params_round_trip_and_refuse_what_is_malformed():
                        ({"fuse": "all"}, "fuse must be 'scene', 'prior' or 'local'"),
                        ({"fuse_sigma": 0}, "fuse_sigma and fuse_strength must be positive"),
                        ({"propagate": -0.1}, "propagate must be 0"),
-                       ({"propagate": "yes"}, "propagate must be a finite number")):
+                       ({"propagate": "yes"}, "propagate must be a finite number"),
+                       ({"passes": 0}, r"passes must be an integer in \[1, 4\]"),
+                       ({"passes": 5}, r"passes must be an integer in \[1, 4\]")):
         with pytest.raises(ValueError, match=match):
             MultiViewDepthParams.from_mapping(bad)
     with pytest.raises(ValueError, match="must be an object"):
