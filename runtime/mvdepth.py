@@ -597,23 +597,17 @@ def multiview_depth(depth: np.ndarray, images: np.ndarray, K_net: np.ndarray,
     if not (nbrs >= 0).any():
         return MultiViewDepth(prior.copy(), confident, nbrs, 1.0)
     safe = np.where(np.isfinite(prior) & (prior > 0), prior, 0.0).astype(np.float32)
-    up = np.stack([cv2.resize(d, (W, H), interpolation=cv2.INTER_LINEAR) for d in safe])
     scales = params.scales()
     grey = grey_images(imgs)
     # decide trusts a cell only where its float32 texture exceeds min_texture; the margin
     # under it covers that rounding, so no cell decide could trust is skipped
     skip = params.min_texture - 1e-6 * abs(params.min_texture)
-    cost, seen, texture = sweep_costs(grey, up, K, P, nbrs, scales, stride, params.margin,
-                                      threads, params.window_step, skip)
-    swept, confident = decide(cost, seen, texture, safe, scales, params)
-    confident &= safe > 0
-    fused, scale = _fuse(prior, safe, swept, confident, K, P, stride, params)
-    for _ in range(params.passes - 1):
-        if not confident.any():
-            break
-        # another sweep around the fused depth, over the cells still unsure: where the
-        # prior was off by more than the range, the fill has brought many within it
-        centre = np.where(safe > 0, fused, 0.0).astype(np.float32)
+    swept = np.zeros(prior.shape, np.float32)  # read only where confident
+    fused, scale, centre = prior.copy(), 1.0, safe
+    for _ in range(params.passes):
+        # the first pass sweeps around the prior; each later one around the fused depth,
+        # over the cells still unsure: where the prior was off by more than the range, the
+        # fill has brought many within it
         centre_up = np.stack([cv2.resize(d, (W, H), interpolation=cv2.INTER_LINEAR)
                               for d in centre])
         cost, seen, texture = sweep_costs(grey, centre_up, K, P, nbrs, scales, stride,
@@ -626,6 +620,7 @@ def multiview_depth(depth: np.ndarray, images: np.ndarray, K_net: np.ndarray,
         swept = np.where(more, again, swept).astype(np.float32)
         confident = confident | more
         fused, scale = _fuse(prior, safe, swept, confident, K, P, stride, params)
+        centre = np.where(safe > 0, fused, 0.0).astype(np.float32)
     return MultiViewDepth(fused, confident, nbrs, scale)
 
 
