@@ -556,8 +556,8 @@ def load_bundle(path: str | Path) -> Bundle:
     for spec in stages.values():
         fpath = root / spec.file
         if not fpath.is_file():
-            raise BundleError(f"stage {spec.name!r}: file {spec.file!r} is missing from "
-                              f"{str(root)!r}")
+            raise BundleError(f"{mpath}: stage {spec.name!r}: file {spec.file!r} is missing "
+                              f"from {str(root)!r}")
         digest = file_sha256(fpath)
         if digest != spec.sha256:
             raise BundleError(f"stage {spec.name!r}: checksum mismatch for {spec.file!r}: "
