@@ -33,3 +33,15 @@ def find_slot(table: np.ndarray, key: int, bits: int) -> int:
     while table[slot] != EMPTY and table[slot] != key:
         slot = (slot + 1) & mask
     return slot
+
+
+def mix64(keys: np.ndarray, seed: int) -> np.ndarray:
+    """(N,) uint64 pseudo-random keys, one per uint64 identity in ``keys`` and ``seed``: the
+    finaliser of SplitMix64 (Steele, Lea and Flood 2014) on ``keys ^ seed``. Equal inputs give
+    equal keys; any change of an identity or of the seed gives an unrelated key. Vectorised
+    numpy (uint64 arithmetic wraps)."""
+    z = np.asarray(keys, np.uint64) ^ np.uint64(seed & 0xFFFFFFFFFFFFFFFF)
+    z = z + np.uint64(0x9E3779B97F4A7C15)
+    z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    return z ^ (z >> np.uint64(31))

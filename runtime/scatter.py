@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from runtime._jit import kernel
-from runtime.hashing import EMPTY, find_slot, table_bits
+from runtime.hashing import EMPTY, find_slot, mix64, table_bits
 from runtime.keyframes import validate_pose_array
 from runtime.scene import validate_depth, validate_intrinsics
 
@@ -404,7 +404,7 @@ def scatter_points(
     closer than ``r`` to any point kept from earlier frames are dropped. So any two kept
     points from different frames are at least ``r`` apart (points of one frame are spaced by
     the stride rule only). Finally, when more than ``p_max`` points remain, ``p_max`` of them
-    are drawn without replacement (``rng.choice``) and kept in their original order. No valid
+    are drawn without replacement (:func:`stable_draw`) and kept in their original order. No valid
     depth or no boxes gives ``P = 0``.
     """
     d_all = np.asarray(depths)
@@ -445,6 +445,31 @@ def scatter_points(
     sel = dedup_across_frames(points, starts, rr)
     points, pixels, frame = points[sel], pixels[sel], frame[sel]
     if points.shape[0] > p_max:
-        pick = np.sort(rng.choice(points.shape[0], size=int(p_max), replace=False))
+        pick = stable_draw(frame, pixels, int(p_max), rng)
         points, pixels, frame = points[pick], pixels[pick], frame[pick]
     return ScatteredPoints(points=points, frame=frame, pixels=pixels)
+
+
+def stable_draw(frame: np.ndarray, pixels: np.ndarray, count: int,
+                rng: np.random.Generator) -> np.ndarray:
+    """Indices, ascending, of ``count`` of the N points (``count <= N``) drawn uniformly
+    without replacement: each point gets a pseudo-random key from its identity (its frame and
+    source pixel) and one seed from ``rng``, and the ``count`` smallest keys are kept.
+
+    Unlike a draw by position (``rng.choice``), a point that joins or leaves the candidates
+    changes at most one pick, so two runs whose depth differs by rounding (the dedup then
+    keeps a point more or less) draw nearly the same points.
+
+    frame: (N,) frame index of each point; pixels: (N, 2) ``(u, v)`` pixel centres.
+    """
+    n = int(frame.shape[0])
+    if not 0 <= count <= n:
+        raise ValueError(f"count must be in [0, {n}], got {count}")
+    if count == n:
+        return np.arange(n)
+    seed = int(rng.integers(0, np.iinfo(np.int64).max))
+    uv = np.floor(np.asarray(pixels, np.float64)).astype(np.uint64)  # (N, 2)
+    ident = ((np.asarray(frame).astype(np.uint64) << np.uint64(40))
+             | (uv[:, 1] << np.uint64(20)) | uv[:, 0])
+    keys = mix64(ident, seed)
+    return np.sort(np.argpartition(keys, count - 1)[:count]) if count else np.zeros(0, np.int64)

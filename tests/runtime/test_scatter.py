@@ -15,6 +15,7 @@ from runtime.scatter import (
     dedup_across_frames,
     scatter_frame,
     scatter_points,
+    stable_draw,
 )
 
 H, W = 30, 40
@@ -257,6 +258,53 @@ def test_scatter_respects_p_max_and_is_deterministic_given_rng():
     picked = [rows[tuple(p)] for p in a.points.tolist()]
     assert np.all(np.diff(picked) > 0)
     np.testing.assert_array_equal(a.frame, full.frame[picked])
+
+
+def _identities(sp: ScatteredPoints) -> set[tuple[int, float, float]]:
+    return {(int(f), float(u), float(v)) for f, (u, v) in zip(sp.frame, sp.pixels)}
+
+
+def test_a_draw_keeps_its_points_when_the_depth_moves_by_rounding():
+    # the export compares ONNX and PyTorch runs whose depth differs by rounding: the dedup
+    # then keeps a few points more or fewer, which must not redraw the whole cloud (1e-3 here,
+    # where this small scene's dedup starts to move)
+    depths, Ks, poses = _room_scene(6)
+    full = scatter_points(depths, Ks, poses, None, r=0.04, p_max=10**6,
+                          rng=np.random.default_rng(0))
+    p_max = len(full) // 3
+    wobble = np.random.default_rng(1).uniform(-1e-3, 1e-3, depths.shape).astype(np.float32)
+    moved_full = scatter_points(depths * (1 + wobble), Ks, poses, None, r=0.04, p_max=10**6,
+                                rng=np.random.default_rng(0))
+    changed = len(_identities(full) ^ _identities(moved_full))
+    assert changed > 0  # the rounding does move the dedup, or the check proves nothing
+    a = scatter_points(depths, Ks, poses, None, r=0.04, p_max=p_max, rng=np.random.default_rng(3))
+    b = scatter_points(depths * (1 + wobble), Ks, poses, None, r=0.04, p_max=p_max,
+                       rng=np.random.default_rng(3))
+    # each candidate that joins or leaves swaps at most one pick
+    assert len(_identities(a) - _identities(b)) <= changed
+    assert len(_identities(a) & _identities(b)) >= p_max - changed
+
+
+def test_stable_draw_is_uniform_and_moves_one_pick_per_candidate():
+    rng = np.random.default_rng(0)
+    n, count = 400, 100
+    frame = np.repeat(np.arange(4), n // 4).astype(np.int32)
+    pixels = np.stack([np.tile(np.arange(n // 4), 4), np.zeros(n)], 1) + 0.5
+    picks = [stable_draw(frame, pixels, count, rng) for _ in range(400)]
+    for p in picks[:5]:
+        assert len(p) == count and np.all(np.diff(p) > 0)
+    hits = np.bincount(np.concatenate(picks), minlength=n) / len(picks)
+    assert abs(hits.mean() - count / n) < 1e-9
+    assert hits.min() > 0.15 and hits.max() < 0.35  # each point about a quarter of the draws
+    # the same seed without candidate 7: the draw loses at most that one point and gains one
+    again = np.random.default_rng(5)
+    before = stable_draw(frame, pixels, count, np.random.default_rng(5))
+    keep = np.delete(np.arange(n), 7)
+    after = keep[stable_draw(frame[keep], pixels[keep], count, again)]
+    assert len(set(before.tolist()) - set(after.tolist())) <= 1
+    np.testing.assert_array_equal(stable_draw(frame, pixels, n, rng), np.arange(n))
+    with pytest.raises(ValueError, match="count"):
+        stable_draw(frame, pixels, n + 1, rng)
 
 
 def test_scatter_empty_input_gives_no_points():
