@@ -13,7 +13,9 @@ is a scene). Every scene's keyframes (``Detector.prepare``, at most 50) go throu
 bundle's image encoder once; its depth is scored (``sdk.evaluate.add_frame_depth``: AbsRel,
 RMSE, delta < 1.25, the median scale ratio) as it is, and after
 ``runtime.mvdepth.multiview_depth`` with each variant's ``MultiViewDepthParams``, with the
-share of cells the sweep decided and its median milliseconds per scene. The bundle's own
+share of cells the sweep decided and its median milliseconds per scene. Where the scenes have
+2D boxes, AbsRel is also given over the cells inside them alone: the pixels that box mode
+scatters. The bundle's own
 ``multiview_depth`` section is not used: each row is its variant alone.
 """
 
@@ -35,9 +37,27 @@ sys.path.insert(0, str(ROOT))
 
 from runtime.metrics import DepthErrors  # noqa: E402
 from runtime.mvdepth import MultiViewDepthParams, multiview_depth  # noqa: E402
+from runtime.preprocess import depth_on_color_grid  # noqa: E402
 from runtime.scene import read_scene  # noqa: E402
 from sdk.detector import Detector  # noqa: E402
 from sdk.evaluate import add_frame_depth  # noqa: E402
+
+
+def add_box_depth(errors: DepthErrors, depth: np.ndarray, net) -> None:
+    """Add (F, h, w) predicted depth against the frames' depth over the cells inside each
+    frame's 2D boxes (``net``: ``Detector.prepare``'s, boxes in network pixels)."""
+    f, h, w = depth.shape
+    stride = net.images.shape[2] // h
+    for i, frame in enumerate(net.frames):
+        gt = frame.depth_m()
+        boxes = None if net.boxes is None else net.boxes[i]
+        if gt is None or boxes is None:
+            continue
+        inside = np.zeros((h, w), bool)
+        for x0, y0, x1, y1 in np.asarray(boxes, np.float64).reshape(-1, 4) / stride:
+            inside[int(max(y0, 0)):int(np.ceil(y1)), int(max(x0, 0)):int(np.ceil(x1))] = True
+        ref = depth_on_color_grid(gt, frame.depth_K, frame.K, frame.image_size, (w, h))
+        errors.add(depth[i], np.where(inside, ref, 0.0))
 
 
 def scene_set(spec: str) -> tuple[str, list[Path]]:
@@ -68,32 +88,38 @@ def main() -> int:
         variants[name] = MultiViewDepthParams.from_mapping(json.loads(text), name)
     detector = Detector(args.bundle, threads=1)
     rows = []
-    print("| set | depth | AbsRel | RMSE (m) | delta<1.25 | median sensor/pred | decided | "
-          "ms / scene |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
+    print("| set | depth | AbsRel | in 2D boxes | RMSE (m) | delta<1.25 | median sensor/pred | "
+          "decided | ms / scene |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for set_name, scenes in (scene_set(s) for s in args.sets):
         errors = {"monocular": DepthErrors(), **{k: DepthErrors() for k in variants}}
+        in_boxes = {k: DepthErrors() for k in errors}
         decided: dict[str, list[float]] = {k: [] for k in variants}
         ms: dict[str, list[float]] = {k: [] for k in variants}
         for path in scenes:
             net = detector.prepare(read_scene(path), max_frames=args.frames)
             mono = detector.pipeline.encode([net.images]).outputs["depth"]
             add_frame_depth(errors["monocular"], mono, net.frames)
+            add_box_depth(in_boxes["monocular"], mono, net)
             for name, params in variants.items():
                 t0 = time.perf_counter()
                 out = multiview_depth(mono, net.images, net.K_net, net.poses, params,
                                       args.threads)
                 ms[name].append((time.perf_counter() - t0) * 1e3)
                 add_frame_depth(errors[name], out.depth, net.frames)
+                add_box_depth(in_boxes[name], out.depth, net)
                 decided[name].append(float(out.confident.mean()))
         for name, err in errors.items():
             s = err.summary()
+            box = in_boxes[name].summary()["abs_rel"]
             share = float(np.mean(decided[name])) if name in decided else None
             t = float(np.median(ms[name])) if name in ms else None
             rows.append({"set": set_name, "scenes": len(scenes), "depth": name, **s,
+                         "abs_rel_in_boxes": box,
                          "decided": share, "ms_per_scene": t,
                          "params": variants[name].to_mapping() if name in variants else None})
             print(f"| {set_name} ({len(scenes)}) | {name} | {s['abs_rel']:.4f} | "
+                  f"{'' if box is None else f'{box:.4f}'} | "
                   f"{s['rmse']:.3f} | {s['delta1']:.3f} | {s['scale']:.3f} | "
                   f"{'' if share is None else f'{share:.2f}'} | "
                   f"{'' if t is None else f'{t:.0f}'} |", flush=True)
