@@ -560,8 +560,9 @@ def load_bundle(path: str | Path) -> Bundle:
                               f"from {str(root)!r}")
         digest = file_sha256(fpath)
         if digest != spec.sha256:
-            raise BundleError(f"stage {spec.name!r}: checksum mismatch for {spec.file!r}: "
-                              f"manifest says sha256 {spec.sha256}, file has {digest}")
+            raise BundleError(f"{mpath}: stage {spec.name!r}: checksum mismatch for "
+                              f"{spec.file!r}: manifest says sha256 {spec.sha256}, file has "
+                              f"{digest}")
 
     for what, alternate in ALTERNATE_DETECTORS.items():
         _check_alternate_stages(stages, alternate, what, mpath)
