@@ -10,13 +10,14 @@ that have depth frames.
 
 A set is ``NAME=DIR[:N]``: DIR's first N scene folders with ``depth/`` (or DIR itself when it
 is a scene). Every scene's keyframes (``Detector.prepare``, at most 50) go through the
-bundle's image encoder once; its depth is scored (``sdk.evaluate.add_frame_depth``: AbsRel,
-RMSE, delta < 1.25, the median scale ratio) as it is, and after
+bundle's image encoder once; its depth is scored (``runtime.metrics.DepthErrors``: AbsRel,
+RMSE, delta < 1.25, the median scale ratio; each frame's depth read once and carried onto the
+feature grid as ``sdk.evaluate.add_frame_depth`` carries it) as it is, and after
 ``runtime.mvdepth.multiview_depth`` with each variant's ``MultiViewDepthParams``, with the
 share of cells the sweep decided and its median milliseconds per scene. Where the scenes have
 2D boxes, AbsRel is also given over the cells inside them alone: the pixels that box mode
-scatters. The bundle's own
-``multiview_depth`` section is not used: each row is its variant alone.
+scatters. The bundle's own ``multiview_depth`` section is not used: each row is its variant
+alone.
 """
 
 from __future__ import annotations
@@ -40,24 +41,39 @@ from runtime.mvdepth import MultiViewDepthParams, multiview_depth  # noqa: E402
 from runtime.preprocess import depth_on_color_grid  # noqa: E402
 from runtime.scene import read_scene  # noqa: E402
 from sdk.detector import Detector  # noqa: E402
-from sdk.evaluate import add_frame_depth  # noqa: E402
 
 
-def add_box_depth(errors: DepthErrors, depth: np.ndarray, net) -> None:
-    """Add (F, h, w) predicted depth against the frames' depth over the cells inside each
-    frame's 2D boxes (``net``: ``Detector.prepare``'s, boxes in network pixels)."""
-    f, h, w = depth.shape
+def frame_references(net, depth_shape: tuple[int, int, int]
+                     ) -> list[tuple[int, np.ndarray, np.ndarray | None]]:
+    """Per keyframe of ``net`` (``Detector.prepare``'s) that has a depth frame: its index, that
+    depth on the (h, w) grid of ``depth_shape`` (F, h, w), and the same with the cells outside
+    the frame's 2D boxes zeroed (None: no boxes). Read once a scene, scored for every variant."""
+    f, h, w = depth_shape
     stride = net.images.shape[2] // h
+    refs = []
     for i, frame in enumerate(net.frames):
         gt = frame.depth_m()
-        boxes = None if net.boxes is None else net.boxes[i]
-        if gt is None or boxes is None:
+        if gt is None:
             continue
-        inside = np.zeros((h, w), bool)
-        for x0, y0, x1, y1 in np.asarray(boxes, np.float64).reshape(-1, 4) / stride:
-            inside[int(max(y0, 0)):int(np.ceil(y1)), int(max(x0, 0)):int(np.ceil(x1))] = True
         ref = depth_on_color_grid(gt, frame.depth_K, frame.K, frame.image_size, (w, h))
-        errors.add(depth[i], np.where(inside, ref, 0.0))
+        boxes = None if net.boxes is None else net.boxes[i]
+        boxed = None
+        if boxes is not None:
+            inside = np.zeros((h, w), bool)
+            for x0, y0, x1, y1 in np.asarray(boxes, np.float64).reshape(-1, 4) / stride:
+                inside[int(max(y0, 0)):int(np.ceil(y1)), int(max(x0, 0)):int(np.ceil(x1))] = True
+            boxed = np.where(inside, ref, 0.0)
+        refs.append((i, ref, boxed))
+    return refs
+
+
+def add_depth(errors: DepthErrors, in_boxes: DepthErrors, depth: np.ndarray,
+              refs: list[tuple[int, np.ndarray, np.ndarray | None]]) -> None:
+    """Add (F, h, w) predicted depth against :func:`frame_references`, whole and in boxes."""
+    for i, ref, boxed in refs:
+        errors.add(depth[i], ref)
+        if boxed is not None:
+            in_boxes.add(depth[i], boxed)
 
 
 def scene_set(spec: str) -> tuple[str, list[Path]]:
@@ -99,15 +115,14 @@ def main() -> int:
         for path in scenes:
             net = detector.prepare(read_scene(path), max_frames=args.frames)
             mono = detector.pipeline.encode([net.images]).outputs["depth"]
-            add_frame_depth(errors["monocular"], mono, net.frames)
-            add_box_depth(in_boxes["monocular"], mono, net)
+            refs = frame_references(net, mono.shape)
+            add_depth(errors["monocular"], in_boxes["monocular"], mono, refs)
             for name, params in variants.items():
                 t0 = time.perf_counter()
                 out = multiview_depth(mono, net.images, net.K_net, net.poses, params,
                                       args.threads)
                 ms[name].append((time.perf_counter() - t0) * 1e3)
-                add_frame_depth(errors[name], out.depth, net.frames)
-                add_box_depth(in_boxes[name], out.depth, net)
+                add_depth(errors[name], in_boxes[name], out.depth, refs)
                 decided[name].append(float(out.confident.mean()))
         for name, err in errors.items():
             s = err.summary()
