@@ -22,7 +22,12 @@ Per keyframe:
    ``min_margin`` under the best one more than two planes away, not at the range's ends, and
    the grey variance over the window above ``min_texture``. A keyframe with fewer than
    ``min_share`` of its cells confident keeps none (its matching is not to be trusted: wrong
-   poses or intrinsics, a textureless view).
+   poses or intrinsics, a textureless view). With ``consistency`` > 0 a newly decided cell
+   is kept only where a neighbour confirms it (:func:`consistent_cells`, the geometric check
+   of multi-view stereo's fusion): its point, carried into the neighbour, falls on a
+   confident cell there within that relative band of its depth. A false match (repeating
+   wallpaper, a plane no neighbour sees near the border) seldom lands on the same point from
+   two views.
    A plane no neighbour sees costs 2 (the worst), so near the image border, where the true
    plane's window falls outside every neighbour, a cell can take a wrong plane that stays
    inside one; requiring every plane seen removed those and more (val AbsRel 0.073 -> 0.074).
@@ -43,6 +48,9 @@ Per keyframe:
    depth; ``min_share`` counts both), and the fusion is redone from the prior. Another look
    than the image stage's training leaves many more cells out of the range: on the broad
    synthetic style a third of them, against 4% on val (docs/MODEL.md, "A second pass").
+   ``pass_ranges`` gives each pass its own [low, high, hypotheses] instead of ``passes``
+   times ``scale_range`` with ``hypotheses``: a first pass from 0.3x reaches the near walls
+   and furniture that the image stage sees twice as far on other looks.
 
 Pixel convention (``shared/FORMAT.md``): pixel ``(u, v)`` covers ``[u, u+1) x [v, v+1)``, its
 centre is ``(u + 0.5, v + 0.5)``, and ``K`` maps camera points to those coordinates.
@@ -63,7 +71,8 @@ from runtime.glue import is_finite_number
 from runtime.parallel import shared_thread_pool
 from runtime.visibility import nearest_depths
 
-__all__ = ["MultiViewDepth", "MultiViewDepthParams", "choose_neighbours", "decide",
+__all__ = ["MultiViewDepth", "MultiViewDepthParams", "choose_neighbours", "consistent_cells",
+           "decide",
            "grey_images", "local_ratio", "multiview_depth", "project_confident", "sweep_costs",
            "sweep_costs_reference"]
 
@@ -91,6 +100,8 @@ class MultiViewDepthParams:
     propagate: float = 0.0
     window_step: int = 1
     passes: int = 1
+    pass_ranges: tuple[tuple[float, float, int], ...] = ()
+    consistency: float = 0.0
 
     @classmethod
     def from_mapping(cls, data: Mapping[str, Any], where: str = "multiview_depth"
@@ -114,7 +125,8 @@ class MultiViewDepthParams:
                     raise ValueError(f"{where}.{name} must be an integer in [{low}, {high}], "
                                      f"got {v!r}")
         for name in ("min_ncc", "min_margin", "min_texture", "min_share", "min_ratio",
-                     "target_ratio", "max_angle", "fuse_sigma", "fuse_strength", "propagate"):
+                     "target_ratio", "max_angle", "fuse_sigma", "fuse_strength", "propagate",
+                     "consistency"):
             if name in vals:
                 v = vals[name]
                 if not is_finite_number(v) or not -1.0 <= v <= 180.0:
@@ -128,6 +140,14 @@ class MultiViewDepthParams:
                 raise ValueError(f"{where}.scale_range must be [low, high] with 0 < low < high, "
                                  f"got {r!r}")
             vals["scale_range"] = (float(r[0]), float(r[1]))
+        if "pass_ranges" in vals:
+            vals["pass_ranges"] = _pass_ranges(vals["pass_ranges"], where)
+            given = sorted({"passes", "scale_range", "hypotheses"} & set(data))
+            if vals["pass_ranges"] and given:
+                raise ValueError(f"{where}.pass_ranges sets every pass; leave out {given}")
+        if vals.get("consistency", 0.0) < 0 or vals.get("consistency", 0.0) >= 1:
+            raise ValueError(f"{where}.consistency must be 0 (off) or a relative band below "
+                             f"1, got {vals['consistency']!r}")
         if vals.get("fuse", "scene") not in ("scene", "prior", "local"):
             raise ValueError(f"{where}.fuse must be 'scene', 'prior' or 'local', got "
                              f"{vals['fuse']!r}")
@@ -139,14 +159,45 @@ class MultiViewDepthParams:
         return cls(**vals)
 
     def to_mapping(self) -> dict[str, Any]:
-        """The manifest's form (JSON types)."""
+        """The manifest's form (JSON types); with ``pass_ranges`` the three fields it replaces
+        are left out."""
         out = {f.name: getattr(self, f.name) for f in fields(self)}
         out["scale_range"] = list(self.scale_range)
+        out["pass_ranges"] = [list(r) for r in self.pass_ranges]
+        if self.pass_ranges:
+            for name in ("passes", "scale_range", "hypotheses"):
+                del out[name]
         return out
 
     def scales(self) -> np.ndarray:
         """(S,) float64 the hypotheses' factors on the prior, geometric over scale_range."""
         return np.geomspace(self.scale_range[0], self.scale_range[1], self.hypotheses)
+
+    def pass_scales(self) -> list[np.ndarray]:
+        """Each pass's factors on the depth it sweeps around: ``pass_ranges``' when given, else
+        :meth:`scales` ``passes`` times."""
+        if self.pass_ranges:
+            return [np.geomspace(lo, hi, n) for lo, hi, n in self.pass_ranges]
+        return [self.scales()] * self.passes
+
+
+def _pass_ranges(value: Any, where: str) -> tuple[tuple[float, float, int], ...]:
+    """``pass_ranges`` checked: at most 4 of [low, high, hypotheses], 0 < low < high < 100 and
+    hypotheses an integer in [3, 256]."""
+    bad = ValueError(f"{where}.pass_ranges must be a list of at most 4 [low, high, "
+                     f"hypotheses] with 0 < low < high < 100 and hypotheses an integer in "
+                     f"[3, 256], got {value!r}")
+    if not isinstance(value, (list, tuple)) or len(value) > 4:
+        raise bad
+    out = []
+    for r in value:
+        if (not isinstance(r, (list, tuple)) or len(r) != 3
+                or not all(is_finite_number(v) for v in r[:2])
+                or isinstance(r[2], bool) or not isinstance(r[2], int)
+                or not 0 < r[0] < r[1] < 100 or not 3 <= r[2] <= 256):
+            raise bad
+        out.append((float(r[0]), float(r[1]), int(r[2])))
+    return tuple(out)
 
 
 @dataclass(frozen=True, eq=False)
@@ -597,14 +648,13 @@ def multiview_depth(depth: np.ndarray, images: np.ndarray, K_net: np.ndarray,
     if not (nbrs >= 0).any():
         return MultiViewDepth(prior.copy(), confident, nbrs, 1.0)
     safe = np.where(np.isfinite(prior) & (prior > 0), prior, 0.0).astype(np.float32)
-    scales = params.scales()
     grey = grey_images(imgs)
     # decide trusts a cell only where its float32 texture exceeds min_texture; the margin
     # under it covers that rounding, so no cell decide could trust is skipped
     skip = params.min_texture - 1e-6 * abs(params.min_texture)
     swept = np.zeros(prior.shape, np.float32)  # read only where confident
     fused, scale, centre = prior.copy(), 1.0, safe
-    for _ in range(params.passes):
+    for scales in params.pass_scales():
         # the first pass sweeps around the prior; each later one around the fused depth,
         # over the cells still unsure: where the prior was off by more than the range, the
         # fill has brought many within it
@@ -615,13 +665,60 @@ def multiview_depth(depth: np.ndarray, images: np.ndarray, K_net: np.ndarray,
                                           active=~confident)
         again, more = decide(cost, seen, texture, centre, scales, params, already=confident)
         more &= ~confident & (safe > 0)
+        if params.consistency > 0:
+            more = consistent_cells(np.where(more, again, swept), more, confident | more, K,
+                                    P, nbrs, stride, params.consistency)
         if not more.any():
+            if params.pass_ranges:
+                continue  # a later pass has another range
             break
         swept = np.where(more, again, swept).astype(np.float32)
         confident = confident | more
         fused, scale = _fuse(prior, safe, swept, confident, K, P, stride, params)
         centre = np.where(safe > 0, fused, 0.0).astype(np.float32)
     return MultiViewDepth(fused, confident, nbrs, scale)
+
+
+def consistent_cells(depth: np.ndarray, candidates: np.ndarray, confident: np.ndarray,
+                     K: np.ndarray, poses: np.ndarray, nbrs: np.ndarray, cell: int,
+                     band: float) -> np.ndarray:
+    """(F, h, w) bool: the candidate cells that one of their neighbours confirms, the
+    geometric check of multi-view stereo's fusion. A candidate's centre at its depth is carried
+    into each neighbour it was matched against; it is confirmed where it lands on a confident
+    cell of that neighbour whose depth is within ``band`` (relative) of the point's.
+
+    depth: (F, h, w) metres, every candidate's and every confident cell's; candidates,
+    confident: (F, h, w) bool (the candidates among the confident); K: (F, 3, 3) network
+    intrinsics; poses: (F, 4, 4) camera-to-world; nbrs: (F, n) of :func:`choose_neighbours`;
+    cell: network pixels per feature cell.
+    """
+    f, h, w = depth.shape
+    fi, ys, xs = np.nonzero(candidates)
+    keep = np.zeros(candidates.shape, bool)
+    if not len(fi):
+        return keep
+    pix = np.stack([(xs + 0.5) * cell, (ys + 0.5) * cell, np.ones(len(xs))], 1)
+    rays = np.einsum("nij,nj->ni", np.linalg.inv(K)[fi], pix)
+    cam = rays * depth[fi, ys, xs][:, None].astype(np.float64)
+    world = np.einsum("nij,nj->ni", poses[fi, :3, :3], cam) + poses[fi, :3, 3]
+    confirmed = np.zeros(len(fi), bool)
+    for k in range(nbrs.shape[1]):
+        j = nbrs[fi, k]
+        has = j >= 0
+        jj = np.where(has, j, 0)
+        local = np.einsum("nji,nj->ni", poses[jj, :3, :3], world - poses[jj, :3, 3])
+        q = np.einsum("nij,nj->ni", K[jj], local)
+        z = q[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            cu = np.floor(q[:, 0] / z / cell)
+            cv = np.floor(q[:, 1] / z / cell)
+        ok = has & (z > 1e-3) & (cu >= 0) & (cu < w) & (cv >= 0) & (cv < h)
+        cu = np.where(ok, cu, 0).astype(np.int64)
+        cv = np.where(ok, cv, 0).astype(np.int64)
+        there = depth[jj, cv, cu]
+        confirmed |= ok & confident[jj, cv, cu] & (np.abs(z - there) < band * there)
+    keep[fi[confirmed], ys[confirmed], xs[confirmed]] = True
+    return keep
 
 
 def _fuse(prior: np.ndarray, safe: np.ndarray, swept: np.ndarray, confident: np.ndarray,

@@ -1,7 +1,8 @@
 """runtime.mvdepth: the compiled cost volume and z-buffer equal their numpy references; the
 sweep finds the depth of a textured plane seen from posed neighbours where the prior is wrong,
-keeps the prior where there is nothing to match, spreads its correction locally and across
-keyframes, and its parameters are refused when malformed."""
+keeps the prior where there is nothing to match, sweeps each pass over its own range, keeps only
+the cells a neighbour confirms, spreads its correction locally and across keyframes, and its
+parameters are refused when malformed."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ from runtime.boxes import rotation_z
 from runtime.mvdepth import (
     MultiViewDepthParams,
     choose_neighbours,
+    consistent_cells,
     decide,
     local_ratio,
     multiview_depth,
@@ -257,11 +259,28 @@ def test_params_round_trip_and_refuse_what_is_malformed():
                        ({"propagate": -0.1}, "propagate must be 0"),
                        ({"propagate": "yes"}, "propagate must be a finite number"),
                        ({"passes": 0}, r"passes must be an integer in \[1, 4\]"),
-                       ({"passes": 5}, r"passes must be an integer in \[1, 4\]")):
+                       ({"passes": 5}, r"passes must be an integer in \[1, 4\]"),
+                       ({"pass_ranges": [[0.7, 1.4]]}, "pass_ranges must be a list"),
+                       ({"pass_ranges": [[1.4, 0.7, 8]]}, "pass_ranges must be a list"),
+                       ({"pass_ranges": [[0.7, 1.4, 8.0]]}, "pass_ranges must be a list"),
+                       ({"pass_ranges": [[0.7, 1.4, 2]]}, "pass_ranges must be a list"),
+                       ({"pass_ranges": [[0.7, 1.4, 8]] * 5}, "pass_ranges must be a list"),
+                       ({"pass_ranges": [[0.7, 1.4, 8]], "passes": 2},
+                        r"pass_ranges sets every pass; leave out \['passes'\]"),
+                       ({"consistency": 1.0}, "consistency must be 0"),
+                       ({"consistency": -0.1}, "consistency must be 0")):
         with pytest.raises(ValueError, match=match):
             MultiViewDepthParams.from_mapping(bad)
     with pytest.raises(ValueError, match="must be an object"):
         MultiViewDepthParams.from_mapping([1, 2])  # type: ignore[arg-type]
+    ranged = MultiViewDepthParams.from_mapping({"pass_ranges": [[0.3, 1.4, 16], [0.7, 1.4, 8]],
+                                                "consistency": 0.1})
+    section = ranged.to_mapping()
+    assert section["pass_ranges"] == [[0.3, 1.4, 16], [0.7, 1.4, 8]]
+    assert not {"passes", "scale_range", "hypotheses"} & set(section)
+    assert MultiViewDepthParams.from_mapping(section) == ranged
+    assert [len(s) for s in ranged.pass_scales()] == [16, 8]
+    assert [len(s) for s in p.pass_scales()] == [8]
 
 
 def test_images_that_do_not_match_the_depth_grid_are_refused():
@@ -345,3 +364,70 @@ def test_a_keyframe_the_sweep_misses_takes_its_scale_from_the_others_points():
     # the others' unsure cells are filled from their neighbourhood: the plane's depth
     for i in (0, 2, 3):
         assert np.median(np.abs(shared.depth[i][~shared.confident[i]] / 2.0 - 1.0)) < 0.03
+
+
+def test_pass_ranges_give_each_pass_its_own_range():
+    images, Ks, poses = _plane_scene(2.0)
+    prior = np.full((len(images), H // CELL, W // CELL), 3.4, np.float32)  # 0.59 of the truth
+    base = dict(neighbours=2, fuse="local", fuse_sigma=2.0)
+    regular = multiview_depth(prior, images, Ks, poses,
+                              MultiViewDepthParams(**base, hypotheses=16, scale_range=(0.7, 1.4),
+                                                   passes=2))
+    assert regular.confident.mean() < 0.05  # below the range, and the fill cannot bring it in
+    wide = multiview_depth(prior, images, Ks, poses, MultiViewDepthParams(
+        **base, pass_ranges=((0.4, 1.4, 24), (0.7, 1.4, 8))))
+    assert wide.confident.mean() > 0.3
+    err = np.abs(wide.depth / 2.0 - 1.0)
+    assert np.median(err[wide.confident]) < 0.02
+    assert np.median(err) < 0.03 < np.median(np.abs(regular.depth / 2.0 - 1.0))
+    # a pass that decides nothing does not end the ones after it when their ranges differ
+    late = multiview_depth(prior, images, Ks, poses, MultiViewDepthParams(
+        **base, pass_ranges=((0.7, 1.4, 16), (0.4, 1.4, 24))))
+    assert late.confident.mean() > 0.3
+
+
+def test_consistency_keeps_what_a_neighbour_confirms():
+    _, Ks, poses = _plane_scene(2.0)
+    f, h, w = len(Ks), H // CELL, W // CELL
+    depth = np.full((f, h, w), 2.0, np.float32)
+    confident = np.ones((f, h, w), bool)
+    nbrs = np.array([[1, 2], [0, 2], [0, 1], [0, 1]])
+    cand = np.zeros((f, h, w), bool)
+    cand[0, 4:8, 4:10] = True
+    # on the plane: frame 1 and 2 see the same point at the same depth
+    assert (consistent_cells(depth, cand, confident, Ks, poses, nbrs, CELL, 0.05) == cand).all()
+    # 25% too near: where it lands in the neighbours the plane is 2.0 m away, not 1.5
+    wrong = depth.copy()
+    wrong[0, 4:8, 4:10] = 1.5
+    assert not consistent_cells(wrong, cand, confident, Ks, poses, nbrs, CELL, 0.05).any()
+    # a band wider than the error lets it through
+    assert consistent_cells(wrong, cand, confident, Ks, poses, nbrs, CELL, 0.4)[cand].all()
+    # where the neighbours' cells are not confident, nothing confirms
+    alone = confident.copy()
+    alone[1:] = False
+    assert not consistent_cells(depth, cand, alone, Ks, poses, nbrs, CELL, 0.05).any()
+    # a neighbour of -1 confirms nothing; the one left still does
+    assert (consistent_cells(depth, cand, confident, Ks, poses,
+                             np.array([[-1, 2], [0, -1], [0, 1], [0, 1]]), CELL, 0.05)
+            == cand).all()
+    none = np.zeros_like(cand)
+    assert not consistent_cells(depth, none, confident, Ks, poses, nbrs, CELL, 0.05).any()
+
+
+def test_consistency_drops_a_false_match_and_keeps_the_planes_cells():
+    images, Ks, poses = _plane_scene(2.0)
+    prior = np.full((len(images), H // CELL, W // CELL), 2.3, np.float32)
+    base = dict(neighbours=2, hypotheses=16, scale_range=(0.7, 1.4))
+    plain = multiview_depth(prior, images, Ks, poses, MultiViewDepthParams(**base))
+    checked = multiview_depth(prior, images, Ks, poses,
+                              MultiViewDepthParams(**base, consistency=0.05))
+    assert (checked.confident <= plain.confident).all()
+    inner = np.zeros(plain.confident.shape, bool)
+    inner[:, 2:-2, 2:-2] = True
+    # the true matches are mutual: nearly all of the inner ones stay
+    assert checked.confident[inner & plain.confident].mean() > 0.9
+    # near the border the sweep alone took wrong planes (runtime.mvdepth, step 3); no
+    # neighbour confirms them
+    assert (np.abs(plain.depth / 2.0 - 1.0)[plain.confident] > 0.03).any()
+    err = np.abs(checked.depth / 2.0 - 1.0)
+    assert (err[checked.confident] < 0.03).all()
