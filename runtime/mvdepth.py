@@ -69,12 +69,11 @@ import numpy as np
 from runtime._jit import kernel
 from runtime.glue import is_finite_number
 from runtime.parallel import shared_thread_pool
-from runtime.visibility import nearest_depths
+from runtime.visibility import nearest_depths, pixel_projection
 
 __all__ = ["MultiViewDepth", "MultiViewDepthParams", "choose_neighbours", "consistent_cells",
-           "decide",
-           "grey_images", "local_ratio", "multiview_depth", "project_confident", "sweep_costs",
-           "sweep_costs_reference"]
+           "decide", "grey_images", "local_ratio", "multiview_depth", "project_confident",
+           "sweep_costs", "sweep_costs_reference"]
 
 
 @dataclass(frozen=True)
@@ -693,21 +692,17 @@ def consistent_cells(depth: np.ndarray, candidates: np.ndarray, confident: np.nd
     cell: network pixels per feature cell.
     """
     f, h, w = depth.shape
-    fi, ys, xs = np.nonzero(candidates)
     keep = np.zeros(candidates.shape, bool)
+    world, fi, ys, xs = _cell_points(depth, candidates, K, poses, cell)
     if not len(fi):
         return keep
-    pix = np.stack([(xs + 0.5) * cell, (ys + 0.5) * cell, np.ones(len(xs))], 1)
-    rays = np.einsum("nij,nj->ni", np.linalg.inv(K)[fi], pix)
-    cam = rays * depth[fi, ys, xs][:, None].astype(np.float64)
-    world = np.einsum("nij,nj->ni", poses[fi, :3, :3], cam) + poses[fi, :3, 3]
+    A, b = pixel_projection(K, poses)
     confirmed = np.zeros(len(fi), bool)
     for k in range(nbrs.shape[1]):
         j = nbrs[fi, k]
         has = j >= 0
         jj = np.where(has, j, 0)
-        local = np.einsum("nji,nj->ni", poses[jj, :3, :3], world - poses[jj, :3, 3])
-        q = np.einsum("nij,nj->ni", K[jj], local)
+        q = np.einsum("nij,nj->ni", A[jj], world) + b[jj]
         z = q[:, 2]
         with np.errstate(divide="ignore", invalid="ignore"):
             cu = np.floor(q[:, 0] / z / cell)
@@ -775,17 +770,25 @@ def project_confident(depth: np.ndarray, confident: np.ndarray, K: np.ndarray,
     seen in it; inf where none falls. depth, confident: (F, h, w); K: (F, 3, 3) network
     intrinsics; poses: (F, 4, 4) camera-to-world; cell: network pixels per cell."""
     f, h, w = depth.shape
-    gy, gx = np.nonzero(np.ones((h, w), bool))
-    pix = np.stack([(gx + 0.5) * cell, (gy + 0.5) * cell, np.ones(gx.size)], 1)
-    flat = confident.reshape(f, -1)
-    points, source = [], []
-    for i in np.flatnonzero(flat.any(axis=1)):
-        keep = flat[i]
-        rays = pix[keep] @ np.linalg.inv(K[i]).T
-        cam = rays * depth[i].reshape(-1)[keep, None].astype(np.float64)
-        points.append(cam @ poses[i, :3, :3].T + poses[i, :3, 3])
-        source.append(np.full(len(cam), i, np.int64))
-    if not points:
+    points, source, _, _ = _cell_points(depth, confident, K, poses, cell)
+    if not len(points):
         return np.full((f, h, w), np.inf, np.float32)
-    return nearest_depths(np.concatenate(points), np.concatenate(source), K, poses, (f, h, w),
-                          cell)
+    return nearest_depths(points, source, K, poses, (f, h, w), cell)
+
+
+def _cell_points(depth: np.ndarray, mask: np.ndarray, K: np.ndarray, poses: np.ndarray,
+                 cell: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The centres of the cells in ``mask`` lifted to the world at their ``depth``: points
+    (N, 3) float64 and their keyframe, row and column (N,) int64 each, keyframe by keyframe in
+    C order. depth, mask: (F, h, w); K: (F, 3, 3) network intrinsics; poses: (F, 4, 4)
+    camera-to-world; cell: network pixels per cell."""
+    fi, ys, xs = np.nonzero(mask)
+    points = np.empty((len(fi), 3), np.float64)
+    start = 0
+    for i, n in zip(*np.unique(fi, return_counts=True)):
+        y, x = ys[start:start + n], xs[start:start + n]
+        pix = np.stack([(x + 0.5) * cell, (y + 0.5) * cell, np.ones(n)], 1)
+        cam = (pix @ np.linalg.inv(K[i]).T) * depth[i, y, x][:, None].astype(np.float64)
+        points[start:start + n] = cam @ poses[i, :3, :3].T + poses[i, :3, 3]
+        start += n
+    return points, fi.astype(np.int64), ys, xs
