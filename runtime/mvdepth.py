@@ -66,7 +66,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from runtime._jit import kernel
+from runtime._jit import inline, kernel
 from runtime.glue import is_finite_number
 from runtime.parallel import shared_thread_pool
 from runtime.visibility import nearest_depths, pixel_projection
@@ -281,6 +281,9 @@ def _sweep_kernel(grey: np.ndarray, prior_up: np.ndarray, M: np.ndarray, B: np.n
     row_lo = np.empty(H, np.int64)
     row_hi = np.empty(H, np.int64)
     ax = np.empty((H, W), np.float64)
+    uu = np.empty(W, np.float64)
+    vv = np.empty(W, np.float64)
+    zz = np.empty(W, np.float64)
     ay = np.empty((H, W), np.float64)
     az = np.empty((H, W), np.float64)
     sr = np.empty((h, w), np.float64)
@@ -345,26 +348,32 @@ def _sweep_kernel(grey: np.ndarray, prior_up: np.ndarray, M: np.ndarray, B: np.n
             for s in range(S):
                 sc = scales[s]
                 for y in range(0, H, step):
-                    for x in range(row_lo[y] + (-row_lo[y]) % step, row_hi[y], step):
-                        if not need[y, x]:
-                            inside[y, x] = False
-                            continue
+                    # the row's projections first (no branch: the compiler vectorises it),
+                    # then its samples
+                    xa = row_lo[y] + (-row_lo[y]) % step
+                    xb = row_hi[y]
+                    for x in range(xa, xb, step):
                         qz = sc * az[y, x] + b2
-                        if qz <= 1e-3:
-                            inside[y, x] = False
-                            continue
-                        u = (sc * ax[y, x] + b0) / qz - 0.5
-                        v = (sc * ay[y, x] + b1) / qz - 0.5
-                        if not (u >= 0.0 and u <= W - 1 and v >= 0.0 and v <= H - 1):
+                        rz = 1.0 / qz
+                        uu[x] = (sc * ax[y, x] + b0) * rz - 0.5
+                        vv[x] = (sc * ay[y, x] + b1) * rz - 0.5
+                        zz[x] = qz
+                    for x in range(xa, xb, step):
+                        u = uu[x]
+                        v = vv[x]
+                        if not (need[y, x] and zz[x] > 1e-3 and u >= 0.0 and u <= W - 1
+                                and v >= 0.0 and v <= H - 1):
                             inside[y, x] = False
                             continue
                         ui = min(int(u), W - 2)
                         vi = min(int(v), H - 2)
                         fu = np.float32(u - ui)
                         fv = np.float32(v - vi)
-                        warped[y, x] = ((1 - fv) * ((1 - fu) * img[vi, ui] + fu * img[vi, ui + 1])
-                                        + fv * ((1 - fu) * img[vi + 1, ui]
-                                                + fu * img[vi + 1, ui + 1]))
+                        # unsigned indices: no wrap-around test per load (u, v >= 0 here)
+                        c0, c1 = np.uint64(ui), np.uint64(ui + 1)
+                        r0, r1 = np.uint64(vi), np.uint64(vi + 1)
+                        warped[y, x] = ((1 - fv) * ((1 - fu) * img[r0, c0] + fu * img[r0, c1])
+                                        + fv * ((1 - fu) * img[r1, c0] + fu * img[r1, c1]))
                         inside[y, x] = True
                 # window sums, separably: per sampled row the prefix sums of the warped image,
                 # its square, its product with the reference and the inside count (over the
@@ -487,7 +496,9 @@ def sweep_costs(grey: np.ndarray, prior_up: np.ndarray, K: np.ndarray, poses: np
     over each window (all over the pixels taken).
     """
     g = np.ascontiguousarray(grey, np.float32)
-    p = np.ascontiguousarray(prior_up, np.float64)
+    p = np.ascontiguousarray(prior_up)  # float32 (the runtime's) or float64, as given
+    if p.dtype not in (np.float32, np.float64):
+        p = p.astype(np.float64)
     K = np.asarray(K, np.float64)
     poses = np.asarray(poses, np.float64)
     nb = np.ascontiguousarray(nbrs, np.int64)
@@ -597,24 +608,67 @@ def decide(cost: np.ndarray, seen: np.ndarray, texture: np.ndarray, prior: np.nd
     bool (see the module docstring; a keyframe under ``min_share`` confident cells, those
     of ``already`` included, has no new one).
     """
-    S = len(scales)
-    mean = np.where(seen > 0, cost / np.maximum(seen, 1.0), 2.0)  # (F, S, h, w)
-    best = np.argmin(mean, axis=1)  # (F, h, w)
-    c_best = np.take_along_axis(mean, best[:, None], 1)[:, 0]
-    far = np.abs(np.arange(S)[None, :, None, None] - best[:, None]) > 2
-    c_far = np.where(far, mean, 9.0).min(axis=1)
-    b = np.clip(best, 1, S - 2)
-    cm, c0, cp = (np.take_along_axis(mean, (b + k)[:, None], 1)[:, 0] for k in (-1, 0, 1))
-    den = cm - 2 * c0 + cp
-    off = np.clip(np.where(den > 1e-6, 0.5 * (cm - cp) / np.maximum(den, 1e-6), 0.0), -0.5, 0.5)
-    log_s = np.log(scales)
-    depth = prior * np.exp(log_s[b] + off * (log_s[1] - log_s[0]))
-    confident = ((1.0 - c_best > params.min_ncc) & (c_far - c_best > params.min_margin)
-                 & (best > 0) & (best < S - 1) & (texture > params.min_texture))
+    f, S, h, w = cost.shape
+    if seen.shape != cost.shape or texture.shape != (f, h, w) or prior.shape != (f, h, w) \
+            or len(scales) != S or S < 3:
+        raise ValueError(f"decide needs cost and seen (F, S, h, w) with S >= 3 the number of "
+                         f"scales ({len(scales)}), texture and prior (F, h, w); got "
+                         f"{cost.shape}, {seen.shape}, {texture.shape}, {prior.shape}")
+    depth = np.empty((f, h, w), np.float32)
+    confident = np.empty((f, h, w), np.bool_)
+    _decide_kernel(np.ascontiguousarray(cost, np.float32), np.ascontiguousarray(seen, np.float32),
+                   np.ascontiguousarray(texture, np.float32),
+                   np.ascontiguousarray(prior, np.float32), np.log(np.asarray(scales, np.float64)),
+                   np.float32(params.min_ncc), np.float32(params.min_margin),
+                   np.float32(params.min_texture), depth, confident)
     total = confident if already is None else confident | already
     weak = total.reshape(len(confident), -1).mean(axis=1) < params.min_share
     confident[weak] = False
-    return depth.astype(np.float32), confident
+    return depth, confident
+
+
+@kernel
+def _decide_kernel(cost: np.ndarray, seen: np.ndarray, texture: np.ndarray, prior: np.ndarray,
+                   log_s: np.ndarray, min_ncc: np.float32, min_margin: np.float32,
+                   min_texture: np.float32, depth: np.ndarray, confident: np.ndarray) -> None:
+    """:func:`decide` per cell into depth and confident (min_share aside), in float32 as the
+    cost is: the mean cost per plane (2 where no neighbour saw it), the best (the first of
+    equal ones), the best more than two planes away, and the parabola through the best and its
+    two planes (clamped one plane in from the ends)."""
+    f, S, h, w = cost.shape
+    mean = np.empty((S, h, w), np.float32)
+    two = np.float32(2.0)
+    one = np.float32(1.0)
+    half = np.float32(0.5)
+    tiny = np.float32(1e-6)
+    step = log_s[1] - log_s[0]
+    for i in range(f):
+        for s in range(S):
+            for y in range(h):
+                for x in range(w):
+                    n = seen[i, s, y, x]
+                    m = cost[i, s, y, x] / max(n, one)
+                    mean[s, y, x] = m if n > 0 else two
+        for y in range(h):
+            for x in range(w):
+                best = 0
+                for s in range(1, S):
+                    if mean[s, y, x] < mean[best, y, x]:
+                        best = s
+                c_best = mean[best, y, x]
+                c_far = np.float32(9.0)
+                for s in range(S):
+                    if abs(s - best) > 2 and mean[s, y, x] < c_far:
+                        c_far = mean[s, y, x]
+                b = min(max(best, 1), S - 2)
+                cm, c0, cp = mean[b - 1, y, x], mean[b, y, x], mean[b + 1, y, x]
+                den = cm - two * c0 + cp
+                off = half * (cm - cp) / max(den, tiny) if den > tiny else np.float32(0.0)
+                off = min(max(off, -half), half)
+                depth[i, y, x] = np.float32(np.float64(prior[i, y, x])
+                                            * math.exp(log_s[b] + np.float64(off) * step))
+                confident[i, y, x] = (one - c_best > min_ncc and c_far - c_best > min_margin
+                                      and 0 < best < S - 1 and texture[i, y, x] > min_texture)
 
 
 def multiview_depth(depth: np.ndarray, images: np.ndarray, K_net: np.ndarray,
@@ -691,29 +745,47 @@ def consistent_cells(depth: np.ndarray, candidates: np.ndarray, confident: np.nd
     intrinsics; poses: (F, 4, 4) camera-to-world; nbrs: (F, n) of :func:`choose_neighbours`;
     cell: network pixels per feature cell.
     """
-    f, h, w = depth.shape
-    keep = np.zeros(candidates.shape, bool)
-    world, fi, ys, xs = _cell_points(depth, candidates, K, poses, cell)
-    if not len(fi):
-        return keep
+    keep = np.zeros(candidates.shape, np.bool_)
     A, b = pixel_projection(K, poses)
-    confirmed = np.zeros(len(fi), bool)
-    for k in range(nbrs.shape[1]):
-        j = nbrs[fi, k]
-        has = j >= 0
-        jj = np.where(has, j, 0)
-        q = np.einsum("nij,nj->ni", A[jj], world) + b[jj]
-        z = q[:, 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            cu = np.floor(q[:, 0] / z / cell)
-            cv = np.floor(q[:, 1] / z / cell)
-        ok = has & (z > 1e-3) & (cu >= 0) & (cu < w) & (cv >= 0) & (cv < h)
-        cu = np.where(ok, cu, 0).astype(np.int64)
-        cv = np.where(ok, cv, 0).astype(np.int64)
-        there = depth[jj, cv, cu]
-        confirmed |= ok & confident[jj, cv, cu] & (np.abs(z - there) < band * there)
-    keep[fi[confirmed], ys[confirmed], xs[confirmed]] = True
+    _consistent_kernel(np.ascontiguousarray(depth, np.float32),
+                       np.ascontiguousarray(candidates, np.bool_),
+                       np.ascontiguousarray(confident, np.bool_),
+                       np.linalg.inv(np.asarray(K, np.float64)), np.asarray(poses, np.float64),
+                       A, b, np.ascontiguousarray(nbrs, np.int64), int(cell), float(band), keep)
     return keep
+
+
+@kernel
+def _consistent_kernel(depth: np.ndarray, candidates: np.ndarray, confident: np.ndarray,
+                       K_inv: np.ndarray, poses: np.ndarray, A: np.ndarray, b: np.ndarray,
+                       nbrs: np.ndarray, cell: int, band: float, keep: np.ndarray) -> None:
+    """:func:`consistent_cells` into keep (F, h, w), False given; A, b of
+    ``runtime.visibility.pixel_projection``."""
+    f, h, w = depth.shape
+    for i in range(f):
+        for y in range(h):
+            for x in range(w):
+                if not candidates[i, y, x]:
+                    continue
+                w0, w1, w2 = _lift(K_inv, poses, i, x, y, cell, depth[i, y, x])
+                for k in range(nbrs.shape[1]):
+                    j = nbrs[i, k]
+                    if j < 0:
+                        continue
+                    Aj = A[j]
+                    z = Aj[2, 0] * w0 + Aj[2, 1] * w1 + Aj[2, 2] * w2 + b[j, 2]
+                    if not z > 1e-3:
+                        continue
+                    q0 = Aj[0, 0] * w0 + Aj[0, 1] * w1 + Aj[0, 2] * w2 + b[j, 0]
+                    q1 = Aj[1, 0] * w0 + Aj[1, 1] * w1 + Aj[1, 2] * w2 + b[j, 1]
+                    cu = math.floor(q0 / z / cell)
+                    cv = math.floor(q1 / z / cell)
+                    if not (0 <= cu < w and 0 <= cv < h):
+                        continue
+                    there = np.float64(depth[j, cv, cu])
+                    if confident[j, cv, cu] and abs(z - there) < band * there:
+                        keep[i, y, x] = True
+                        break
 
 
 def _fuse(prior: np.ndarray, safe: np.ndarray, swept: np.ndarray, confident: np.ndarray,
@@ -754,13 +826,26 @@ def local_ratio(swept: np.ndarray, prior: np.ndarray, confident: np.ndarray, sca
     from any confident cell)."""
     safe = np.where(confident, prior, 1.0)
     log_r = np.where(confident, np.log(np.maximum(swept, 1e-6) / safe), 0.0).astype(np.float32)
-    out = np.empty(prior.shape, np.float32)
-    for i in range(len(prior)):
-        c = confident[i].astype(np.float32)
-        num = cv2.GaussianBlur(log_r[i] * c, (0, 0), sigma, borderType=cv2.BORDER_CONSTANT)
-        den = cv2.GaussianBlur(c, (0, 0), sigma, borderType=cv2.BORDER_CONSTANT)
-        out[i] = np.exp((num + strength * math.log(scale)) / (den + strength))
-    return out
+    c = confident.astype(np.float32)
+    f, h, w = prior.shape
+    # every keyframe in one blur: stacked with zero rows between them wider than the kernel's
+    # reach (OpenCV's float kernel spans 4 sigma each side), which is what the border gives
+    # each alone
+    gap = math.ceil(4 * sigma) + 2
+    num = _blur_stacked(log_r * c, sigma, gap)
+    den = _blur_stacked(c, sigma, gap)
+    return np.exp((num + strength * math.log(scale)) / (den + strength)).astype(np.float32)
+
+
+def _blur_stacked(maps: np.ndarray, sigma: float, gap: int) -> np.ndarray:
+    """(F, h, w) float32: each map blurred by a Gaussian of ``sigma`` cells with zeros beyond
+    its border, all in one call (the maps stacked with ``gap`` zero rows between them)."""
+    f, h, w = maps.shape
+    tall = np.zeros((f, h + gap, w), np.float32)
+    tall[:, :h] = maps
+    out = cv2.GaussianBlur(tall.reshape(f * (h + gap), w), (0, 0), sigma,
+                           borderType=cv2.BORDER_CONSTANT)
+    return out.reshape(f, h + gap, w)[:, :h]
 
 
 def project_confident(depth: np.ndarray, confident: np.ndarray, K: np.ndarray,
@@ -784,11 +869,34 @@ def _cell_points(depth: np.ndarray, mask: np.ndarray, K: np.ndarray, poses: np.n
     camera-to-world; cell: network pixels per cell."""
     fi, ys, xs = np.nonzero(mask)
     points = np.empty((len(fi), 3), np.float64)
-    start = 0
-    for i, n in zip(*np.unique(fi, return_counts=True)):
-        y, x = ys[start:start + n], xs[start:start + n]
-        pix = np.stack([(x + 0.5) * cell, (y + 0.5) * cell, np.ones(n)], 1)
-        cam = (pix @ np.linalg.inv(K[i]).T) * depth[i, y, x][:, None].astype(np.float64)
-        points[start:start + n] = cam @ poses[i, :3, :3].T + poses[i, :3, 3]
-        start += n
+    _lift_kernel(np.ascontiguousarray(depth, np.float32), fi.astype(np.int64),
+                 ys.astype(np.int64), xs.astype(np.int64),
+                 np.linalg.inv(np.asarray(K, np.float64)), np.asarray(poses, np.float64),
+                 int(cell), points)
     return points, fi.astype(np.int64), ys, xs
+
+
+@inline
+def _lift(K_inv: np.ndarray, poses: np.ndarray, i: int, x: int, y: int, cell: int,
+          depth: float) -> tuple[float, float, float]:
+    """The world point of keyframe i's cell (y, x) centre at ``depth`` along the optical axis
+    (K_inv: (F, 3, 3) the network intrinsics inverted; poses: (F, 4, 4) camera-to-world)."""
+    d = np.float64(depth)
+    px, py = (x + 0.5) * cell, (y + 0.5) * cell
+    Ki = K_inv[i]
+    c0 = (px * Ki[0, 0] + py * Ki[0, 1] + Ki[0, 2]) * d
+    c1 = (px * Ki[1, 0] + py * Ki[1, 1] + Ki[1, 2]) * d
+    c2 = (px * Ki[2, 0] + py * Ki[2, 1] + Ki[2, 2]) * d
+    T = poses[i]
+    return (c0 * T[0, 0] + c1 * T[0, 1] + c2 * T[0, 2] + T[0, 3],
+            c0 * T[1, 0] + c1 * T[1, 1] + c2 * T[1, 2] + T[1, 3],
+            c0 * T[2, 0] + c1 * T[2, 1] + c2 * T[2, 2] + T[2, 3])
+
+
+@kernel
+def _lift_kernel(depth: np.ndarray, fi: np.ndarray, ys: np.ndarray, xs: np.ndarray,
+                 K_inv: np.ndarray, poses: np.ndarray, cell: int, out: np.ndarray) -> None:
+    """:func:`_cell_points`' points into out (N, 3)."""
+    for n in range(len(fi)):
+        i, y, x = fi[n], ys[n], xs[n]
+        out[n, 0], out[n, 1], out[n, 2] = _lift(K_inv, poses, i, x, y, cell, depth[i, y, x])

@@ -137,18 +137,26 @@ def nearest_depths(points: np.ndarray, source: np.ndarray, intrinsics: np.ndarra
     """
     A, b = pixel_projection(intrinsics, poses)
     out = np.full(shape, np.inf, np.float32)
-    _nearest_kernel(np.ascontiguousarray(points, np.float64).reshape(-1, 3),
-                    np.ascontiguousarray(source, np.int64).reshape(-1), A, b, int(cell), MIN_Z,
-                    out)
+    pts = np.ascontiguousarray(points, np.float64).reshape(-1, 3)
+    src = np.ascontiguousarray(source, np.int64).reshape(-1)
+    # each part fills its own frames of out
+    parts = max(1, min(VISIBILITY_THREADS, len(pts) * shape[0] // PAIRS_PER_THREAD, shape[0]))
+    bounds = np.linspace(0, shape[0], parts + 1).astype(np.int64)
+
+    def run(part: int) -> None:
+        _nearest_kernel(pts, src, A, b, int(cell), MIN_Z, out, int(bounds[part]),
+                        int(bounds[part + 1]))
+
+    run_parts("scatterdet-visibility", VISIBILITY_THREADS, parts, run)
     return out
 
 
 @kernel
 def _nearest_kernel(points: np.ndarray, source: np.ndarray, A: np.ndarray, b: np.ndarray,
-                    cell: int, min_z: float, out: np.ndarray) -> None:
-    """:func:`nearest_depths` into ``out`` (F, h, w), inf given."""
+                    cell: int, min_z: float, out: np.ndarray, j0: int, j1: int) -> None:
+    """:func:`nearest_depths` into ``out`` (F, h, w), inf given, for frames j0..j1-1."""
     F, h, w = out.shape
-    for j in range(F):
+    for j in range(j0, j1):
         for k in range(points.shape[0]):
             if source[k] == j:
                 continue

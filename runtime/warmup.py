@@ -102,14 +102,16 @@ def _cloud(rng: np.random.Generator, n: int = 1200) -> np.ndarray:
 
 
 def _sweep(rng: np.random.Generator) -> None:
-    """multiview_depth: the plane sweep's cost volume, two frames a little apart, and the
-    z-buffer that carries each one's confident cells into the other."""
+    """multiview_depth: the plane sweep's cost volume, two frames a little apart, its decision,
+    the check across views, and the z-buffer that carries each one's confident cells into
+    the other."""
     images = rng.random((2, 3, 12, 16)).astype(np.float32)  # (F, 3, H, W) network size
     depth = np.full((2, 3, 4), 2.0, dtype=np.float32)  # (F, h, w) metres, stride 4
     K = np.array([[12.0, 0.0, 8.0], [0.0, 12.0, 6.0], [0.0, 0.0, 1.0]])
     poses = np.stack([np.eye(4), np.eye(4)])
     poses[1, 0, 3] = 0.1
-    multiview_depth(depth, images, np.stack([K, K]), poses, MultiViewDepthParams(hypotheses=4))
+    multiview_depth(depth, images, np.stack([K, K]), poses,
+                    MultiViewDepthParams(hypotheses=4, consistency=0.1))
     project_confident(depth, np.ones(depth.shape, bool), np.stack([K, K]), poses, 4)
 
 

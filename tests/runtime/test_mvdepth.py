@@ -1,8 +1,8 @@
-"""runtime.mvdepth: the compiled cost volume and z-buffer equal their numpy references; the
-sweep finds the depth of a textured plane seen from posed neighbours where the prior is wrong,
-keeps the prior where there is nothing to match, sweeps each pass over its own range, keeps only
-the cells a neighbour confirms, spreads its correction locally and across keyframes, and its
-parameters are refused when malformed."""
+"""runtime.mvdepth: the compiled cost volume, decision and z-buffer equal their numpy references,
+and the stacked blur each keyframe's own; the sweep finds the depth of a textured plane seen
+from posed neighbours where the prior is wrong, keeps the prior where there is nothing to match,
+sweeps each pass over its own range, keeps only the cells a neighbour confirms, spreads its
+correction locally and across keyframes, and its parameters are refused when malformed."""
 
 from __future__ import annotations
 
@@ -245,6 +245,44 @@ def test_a_keyframe_with_too_few_confident_cells_keeps_none():
     assert conf[1, 0].all() and not conf[1, 1:].any()
 
 
+def _decide_numpy(cost, seen, texture, prior, scales, params):
+    """decide's rule in whole-array numpy (the form it had before it was compiled)."""
+    S = len(scales)
+    mean = np.where(seen > 0, cost / np.maximum(seen, 1.0), 2.0)
+    best = np.argmin(mean, axis=1)
+    c_best = np.take_along_axis(mean, best[:, None], 1)[:, 0]
+    far = np.abs(np.arange(S)[None, :, None, None] - best[:, None]) > 2
+    c_far = np.where(far, mean, 9.0).min(axis=1)
+    b = np.clip(best, 1, S - 2)
+    cm, c0, cp = (np.take_along_axis(mean, (b + k)[:, None], 1)[:, 0] for k in (-1, 0, 1))
+    den = cm - 2 * c0 + cp
+    off = np.clip(np.where(den > 1e-6, 0.5 * (cm - cp) / np.maximum(den, 1e-6), 0.0), -0.5, 0.5)
+    log_s = np.log(scales)
+    depth = prior * np.exp(log_s[b] + off * (log_s[1] - log_s[0]))
+    confident = ((1.0 - c_best > params.min_ncc) & (c_far - c_best > params.min_margin)
+                 & (best > 0) & (best < S - 1) & (texture > params.min_texture))
+    confident[confident.reshape(len(confident), -1).mean(axis=1) < params.min_share] = False
+    return depth.astype(np.float32), confident
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_the_compiled_decision_equals_the_rule_in_numpy(seed):
+    rng = np.random.default_rng(seed)
+    f, s, h, w = 4, 12, 10, 14
+    seen = rng.integers(0, 3, (f, s, h, w)).astype(np.float32)
+    cost = (rng.random((f, s, h, w)) * 2 * seen).astype(np.float32)
+    cost[:, 5, 2:6] = 0.05 * seen[:, 5, 2:6]  # a clear minimum over a block of cells
+    texture = (rng.random((f, h, w)) * 1e-3).astype(np.float32)
+    prior = (0.5 + 3 * rng.random((f, h, w))).astype(np.float32)
+    scales = np.geomspace(0.3, 1.4, s)
+    params = MultiViewDepthParams(min_share=0.02)
+    depth, conf = decide(cost, seen, texture, prior, scales, params)
+    want_depth, want_conf = _decide_numpy(cost, seen, texture, prior, scales, params)
+    assert conf.any() and not conf.all()
+    np.testing.assert_array_equal(conf, want_conf)
+    np.testing.assert_allclose(depth, want_depth, rtol=1e-6)
+
+
 def test_params_round_trip_and_refuse_what_is_malformed():
     p = MultiViewDepthParams(neighbours=2, hypotheses=8, scale_range=(0.7, 1.4))
     assert MultiViewDepthParams.from_mapping(p.to_mapping()) == p
@@ -329,6 +367,27 @@ def _zbuffer_reference(depth, confident, Kc, poses, cell):
                 if 0 <= u < w and 0 <= v < h:
                     out[j, int(v), int(u)] = min(out[j, int(v), int(u)], cam[2])
     return out
+
+
+@pytest.mark.parametrize("sigma", [1.0, 2.6, 3.0])
+def test_the_local_ratio_blurs_every_keyframe_as_if_alone(sigma):
+    # all keyframes go through one blur, stacked with zero rows between them: each must come
+    # out as its own blur with zeros beyond its border would give it
+    import cv2
+
+    rng = np.random.default_rng(0)
+    f, h, w = 3, 9, 12
+    prior = (1.0 + rng.random((f, h, w))).astype(np.float32)
+    swept = (prior * (0.8 + 0.4 * rng.random((f, h, w)))).astype(np.float32)
+    confident = rng.random((f, h, w)) < 0.3
+    got = local_ratio(swept, prior, confident, 1.1, sigma, 0.01)
+    log_r = np.where(confident, np.log(swept / prior), 0.0).astype(np.float32)
+    for i in range(f):
+        c = confident[i].astype(np.float32)
+        num = cv2.GaussianBlur(log_r[i] * c, (0, 0), sigma, borderType=cv2.BORDER_CONSTANT)
+        den = cv2.GaussianBlur(c, (0, 0), sigma, borderType=cv2.BORDER_CONSTANT)
+        want = np.exp((num + 0.01 * np.log(1.1)) / (den + 0.01))
+        np.testing.assert_allclose(got[i], want, rtol=1e-6)
 
 
 @pytest.mark.parametrize("seed", [0, 1])
