@@ -49,8 +49,11 @@ Per keyframe:
    than the image stage's training leaves many more cells out of the range: on the broad
    synthetic style a third of them, against 4% on val (docs/MODEL.md, "A second pass").
    ``pass_ranges`` gives each pass its own [low, high, hypotheses] instead of ``passes``
-   times ``scale_range`` with ``hypotheses``: a first pass from 0.3x reaches the near walls
-   and furniture that the image stage sees twice as far on other looks.
+   times ``scale_range`` with ``hypotheses``: a pass from 0.3x reaches the near walls and
+   furniture that the image stage sees twice as far on other looks. The shipped order sweeps
+   a narrow range over every cell first, then the wide one over the cells it left unsure (the
+   near objects among them), then the narrow one again: the wide pass, most of the work, then
+   runs on part of the cells only.
 
 Pixel convention (``shared/FORMAT.md``): pixel ``(u, v)`` covers ``[u, u+1) x [v, v+1)``, its
 centre is ``(u + 0.5, v + 0.5)``, and ``K`` maps camera points to those coordinates.
