@@ -64,7 +64,8 @@ class GeneratedScene:
 
     frames: posed frames with ``image`` (H, W, 3) uint8 RGB, ``depth`` (H, W) float32 metres
         (camera z), ``boxes2d`` of the visible objects; K (3, 3) and pose (4, 4) float64.
-    annotations: the oriented 3D boxes (world frame, z up, metres), one per object, ids 1..N.
+    annotations: the oriented 3D boxes (world frame, z up, metres) of the annotated objects
+        (:func:`annotations_of`: the broad style's seen ones); objects: every placed object.
     instance_masks: (F, H, W) int16 owner seen at each pixel: object id >= 1, 0 = room,
         <= -2 = clutter (never annotated), -1 = nothing.
     scene_points: (N, 3) float32 samples of every surface (objects, clutter and room), world,
@@ -94,8 +95,9 @@ class GeneratedScene:
         return np.stack([f.pose for f in self.frames])
 
     def meshes(self) -> dict[int, trimesh.Trimesh]:
-        """Object id -> its mesh in the world frame (objects of the classes only)."""
-        return {o.id: o.world_mesh() for o in self.objects}
+        """Object id -> its mesh in the world frame, for the annotated objects."""
+        annotated = {a.id for a in self.annotations}
+        return {o.id: o.world_mesh() for o in self.objects if o.id in annotated}
 
     def write(self, root: str | Path, scene_id: str, color_format: str = "jpg") -> Path:
         """Write the scene directory (the FORMAT.md layout) with ``runtime.scene.write_scene``."""
@@ -142,8 +144,15 @@ def make_frame(
     )
 
 
-def annotations_of(objects: Sequence[PlacedObject]) -> tuple[Object3D, ...]:
-    """The contract's 3D boxes of placed objects (world frame, metres, radians)."""
+def annotations_of(objects: Sequence[PlacedObject], seen: set[int] | None = None
+                   ) -> tuple[Object3D, ...]:
+    """The contract's 3D boxes of placed objects (world frame, metres, radians); with ``seen``
+    only those whose id is in it (:func:`seen_object_ids`).
+
+    An object no frame shows is not in the scan, as a real scan's annotation is made on what
+    was scanned: the broad style annotates the seen objects only (its L-shaped rooms and camera
+    paths leave about 40% of its objects unseen). The classic style annotates every object
+    (about 2% of them unseen): it is frozen, with every figure published on it."""
     return tuple(
         Object3D(
             id=o.id,
@@ -152,8 +161,17 @@ def annotations_of(objects: Sequence[PlacedObject]) -> tuple[Object3D, ...]:
             size=(float(box[3]), float(box[4]), float(box[5])),
             yaw=float(box[6]),
         )
-        for o, box in ((o, o.box) for o in objects)
+        for o, box in ((o, o.box) for o in objects if seen is None or o.id in seen)
     )
+
+
+def seen_object_ids(instance_masks: np.ndarray, min_pixels: int) -> set[int]:
+    """The object ids (>= 1) that at least one frame's instance mask shows on ``min_pixels``
+    pixels or more."""
+    seen: set[int] = set()
+    for mask in instance_masks:
+        seen.update(int(k) for k in visible_boxes(mask, min_pixels)[0])
+    return seen
 
 
 def sample_surface(

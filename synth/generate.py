@@ -234,7 +234,7 @@ def _run_job(job: _Job) -> _Done:
     return _Done(
         split=job.split,
         scene_id=job.scene_id,
-        labels=tuple(o.label for o in scene.objects),
+        labels=tuple(o.label for o in scene.annotations),
         boxes2d=sum(len(f.boxes2d or ()) for f in scene.frames),
         seconds=time.perf_counter() - start,
     )

@@ -21,6 +21,7 @@ from synth.assemble import (
     min_visible_pixels,
     sample_surface,
     scan_intrinsics,
+    seen_object_ids,
 )
 from synth.broad.camera import HFOV_RANGE_DEG, KeyframedPath, sample_broad_path
 from synth.broad.layout import furnish_broad, place_clutter, wall_clutter
@@ -146,7 +147,7 @@ def generate_broad_scene(
         seed=int(seed),
         room=layout.room.room,
         objects=layout.objects,
-        annotations=annotations_of(layout.objects),
+        annotations=annotations_of(layout.objects, seen_object_ids(masks, min_pixels)),
         frames=tuple(out_frames),
         instance_masks=masks,
         scene_points=points,

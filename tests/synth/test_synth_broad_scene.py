@@ -12,9 +12,9 @@ import trimesh
 
 from runtime.scene import CLASSES, read_scene
 from synth import cli
-from synth.assemble import STYLES
+from synth.assemble import STYLES, min_visible_pixels
 from synth.broad.scene import broad_layout
-from synth.generate import extend_dataset, generate_dataset, generate_scene
+from synth.generate import extend_dataset, generate_dataset, generate_scene, scene_seed
 from synth.render import visible_boxes
 
 
@@ -66,11 +66,12 @@ def test_unknown_style_is_a_value_error(tmp_path):
 
 def test_clutter_is_rendered_and_in_depth_but_never_annotated(broad_scene):
     ids = {o.id for o in broad_scene.objects}
-    assert {a.id for a in broad_scene.annotations} == ids and min(ids) >= 1
+    annotated = {a.id for a in broad_scene.annotations}
+    assert annotated and annotated <= ids and min(ids) >= 1
     assert {a.label for a in broad_scene.annotations} <= set(CLASSES)
     assert broad_scene.clutter and all(c.id <= -2 for c in broad_scene.clutter)
     assert all(c.label == "clutter" for c in broad_scene.clutter)
-    assert set(broad_scene.meshes()) == ids, "clutter gets no mesh"
+    assert set(broad_scene.meshes()) == annotated, "clutter and unseen objects get no mesh"
     labels = {o.id: o.label for o in broad_scene.objects}
     clutter_pixels = 0
     for f, mask in zip(broad_scene.frames, broad_scene.instance_masks):
@@ -201,3 +202,19 @@ def test_cli_style_option(tmp_path, capsys):
         parser.parse_args(base + ["--scenes", "1", "--seed", "0", "--style", "fancy"])
     args = parser.parse_args(base + ["--scenes", "1", "--seed", "0"])
     assert args.style is None  # generate_dataset's own default (classic) applies
+
+
+def test_a_broad_scene_annotates_exactly_the_objects_some_frame_sees():
+    # probe 6's first scene (seed 6, scene 0) has a bookshelf that none of its 50 frames shows;
+    # a real scan's annotation has only what was scanned, and a detector cannot find the rest
+    scene = generate_scene(scene_seed(6, "train", 0), frames=50, size=(160, 120),
+                           scene_points=10, style="broad")
+    seen = set()
+    for mask in scene.instance_masks:
+        seen |= {int(k) for k in visible_boxes(mask, min_visible_pixels((160, 120)))[0]}
+    placed = {o.id for o in scene.objects}
+    assert placed - seen, "the scene keeps an object out of every frame"
+    assert {a.id for a in scene.annotations} == seen & placed
+    assert set(scene.meshes()) == seen & placed
+    boxed = {b.label for f in scene.frames for b in f.boxes2d or ()}
+    assert {a.label for a in scene.annotations} == boxed
