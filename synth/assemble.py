@@ -19,7 +19,7 @@ import trimesh
 from runtime.scene import Box2D, Frame, Object3D, write_scene
 from synth.camera import CameraPath, make_intrinsics
 from synth.layout import PlacedObject
-from synth.render import RenderedFrame, visible_boxes
+from synth.render import RenderedFrame, visible_boxes, visible_ids
 from synth.room import Room
 
 MIN_VISIBLE_FRACTION = 0.005
@@ -167,10 +167,10 @@ def annotations_of(objects: Sequence[PlacedObject], seen: set[int] | None = None
 
 def seen_object_ids(instance_masks: np.ndarray, min_pixels: int) -> set[int]:
     """The object ids (>= 1) that at least one frame's instance mask shows on ``min_pixels``
-    pixels or more."""
+    pixels or more: those with a 2D box in some frame."""
     seen: set[int] = set()
     for mask in instance_masks:
-        seen.update(int(k) for k in visible_boxes(mask, min_pixels)[0])
+        seen.update(int(k) for k in visible_ids(mask, min_pixels)[0])
     return seen
 
 

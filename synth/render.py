@@ -426,14 +426,21 @@ def visible_boxes(
     boxes (M, 4) float64 ``[x0, y0, x1, y1]`` pixel edges (pixel (u, v) covers
     [u, u+1) x [v, v+1), so x1 = last column + 1), and pixel counts (M,) int64.
     """
-    flat = instance.ravel().astype(np.int64)
-    counts = np.bincount(np.maximum(flat, 0))
-    counts[0] = 0
-    ids = np.flatnonzero(counts >= max(min_pixels, 1))
+    ids, counts = visible_ids(instance, min_pixels)
     boxes = np.zeros((len(ids), 4))
     for i, k in enumerate(ids):
         mask = instance == k
         cols = np.flatnonzero(mask.any(axis=0))
         rows = np.flatnonzero(mask.any(axis=1))
         boxes[i] = (cols[0], rows[0], cols[-1] + 1, rows[-1] + 1)
-    return ids.astype(np.int64), boxes, counts[ids].astype(np.int64)
+    return ids, boxes, counts
+
+
+def visible_ids(instance: np.ndarray, min_pixels: int) -> tuple[np.ndarray, np.ndarray]:
+    """The objects of an instance mask that get a 2D box (:func:`visible_boxes`' rule): ids
+    (M,) int64 ascending with at least ``min_pixels`` (and 1) visible pixels, and those pixel
+    counts (M,) int64."""
+    counts = np.bincount(np.maximum(instance.ravel().astype(np.int64), 0))
+    counts[0] = 0
+    ids = np.flatnonzero(counts >= max(min_pixels, 1))
+    return ids.astype(np.int64), counts[ids].astype(np.int64)
