@@ -47,10 +47,13 @@ KINDS = ("found", "other class", "misplaced", "missed")
 def seen_shares(scene: Scene, frames: int) -> list[float | None]:
     """Per ground-truth object the share of its mesh vertices that some keyframe (the first
     ``frames``, evenly spaced) sees unoccluded; None where the scene has no mesh or depth."""
-    import cv2
     import trimesh
 
     chosen = scene.frames[:: max(1, len(scene.frames) // frames)][:frames]
+    depths = [fr.depth_m() for fr in chosen]  # read once, for every object
+    if any(d is None for d in depths):
+        return [None] * len(scene.objects or ())
+    views = [(fr.pose, fr.depth_intrinsics(d.shape), d) for fr, d in zip(chosen, depths)]
     out: list[float | None] = []
     for obj in scene.objects or ():
         path = scene.mesh_paths.get(obj.id)
@@ -59,21 +62,17 @@ def seen_shares(scene: Scene, frames: int) -> list[float | None]:
             continue
         verts = np.asarray(trimesh.load(path, process=False).vertices, np.float64)
         seen = np.zeros(len(verts), bool)
-        for fr in chosen:
-            if fr.depth_path is None:
-                return [None] * len(scene.objects or ())
-            depth = cv2.imread(str(fr.depth_path), cv2.IMREAD_UNCHANGED).astype(np.float64) / 1e3
-            cam = (verts - fr.pose[:3, 3]) @ fr.pose[:3, :3]  # world -> camera
+        for pose, K, depth in views:
+            cam = (verts - pose[:3, 3]) @ pose[:3, :3]  # world -> camera
             z = cam[:, 2]
             with np.errstate(divide="ignore", invalid="ignore"):
-                uv = (cam @ fr.K.T)[:, :2] / z[:, None]
+                uv = (cam @ K.T)[:, :2] / z[:, None]
+                u = np.floor(uv[:, 0])
+                v = np.floor(uv[:, 1])
             h, w = depth.shape
-            sx, sy = w / fr.image_size[0], h / fr.image_size[1]
-            u = np.floor(uv[:, 0] * sx).astype(np.int64, copy=False)
-            v = np.floor(uv[:, 1] * sy).astype(np.int64, copy=False)
             ok = (z > 0.05) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
             d = np.zeros(len(verts))
-            d[ok] = depth[v[ok], u[ok]]
+            d[ok] = depth[v[ok].astype(np.int64), u[ok].astype(np.int64)]
             seen |= ok & (d > 0) & (z <= d + 0.05)
         out.append(float(seen.mean()) if len(verts) else None)
     return out
